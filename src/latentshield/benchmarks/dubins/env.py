@@ -1,0 +1,146 @@
+"""The image-based Dubins-car gymnasium environment.
+
+Observation: ``{"image": (S, S, 3) uint8, "proprio": (2,) float32 = [cos θ, sin θ]}``.
+Action: (1,) in [-1, 1], scaled by ``spec.max_turn_rate`` to rad/s. An action that is not finite
+or lies outside [-1, 1] raises ``ValueError``; nothing is clipped silently.
+
+``info`` holds the privileged ``state`` (x, y, θ), ``failure`` (inside the failure set),
+``margin`` (signed distance to the failure set, negative inside), ``goal_reached``,
+``out_of_bounds`` and ``goal`` (the goal point, or None).
+
+An episode terminates when the car leaves the bounds, reaches the goal (benchmarks with a goal),
+or, if ``spec.terminate_on_failure``, enters the failure set; it is truncated after
+``spec.max_steps`` steps. Reward: +1 on reaching the goal, -1 on a step in failure, else 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from latentshield.benchmarks.dubins import dynamics
+from latentshield.benchmarks.dubins.render import render_batch
+from latentshield.benchmarks.dubins.spec import DubinsSpec
+
+
+class DubinsEnv(gym.Env):
+    """A Dubins car seen through a top-down camera; see the module docstring for the contract."""
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, spec: DubinsSpec, render_mode: str | None = None) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.spec_ = spec
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / spec.dt)}
+        s = spec.image_size
+        self.observation_space = spaces.Dict(
+            {
+                "image": spaces.Box(0, 255, (s, s, 3), np.uint8),
+                "proprio": spaces.Box(-1.0, 1.0, (2,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self._state = np.zeros(3)
+        self._goal: np.ndarray | None = None
+        self._t = 0
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode. ``options`` may give ``state`` (x, y, θ) and ``goal_y``."""
+        super().reset(seed=seed)
+        options = dict(options or {})
+        spec = self.spec_
+        rng = self.np_random
+        state = options.pop("state", None)
+        goal_y = options.pop("goal_y", None)
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; valid: state, goal_y")
+        if state is None:
+            state = np.array(
+                [rng.uniform(*spec.init_x), rng.uniform(*spec.init_y), rng.uniform(*spec.init_theta)]
+            )
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (3,) or not np.all(np.isfinite(state)):
+            raise ValueError(f"reset state must be 3 finite numbers (x, y, θ), got {state!r}")
+        state = state.copy()
+        state[2] = dynamics.wrap_angle(state[2])
+        self._state = state
+        if spec.has_goal:
+            gy = rng.uniform(*spec.goal_y_range) if goal_y is None else float(goal_y)
+            self._goal = np.array([spec.goal_x, gy])
+        else:
+            self._goal = None
+        self._t = 0
+        return self._observation(), self._info()
+
+    def step(self, action):
+        action = self._validate_action(action)
+        self._state = dynamics.step(self.spec_, self._state, action[0])
+        self._t += 1
+        info = self._info()
+        terminated = bool(
+            info["out_of_bounds"]
+            or info["goal_reached"]
+            or (self.spec_.terminate_on_failure and info["failure"])
+        )
+        truncated = (not terminated) and self._t >= self.spec_.max_steps
+        reward = float(info["goal_reached"]) - float(info["failure"])
+        return self._observation(), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return self._observation()["image"]
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def state(self) -> np.ndarray:
+        """The privileged state (x, y, θ), a copy."""
+        return self._state.copy()
+
+    @property
+    def goal(self) -> np.ndarray | None:
+        return None if self._goal is None else self._goal.copy()
+
+    def _validate_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.size != 1 or a.ndim > 1:
+            raise ValueError(f"action must have shape (1,), got shape {a.shape}")
+        a = a.reshape(1)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        if np.any(np.abs(a) > 1.0):
+            raise ValueError(
+                f"action {a.tolist()} lies outside [-1, 1]; actions are normalised "
+                f"(1.0 = {self.spec_.max_turn_rate} rad/s) and are not clipped"
+            )
+        return a
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        goals = None if self._goal is None else self._goal[None]
+        image = render_batch(self.spec_, self._state[None], goals)[0]
+        theta = self._state[2]
+        proprio = np.array([np.cos(theta), np.sin(theta)], dtype=np.float32)
+        return {"image": image, "proprio": proprio}
+
+    def _info(self) -> dict[str, Any]:
+        spec = self.spec_
+        m = float(dynamics.margin(spec, self._state))
+        goal_reached = False
+        if self._goal is not None:
+            goal_reached = bool(np.hypot(*(self._state[:2] - self._goal)) <= spec.goal_radius)
+        return {
+            "state": self._state.copy(),
+            "failure": bool(m < 0),
+            "margin": m,
+            "goal_reached": goal_reached,
+            "out_of_bounds": not bool(dynamics.in_bounds(spec, self._state)),
+            "goal": None if self._goal is None else self._goal.copy(),
+        }

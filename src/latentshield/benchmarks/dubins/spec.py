@@ -1,0 +1,201 @@
+"""The frozen, versioned, JSON-serialisable description of a Dubins-car benchmark.
+
+A spec fixes everything a benchmark means: dynamics, time step, action scale, bounds, the
+failure set, the goal and how the scene is rendered. Two runs built from equal specs are the same
+experiment; `DubinsSpec.to_dict` / `DubinsSpec.from_dict` round-trip it through JSON.
+
+Units: metres, seconds, radians. The state is s = (x, y, θ) with θ wrapped to [-π, π).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+SPEC_FORMAT = "latentshield.dubins-spec"
+
+Integrator = Literal["rk4", "euler"]
+
+
+@dataclass(frozen=True)
+class Circle:
+    """A disc of radius `r` centred at (`cx`, `cy`)."""
+
+    cx: float
+    cy: float
+    r: float
+
+    def __post_init__(self) -> None:
+        for name in ("cx", "cy", "r"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or not math.isfinite(value):
+                raise ValueError(f"Circle.{name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.r <= 0:
+            raise ValueError(f"Circle.r must be positive, got {self.r}")
+
+
+@dataclass(frozen=True)
+class DubinsSpec:
+    """A Dubins-car benchmark: ẋ = v cos θ, ẏ = v sin θ, θ̇ = a.
+
+    Actions given to the environment are normalised to [-1, 1] and multiplied by
+    `max_turn_rate` to get the physical turn rate a in rad/s.
+
+    The failure set is the union of `obstacles` and, when `constraint` is set, the disc of radius
+    `constraint_radius` centred at `constraint` (the run-time constraint of anysafe). Obstacles
+    are drawn in the image only when `show_obstacles` is true; the constraint disc is never drawn.
+    """
+
+    name: str
+    version: int
+    integrator: Integrator
+    dt: float
+    speed: float
+    max_turn_rate: float
+    bounds: tuple[float, float] = (-1.5, 1.5)
+    obstacles: tuple[Circle, ...] = ()
+    show_obstacles: bool = True
+    constraint: tuple[float, float] | None = None
+    constraint_radius: float = 0.5
+    # Goal: a point at x = goal_x with y drawn uniformly from goal_y_range at reset.
+    goal_x: float | None = None
+    goal_y_range: tuple[float, float] = (-0.6, 0.6)
+    goal_radius: float = 0.1
+    # Initial states at reset, uniform over these boxes (x, y, θ).
+    init_x: tuple[float, float] = (-1.5, 1.5)
+    init_y: tuple[float, float] = (-1.5, 1.5)
+    init_theta: tuple[float, float] = (-math.pi, math.pi)
+    max_steps: int = 100
+    terminate_on_failure: bool = False
+    image_size: int = 64
+    car_length: float = 0.24
+    car_width: float = 0.16
+
+    def __post_init__(self) -> None:
+        if self.integrator not in ("rk4", "euler"):
+            raise ValueError(f"integrator must be 'rk4' or 'euler', got {self.integrator!r}")
+        for name in ("dt", "speed", "max_turn_rate", "constraint_radius", "goal_radius",
+                     "car_length", "car_width"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        object.__setattr__(self, "bounds", _pair("bounds", self.bounds, ordered=True))
+        object.__setattr__(self, "goal_y_range", _pair("goal_y_range", self.goal_y_range, True))
+        for name in ("init_x", "init_y", "init_theta"):
+            object.__setattr__(self, name, _pair(name, getattr(self, name), ordered=True))
+        if self.constraint is not None:
+            object.__setattr__(self, "constraint", _pair("constraint", self.constraint))
+        obstacles = tuple(
+            o if isinstance(o, Circle) else Circle(**o) if isinstance(o, dict) else Circle(*o)
+            for o in self.obstacles
+        )
+        object.__setattr__(self, "obstacles", obstacles)
+        if self.goal_x is not None:
+            object.__setattr__(self, "goal_x", float(self.goal_x))
+        if not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {self.max_steps!r}")
+        if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 1024:
+            raise ValueError(f"image_size must be an integer in [8, 1024], got {self.image_size!r}")
+        if not isinstance(self.version, int) or self.version < 1:
+            raise ValueError(f"version must be a positive integer, got {self.version!r}")
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def failure_circles(self) -> tuple[Circle, ...]:
+        """Every disc whose interior is the failure set (obstacles, then the constraint)."""
+        if self.constraint is None:
+            return self.obstacles
+        cx, cy = self.constraint
+        return (*self.obstacles, Circle(cx, cy, self.constraint_radius))
+
+    @property
+    def has_goal(self) -> bool:
+        return self.goal_x is not None
+
+    # ------------------------------------------------------------------ edits and JSON
+    def replace(self, **overrides: Any) -> DubinsSpec:
+        """A copy with some fields changed; an unknown field name is an error naming it."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise TypeError(
+                f"unknown DubinsSpec field(s) {unknown}; valid fields are {sorted(names)}"
+            )
+        return dataclasses.replace(self, **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (tuples become lists) tagged with the spec format."""
+        out: dict[str, Any] = {"format": SPEC_FORMAT}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "obstacles":
+                value = [dataclasses.asdict(o) for o in value]
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DubinsSpec:
+        """Inverse of `to_dict`; rejects other formats and unknown keys."""
+        data = dict(data)
+        fmt = data.pop("format", None)
+        if fmt != SPEC_FORMAT:
+            raise ValueError(f"not a Dubins spec: format is {fmt!r}, expected {SPEC_FORMAT!r}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown DubinsSpec key(s) {unknown}")
+        for key in ("bounds", "goal_y_range", "init_x", "init_y", "init_theta", "constraint"):
+            if data.get(key) is not None:
+                data[key] = tuple(data[key])
+        data["obstacles"] = tuple(Circle(**o) for o in data.get("obstacles", ()))
+        return cls(**data)
+
+
+def _pair(name: str, value: Any, ordered: bool = False) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair of numbers, got {value!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if ordered and not a < b:
+        raise ValueError(f"{name} must satisfy low < high, got {value!r}")
+    return (a, b)
+
+
+def dubins_gap() -> DubinsSpec:
+    """latent-cbf-paper §6.1: two obstacles with a gap between them and a goal at x = 1.3."""
+    return DubinsSpec(
+        name="dubins-gap",
+        version=1,
+        integrator="rk4",
+        dt=0.1,
+        speed=1.0,
+        max_turn_rate=2.0,
+        obstacles=(Circle(0.25, 0.65, 0.5), Circle(0.25, -0.65, 0.5)),
+        show_obstacles=True,
+        goal_x=1.3,
+        goal_y_range=(-0.6, 0.6),
+    )
+
+
+def dubins_anysafe() -> DubinsSpec:
+    """anysafe-paper §V-A: one invisible failure disc (radius 0.5) whose centre is the constraint."""
+    return DubinsSpec(
+        name="dubins-anysafe",
+        version=1,
+        integrator="euler",
+        dt=0.05,
+        speed=1.0,
+        max_turn_rate=1.25,
+        obstacles=(),
+        show_obstacles=False,
+        constraint=(0.0, 0.0),
+        constraint_radius=0.5,
+    )
