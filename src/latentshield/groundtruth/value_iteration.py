@@ -1,0 +1,361 @@
+"""Discrete-time safety value iteration on a grid: the ground-truth value functions.
+
+Two fixed points over a finite action set A, with ℓ the margin (ℓ < 0 is failure) and
+V(f(s, a)) read off the grid by multilinear interpolation:
+
+* discounted, γ < 1 (what the critic learns, latent-cbf-paper eq. (4), anysafe-paper eq. (2)):
+  ``V = (1 - γ) ℓ + γ min{ℓ, max_a V(f(s, a))}``
+* undiscounted, γ = 1 (latent-cbf-paper eq. (3)): ``V = min{ℓ, max_a V(f(s, a))}``.
+
+Both iterations start from V = ℓ and are monotone non-increasing from there (each sweep's V is
+≤ the previous one), and both satisfy V ≤ ℓ and V < 0 wherever ℓ < 0. The residual is
+``max |V_{k+1} - V_k|`` of the last sweep. For γ = 1 the iteration is not a contraction but it is
+monotone and bounded below by min ℓ; for γ < 1 it contracts at rate γ, so a residual r only
+bounds the error by r·γ/(1-γ) in the worst case. In practice the min with ℓ stops every chain at
+the local minima of ℓ along it, and on the Dubins benchmarks the iteration reaches an exact
+fixed point (residual 0 in float64) after a number of sweeps set by the time the tube takes to
+converge (about horizon/dt), whatever γ is.
+
+`fixed_point` is the generic core over precomputed interpolation stencils; `solve` builds them
+for a Dubins spec and returns a `ValueFunction`, which can be queried, saved and loaded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from latentshield.benchmarks.dubins import dynamics
+from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.groundtruth.grid import Grid, interpolate, interpolation_stencil
+
+VALUE_FILE = "value.npz"
+VALUE_FORMAT = "latentshield.groundtruth-value"
+VALUE_VERSION = 1
+
+Progress = Callable[[int], None] | None
+
+
+# ---------------------------------------------------------------------------------------- core
+def _check_gamma(gamma: Any) -> float:
+    if isinstance(gamma, bool) or not isinstance(gamma, int | float) or not math.isfinite(gamma):
+        raise ValueError(f"gamma must be a number in (0, 1], got {gamma!r}")
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+    return float(gamma)
+
+
+def _check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _check_tol(tol: Any) -> float:
+    if isinstance(tol, bool) or not isinstance(tol, int | float) or not (
+        math.isfinite(tol) and tol > 0
+    ):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    return float(tol)
+
+
+def _backup_operator(indices: torch.Tensor, weights: torch.Tensor
+                     ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """V (S,) → max_a Σ_m w[a, s, m] V[idx[a, s, m]], (S,).
+
+    Uses one sparse CSR matrix-vector product over all actions where the device supports it
+    (about 3× faster than gathering on CPU), else a gather.
+    """
+    k, s, m = indices.shape
+    flat_idx = indices.reshape(-1)
+    flat_w = weights.reshape(-1)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "CSR support is in beta"
+            crow = torch.arange(0, k * s * m + 1, m, device=indices.device, dtype=torch.int64)
+            matrix = torch.sparse_csr_tensor(crow, flat_idx, flat_w, (k * s, s),
+                                             check_invariants=False)
+            torch.mv(matrix, torch.zeros(s, dtype=weights.dtype, device=weights.device))
+    except (RuntimeError, NotImplementedError):  # pragma: no cover - device without CSR mv
+        def gather(values: torch.Tensor) -> torch.Tensor:
+            return (values[indices] * weights).sum(-1).amax(0)
+
+        return gather
+
+    def spmv(values: torch.Tensor) -> torch.Tensor:
+        return torch.mv(matrix, values).view(k, s).amax(0)
+
+    return spmv
+
+
+def fixed_point(
+    ell: torch.Tensor,
+    indices: torch.Tensor,
+    weights: torch.Tensor,
+    gamma: float,
+    tol: float = 1e-6,
+    max_iters: int = 10_000,
+    progress: Progress = None,
+) -> tuple[torch.Tensor, float, int]:
+    """Value iteration to the safety fixed point over precomputed interpolation stencils.
+
+    Shapes: S states, K actions, M stencil points. `ell` (S,) is the margin, `indices` (K, S, M)
+    long are the states that f(s, a) interpolates between and `weights` (K, S, M) (same dtype
+    and device as `ell`, non-negative, each row summing to 1) their weights, so that
+    ``V(f(s, a)) = Σ_m weights[a, s, m] · V[indices[a, s, m]]``.
+
+    For γ < 1 iterates V ← (1 - γ) ℓ + γ min{ℓ, max_a V(f(s, a))}, for γ = 1
+    V ← min{ℓ, max_a V(f(s, a))}, from V = ℓ, until the residual max |V_{k+1} - V_k| < `tol`
+    or `max_iters` sweeps. Calls `progress(1)` after each sweep.
+
+    Returns (V (S,), residual of the last sweep, number of sweeps).
+    """
+    gamma = _check_gamma(gamma)
+    tol = _check_tol(tol)
+    max_iters = _check_positive_int("max_iters", max_iters)
+    if ell.ndim != 1 or not ell.is_floating_point():
+        raise ValueError(f"ell must be a floating-point (S,) tensor, got shape {tuple(ell.shape)}")
+    s = ell.shape[0]
+    if indices.ndim != 3 or indices.shape[1] != s or weights.shape != indices.shape:
+        raise ValueError(
+            f"indices and weights must both be (K, S={s}, M), got {tuple(indices.shape)} and "
+            f"{tuple(weights.shape)}"
+        )
+    if indices.dtype != torch.int64:
+        raise ValueError(f"indices must be int64, got {indices.dtype}")
+    if weights.dtype != ell.dtype or weights.device != ell.device or indices.device != ell.device:
+        raise ValueError("ell, indices and weights must share a device; weights ell's dtype")
+    if not bool(torch.isfinite(ell).all()):
+        raise ValueError("ell must be finite")
+    if indices.numel() and (int(indices.min()) < 0 or int(indices.max()) >= s):
+        raise ValueError(f"indices must lie in [0, {s})")
+    if bool((weights < 0).any()) or not torch.allclose(
+        weights.sum(-1), torch.ones((), dtype=weights.dtype, device=weights.device), atol=1e-4
+    ):
+        raise ValueError("weights must be non-negative and sum to 1 over the stencil")
+
+    backup = _backup_operator(indices, weights)
+    discounted = gamma < 1.0
+    scaled_ell = (1.0 - gamma) * ell if discounted else None
+    values = ell.clone()
+    residual = math.inf
+    iterations = 0
+    while iterations < max_iters:
+        new = torch.minimum(ell, backup(values))
+        if scaled_ell is not None:
+            new.mul_(gamma).add_(scaled_ell)
+        residual = float((new - values).abs().max())
+        values = new
+        iterations += 1
+        if progress is not None:
+            progress(1)
+        if residual < tol:
+            break
+    return values, residual, iterations
+
+
+# ---------------------------------------------------------------------------------------- Dubins
+@dataclass(frozen=True, eq=False)
+class ValueFunction:
+    """A solved grid value function with how it was solved.
+
+    `V` (Nx, Ny, Nθ) holds the values at `grid`'s nodes; `spec` is the Dubins spec as a dict
+    (`DubinsSpec.to_dict`); `actions` the normalised action set; `residual` the last sweep's
+    max |V_{k+1} - V_k| and `converged` whether it fell below `tol` within the sweep budget.
+    """
+
+    grid: Grid
+    V: torch.Tensor
+    gamma: float
+    residual: float
+    iterations: int
+    solve_seconds: float
+    converged: bool
+    tol: float
+    actions: tuple[float, ...]
+    spec: dict[str, Any]
+
+    def __post_init__(self) -> None:
+        if tuple(self.V.shape) != self.grid.shape:
+            raise ValueError(f"V must have the grid's shape {self.grid.shape}, got "
+                             f"{tuple(self.V.shape)}")
+        _check_gamma(self.gamma)
+
+    # ------------------------------------------------------------------ use
+    def query(self, states: torch.Tensor) -> torch.Tensor:
+        """V at arbitrary states (..., 3) → (...,), multilinear, θ periodic, x/y clamped.
+
+        Positions outside the grid's box take the value at the nearest point of its edge.
+        """
+        return interpolate(self.V, self.grid, states)
+
+    def dubins_spec(self) -> DubinsSpec:
+        """The spec this value function was solved for."""
+        return DubinsSpec.from_dict(self.spec)
+
+    def metrics(self) -> dict[str, Any]:
+        """JSON-serialisable facts about the solve."""
+        nx, ny, nt = self.grid.shape
+        return {
+            "solve_seconds": self.solve_seconds,
+            "residual": self.residual,
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "gamma": self.gamma,
+            "tol": self.tol,
+            "n_actions": len(self.actions),
+            "nx": nx,
+            "ny": ny,
+            "n_theta": nt,
+            "unsafe_fraction": float((self.V < 0).double().mean()),
+        }
+
+    # ------------------------------------------------------------------ files
+    def save(self, directory: str | os.PathLike[str]) -> Path:
+        """Write ``value.npz`` into `directory` (created if missing) and return its path.
+
+        Arrays: ``x`` (Nx,), ``y`` (Ny,), ``theta`` (Nθ,), ``V`` (Nx, Ny, Nθ), ``actions`` (K,),
+        scalars ``gamma``, ``residual``, ``iterations``, ``solve_seconds``, ``converged``,
+        ``tol``, ``version``, and ``spec``/``format`` as unicode strings (JSON for the spec).
+        Readable with ``np.load(path, allow_pickle=False)``.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        path = directory / VALUE_FILE
+        np.savez(
+            path,
+            format=np.array(VALUE_FORMAT),
+            version=np.array(VALUE_VERSION),
+            x=self.grid.x.numpy(),
+            y=self.grid.y.numpy(),
+            theta=self.grid.theta.numpy(),
+            V=self.V.detach().cpu().numpy(),
+            actions=np.array(self.actions, dtype=np.float64),
+            gamma=np.array(self.gamma),
+            residual=np.array(self.residual),
+            iterations=np.array(self.iterations),
+            solve_seconds=np.array(self.solve_seconds),
+            converged=np.array(self.converged),
+            tol=np.array(self.tol),
+            spec=np.array(json.dumps(self.spec, sort_keys=True)),
+        )
+        return path
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike[str], device: str | torch.device = "cpu"
+             ) -> ValueFunction:
+        """Read what `save` wrote in `directory` (V onto `device`)."""
+        path = Path(directory) / VALUE_FILE
+        if not path.is_file():
+            raise FileNotFoundError(f"no {VALUE_FILE} in {str(directory)!r}")
+        with np.load(path, allow_pickle=False) as data:
+            fmt = str(data["format"]) if "format" in data else None
+            if fmt != VALUE_FORMAT:
+                raise ValueError(f"{path} is not a ground-truth value file (format {fmt!r})")
+            version = int(data["version"])
+            if version > VALUE_VERSION:
+                raise ValueError(f"{path} has version {version}; this code reads up to "
+                                 f"{VALUE_VERSION}")
+            grid = Grid(torch.from_numpy(data["x"].copy()), torch.from_numpy(data["y"].copy()),
+                        torch.from_numpy(data["theta"].copy()))
+            return cls(
+                grid=grid,
+                V=torch.from_numpy(data["V"].copy()).to(device),
+                gamma=float(data["gamma"]),
+                residual=float(data["residual"]),
+                iterations=int(data["iterations"]),
+                solve_seconds=float(data["solve_seconds"]),
+                converged=bool(data["converged"]),
+                tol=float(data["tol"]),
+                actions=tuple(float(a) for a in data["actions"]),
+                spec=json.loads(str(data["spec"])),
+            )
+
+
+def load(directory: str | os.PathLike[str], device: str | torch.device = "cpu"
+         ) -> ValueFunction:
+    """`ValueFunction.load`."""
+    return ValueFunction.load(directory, device=device)
+
+
+def dubins_stencils(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
+                    device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """ℓ (S,), stencil indices (K, S, 8) and weights (K, S, 8) of `spec` on `grid`.
+
+    S = grid.size in flat order; `actions` (K,) are normalised to [-1, 1]. Next states come from
+    `dynamics.step` in float64 and the margin from `dynamics.margin`; ℓ and the weights are
+    returned in `dtype` on `device`.
+    """
+    states = grid.states(torch.float64, device).reshape(-1, 3)
+    ell = dynamics.margin(spec, states)
+    indices = []
+    weights = []
+    for a in actions.tolist():
+        idx, w = interpolation_stencil(grid, dynamics.step(spec, states, float(a)))
+        indices.append(idx)
+        weights.append(w.to(dtype))
+    return ell.to(dtype), torch.stack(indices), torch.stack(weights)
+
+
+def solve(
+    spec: DubinsSpec,
+    n: int = 61,
+    n_theta: int | None = None,
+    gamma: float = 1.0,
+    n_actions: int = 3,
+    tol: float = 1e-6,
+    max_iters: int = 10_000,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+    progress: Progress = None,
+) -> ValueFunction:
+    """The grid value function of a Dubins `spec` by value iteration (see the module docstring).
+
+    Grid: ``Grid.from_spec(spec, n, n_theta)``. ℓ is `dynamics.margin` (signed distance, metres),
+    f is `dynamics.step` with the normalised actions ``linspace(-1, 1, n_actions)`` (the default
+    3 is bang-bang plus straight, which contains the continuous-time optimal controls).
+    γ = 1 solves the undiscounted fixed point, γ < 1 the discounted one. Stops when the residual
+    falls below `tol` or after `max_iters` sweeps (then ``converged`` is False); `progress(1)` is
+    called after each sweep. `solve_seconds` covers building the stencils and iterating.
+    """
+    if not isinstance(spec, DubinsSpec):
+        raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
+    if not spec.failure_circles:
+        raise ValueError(f"spec {spec.name!r} has no failure set; every state is safe")
+    gamma = _check_gamma(gamma)
+    tol = _check_tol(tol)
+    max_iters = _check_positive_int("max_iters", max_iters)
+    n_actions = _check_positive_int("n_actions", n_actions, minimum=2)
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    start = time.perf_counter()
+    grid = Grid.from_spec(spec, n, n_theta)
+    actions = torch.linspace(-1.0, 1.0, n_actions, dtype=torch.float64)
+    ell, indices, weights = dubins_stencils(spec, grid, actions, device, dtype)
+    values, residual, iterations = fixed_point(ell, indices, weights, gamma, tol, max_iters,
+                                               progress)
+    del indices, weights
+    seconds = time.perf_counter() - start
+    return ValueFunction(
+        grid=grid,
+        V=values.reshape(grid.shape),
+        gamma=gamma,
+        residual=residual,
+        iterations=iterations,
+        solve_seconds=seconds,
+        converged=residual < tol,
+        tol=tol,
+        actions=tuple(actions.tolist()),
+        spec=spec.to_dict(),
+    )
