@@ -20,7 +20,7 @@ from latentshield import __version__
 
 # ---------------------------------------------------------------- helpers
 @contextlib.contextmanager
-def progress_bar(total: int, desc: str, unit: str) -> Iterator[Callable[[int], None]]:
+def progress_bar(total: int | None, desc: str, unit: str) -> Iterator[Callable[[int], None]]:
     """A tqdm bar on stderr exposed as the library's ``progress(n)`` callback."""
     from tqdm.auto import tqdm
 
@@ -32,9 +32,13 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise click.BadParameter(f"{what} must be {n} comma-separated numbers, got {text!r}")
+        raise click.BadParameter(
+            f"{what} must be {n} comma-separated numbers, got {text!r}"
+        ) from None
     if len(values) != n or not all(math.isfinite(v) for v in values):
-        raise click.BadParameter(f"{what} must be {n} finite comma-separated numbers, got {text!r}")
+        raise click.BadParameter(
+            f"{what} must be {n} finite comma-separated numbers, got {text!r}"
+        )
     return values
 
 
@@ -103,6 +107,138 @@ def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float
     out.parent.mkdir(parents=True, exist_ok=True)
     matplotlib.image.imsave(out, image)
     _echo_json({"out": str(out), "shape": list(image.shape), "env": spec.name})
+
+
+@main.command()
+@click.option("--env", "env_name", required=True, help=ENV_HELP)
+@click.option("--policy", default="random", show_default=True,
+              help="Data-collection policy by name (see latentshield.data.policy_names()).")
+@click.option("--episodes", type=click.IntRange(min=1), required=True,
+              help="Number of episodes in the finished store.")
+@click.option("--max-steps", type=click.IntRange(min=1), default=None,
+              help="Steps after which an episode is truncated (default: the spec's).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Store directory to create.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Collection seed; episode i depends only on (seed, i).")
+@click.option("--workers", type=click.IntRange(min=0), default=1, show_default=True,
+              help="Simulation processes (0: one per CPU core); the store is the same for any.")
+@click.option("--size", type=click.IntRange(min=8), default=None,
+              help="Image side in pixels (default: the spec's).")
+@click.option("--constraint", default=None, help=CONSTRAINT_HELP)
+@click.option("--overwrite", is_flag=True, help="Replace an existing store at --out.")
+@click.option("--resume", is_flag=True,
+              help="Extend an interrupted collection at --out (same env, policy and seed).")
+def collect(env_name: str, policy: str, episodes: int, max_steps: int | None, out: Path,
+            seed: int, workers: int, size: int | None, constraint: str | None,
+            overwrite: bool, resume: bool) -> None:
+    """Collect episodes of a benchmark into a chunked, compressed episode store."""
+    import os
+
+    from latentshield.data import EpisodeStore, StoreError
+    from latentshield.data import collect as collect_episodes
+
+    overrides = _env_overrides(size, constraint)
+    workers = workers or os.cpu_count() or 1
+    done = 0
+    if resume and out.is_dir() and any(out.iterdir()):
+        try:
+            with EpisodeStore.open(out) as existing:
+                done = min(len(existing), episodes)
+        except StoreError as err:
+            raise click.ClickException(str(err)) from None
+    try:
+        with progress_bar(episodes, "collect", "episode") as update:
+            if done:
+                update(done)
+            summary = collect_episodes(
+                env_name, policy, episodes=episodes, out=out, max_steps=max_steps, seed=seed,
+                workers=workers, env_overrides=overrides, progress=update, overwrite=overwrite,
+                resume=resume,
+            )
+    except KeyError as err:
+        raise click.BadParameter(str(err.args[0]), param_hint="--env/--policy") from None
+    except (StoreError, TypeError, ValueError) as err:
+        raise click.ClickException(str(err)) from None
+    _echo_json(summary)
+
+
+@main.command()
+@click.option("--env", "env_name", required=True, help=ENV_HELP)
+@click.option("--constraint", default=None, help=CONSTRAINT_HELP)
+@click.option("--grid", "n", type=click.IntRange(min=3), default=61, show_default=True,
+              help="Grid points per axis for x and y.")
+@click.option("--n-theta", type=click.IntRange(min=3), default=None,
+              help="Grid points for θ (periodic; default: same as --grid).")
+@click.option("--gamma", type=click.FloatRange(0, 1, min_open=True), default=1.0,
+              show_default=True,
+              help="Discount γ: < 1 solves V = (1-γ)ℓ + γ min{ℓ, max_a V(f)}; 1 solves "
+                   "V = min{ℓ, max_a V(f)}.")
+@click.option("--actions", "n_actions", type=click.IntRange(min=2), default=3, show_default=True,
+              help="Number of evenly spaced normalised actions in [-1, 1].")
+@click.option("--tol", type=float, default=1e-6, show_default=True,
+              help="Stop when max |V_k+1 - V_k| falls below this.")
+@click.option("--max-iters", type=click.IntRange(min=1), default=10_000, show_default=True)
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Folder for value.npz, metrics.json and value_slices.png.")
+def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma: float,
+       n_actions: int, tol: float, max_iters: int, device: str, out: Path) -> None:
+    """Solve a benchmark's ground-truth safety value function on a grid."""
+    from latentshield.eval.plots import plot_value_slices
+    from latentshield.groundtruth import solve
+
+    spec = _spec(env_name, _env_overrides(None, constraint))
+    try:
+        with progress_bar(None, "value iteration", "sweep") as progress:
+            vf = solve(spec, n=n, n_theta=n_theta, gamma=gamma, n_actions=n_actions, tol=tol,
+                       max_iters=max_iters, device=device, progress=progress)
+    except ValueError as err:
+        raise click.UsageError(str(err)) from None
+    out.mkdir(parents=True, exist_ok=True)
+    vf.save(out)
+    metrics = vf.metrics()
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    grid = vf.grid
+    plot_value_slices(
+        grid.x.numpy(), grid.y.numpy(), grid.theta.numpy(), vf.V.cpu().numpy(),
+        out / "value_slices.png",
+        circles=[(c.cx, c.cy, c.r) for c in spec.failure_circles],
+        title=f"ground truth {spec.name}, γ = {gamma}",
+    )
+    _echo_json({"out": str(out), **metrics})
+
+
+@main.command()
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("report"),
+              show_default=True, help="Report folder (report.md, metrics.json, figures).")
+@click.option("--work", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("runs/demo"), show_default=True,
+              help="Folder for stage outputs; finished stages found here are reused.")
+@click.option("--preset", type=click.Choice(["tiny", "quick"]), default="quick",
+              show_default=True, help="tiny: seconds, for tests; quick: the CPU demo.")
+@click.option("--experiment", type=click.Choice(["all", "latent-cbf", "anysafe"]), default="all",
+              show_default=True, help="Run one paper's experiment or both.")
+def demo(out: Path, work: Path, preset: str, experiment: str) -> None:
+    """Run the whole pipeline that exists so far and write a report."""
+    from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
+
+    cfg = DemoConfig.preset_named(preset)
+    experiments = tuple(EXPERIMENTS) if experiment == "all" else (experiment,)
+    bars: dict[str, object] = {}
+
+    def progress(label: str, done: int, total: int) -> None:
+        from tqdm.auto import tqdm
+
+        bar = bars.get(label)
+        if bar is None:
+            bar = bars[label] = tqdm(total=total, desc=label, unit="episode", file=sys.stderr)
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    report = run_demo(out, work, cfg, experiments, progress=progress)
+    _echo_json({"out": str(out), "stages": report["stages"]})
 
 
 if __name__ == "__main__":  # pragma: no cover

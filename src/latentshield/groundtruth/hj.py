@@ -128,7 +128,8 @@ def hj_brt(
     return (out, seconds) if return_seconds else out
 
 
-def unsafe_iou(v_a: torch.Tensor, v_b: torch.Tensor, grid: Grid, box: float = 1.0) -> float:
+def unsafe_iou(v_a: torch.Tensor | np.ndarray, v_b: torch.Tensor | np.ndarray, grid: Grid,
+               box: float = 1.0) -> float:
     """Intersection over union of {V_a < 0} and {V_b < 0} over grid nodes with |x|, |y| ≤ box.
 
     `v_a` and `v_b` are (Nx, Ny, Nθ) values on `grid`. Both sets empty gives 1.0.
@@ -142,8 +143,8 @@ def unsafe_iou(v_a: torch.Tensor, v_b: torch.Tensor, grid: Grid, box: float = 1.
     inside_x = grid.x.abs() <= box + tol
     inside_y = grid.y.abs() <= box + tol
     mask = (inside_x[:, None, None] & inside_y[None, :, None]).expand(grid.shape)
-    a = (v_a.detach().cpu() < 0) & mask
-    b = (v_b.detach().cpu() < 0) & mask
+    a = (torch.as_tensor(v_a).detach().cpu() < 0) & mask
+    b = (torch.as_tensor(v_b).detach().cpu() < 0) & mask
     union = int((a | b).sum())
     if union == 0:
         return 1.0

@@ -63,9 +63,8 @@ class DubinsEnv(gym.Env):
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; valid: state, goal_y")
         if state is None:
-            state = np.array(
-                [rng.uniform(*spec.init_x), rng.uniform(*spec.init_y), rng.uniform(*spec.init_theta)]
-            )
+            lows_highs = (spec.init_x, spec.init_y, spec.init_theta)
+            state = np.array([rng.uniform(lo, hi) for lo, hi in lows_highs])
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (3,) or not np.all(np.isfinite(state)):
             raise ValueError(f"reset state must be 3 finite numbers (x, y, θ), got {state!r}")

@@ -186,7 +186,7 @@ def dubins_gap() -> DubinsSpec:
 
 
 def dubins_anysafe() -> DubinsSpec:
-    """anysafe-paper §V-A: one invisible failure disc (radius 0.5) whose centre is the constraint."""
+    """anysafe-paper §V-A: one invisible failure disc (radius 0.5) centred at the constraint."""
     return DubinsSpec(
         name="dubins-anysafe",
         version=1,

@@ -1,0 +1,18 @@
+"""The data stage: an episode store, a window sampler, policies and parallel collection."""
+
+from latentshield.data.collect import collect, episode_seeds
+from latentshield.data.policies import Policy, RandomPolicy, make_policy, policy_names
+from latentshield.data.sampler import WindowSampler
+from latentshield.data.store import EpisodeStore, StoreError
+
+__all__ = [
+    "EpisodeStore",
+    "Policy",
+    "RandomPolicy",
+    "StoreError",
+    "WindowSampler",
+    "collect",
+    "episode_seeds",
+    "make_policy",
+    "policy_names",
+]

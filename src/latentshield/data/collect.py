@@ -1,0 +1,413 @@
+"""Collect episodes from a benchmark with a policy into an `EpisodeStore`, on several processes.
+
+Episode i is run with seeds derived only from (seed, i) (`episode_seeds`), so a store's content
+does not depend on the number of workers and an interrupted collection resumed with
+``resume=True`` equals an uninterrupted one. ``workers − 1`` spawned helper processes and the
+calling process simulate; the calling process is the single writer and appends episodes in
+index order, committing every ``commit_steps`` steps or
+``commit_seconds`` seconds, whichever comes first (a killed collection loses at most that much).
+
+Each episode: ``obs, info = env.reset(seed=env_seed)`` gives row 0 (o_0, a_{−1} = 0,
+is_first); every ``env.step(a_t)`` gives the next row (o_{t+1}, a_t, r_t and the labels of
+s_{t+1}), until the env terminates or truncates (after ``max_steps`` steps).
+
+Fast path: for a policy with ``needs_observation = False`` on a `DubinsEnv`, the env is stepped
+without drawing images and the episode's frames are rendered afterwards in one ``render_batch``
+call. Frames depend only on (state, goal), so the stored bytes equal those of normal stepping
+(``fast=False`` forces normal stepping; tests compare the two).
+
+Helpers are started with the ``spawn`` method, so with ``workers > 1`` the calling program's
+main module must be importable (a script guarded by ``if __name__ == "__main__":``, not code
+piped on stdin); a helper that dies makes `collect` raise ``BrokenProcessPool``, keeping the
+episodes committed so far.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import Future, ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from latentshield.benchmarks.dubins.env import DubinsEnv
+from latentshield.data.policies import Policy, make_policy
+from latentshield.data.store import EpisodeStore, StoreError
+
+__all__ = ["collect", "episode_seeds", "run_episode"]
+
+
+def episode_seeds(seed: int, index: int) -> tuple[int, int]:
+    """(env seed, policy seed) of episode `index` of a collection seeded with `seed`."""
+    state = np.random.SeedSequence([int(seed), int(index)]).generate_state(2)
+    return int(state[0]), int(state[1])
+
+
+def _termination(terminated: bool, truncated: bool, info: Mapping[str, Any]) -> str:
+    if terminated:
+        for key in ("out_of_bounds", "goal_reached", "failure"):
+            if info.get(key):
+                return key
+        return "terminated"
+    return "max_steps" if truncated else "running"
+
+
+def _jsonable(value: Any) -> Any:
+    if value is None:
+        return None
+    return np.asarray(value, dtype=np.float64).tolist()
+
+
+def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_steps: int,
+                fast: bool = False) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Run one episode; → (episode arrays for `EpisodeStore.append`, metadata).
+
+    `env` is a gymnasium env with ``{"image", "proprio"}`` observations and ``state`` /
+    ``failure`` / ``margin`` in ``info``; with `fast` it must be a `FrameFreeDubinsEnv`, whose
+    observations carry no image, and the frames are rendered at the end in one batch.
+    """
+    policy.reset(policy_seed)
+    obs, info = env.reset(seed=env_seed)
+    action_shape = env.action_space.shape
+    action_dtype = np.float32
+    images, proprio, actions, states = [obs["image"]], [obs["proprio"]], [], [info["state"]]
+    failure, margin, reward = [info["failure"]], [info["margin"]], [0.0]
+    goal = info.get("goal")
+    initial_state = info["state"]
+    terminated = truncated = False
+    steps = 0
+    while not (terminated or truncated) and steps < max_steps:
+        action = np.asarray(policy(obs), dtype=action_dtype).reshape(action_shape)
+        obs, r, terminated, truncated, info = env.step(action)
+        steps += 1
+        images.append(obs["image"])
+        proprio.append(obs["proprio"])
+        actions.append(action)
+        states.append(info["state"])
+        failure.append(info["failure"])
+        margin.append(info["margin"])
+        reward.append(r)
+    n = steps + 1
+    state_arr = np.asarray(states, dtype=np.float64)
+    if fast:
+        from latentshield.benchmarks.dubins.render import render_batch
+
+        goals = None if goal is None else np.repeat(np.asarray(goal, np.float64)[None], n, 0)
+        image_arr = render_batch(env.spec_, state_arr, goals)
+    else:
+        image_arr = np.stack(images)
+    action_arr = np.zeros((n, *action_shape), dtype=action_dtype)
+    if steps:
+        action_arr[1:] = np.stack(actions)
+    is_terminal = np.zeros(n, dtype=bool)
+    is_terminal[-1] = bool(terminated)
+    episode = {
+        "image": image_arr,
+        "proprio": np.asarray(proprio, dtype=np.float32),
+        "action": action_arr,
+        "state": state_arr,
+        "failure": np.asarray(failure, dtype=bool),
+        "margin": np.asarray(margin, dtype=np.float32),
+        "reward": np.asarray(reward, dtype=np.float32),
+        "is_terminal": is_terminal,
+    }
+    meta = {
+        "env_seed": env_seed,
+        "policy_seed": policy_seed,
+        "steps": steps,
+        "termination": _termination(bool(terminated), bool(truncated), info),
+        "initial_state": _jsonable(initial_state),
+        "goal": _jsonable(goal),
+    }
+    return episode, meta
+
+
+# ---------------------------------------------------------------------- env construction
+class FrameFreeDubinsEnv(DubinsEnv):
+    """A `DubinsEnv` whose observations carry ``image=None``: it never renders (fast path)."""
+
+    def _observation(self) -> dict[str, Any]:
+        theta = self._state[2]
+        proprio = np.array([np.cos(theta), np.sin(theta)], dtype=np.float32)
+        return {"image": None, "proprio": proprio}
+
+
+def _fast_possible(env) -> bool:
+    return type(env) is DubinsEnv
+
+
+def _make_env(env_name: str, overrides: Mapping[str, Any], fast: bool):
+    from latentshield.benchmarks import registry
+
+    if fast:
+        return FrameFreeDubinsEnv(registry.spec(env_name, **overrides))
+    return registry.make(env_name, **overrides)
+
+
+class _Runner:
+    """Runs episodes by index; one per process."""
+
+    def __init__(self, env_name: str, overrides: Mapping[str, Any], policy: Policy | str,
+                 fast: bool, seed: int, max_steps: int) -> None:
+        self.env = _make_env(env_name, overrides, fast)
+        if isinstance(policy, str):
+            policy = make_policy(policy, self.env.action_space)
+        self.policy = policy
+        self.fast, self.seed, self.max_steps = fast, seed, max_steps
+        self.meta_common = {"env": env_name, "policy": _policy_name(policy), "seed": seed}
+
+    def __call__(self, index: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        env_seed, policy_seed = episode_seeds(self.seed, index)
+        episode, meta = run_episode(self.env, self.policy, env_seed=env_seed,
+                                    policy_seed=policy_seed, max_steps=self.max_steps,
+                                    fast=self.fast)
+        return episode, {**self.meta_common, "episode_index": index, **meta}
+
+
+_WORKER_RUNNER: _Runner | None = None
+
+
+def _worker_init(*args: Any) -> None:
+    global _WORKER_RUNNER
+    _WORKER_RUNNER = _Runner(*args)
+
+
+def _worker_run(indices: list[int]):
+    assert _WORKER_RUNNER is not None
+    return [_WORKER_RUNNER(i) for i in indices]
+
+
+def _policy_name(policy: Policy | str) -> str:
+    if isinstance(policy, str):
+        return policy
+    return str(getattr(policy, "name", type(policy).__name__))
+
+
+def _ordered_results(runner_args: tuple, indices: range, workers: int,
+                     ) -> Iterator[tuple[dict[str, np.ndarray], dict[str, Any]]]:
+    """Episodes for `indices`, in order, simulated by `workers` processes: this one and
+    ``workers − 1`` helpers. This process (also the writer) simulates tasks itself while the
+    oldest helper task is unfinished, so no core idles and none is oversubscribed."""
+    if len(indices) == 0:
+        return
+    local = _Runner(*runner_args)
+    if workers == 1:
+        for i in indices:
+            yield local(i)
+        return
+    helpers = workers - 1
+    # Tasks of a few episodes amortise inter-process overhead.
+    size = max(1, min(_TASK_EPISODES, len(indices) // (4 * workers)))
+    tasks = iter([list(indices[i:i + size]) for i in range(0, len(indices), size)])
+    # spawn, not fork: forking under zarr's and torch's threads is unsafe. Unlike
+    # multiprocessing.Pool, the executor fails (BrokenProcessPool) when a worker dies.
+    with ProcessPoolExecutor(helpers, mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init, initargs=runner_args) as pool:
+        slots: collections.deque = collections.deque()  # futures and finished lists, in order
+
+        def submit() -> None:
+            task = next(tasks, None)
+            if task is not None:
+                slots.append(pool.submit(_worker_run, task))
+
+        try:
+            for _ in range(2 * helpers):
+                submit()
+            while slots:
+                head = slots[0]
+                if isinstance(head, Future):
+                    if not head.done():
+                        task = next(tasks, None)
+                        if task is not None:
+                            slots.append([local(i) for i in task])
+                            continue
+                    results = head.result()
+                    slots.popleft()
+                    submit()
+                else:
+                    results = slots.popleft()
+                yield from results
+        finally:
+            for slot in slots:
+                if isinstance(slot, Future):
+                    slot.cancel()
+
+
+_TASK_EPISODES = 8
+
+
+# ---------------------------------------------------------------------- collect
+def collect(
+    env_name: str,
+    policy: Policy | str = "random",
+    *,
+    episodes: int,
+    out: str | os.PathLike,
+    max_steps: int | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    env_overrides: Mapping[str, Any] | None = None,
+    progress: Callable[[int], None] | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    fast: bool | None = None,
+    commit_steps: int = 2048,
+    commit_seconds: float = 1.0,
+) -> dict[str, Any]:
+    """Collect `episodes` episodes of benchmark `env_name` driven by `policy` into store `out`.
+
+    `policy` is a registered name (see `latentshield.data.policies.policy_names`) or a `Policy`
+    object (picklable when ``workers > 1``). `max_steps` (default: the spec's) becomes the
+    spec's ``max_steps``, so the env truncates there; `env_overrides` replace other spec fields
+    (e.g. ``image_size``). `workers` processes simulate: this one, which also writes, and
+    ``workers − 1`` spawned helpers. With `resume`,
+    an existing store made by the same (env, spec, policy, seed) is extended up to `episodes`;
+    `overwrite` replaces an existing store. `fast` (default: when possible) renders each
+    episode's frames in one batch, see the module docstring. `progress(n)` is called with the
+    number of episodes just committed.
+
+    Returns a JSON-able summary: out, env, policy, seed, workers, fast, episodes (in the store),
+    new_episodes, steps (new rows), total_steps, seconds, steps_per_second, terminations.
+    """
+    from latentshield.benchmarks import registry
+
+    for name, value, low in (("episodes", episodes, 1), ("workers", workers, 1),
+                             ("seed", seed, 0), ("commit_steps", commit_steps, 1)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+            raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+    overrides = dict(env_overrides or {})
+    if max_steps is not None:
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        if overrides.get("max_steps", max_steps) != max_steps:
+            raise ValueError(f"max_steps={max_steps} contradicts env_overrides['max_steps']="
+                             f"{overrides['max_steps']}")
+        overrides["max_steps"] = max_steps
+    spec = registry.spec(env_name, **overrides)
+    probe = registry.make(env_name, **overrides)
+    if isinstance(policy, str):
+        policy = make_policy(policy, probe.action_space)
+    elif not (callable(policy) and hasattr(policy, "reset")):
+        raise TypeError(f"policy must be a policy name or a Policy (reset + __call__), got "
+                        f"{policy!r}")
+    can_fast = _fast_possible(probe) and not getattr(policy, "needs_observation", True)
+    if fast is None:
+        fast = can_fast
+    elif fast and not can_fast:
+        raise ValueError("fast=True needs a DubinsEnv benchmark and a policy with "
+                         "needs_observation = False")
+    obs_space = probe.observation_space
+    image_shape = obs_space["image"].shape
+    if len(image_shape) != 3 or image_shape[0] != image_shape[1] or image_shape[2] != 3:
+        raise ValueError(f"collect needs square RGB images, got observation shape {image_shape}")
+    limit = int(getattr(spec, "max_steps", max_steps or 0)) or None
+    if limit is None:
+        raise ValueError("max_steps is required for a benchmark whose spec has none")
+    _, info0 = probe.reset(seed=0)
+    state_dim = int(np.asarray(info0["state"]).size)
+    probe.close()
+
+    spec_dict = spec.to_dict() if hasattr(spec, "to_dict") else None
+    policy_name = _policy_name(policy)
+    collection = json.loads(json.dumps({"env": env_name, "policy": policy_name, "seed": int(seed),
+                                        "env_overrides": overrides}))
+    out = Path(out)
+    store = _open_output(out, resume=resume, overwrite=overwrite, spec_dict=spec_dict,
+                         collection=collection, image_size=image_shape[0],
+                         proprio_dim=obs_space["proprio"].shape[0],
+                         action_dim=int(np.prod(probe.action_space.shape)),
+                         state_dim=state_dim)
+    t0 = time.perf_counter()
+    new_steps = 0
+    terminations: collections.Counter = collections.Counter()
+    first = len(store)
+    try:
+        runner_args = (env_name, overrides, policy, bool(fast), int(seed), limit)
+        buffer: list = []
+        buffered_steps = 0
+        last_commit = time.monotonic()
+
+        def commit() -> None:
+            nonlocal buffered_steps, last_commit, new_steps
+            if not buffer:
+                return
+            store.append_many([ep for ep, _ in buffer], [m for _, m in buffer])
+            n = len(buffer)
+            new_steps += buffered_steps
+            buffer.clear()
+            buffered_steps = 0
+            last_commit = time.monotonic()
+            if progress is not None:
+                progress(n)
+
+        try:
+            for episode, meta in _ordered_results(runner_args, range(first, episodes), workers):
+                buffer.append((episode, meta))
+                buffered_steps += len(episode["image"])
+                terminations[meta["termination"]] += 1
+                if (buffered_steps >= commit_steps
+                        or time.monotonic() - last_commit >= commit_seconds):
+                    commit()
+        except BaseException:
+            # Keep the finished episodes of a collection that fails or is interrupted.
+            if buffer:
+                with contextlib.suppress(Exception):  # the original error is the one to report
+                    commit()
+            raise
+        commit()
+        seconds = time.perf_counter() - t0
+        summary = {
+            "out": str(out),
+            "env": env_name,
+            "policy": policy_name,
+            "seed": int(seed),
+            "workers": int(workers),
+            "fast": bool(fast),
+            "episodes": len(store),
+            "new_episodes": len(store) - first,
+            "steps": new_steps,
+            "total_steps": store.total_steps,
+            "seconds": seconds,
+            "steps_per_second": new_steps / seconds if seconds > 0 else float("nan"),
+            "terminations": dict(sorted(terminations.items())),
+        }
+    finally:
+        store.close()
+    return summary
+
+
+def _open_output(out: Path, *, resume: bool, overwrite: bool, spec_dict, collection: dict,
+                 image_size: int, proprio_dim: int, action_dim: int, state_dim: int
+                 ) -> EpisodeStore:
+    if resume and overwrite:
+        raise ValueError("resume and overwrite are mutually exclusive")
+    if resume and out.is_dir() and any(out.iterdir()):
+        store = EpisodeStore.open(out, mode="a")
+        try:
+            have = store.attrs.get("collection")
+            for key in ("env", "policy", "seed", "env_overrides"):
+                if not isinstance(have, dict) or have.get(key) != collection[key]:
+                    got = have.get(key) if isinstance(have, dict) else None
+                    raise StoreError(f"cannot resume collection into {out}: it was collected "
+                                     f"with {key}={got!r}, not {collection[key]!r}")
+            if store.spec != spec_dict:
+                raise StoreError(f"cannot resume collection into {out}: its benchmark spec "
+                                 "differs from this one")
+            n = len(store)
+            if n and store.metadata(n - 1).get("episode_index") != n - 1:
+                raise StoreError(f"cannot resume collection into {out}: its episodes are not "
+                                 "episodes 0..n-1 of one collection")
+        except BaseException:
+            store.close()
+            raise
+        return store
+    return EpisodeStore.create(out, image_size=image_size, proprio_dim=proprio_dim,
+                               action_dim=action_dim, state_dim=state_dim, spec=spec_dict,
+                               attrs={"collection": collection}, overwrite=overwrite)

@@ -1,0 +1,87 @@
+"""Data-collection policies: a tiny protocol, the uniform random policy and a name lookup."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from gymnasium import spaces
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What `latentshield.data.collect.collect` drives.
+
+    ``reset(seed)`` starts an episode (the seed fixes everything random in it) and
+    ``__call__(obs)`` maps the current observation to an action (A,). ``name`` is stored in the
+    episode metadata. A policy with ``needs_observation = False`` promises not to look at
+    ``obs["image"]``, which lets collection render an episode's frames in one batch (it then
+    receives ``obs["image"] = None``). Policies sent to worker processes must be picklable.
+    """
+
+    name: str
+    needs_observation: bool
+
+    def reset(self, seed: int) -> None: ...
+
+    def __call__(self, obs: dict[str, Any]) -> np.ndarray: ...
+
+
+class RandomPolicy:
+    """Actions drawn i.i.d. uniformly from a Box action space, [low, high) per dimension."""
+
+    name = "random"
+    needs_observation = False
+
+    def __init__(self, action_space: spaces.Box, seed: int | None = None) -> None:
+        if not isinstance(action_space, spaces.Box):
+            raise TypeError(f"RandomPolicy needs a Box action space, got {action_space!r}")
+        low = np.asarray(action_space.low, dtype=np.float64)
+        high = np.asarray(action_space.high, dtype=np.float64)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+            raise ValueError("RandomPolicy needs a bounded action space")
+        self._low, self._high = low, high
+        self._dtype = np.dtype(action_space.dtype)
+        self._shape = action_space.shape
+        self.reset(seed)
+
+    def reset(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._block = np.empty((0, *self._shape), dtype=self._dtype)
+        self._next = 0
+
+    def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+        """→ (A,) action in the space's dtype.
+
+        Draws come in blocks for speed; the stream equals one ``uniform`` draw per call.
+        """
+        if self._next == len(self._block):
+            # Bounds are exact in the space's dtype, so rounding keeps draws inside them.
+            self._block = self._rng.uniform(self._low, self._high,
+                                            (_BLOCK, *self._shape)).astype(self._dtype)
+            self._next = 0
+        self._next += 1
+        return self._block[self._next - 1].copy()
+
+
+_BLOCK = 128
+
+_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy}
+
+
+def policy_names() -> list[str]:
+    """The names `make_policy` accepts, sorted."""
+    return sorted(_POLICIES)
+
+
+def make_policy(name: str, action_space: spaces.Space, seed: int | None = None) -> Policy:
+    """Build the policy registered as `name` for `action_space`; reset it with `seed` if given."""
+    try:
+        ctor = _POLICIES[name]
+    except KeyError:
+        raise ValueError(f"unknown policy {name!r}; valid policies are {policy_names()}") from None
+    policy = ctor(action_space)
+    if seed is not None:
+        policy.reset(seed)
+    return policy

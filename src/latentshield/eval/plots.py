@@ -1,0 +1,87 @@
+"""Figures people would rather look at than read. All functions write a PNG and return its path.
+
+matplotlib is used with the non-interactive Agg backend; nothing is shown on screen.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_value_slices(
+    x: np.ndarray,
+    y: np.ndarray,
+    theta: np.ndarray,
+    V: np.ndarray,
+    path: str | Path,
+    *,
+    headings: Sequence[float] = (0.0, math.pi / 4, math.pi / 2),
+    circles: Sequence[tuple[float, float, float]] = (),
+    title: str = "",
+) -> Path:
+    """Heat maps of V(x, y, θ) at the grid headings nearest `headings`, zero level in black.
+
+    x (Nx,), y (Ny,), theta (Nθ,), V (Nx, Ny, Nθ); `circles` (cx, cy, r) are outlined dashed green
+    (the true failure set).
+    """
+    plt = _pyplot()
+    V = np.asarray(V)
+    if V.shape != (len(x), len(y), len(theta)):
+        raise ValueError(f"V has shape {V.shape}, expected {(len(x), len(y), len(theta))}")
+    vmax = float(np.nanmax(np.abs(V))) or 1.0
+    fig, axes = plt.subplots(1, len(headings), figsize=(4 * len(headings), 3.6), squeeze=False)
+    for ax, h in zip(axes[0], headings, strict=True):
+        k = int(np.argmin(np.abs(np.angle(np.exp(1j * (theta - h))))))
+        im = ax.pcolormesh(x, y, V[:, :, k].T, cmap="RdBu", vmin=-vmax, vmax=vmax,
+                           shading="nearest")
+        ax.contour(x, y, V[:, :, k].T, levels=[0.0], colors="k", linewidths=1.5)
+        for cx, cy, r in circles:
+            ax.add_patch(plt.Circle((cx, cy), r, fill=False, color="#1a9e3f", lw=1.4, ls="--"))
+        ax.set_title(f"θ = {theta[k]:.2f} rad")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+    axes[0][0].set_ylabel("y [m]")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="V")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def plot_frames(images: np.ndarray, path: str | Path, *, ncols: int = 8, title: str = "") -> Path:
+    """A grid of (N, H, W, 3) uint8 frames."""
+    plt = _pyplot()
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images must be (N, H, W, 3), got {images.shape}")
+    n = len(images)
+    ncols = max(1, min(ncols, n))
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(1.6 * ncols, 1.6 * nrows), squeeze=False)
+    for i, ax in enumerate(axes.flat):
+        ax.axis("off")
+        if i < n:
+            ax.imshow(images[i], interpolation="nearest")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
