@@ -72,7 +72,10 @@ def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_ste
     `env` is a gymnasium env with ``{"image", "proprio"}`` observations and ``state`` /
     ``failure`` / ``margin`` in ``info``; with `fast` it must be a `FrameFreeDubinsEnv`, whose
     observations carry no image, and the frames are rendered at the end in one batch.
+    A policy with ``needs_info = True`` is called as ``policy.act(obs, info)`` with the env's
+    ``info`` of the same step (see `latentshield.policies.base.PrivilegedPolicy`).
     """
+    act = policy.act if getattr(policy, "needs_info", False) else None
     policy.reset(policy_seed)
     obs, info = env.reset(seed=env_seed)
     action_shape = env.action_space.shape
@@ -84,7 +87,8 @@ def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_ste
     terminated = truncated = False
     steps = 0
     while not (terminated or truncated) and steps < max_steps:
-        action = np.asarray(policy(obs), dtype=action_dtype).reshape(action_shape)
+        raw = policy(obs) if act is None else act(obs, info)
+        action = np.asarray(raw, dtype=action_dtype).reshape(action_shape)
         obs, r, terminated, truncated, info = env.step(action)
         steps += 1
         images.append(obs["image"])
@@ -266,8 +270,9 @@ def collect(
     `policy` is a registered name (see `latentshield.data.policies.policy_names`) or a `Policy`
     object (picklable when ``workers > 1``). `max_steps` (default: the spec's) becomes the
     spec's ``max_steps``, so the env truncates there; `env_overrides` replace other spec fields
-    (e.g. ``image_size``). `workers` processes simulate: this one, which also writes, and
-    ``workers − 1`` spawned helpers. With `resume`,
+    (e.g. ``image_size``) and, key by key, the policy's ``default_env_overrides`` if it has
+    any (MPPI's are its demonstration start box). `workers` processes simulate: this one,
+    which also writes, and ``workers − 1`` spawned helpers. With `resume`,
     an existing store made by the same (env, spec, policy, seed) is extended up to `episodes`;
     `overwrite` replaces an existing store. `fast` (default: when possible) renders each
     episode's frames in one batch, see the module docstring. `progress(n)` is called with the
@@ -290,13 +295,18 @@ def collect(
             raise ValueError(f"max_steps={max_steps} contradicts env_overrides['max_steps']="
                              f"{overrides['max_steps']}")
         overrides["max_steps"] = max_steps
-    spec = registry.spec(env_name, **overrides)
     probe = registry.make(env_name, **overrides)
     if isinstance(policy, str):
         policy = make_policy(policy, probe.action_space)
     elif not (callable(policy) and hasattr(policy, "reset")):
         raise TypeError(f"policy must be a policy name or a Policy (reset + __call__), got "
                         f"{policy!r}")
+    defaults = dict(getattr(policy, "default_env_overrides", None) or {})
+    if defaults:  # the policy's preferred spec fields, e.g. its start distribution
+        overrides = {**defaults, **overrides}
+        probe.close()
+        probe = registry.make(env_name, **overrides)
+    spec = registry.spec(env_name, **overrides)
     can_fast = _fast_possible(probe) and not getattr(policy, "needs_observation", True)
     if fast is None:
         fast = can_fast

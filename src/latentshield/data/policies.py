@@ -18,6 +18,9 @@ class Policy(Protocol):
     episode metadata. A policy with ``needs_observation = False`` promises not to look at
     ``obs["image"]``, which lets collection render an episode's frames in one batch (it then
     receives ``obs["image"] = None``). Policies sent to worker processes must be picklable.
+    A policy that needs privileged state sets ``needs_info = True`` and is then driven through
+    ``act(obs, info)`` instead (`latentshield.policies.base.PrivilegedPolicy`); it may also
+    give ``default_env_overrides`` that `collect` applies under the caller's overrides.
     """
 
     name: str
@@ -67,7 +70,14 @@ class RandomPolicy:
 
 _BLOCK = 128
 
-_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy}
+
+def _mppi(action_space: spaces.Space) -> Policy:
+    from latentshield.policies.mppi import MPPIPolicy  # lazy: no import cycle
+
+    return MPPIPolicy(action_space=action_space)
+
+
+_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy, "mppi": _mppi}
 
 
 def policy_names() -> list[str]:

@@ -95,6 +95,14 @@ class WindowSampler:
         self._whole = {k: store.read(k) for k in in_memory}
         self._chunks = _ChunkCache(store, int(cache_bytes))
 
+    def get_state(self) -> dict[str, Any]:
+        """The RNG state (JSON-serialisable), to resume sampling exactly where it stopped."""
+        return self._rng.bit_generator.state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore an RNG state from `get_state`."""
+        self._rng.bit_generator.state = state
+
     def _draw(self) -> tuple[np.ndarray, np.ndarray]:
         flat = self._rng.integers(0, self.num_windows, self.batch_size)
         which = np.searchsorted(self._cum, flat, side="right")

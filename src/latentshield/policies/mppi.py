@@ -1,0 +1,278 @@
+"""An MPPI demonstrator for goal-reaching Dubins benchmarks (latent-cbf-paper §9.2).
+
+Model predictive path integral control on the privileged state s = (x, y, θ): at every step,
+K rollouts of the benchmark's own dynamics (`latentshield.benchmarks.dubins.dynamics.step`, batched
+over K in numpy) perturb a warm-started nominal action sequence U (H,) with Gaussian noise, each
+rollout's cost S_k is computed, and the nominal becomes the softmax-weighted mean
+``Σ_k w_k u_k`` with ``w_k ∝ exp(−(S_k − min S) / λ)``. The first action is applied and the sequence
+is shifted by one step.
+
+Cost of a rollout (sums over its steps t = 1..H, stopping once it reaches the goal disc or leaves
+the bounds, where the env would terminate)::
+
+    goal_weight · ‖p_t − g‖ + effort_weight · u_t² + w_col · 1[ℓ(s_t) < δ_k]
+    + bounds_weight · 1[s_t out of bounds]          (once, on the step it leaves)
+    + terminal_weight · ‖p_H − g‖                  (if the goal was not reached)
+
+The collision term is *stochastic*, so that demonstrations contain both safe and unsafe
+trajectories (the paper's nominal data do): each episode draws a collision weight ``w_col``
+uniformly from ``collision_weight`` and an obstacle offset δ uniformly from ``radius_offset``
+(metres; δ > 0 inflates the obstacles, δ < 0 deflates them so that the car cuts through their
+rims), and each rollout k adds its own jitter, δ_k = δ + N(0, ``rollout_radius_std``²). Because
+the softmax favours the cheapest rollouts, per-rollout jitter makes the planner optimistic as
+well as noisy.
+
+Actions are normalised to [-1, 1] (1 = ``spec.max_turn_rate``), as the env expects. Everything
+random in an episode is fixed by ``reset(seed)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from latentshield.benchmarks.dubins import dynamics
+from latentshield.benchmarks.dubins.spec import DubinsSpec
+
+__all__ = ["DEMO_START", "MPPIConfig", "MPPIPolicy", "demo_overrides"]
+
+#: The start distribution of the paper's MPPI demonstrations (latent-cbf-paper §9.2), as
+#: `DubinsSpec` overrides: x ∈ [−1.5, −1], y ∈ [−1, 1], θ ∈ [−π/3, π/3]. (The goal, x = 1.3 with
+#: y ~ U(−0.6, 0.6), is already the ``dubins-gap`` spec's.)
+DEMO_START: Mapping[str, tuple[float, float]] = types.MappingProxyType({
+    "init_x": (-1.5, -1.0),
+    "init_y": (-1.0, 1.0),
+    "init_theta": (-math.pi / 3, math.pi / 3),
+})
+
+
+def demo_overrides(**extra: Any) -> dict[str, Any]:
+    """`DEMO_START` as a fresh dict of spec overrides, updated with `extra` (which wins)."""
+    return {**DEMO_START, **extra}
+
+
+@dataclass(frozen=True)
+class MPPIConfig:
+    """Settings of `MPPIPolicy`; see the module docstring for the cost.
+
+    Units: distances in metres, actions normalised to [-1, 1], horizon in env steps.
+    ``collision_weight`` and ``radius_offset`` are (low, high) ranges drawn per episode
+    (low == high fixes the value).
+    """
+
+    samples: int = 256
+    horizon: int = 20
+    iterations: int = 1
+    noise_std: float = 0.6
+    temperature: float = 0.5
+    goal_weight: float = 1.0
+    terminal_weight: float = 5.0
+    effort_weight: float = 0.05
+    bounds_weight: float = 1000.0
+    collision_weight: tuple[float, float] = (2.0, 50.0)
+    radius_offset: tuple[float, float] = (-0.12, 0.08)
+    rollout_radius_std: float = 0.03
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "horizon", "iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"MPPIConfig.{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        if self.samples < 2:
+            raise ValueError(f"MPPIConfig.samples must be at least 2, got {self.samples}")
+        for name in ("noise_std", "temperature"):
+            _check_float(name, getattr(self, name), positive=True)
+        for name in ("goal_weight", "terminal_weight", "effort_weight", "bounds_weight",
+                     "rollout_radius_std"):
+            _check_float(name, getattr(self, name), positive=False)
+        weight = _range("collision_weight", self.collision_weight)
+        if weight[0] < 0:
+            raise ValueError(f"MPPIConfig.collision_weight must be ≥ 0, got {weight}")
+        object.__setattr__(self, "collision_weight", weight)
+        object.__setattr__(self, "radius_offset", _range("radius_offset", self.radius_offset))
+        for name in ("noise_std", "temperature", "goal_weight", "terminal_weight",
+                     "effort_weight", "bounds_weight", "rollout_radius_std"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    def replace(self, **changes: Any) -> MPPIConfig:
+        """A copy with some fields changed; an unknown field is an error naming it."""
+        _check_keys(changes)
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (ranges become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MPPIConfig:
+        """Inverse of `to_dict`; unknown keys are errors."""
+        _check_keys(data)
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def _check_keys(data: Mapping[str, Any]) -> None:
+    names = {f.name for f in dataclasses.fields(MPPIConfig)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown MPPIConfig field(s) {unknown}; valid fields are "
+                         f"{sorted(names)}")
+
+
+def _check_float(name: str, value: Any, *, positive: bool) -> None:
+    ok = (not isinstance(value, bool) and isinstance(value, int | float | np.floating)
+          and math.isfinite(value) and (value > 0 if positive else value >= 0))
+    if not ok:
+        what = "positive" if positive else "non-negative"
+        raise ValueError(f"MPPIConfig.{name} must be a {what} finite number, got {value!r}")
+
+
+def _range(name: str, value: Any) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"MPPIConfig.{name} must be a (low, high) pair of numbers, "
+                         f"got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise ValueError(f"MPPIConfig.{name} must be finite with low ≤ high, got {value!r}")
+    return (lo, hi)
+
+
+class MPPIPolicy:
+    """MPPI on the privileged state of a goal-reaching Dubins benchmark.
+
+    A `latentshield.policies.base.PrivilegedPolicy`: the collector calls ``act(obs, info)``
+    with the env's ``info`` (``state`` and ``goal`` are read; ``margin`` is checked against the
+    planner's own failure set so that a spec mismatch is an error, not silent nonsense).
+    ``needs_observation`` is false: images are never looked at.
+
+    `spec` is the benchmark the planner models (default: ``dubins-gap``); it must describe the
+    env's dynamics, bounds, obstacles and goal radius. `action_space`, if given, must be the
+    env's (1,) Box on [-1, 1].
+    """
+
+    name = "mppi"
+    needs_observation = False
+    needs_info = True
+    default_env_overrides: Mapping[str, Any] = DEMO_START
+
+    def __init__(self, config: MPPIConfig | None = None, *, spec: DubinsSpec | None = None,
+                 action_space: Any = None, seed: int | None = None) -> None:
+        if config is None:
+            config = MPPIConfig()
+        if not isinstance(config, MPPIConfig):
+            raise TypeError(f"config must be an MPPIConfig, got {type(config).__name__}")
+        if spec is None:
+            from latentshield.benchmarks import registry
+
+            spec = registry.spec("dubins-gap")
+        if not isinstance(spec, DubinsSpec):
+            raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
+        if not spec.has_goal:
+            raise ValueError(f"MPPIPolicy needs a benchmark with a goal; {spec.name!r} has none")
+        if action_space is not None:
+            _check_action_space(action_space)
+        self.config = config
+        self.spec = spec
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None) -> None:
+        """Start an episode: zero nominal sequence, fresh collision weight and offset."""
+        cfg = self.config
+        self._rng = np.random.default_rng(seed)
+        self.collision_weight = float(self._rng.uniform(*cfg.collision_weight))
+        self.radius_offset = float(self._rng.uniform(*cfg.radius_offset))
+        self._nominal = np.zeros(cfg.horizon)
+
+    @property
+    def nominal(self) -> np.ndarray:
+        """The current nominal action sequence (H,), normalised, a copy."""
+        return self._nominal.copy()
+
+    def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
+        raise TypeError("MPPIPolicy plans on the privileged state: call act(obs, info) with the "
+                        "env's info (the collector does so for policies with needs_info = True)")
+
+    def act(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> np.ndarray:
+        """→ (1,) float32 action in [-1, 1] for the env's ``info`` (``state``, ``goal``)."""
+        state = np.asarray(info["state"], dtype=np.float64).reshape(-1)
+        if state.shape != (3,) or not np.all(np.isfinite(state)):
+            raise ValueError(f"info['state'] must be 3 finite numbers, got {info['state']!r}")
+        goal = info.get("goal")
+        if goal is None:
+            raise ValueError("MPPIPolicy needs info['goal']; this env has no goal")
+        goal = np.asarray(goal, dtype=np.float64).reshape(2)
+        if "margin" in info:
+            m = float(dynamics.margin(self.spec, state))
+            if not math.isclose(m, float(info["margin"]), rel_tol=1e-4, abs_tol=1e-4):
+                raise ValueError(
+                    f"the env's failure margin {float(info['margin']):.6g} differs from the "
+                    f"planner's {m:.6g} at state {state.tolist()}: MPPIPolicy's spec "
+                    f"({self.spec.name!r}) does not describe this env")
+        return self.plan(state, goal)
+
+    # ------------------------------------------------------------------ planning
+    def plan(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """One MPPI update from `state` (3,) towards `goal` (2,); → first action (1,) float32.
+
+        Updates and shifts the warm-started nominal sequence.
+        """
+        cfg = self.config
+        for _ in range(cfg.iterations):
+            self._nominal = self._update(state, goal, self._nominal)
+        action = float(np.clip(self._nominal[0], -1.0, 1.0))
+        self._nominal = np.concatenate([self._nominal[1:], self._nominal[-1:]])
+        return np.array([action], dtype=np.float32)
+
+    def _update(self, state: np.ndarray, goal: np.ndarray, nominal: np.ndarray) -> np.ndarray:
+        cfg, rng = self.config, self._rng
+        k, h = cfg.samples, cfg.horizon
+        noise = rng.normal(0.0, cfg.noise_std, (k, h))
+        noise[0] = 0.0  # keep the nominal itself among the samples
+        actions = np.clip(nominal[None] + noise, -1.0, 1.0)  # (K, H)
+        offsets = self.radius_offset + cfg.rollout_radius_std * rng.standard_normal(k)
+        costs = self.rollout_costs(state, goal, actions, offsets)
+        weights = np.exp(-(costs - costs.min()) / cfg.temperature)
+        weights /= weights.sum()
+        return weights @ actions
+
+    def rollout_costs(self, state: np.ndarray, goal: np.ndarray, actions: np.ndarray,
+                      offsets: np.ndarray) -> np.ndarray:
+        """Costs (K,) of action sequences `actions` (K, H) from `state` (3,).
+
+        `offsets` (K,) are the per-rollout obstacle offsets δ_k (metres, > 0 inflates).
+        """
+        cfg, spec = self.config, self.spec
+        k, h = actions.shape
+        s = np.broadcast_to(state, (k, 3)).copy()
+        cost = np.zeros(k)
+        live = np.ones(k, dtype=bool)  # neither at the goal nor out of bounds yet
+        dist = np.hypot(s[:, 0] - goal[0], s[:, 1] - goal[1])
+        for t in range(h):
+            u = actions[:, t]
+            s = dynamics.step(spec, s, u)
+            dist = np.hypot(s[:, 0] - goal[0], s[:, 1] - goal[1])
+            hit = dynamics.margin(spec, s) < offsets
+            out = ~dynamics.in_bounds(spec, s)
+            step_cost = (cfg.goal_weight * dist + cfg.effort_weight * u * u
+                         + self.collision_weight * hit + cfg.bounds_weight * out)
+            cost += np.where(live, step_cost, 0.0)
+            live &= ~(out | (dist <= spec.goal_radius))
+        cost += np.where(live, cfg.terminal_weight * dist, 0.0)
+        return cost
+
+
+def _check_action_space(space: Any) -> None:
+    low = np.asarray(getattr(space, "low", np.nan), dtype=np.float64)
+    high = np.asarray(getattr(space, "high", np.nan), dtype=np.float64)
+    if (getattr(space, "shape", None) != (1,) or not np.all(low == -1.0)
+            or not np.all(high == 1.0)):
+        raise ValueError(f"MPPIPolicy needs a (1,) Box action space on [-1, 1], got {space!r}")
