@@ -320,7 +320,8 @@ def test_random_policy():
     p.reset(4)
     np.testing.assert_array_equal([p({}) for _ in range(500)], a)
     assert isinstance(p, RandomPolicy) and p.needs_observation is False
-    with pytest.raises(ValueError, match=r"unknown policy 'nope'; valid policies are \[.*'random'.*\]"):
+    with pytest.raises(ValueError,
+                       match=r"unknown policy 'nope'; valid policies are \[.*'random'.*\]"):
         make_policy("nope", space)
 
 

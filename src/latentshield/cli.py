@@ -241,5 +241,102 @@ def demo(out: Path, work: Path, preset: str, experiment: str) -> None:
     _echo_json({"out": str(out), "stages": report["stages"]})
 
 
+@main.command("train-wm")
+@click.option("--data", type=click.Path(file_okay=False, exists=True, path_type=Path),
+              required=True, help="Episode store to train on.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder to create (or to continue with --resume).")
+@click.option("--preset", type=click.Choice(["tiny", "quick", "paper"]), default="quick",
+              show_default=True, help="Model and schedule sizes.")
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Override the preset's number of training steps.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None,
+              help="Override the preset's batch size (per process under torchrun).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
+@click.option("--tensorboard", is_flag=True,
+              help="Also write TensorBoard scalars to OUT/tensorboard ([tb] extra).")
+@click.option("--compile", "compile_", is_flag=True, help="torch.compile the CNN encoder/decoder.")
+@click.option("--channels-last/--no-channels-last", default=None,
+              help="channels-last convolutions (default: off; faster on GPU only).")
+@click.option("--amp", is_flag=True, help="bfloat16 autocast (CUDA only).")
+@click.option("--eval/--no-eval", "do_eval", default=True, show_default=True,
+              help="Evaluate on held-out episodes afterwards (writes OUT/metrics.json).")
+def train_wm(data: Path, out: Path, preset: str, steps: int | None, batch_size: int | None,
+             seed: int, device: str, resume: bool, tensorboard: bool, compile_: bool,
+             channels_last: bool | None, amp: bool, do_eval: bool) -> None:
+    """Train a world model (RSSM) offline on an episode store.
+
+    Under `torchrun --nproc_per_node K latentshield train-wm ...` it trains with
+    DistributedDataParallel; only rank 0 writes.
+    """
+    from latentshield.checkpoint import CheckpointError
+    from latentshield.data import EpisodeStore, StoreError
+    from latentshield.worldmodels.rssm import RSSMConfig
+    from latentshield.worldmodels.train import train_world_model
+
+    try:
+        store = EpisodeStore.open(data)
+    except StoreError as err:
+        raise click.ClickException(str(err)) from None
+    overrides: dict = {"seed": seed, "proprio_dim": store.shape("proprio")[0],
+                       "action_dim": store.shape("action")[0]}
+    if preset == "tiny":
+        overrides["image_size"] = store.image_size
+    for key, value in (("steps", steps), ("batch_size", batch_size),
+                       ("channels_last", channels_last)):
+        if value is not None:
+            overrides[key] = value
+    if compile_:
+        overrides["compile"] = True
+    if amp:
+        overrides["amp"] = True
+    try:
+        config = RSSMConfig.preset_named(preset, **overrides)
+    except (TypeError, ValueError) as err:
+        raise click.UsageError(str(err)) from None
+    import os
+
+    rank = int(os.environ.get("RANK", "0"))
+    try:
+        if rank == 0:
+            done = 0
+            from latentshield.worldmodels.registry import latest_checkpoint
+
+            if resume and (ck := latest_checkpoint(out)) is not None:
+                done = int(ck.name.split("_")[1])
+            with progress_bar(config.steps, "train-wm", "step") as bar:
+                bar(done)
+                train_world_model(data, out, config, resume=resume, device=device,
+                                  progress=bar, tensorboard=tensorboard)
+        else:
+            train_world_model(data, out, config, resume=resume, device=device)
+    except (StoreError, CheckpointError, FileExistsError, ValueError) as err:
+        raise click.ClickException(str(err)) from None
+    if rank != 0:
+        return
+    summary: dict = {"out": str(out), "steps": config.steps}
+    if do_eval:
+        summary["metrics"] = _evaluate_run(out, data, device)
+    _echo_json(summary)
+
+
+def _evaluate_run(run: Path, data: Path, device: str) -> dict:
+    from latentshield.data import EpisodeStore
+    from latentshield.worldmodels.evaluate import evaluate_world_model
+    from latentshield.worldmodels.registry import load_world_model
+    from latentshield.worldmodels.train import DataSplit
+
+    model = load_world_model(run, device)
+    store = EpisodeStore.open(data)
+    split = DataSplit.of(len(store), model.config.holdout_fraction)
+    metrics = evaluate_world_model(model, store, train_episodes=split.train,
+                                   heldout_episodes=split.heldout, seed=model.config.seed,
+                                   figure=run / "open_loop.png")
+    (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

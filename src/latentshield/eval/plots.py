@@ -85,3 +85,35 @@ def plot_frames(images: np.ndarray, path: str | Path, *, ncols: int = 8, title: 
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def plot_open_loop(window: np.ndarray, true: np.ndarray, pred: np.ndarray, context: int,
+                   path: str | Path, *, max_cols: int = 12) -> Path:
+    """True vs predicted frames along an open-loop rollout.
+
+    window (T, S, S, 3) in [0, 1] (its first `context` frames were observed); true and pred
+    (K, S, S, 3) are the next K frames and the world model's imagined predictions.
+    """
+    plt = _pyplot()
+    k = len(true)
+    cols = sorted(set(np.linspace(0, k - 1, min(k, max_cols)).round().astype(int)))
+    fig, axes = plt.subplots(2, len(cols) + 1, figsize=(1.5 * (len(cols) + 1), 3.3),
+                             squeeze=False)
+    axes[0][0].imshow(np.clip(window[context - 1], 0, 1), interpolation="nearest")
+    axes[0][0].set_title(f"context\nt={context - 1}", fontsize=8)
+    axes[1][0].axis("off")
+    for j, c in enumerate(cols, start=1):
+        axes[0][j].imshow(np.clip(true[c], 0, 1), interpolation="nearest")
+        axes[0][j].set_title(f"+{c + 1}", fontsize=8)
+        axes[1][j].imshow(np.clip(pred[c], 0, 1), interpolation="nearest")
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    axes[0][1].set_ylabel("true", fontsize=8)
+    axes[1][1].set_ylabel("imagined", fontsize=8)
+    fig.suptitle("open-loop rollout: true (top) vs world model (bottom)", fontsize=9)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -1,0 +1,141 @@
+"""Self-describing training checkpoints without pickle.
+
+A checkpoint folder holds::
+
+    model.safetensors       the module's state_dict
+    optimizer.safetensors   every tensor of the optimizer state (``state.<param>.<name>``) and
+                            the torch RNG state (``rng.torch``)
+    state.json              format, version, library version, step, the optimizer's
+                            param_groups, the names of its state entries, and the caller's
+                            JSON-serialisable ``extra`` (e.g. a sampler's RNG state)
+
+It is written to a temporary folder and renamed into place, so a kill never leaves a
+half-written checkpoint under its final name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from latentshield import __version__
+
+CHECKPOINT_FORMAT = "latentshield.checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or run folder that cannot be read: names the path and the problem."""
+
+
+def _contiguous(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+
+
+def save_module(module: nn.Module, path: str | Path) -> None:
+    """Write a module's state_dict as safetensors (atomically)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(_contiguous(module.state_dict()), str(tmp))
+    os.replace(tmp, path)
+
+
+def load_module(module: nn.Module, path: str | Path, device: str | torch.device = "cpu") -> None:
+    """Load safetensors weights into `module` strictly, with an error naming mismatches."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: weights file missing")
+    tensors = load_file(str(path), device=str(device))
+    try:
+        module.load_state_dict(tensors, strict=True)
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: weights do not match the model: {err}") from None
+
+
+def save_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.optim.Optimizer,
+                    step: int, extra: dict[str, Any] | None = None) -> Path:
+    """Write a training checkpoint to `folder` (replacing any previous one there)."""
+    folder = Path(folder)
+    tmp = folder.with_name(folder.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    save_file(_contiguous(model.state_dict()), str(tmp / "model.safetensors"))
+    opt = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
+    entries: dict[str, list[str]] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, st in opt["state"].items():
+        entries[str(pid)] = []
+        for name, value in st.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"state.{pid}.{name}"] = value
+                entries[str(pid)].append(name)
+            else:
+                scalars.setdefault(str(pid), {})[name] = value
+    save_file(_contiguous(tensors), str(tmp / "optimizer.safetensors"))
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "library_version": __version__,
+        "step": int(step),
+        "param_groups": opt["param_groups"],
+        "state_entries": entries,
+        "state_scalars": scalars,
+        "extra": extra or {},
+    }
+    (tmp / "state.json").write_text(json.dumps(state, indent=1))
+    if folder.exists():
+        shutil.rmtree(folder)
+    os.replace(tmp, folder)
+    return folder
+
+
+def read_checkpoint_state(folder: str | Path) -> dict[str, Any]:
+    """The checked ``state.json`` of a checkpoint folder."""
+    folder = Path(folder)
+    path = folder / "state.json"
+    if not path.is_file():
+        raise CheckpointError(f"{folder}: not a checkpoint (state.json missing)")
+    try:
+        state = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{path}: corrupted ({err})") from None
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: format {state.get('format')!r} is not "
+                              f"{CHECKPOINT_FORMAT!r}")
+    if int(state.get("version", 0)) > CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {state['version']} is newer than this "
+            f"latentshield ({__version__}) reads (≤ {CHECKPOINT_VERSION}); upgrade latentshield"
+        )
+    return state
+
+
+def load_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.optim.Optimizer,
+                    device: str | torch.device = "cpu", restore_rng: bool = True
+                    ) -> dict[str, Any]:
+    """Restore model, optimizer and (optionally) the torch RNG; returns ``state.json``."""
+    folder = Path(folder)
+    state = read_checkpoint_state(folder)
+    load_module(model, folder / "model.safetensors", device)
+    tensors = load_file(str(folder / "optimizer.safetensors"), device="cpu")
+    opt_state: dict[int, dict[str, Any]] = {}
+    for pid, names in state["state_entries"].items():
+        entry: dict[str, Any] = {}
+        for name in names:
+            value = tensors[f"state.{pid}.{name}"]
+            entry[name] = value if name == "step" else value.to(device)
+        entry.update(state["state_scalars"].get(pid, {}))
+        opt_state[int(pid)] = entry
+    optimizer.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})
+    if restore_rng:
+        torch.set_rng_state(tensors["rng.torch"])
+    return state

@@ -1,0 +1,237 @@
+"""Offline world-model training from an episode store: checkpoints, exact resume, DDP.
+
+Run folder layout (see `worldmodels/registry.py` and `checkpoint.py`)::
+
+    RUN/config.json             backend, config, data split, library version
+    RUN/model.safetensors       final weights (written when training finishes)
+    RUN/checkpoints/step_N/     periodic checkpoints (model, optimizer, RNG states)
+    RUN/log.jsonl               training scalars (``wm/...``); TensorBoard on request
+
+Resume restarts from the newest checkpoint with the model, optimizer, torch RNG and sampler RNG
+restored, so a killed-and-resumed run reaches exactly the parameters of an uninterrupted one.
+
+Distributed: under ``torchrun`` (``WORLD_SIZE`` > 1) each rank builds the same model, wraps it
+in DistributedDataParallel (gloo on CPU, nccl on CUDA), samples its own shard of the training
+episodes with its own seed, and only rank 0 writes checkpoints, logs and weights. The batch
+size in the config is per rank.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from latentshield.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, save_module
+from latentshield.data import EpisodeStore, WindowSampler
+from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
+from latentshield.worldmodels.registry import (
+    build_world_model,
+    latest_checkpoint,
+    read_run_config,
+    run_config,
+)
+
+BATCH_KEYS = ("image", "proprio", "action", "is_first")
+
+
+class DataMismatchError(ValueError):
+    """The episode store does not fit the world-model config (names what differs)."""
+
+
+@dataclass(frozen=True)
+class DataSplit:
+    """Train / held-out episodes of a store: the last `holdout` episodes are held out."""
+
+    n_episodes: int
+    holdout: int
+
+    @classmethod
+    def of(cls, n_episodes: int, fraction: float) -> DataSplit:
+        holdout = max(1, math.ceil(fraction * n_episodes))
+        if holdout >= n_episodes:
+            raise ValueError(f"a store of {n_episodes} episodes is too small to hold out "
+                             f"{holdout} for evaluation")
+        return cls(n_episodes, holdout)
+
+    @property
+    def train(self) -> np.ndarray:
+        return np.arange(self.n_episodes - self.holdout)
+
+    @property
+    def heldout(self) -> np.ndarray:
+        return np.arange(self.n_episodes - self.holdout, self.n_episodes)
+
+
+def check_store_matches(store: EpisodeStore, config: Any) -> None:
+    """Raise `DataMismatchError` naming every mismatch between store and config."""
+    problems = []
+    if store.image_size != config.image_size:
+        problems.append(f"image size {store.image_size} in the store vs {config.image_size} in "
+                        "the config")
+    for key, want in (("action", config.action_dim), ("proprio", config.proprio_dim)):
+        have = store.shape(key)[0]
+        if have != want:
+            problems.append(f"{key} dimension {have} in the store vs {want} in the config")
+    if problems:
+        raise DataMismatchError(f"{store.path}: " + "; ".join(problems))
+
+
+def to_batch(arrays: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    """Numpy windows → tensors, refusing non-finite values with the key named."""
+    out = {}
+    for k in BATCH_KEYS:
+        a = arrays[k]
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise ValueError(f"non-finite value in batch key {k!r}")
+        out[k] = torch.from_numpy(np.ascontiguousarray(a)).to(device)
+    return out
+
+
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, world
+
+
+def _init_distributed(device: torch.device) -> tuple[int, int]:
+    rank, world = _dist_info()
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        torch.distributed.init_process_group(backend=backend)
+    return rank, world
+
+
+def train_world_model(
+    data: str | Path,
+    out: str | Path,
+    config: Any,
+    *,
+    backend: str = "rssm",
+    resume: bool = False,
+    device: str | torch.device = "cpu",
+    progress: Callable[[int], None] | None = None,
+    tensorboard: bool = False,
+    stop_after: int | None = None,
+    batches: Iterator[dict[str, np.ndarray]] | None = None,
+) -> Path:
+    """Train a world model on the store at `data`; write the run to `out`; return `out`.
+
+    `resume` continues the run in `out` from its newest checkpoint (its config must equal
+    `config`). `stop_after` stops (with a checkpoint) after that many total steps — as if killed
+    right after a checkpoint; used by tests and for staged training. `batches` replaces the
+    window sampler (an iterator of numpy windows, for tests and custom data).
+    """
+    data, out, device = Path(data), Path(out), torch.device(device)
+    rank, world = _init_distributed(device)
+    store = EpisodeStore.open(data)
+    check_store_matches(store, config)
+    split = DataSplit.of(len(store), config.holdout_fraction)
+    data_info = {"path": str(data.resolve()), "episodes": len(store), "steps": store.total_steps,
+                 "holdout_episodes": split.holdout, "spec": store.spec}
+
+    start_step = 0
+    ckpt = None
+    cfg_path = out / "config.json"
+    if resume:
+        prev = read_run_config(out, expect_backend=backend)
+        if prev["config"] != config.to_dict():
+            changed = sorted(k for k in config.to_dict()
+                             if prev["config"].get(k) != config.to_dict()[k])
+            raise ValueError(f"{out}: cannot resume with a different config (fields {changed})")
+        ckpt = latest_checkpoint(out)
+    elif cfg_path.exists():
+        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) to "
+                              "continue it or choose another output folder")
+
+    torch.manual_seed(config.seed)
+    model = build_world_model(backend, config).to(device)
+    fused = config.fused_adam and device.type == "cuda"
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.adam_eps,
+                                 foreach=not fused, fused=fused or None)
+    if batches is None:
+        shard = split.train[rank::world]
+        sampler = WindowSampler(store, config.batch_size, config.seq_len,
+                                seed=config.seed * 1000 + rank, keys=BATCH_KEYS, episodes=shard)
+    else:
+        sampler = None
+
+    writer = rank == 0
+    if ckpt is not None:
+        state = load_checkpoint(ckpt, model=model, optimizer=optimizer, device=device)
+        start_step = state["step"]
+        if sampler is not None:
+            sampler.set_state(state["extra"]["sampler"][str(rank)])
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
+        cfg_path.write_text(json.dumps(run_config(backend, config, data_info), indent=2))
+    loggers: list[ScalarLogger] = []
+    if writer:
+        jl = JsonlLogger(out / "log.jsonl")
+        jl.truncate_after(start_step)
+        loggers.append(jl)
+        if tensorboard:
+            loggers.append(TensorBoardLogger(out / "tensorboard"))
+    logger = MultiLogger(*loggers)
+
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model)
+    use_amp = config.amp and device.type == "cuda"
+    last = config.steps if stop_after is None else min(config.steps, stop_after)
+    model.train()
+    try:
+        for step in range(start_step, last):
+            arrays = next(batches) if batches is not None else sampler.sample()
+            batch = to_batch(arrays, device)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+                loss, metrics = net(batch)  # forward() is the loss; DDP hooks need forward
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            done = step + 1
+            if writer and (done % config.log_every == 0 or done == last):
+                logger.log(done, {f"wm/{k}": float(v) for k, v in metrics.items()}
+                           | {"wm/grad_norm": float(grad_norm)})
+            if done % config.checkpoint_every == 0 or done == last:
+                _checkpoint(out, model, optimizer, done, sampler, rank, world, config)
+            if progress is not None:
+                progress(1)
+        if writer and last == config.steps:
+            save_module(model, out / "model.safetensors")
+    finally:
+        logger.close()
+        if world > 1:
+            torch.distributed.barrier()
+    return out
+
+
+def _checkpoint(out: Path, model, optimizer, step: int, sampler, rank: int, world: int,
+                config: Any) -> None:
+    states = {str(rank): sampler.get_state() if sampler is not None else None}
+    if world > 1:
+        gathered: list[Any] = [None] * world
+        torch.distributed.all_gather_object(gathered, states)
+        states = {k: v for d in gathered for k, v in d.items()}
+    if rank != 0:
+        return
+    folder = out / "checkpoints" / f"step_{step:08d}"
+    save_checkpoint(folder, model=model, optimizer=optimizer, step=step,
+                    extra={"sampler": states})
+    ckpts = sorted(p for p in (out / "checkpoints").iterdir() if p.name.startswith("step_")
+                   and not p.name.endswith(".tmp"))
+    for old in ckpts[: -config.keep_checkpoints]:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+__all__ = ["CheckpointError", "DataMismatchError", "DataSplit", "check_store_matches",
+           "to_batch", "train_world_model"]
