@@ -20,8 +20,10 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
         assert m["env"] == env
         assert m["collect"]["episodes"] == DemoConfig.tiny().episodes
         assert m["gt"]["converged"] and m["gt"]["residual"] < 1e-5
+    wm = metrics["anysafe"]["wm"]
+    assert set(wm["probe_r2"]) == {"x", "y", "cos", "sin"} and 0 <= wm["recon_mse"] < 1
     for name in ("latent-cbf_frames.png", "latent-cbf_gt_value.png", "anysafe_frames.png",
-                 "anysafe_gt_value.png"):
+                 "anysafe_gt_value.png", "anysafe_wm_open_loop.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (out / "report.md").read_text()
     assert "dubins-gap" in report and "dubins-anysafe" in report

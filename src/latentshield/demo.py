@@ -5,7 +5,9 @@ stages and a killed run resumes at the stage it stopped in):
 
 1. ``collect`` — the papers' random-action data (uniform initial states, uniform actions);
 2. ``gt`` — the ground-truth discounted value function on an (x, y, θ) grid;
-3. ``hj`` — the cross-check of the undiscounted solution against hj_reachability (if installed).
+3. ``hj`` — the cross-check of the undiscounted solution against hj_reachability (if installed);
+4. ``wm`` — a world model (RSSM) trained on the random-action data, evaluated on held-out
+   episodes (anysafe experiment; the latent-cbf world model needs the nominal-policy data).
 
 The report folder gets ``report.md``, ``metrics.json`` (stage metrics under ``latent_cbf`` and
 ``anysafe``) and PNG figures. Work products (stores, value grids) go under ``work``.
@@ -43,6 +45,8 @@ class DemoConfig:
     image_size: int
     grid: int
     gamma: float
+    wm_preset: str = "quick"
+    wm_steps: int | None = None
     workers: int = 2
     seed: int = 0
     hj_check: bool = True
@@ -57,8 +61,8 @@ class DemoConfig:
 
     @classmethod
     def tiny(cls) -> DemoConfig:
-        return cls("tiny", episodes=12, max_steps=20, image_size=16, grid=21, gamma=0.9999,
-                   workers=1, hj_check=False)
+        return cls("tiny", episodes=24, max_steps=30, image_size=16, grid=21, gamma=0.9999,
+                   wm_preset="tiny", workers=1, hj_check=False)
 
     @classmethod
     def quick(cls) -> DemoConfig:
@@ -142,6 +146,42 @@ def _hj_stage(cfg: DemoConfig) -> Callable[[Path], dict[str, Any]]:
     return run
 
 
+def _wm_stage(cfg: DemoConfig, store: Path) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.data import EpisodeStore
+        from latentshield.worldmodels.evaluate import evaluate_world_model
+        from latentshield.worldmodels.registry import load_world_model
+        from latentshield.worldmodels.rssm import RSSMConfig
+        from latentshield.worldmodels.train import DataSplit, train_world_model
+
+        overrides: dict[str, Any] = {"image_size": cfg.image_size, "seed": cfg.seed}
+        if cfg.wm_steps is not None:
+            overrides["steps"] = cfg.wm_steps
+        wm_cfg = RSSMConfig.preset_named(cfg.wm_preset, **overrides)
+        run_dir = folder / "run"
+        if run_dir.exists():
+            import shutil
+
+            shutil.rmtree(run_dir)
+        start = time.perf_counter()
+        train_world_model(store, run_dir, wm_cfg)
+        train_seconds = time.perf_counter() - start
+        data = EpisodeStore.open(store)
+        split = DataSplit.of(len(data), wm_cfg.holdout_fraction)
+        small = cfg.wm_preset == "tiny"
+        metrics = evaluate_world_model(
+            load_world_model(run_dir), data, train_episodes=split.train,
+            heldout_episodes=split.heldout, context=3 if small else 5,
+            horizons=(1, 4) if small else (1, 8, 16), n_windows=8 if small else 64,
+            probe_windows=32 if small else 256, probe_length=8 if small else 16,
+            seed=cfg.seed, figure=folder / "open_loop.png")
+        (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+        return {**metrics, "train_seconds": train_seconds, "steps": wm_cfg.steps,
+                "preset": wm_cfg.preset}
+
+    return run
+
+
 def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
              experiments: tuple[str, ...] = ("latent-cbf", "anysafe"),
              progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
@@ -199,6 +239,17 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
                 metrics["hj"] = m
                 stage_rows.append((exp, "hj", m["stage_seconds"], skipped))
 
+        if exp == "anysafe":
+            wm_key = {**collect_key, "stage": "wm", "wm_preset": cfg.wm_preset,
+                      "wm_steps": cfg.wm_steps}
+            store = work / exp / "collect" / "store"
+            m, skipped = cached_stage(work / exp / "wm", wm_key, _wm_stage(cfg, store))
+            metrics["wm"] = m
+            stage_rows.append((exp, "wm", m["stage_seconds"], skipped))
+            import shutil
+
+            shutil.copyfile(work / exp / "wm" / "open_loop.png", out / f"{exp}_wm_open_loop.png")
+
         # figures
         with EpisodeStore.open(work / exp / "collect" / "store") as store:
             longest = int(np.argmax(store.lengths))
@@ -235,7 +286,7 @@ def _markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         "",
         f"Preset `{report['preset']}`, latentshield {report['version']}, "
         f"seed {report['config']['seed']}. Stages that exist so far: data collection, ground "
-        "truth and its cross-check against hj_reachability.",
+        "truth and its cross-check against hj_reachability, the world model.",
         "",
         "## Stage times",
         "",
@@ -262,6 +313,15 @@ def _markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
                              f"{h['iou']:.4f} (hj solve {h['hj_seconds']:.1f} s).")
             else:
                 lines.append(f"- hj_reachability cross-check skipped: {h['skipped']}.")
+        if "wm" in m:
+            w = m["wm"]
+            r2 = ", ".join(f"{k} {v:.3f}" for k, v in w["probe_r2"].items())
+            ol = ", ".join(f"{k}: {v:.4f}" for k, v in w["open_loop_mse"].items())
+            lines.append(f"- World model ({w['preset']} preset, {w['steps']} steps, "
+                         f"{w['train_seconds'] / 60:.1f} min): held-out reconstruction MSE "
+                         f"{w['recon_mse']:.4f}; open-loop MSE by horizon {ol}; "
+                         f"state-probe R² {r2}.")
+            lines += ["", f"![open loop]({exp}_wm_open_loop.png)"]
         lines += ["", f"![frames]({exp}_frames.png)", "", f"![ground truth]({exp}_gt_value.png)"]
     lines.append("")
     return "\n".join(lines)
