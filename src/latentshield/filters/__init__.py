@@ -1,0 +1,51 @@
+"""Run-time safety filters: the `SafetyFilter` interface, filters, samplers and a gym wrapper.
+
+``action, info = filt(obs, nominal)`` with `nominal` (A,) or a chunk (H, A); see
+`latentshield.filters.base` for the contract and the critic / actor / sampler protocols.
+"""
+
+from latentshield.filters.admissibility import cbf_feasible, nearest_feasible
+from latentshield.filters.base import (
+    ActionSampler,
+    ActionScorer,
+    Actor,
+    Critic,
+    FilterInfo,
+    SafetyFilter,
+    validate_nominal,
+)
+from latentshield.filters.constraint_conditioned import ConstraintConditionedFilter
+from latentshield.filters.latent import LatentFilter
+from latentshield.filters.least_restrictive import LeastRestrictiveFilter
+from latentshield.filters.passthrough import NoFilter
+from latentshield.filters.registry import make, names
+from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilter
+from latentshield.filters.samplers import GridSampler, InterpolationRow, InterpolationSampler
+from latentshield.filters.scoring import ImaginedValueScorer, QScorer
+from latentshield.filters.wrapper import SafetyFilterWrapper
+
+__all__ = [
+    "ActionSampler",
+    "ActionScorer",
+    "Actor",
+    "ConstraintConditionedFilter",
+    "Critic",
+    "FilterInfo",
+    "GridSampler",
+    "ImaginedValueScorer",
+    "InterpolationRow",
+    "InterpolationSampler",
+    "LatentFilter",
+    "LeastRestrictiveFilter",
+    "ModelBasedCBFFilter",
+    "NoFilter",
+    "QScorer",
+    "SafetyFilter",
+    "SafetyFilterWrapper",
+    "SampledCBFFilter",
+    "cbf_feasible",
+    "make",
+    "names",
+    "nearest_feasible",
+    "validate_nominal",
+]

@@ -1,0 +1,72 @@
+"""The sampled discrete-time CBF test and the nearest-feasible choice, as pure functions.
+
+latent-cbf-paper eq. (10)–(11): a sample a_i is admissible when
+
+    Q(z, a_i) − ε ≥ α · (V(z) − ε),      V(z) = Q(z, π_safe(z)),
+
+and the filter executes the admissible sample nearest (Euclidean) to the nominal action, or
+π_safe when none is admissible.
+
+The test is written in this *additive* form on purpose. The ratio form ``Q(z, a) / V(z) ≥ α``
+found in some research code flips its meaning when V(z) < 0: it then accepts actions *worse*
+than the safety policy and rejects better ones. In the additive form, when V(z) < ε the
+right-hand side α(V − ε) is negative and the test still reads "the deficit below ε shrinks to at
+most α times the current deficit", so only actions better than a fixed fraction of the way from
+V(z) to ε pass (and, for α < 1, π_safe itself fails, leaving the empty-set fallback to eq. 11).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def cbf_feasible(q: torch.Tensor, v: torch.Tensor | float, alpha: float,
+                 eps: float) -> torch.Tensor:
+    """Which samples satisfy ``q − ε ≥ α (v − ε)``.
+
+    q: (N,) scores of the samples; v: () the value V(z) of the current state; alpha in [0, 1];
+    eps finite. Returns (N,) bool. A non-finite q, or a NaN v, is never feasible.
+    """
+    q = torch.as_tensor(q)
+    if q.ndim != 1:
+        raise ValueError(f"q must have shape (N,), got {tuple(q.shape)}")
+    v = torch.as_tensor(v, dtype=q.dtype, device=q.device)
+    if v.ndim != 0:
+        raise ValueError(f"v must be a scalar (shape ()), got {tuple(v.shape)}")
+    check_alpha_eps(alpha, eps)
+    rhs = torch.zeros((), dtype=q.dtype, device=q.device) if alpha == 0 else alpha * (v - eps)
+    rhs = torch.where(torch.isnan(v), torch.full_like(rhs, math.inf), rhs)
+    return torch.isfinite(q) & ((q - eps) >= rhs)
+
+
+def nearest_feasible(samples: torch.Tensor, feasible: torch.Tensor,
+                     nominal: torch.Tensor) -> int | None:
+    """Index of the feasible sample nearest (Euclidean) to the nominal, or None if none is.
+
+    samples (N, A), feasible (N,) bool, nominal (A,). Ties go to the lowest index.
+    """
+    if samples.ndim != 2:
+        raise ValueError(f"samples must have shape (N, A), got {tuple(samples.shape)}")
+    n, a = samples.shape
+    if feasible.shape != (n,) or feasible.dtype != torch.bool:
+        raise ValueError(f"feasible must be a bool tensor of shape ({n},), got "
+                         f"{feasible.dtype} {tuple(feasible.shape)}")
+    if nominal.shape != (a,):
+        raise ValueError(f"nominal must have shape ({a},), got {tuple(nominal.shape)}")
+    if n == 0:
+        return None
+    dist = (samples - nominal).square().sum(-1)
+    dist = torch.where(feasible, dist, torch.full_like(dist, math.inf))
+    index = torch.argmin(dist)
+    index_value, ok = torch.stack([index, feasible[index].long()]).tolist()
+    return int(index_value) if ok else None
+
+
+def check_alpha_eps(alpha: float, eps: float) -> None:
+    """`ValueError` unless 0 ≤ alpha ≤ 1 and eps is finite."""
+    if not isinstance(alpha, int | float) or not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must be a number in [0, 1], got {alpha!r}")
+    if not isinstance(eps, int | float) or not math.isfinite(eps):
+        raise ValueError(f"eps must be a finite number, got {eps!r}")

@@ -1,0 +1,176 @@
+"""`LatentFilter`: the base of every filter that decides in a world model's latent space.
+
+It owns the run-time posterior. Time is aligned as in the episode store (o_t comes with a_{t-1}):
+
+* ``reset(o_0)`` encodes the first observation: ``z_0 = step(initial(1), 0, o_0, is_first=True)``.
+* The first ``__call__`` after a reset must be given that same o_0 (the observation the nominal
+  policy acted on; a different one raises `ValueError`); it decides at z_0 without stepping.
+* Every later ``__call__(o_t, ·)`` first updates ``z_t = step(z_{t-1}, a_{t-1}, o_t)`` with the
+  action a_{t-1} this filter executed last, then decides. One call is one control step. The
+  posterior only advances when a call succeeds, so a call that raised can be retried.
+
+Each decision then reads f = features(z) (1, F), computes the safety action π_safe(f[, c])
+(clipped to [-1, 1]; non-finite raises) and hands both to the subclass's `_choose`.
+
+The filter runs on the world model's device; critic and actor must live there too and should be
+in eval mode. Every call runs under `torch.inference_mode`. An optional constraint embedding
+c (C,) conditions critic and actor (anysafe); it is passed to them as (B, C).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import abstractmethod
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+from latentshield.filters.base import (
+    ActionScorer,
+    Actor,
+    Critic,
+    Decision,
+    SafetyFilter,
+    checked_action,
+)
+from latentshield.worldmodels.base import LatentState, WorldModel
+
+
+class LatentFilter(SafetyFilter):
+    """A filter backed by a world model posterior, a critic and a safety actor."""
+
+    def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *,
+                 scorer: ActionScorer, constraint: Any = None) -> None:
+        for name, obj, cls in (("world_model", world_model, WorldModel),
+                               ("critic", critic, Critic), ("actor", actor, Actor)):
+            if not isinstance(obj, cls):
+                raise TypeError(f"{name} must satisfy the {cls.__name__} protocol, "
+                                f"got {type(obj).__name__}")
+        if not callable(scorer):
+            raise TypeError(f"scorer must be callable, got {type(scorer).__name__}")
+        self.world_model = world_model
+        self.critic = critic
+        self.actor = actor
+        self.scorer = scorer
+        self._constraint = self._as_constraint(constraint)
+        self._state: LatentState | None = None
+        self._pending: LatentState | None = None
+        self._reset_obs: dict[str, torch.Tensor] | None = None
+        self._prev_action: torch.Tensor | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def action_dim(self) -> int:
+        return int(self.world_model.action_dim)
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device(self.world_model.device)
+
+    @property
+    def state(self) -> LatentState | None:
+        """The current posterior (leading shape (1,)), or None before `reset`."""
+        return None if self._state is None else dict(self._state)
+
+    @property
+    def constraint(self) -> torch.Tensor | None:
+        """The constraint embedding (C,), or None."""
+        return None if self._constraint is None else self._constraint[0].clone()
+
+    def set_constraint(self, constraint: Any) -> None:
+        """Condition on a new constraint embedding (C,), or None for none."""
+        self._constraint = self._as_constraint(constraint)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, obs: Mapping[str, Any]) -> None:
+        batch = self._batch_obs(obs)
+        wm = self.world_model
+        with torch.inference_mode():
+            prev = torch.zeros(1, self.action_dim, device=self.device)
+            first = torch.ones(1, dtype=torch.bool, device=self.device)
+            self._state = wm.step(wm.initial(1), prev, batch, first)
+        self._reset_obs = batch
+        self._prev_action = None
+
+    def _advance(self, obs: Mapping[str, Any]) -> LatentState:
+        if self._state is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset(obs) before filtering")
+        batch = self._batch_obs(obs)
+        if self._prev_action is None:  # first call of the episode: z_0 is already encoded
+            assert self._reset_obs is not None
+            same = batch.keys() == self._reset_obs.keys() and all(
+                torch.equal(batch[k], self._reset_obs[k]) for k in batch)
+            if not same:
+                raise ValueError(
+                    "the first call after reset(obs) must be given the same observation as "
+                    "reset (each call is one control step; o_t comes with a_{t-1})")
+            self._pending = self._state
+            return self._state
+        not_first = torch.zeros(1, dtype=torch.bool, device=self.device)
+        self._pending = self.world_model.step(self._state, self._prev_action, batch, not_first)
+        return self._pending
+
+    def _commit(self, action: torch.Tensor) -> None:
+        # Only a call that succeeds advances the posterior: after an exception the filter is as
+        # it was before the call, and the same step can be retried.
+        assert self._pending is not None
+        self._state, self._pending = self._pending, None
+        self._prev_action = action.reshape(1, -1).clone()
+        self._reset_obs = None
+
+    # ------------------------------------------------------------------ deciding
+    def _decide(self, obs: Mapping[str, Any], nominal: torch.Tensor) -> Decision:
+        state = self._advance(obs)
+        features = self.world_model.features(state)
+        if features.ndim != 2 or features.shape[0] != 1:
+            raise RuntimeError(f"world_model.features must return (1, F) for one state, got "
+                               f"{tuple(features.shape)}")
+        safe, clipped = checked_action(self.actor, features, self._constraint, self.action_dim)
+        decision = self._choose(state, features, nominal, safe[0])
+        if clipped:
+            decision = dataclasses.replace(decision, clipped=True)
+        return decision
+
+    @abstractmethod
+    def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
+                safe: torch.Tensor) -> Decision:
+        """state (1,), features (1, F), nominal (A,), safe (A,) → Decision."""
+
+    def _score(self, state: LatentState, features: torch.Tensor,
+               actions: torch.Tensor, safe: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        scores, v = self.scorer(state, features, actions, safe, self._constraint)
+        if scores.shape != (actions.shape[0],) or v.shape != ():
+            raise RuntimeError(f"scorer must return scores ({actions.shape[0]},) and a scalar "
+                               f"value, got {tuple(scores.shape)} and {tuple(v.shape)}")
+        return scores.float(), v.float()
+
+    # ------------------------------------------------------------------ helpers
+    def _batch_obs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """One observation → tensors with a leading batch dim of 1 on the device; floating
+        arrays become float32, others keep their dtype (images stay uint8)."""
+        if not isinstance(obs, Mapping):
+            raise ValueError(f"obs must be a mapping like {{'image': ..., 'proprio': ...}}, "
+                             f"got {type(obs).__name__}")
+        out = {}
+        for key, value in obs.items():
+            if isinstance(value, torch.Tensor):
+                t = value.detach()
+            else:
+                t = torch.from_numpy(np.array(value))
+            if t.is_floating_point():
+                t = t.float()
+            out[key] = t.to(self.device).unsqueeze(0)
+        return out
+
+    def _as_constraint(self, constraint: Any) -> torch.Tensor | None:
+        if constraint is None:
+            return None
+        if isinstance(constraint, torch.Tensor):
+            constraint = constraint.detach().cpu().numpy()
+        c = np.asarray(constraint, dtype=np.float32)
+        if c.ndim != 1 or c.size == 0 or not np.all(np.isfinite(c)):
+            raise ValueError(f"constraint must be a finite embedding of shape (C,), got "
+                             f"shape {c.shape}")
+        return torch.from_numpy(c).to(self.device).unsqueeze(0)

@@ -1,0 +1,53 @@
+"""The least-restrictive (switching) filter, latent-cbf-paper §6.1:
+
+    a* = π_safe(z)   if Q(z, a_nom) < ε,
+         a_nom       otherwise.
+
+A nominal whose score equals ε is kept; a non-finite score counts as unsafe. The score is
+model-free Q(z, a) by default; pass an `ImaginedValueScorer` to judge V(f_z(z, a_nom)) instead.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+from latentshield.filters.base import ActionScorer, Actor, Critic, Decision
+from latentshield.filters.latent import LatentFilter
+from latentshield.filters.scoring import QScorer
+from latentshield.worldmodels.base import LatentState, WorldModel
+
+
+class LeastRestrictiveFilter(LatentFilter):
+    """Switch to the safety policy when the nominal action scores below ε.
+
+    ``eps=-math.inf`` never intervenes: a monitor that still reports values.
+    """
+
+    kind = "least_restrictive"
+
+    def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
+                 scorer: ActionScorer | None = None, constraint: Any = None) -> None:
+        if not isinstance(eps, int | float) or math.isnan(eps) or eps == math.inf:
+            raise ValueError(f"eps must be a number below +inf, got {eps!r}")
+        if scorer is None:
+            scorer = QScorer(critic)
+        super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
+        self.eps = float(eps)
+
+    def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
+                safe: torch.Tensor) -> Decision:
+        scores, v = self._score(state, features, torch.stack([nominal, safe]), safe)
+        q_nom, q_safe, v = torch.stack([scores[0], scores[1], v]).tolist()
+        keep = q_nom >= self.eps  # False for NaN
+        return Decision(
+            action=nominal if keep else safe,
+            value=q_nom if keep else q_safe,
+            nominal_value=q_nom,
+            safe_value=v,
+            threshold=self.eps,
+            n_samples=1,
+            fallback=not keep,
+        )
