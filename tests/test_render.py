@@ -262,7 +262,8 @@ def test_off_bounds_states_are_clipped():
     # The visible quarter of a corner car sits in the corner.
     changed = np.any(out[0] != render(spec, FAR, goal=goals[0], size=64), axis=-1)
     rows, cols = np.nonzero(changed)
-    assert rows.max() < 4 and cols.max() < 4
+    reach = math.hypot(spec.car_length, spec.car_width) / 2 / ((hi - lo) / 64)  # in pixels
+    assert rows.max() < math.ceil(reach) + 1 and cols.max() < math.ceil(reach) + 1
 
 
 def test_bad_inputs_raise():

@@ -71,8 +71,8 @@ class DubinsSpec:
     max_steps: int = 100
     terminate_on_failure: bool = False
     image_size: int = 64
-    car_length: float = 0.24
-    car_width: float = 0.16
+    car_length: float = 0.36
+    car_width: float = 0.24
 
     def __post_init__(self) -> None:
         if self.integrator not in ("rk4", "euler"):
