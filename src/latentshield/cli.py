@@ -338,5 +338,16 @@ def _evaluate_run(run: Path, data: Path, device: str) -> dict:
     return metrics
 
 
+def _register_stage_commands() -> None:
+    """Sub-commands defined beside their stage in `latentshield.commands`."""
+    from latentshield.commands.margins import COMMANDS as margin_commands
+
+    for command in margin_commands:
+        main.add_command(command)
+
+
+_register_stage_commands()
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -117,3 +117,48 @@ def plot_open_loop(window: np.ndarray, true: np.ndarray, pred: np.ndarray, conte
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def plot_margin_slices(
+    x: np.ndarray,
+    y: np.ndarray,
+    panels: Sequence[tuple],
+    path: str | Path,
+    *,
+    circles: Sequence[tuple[float, float, float]] = (),
+    title: str = "",
+) -> Path:
+    """Heat maps of margins ℓ over the (x, y) plane side by side, zero level in black.
+
+    x (Nx,), y (Ny,); each panel is (title, values (Nx, Ny)) or (title, values, circles) with
+    its own discs. `circles` (cx, cy, r), drawn dashed green on every panel, mark the true
+    failure set (latent-cbf-paper Fig. 2, anysafe-paper Fig. 3). Colours span [-1, 1].
+    """
+    plt = _pyplot()
+    if not panels:
+        raise ValueError("plot_margin_slices needs at least one panel")
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6), squeeze=False)
+    im = None
+    for ax, panel in zip(axes[0], panels, strict=True):
+        name, values = panel[0], np.asarray(panel[1], dtype=np.float64)
+        own = tuple(panel[2]) if len(panel) > 2 else ()
+        if values.shape != (len(x), len(y)):
+            raise ValueError(f"panel {name!r} has shape {values.shape}, expected "
+                             f"{(len(x), len(y))}")
+        im = ax.pcolormesh(x, y, values.T, cmap="RdBu", vmin=-1.0, vmax=1.0, shading="nearest")
+        if np.nanmin(values) < 0 < np.nanmax(values):
+            ax.contour(x, y, values.T, levels=[0.0], colors="k", linewidths=1.5)
+        for cx, cy, r in (*circles, *own):
+            ax.add_patch(plt.Circle((cx, cy), r, fill=False, color="#1a9e3f", lw=1.4, ls="--"))
+        ax.set_title(name, fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+    axes[0][0].set_ylabel("y [m]")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="ℓ")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -1,0 +1,2 @@
+"""Click sub-commands of the ``latentshield`` CLI, grouped by stage; `latentshield.cli`
+registers them."""

@@ -1,0 +1,214 @@
+"""CLI commands of the margins stage: ``train-margin``, ``calibrate`` and ``plot-margins``.
+
+Registered on the ``latentshield`` group by ``main.add_command`` in ``latentshield.cli``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+RUN_DIR = click.Path(file_okay=False, exists=True, path_type=Path)
+OUT_DIR = click.Path(file_okay=False, path_type=Path)
+
+
+def _errors():
+    from latentshield.checkpoint import CheckpointError
+    from latentshield.data import StoreError
+
+    return (CheckpointError, StoreError, FileExistsError, ValueError, KeyError)
+
+
+def _message(err: Exception) -> str:
+    return str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+
+
+@click.command("train-margin")
+@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
+@click.option("--kind", type=click.Choice(["classifier", "gp", "projector"]), required=True,
+              help="classifier: hinge sign loss (NoGP); gp: smooth WGAN-GP margin; projector: "
+                   "anysafe failure projector (similarity margin).")
+@click.option("--out", type=OUT_DIR, required=True, help="Margin run folder to create.")
+@click.option("--preset", type=click.Choice(["tiny", "quick", "paper"]), default="quick",
+              show_default=True, help="Network and schedule sizes.")
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Override the preset's number of training steps.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--data", "eval_data", type=RUN_DIR, default=None,
+              help="Episode store whose trajectories the metrics use (e.g. nominal-policy "
+                   "rollouts; all its episodes). Default: the held-out episodes of the "
+                   "world model's training store.")
+@click.option("--train-data", type=RUN_DIR, default=None,
+              help="Episode store to train on (its training split). Default: the world "
+                   "model's training store.")
+@click.option("--history", type=click.IntRange(min=1), default=4, show_default=True,
+              help="Frames of straight driving before a rendered grid state (figures, "
+                   "constraint images).")
+@click.option("--figure/--no-figure", default=True, show_default=True,
+              help="Write OUT/margin_slices.png.")
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
+@click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars ([tb] extra).")
+def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps: int | None,
+                         seed: int, eval_data: Path | None, train_data: Path | None,
+                         history: int, figure: bool, device: str, tensorboard: bool) -> None:
+    """Train a margin function on frozen world-model features; write OUT/metrics.json."""
+    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.margins.config import config_for
+    from latentshield.margins.train import train_margin
+
+    overrides: dict = {"seed": seed}
+    if steps is not None:
+        overrides["steps"] = steps
+    try:
+        config = config_for(kind, preset, **overrides)
+    except (TypeError, ValueError) as err:
+        raise click.UsageError(str(err)) from None
+    try:
+        with progress_bar(None, "encode", "episode") as enc, \
+                progress_bar(config.steps, f"train-margin {kind}", "step") as bar:
+            metrics = train_margin(wm_run, out, config, data=train_data, eval_data=eval_data,
+                                   device=device, history=history, figure=figure,
+                                   tensorboard=tensorboard, progress=bar, encode_progress=enc)
+    except _errors() as err:
+        raise click.ClickException(_message(err)) from None
+    keys = ("f1", "confusion", "smoothness_mean", "smoothness_std", "abs_margin_mean",
+            "pair_mse")
+    _echo_json({"out": str(out), "kind": kind, **{k: metrics[k] for k in keys if k in metrics}})
+
+
+@click.command("calibrate")
+@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
+@click.option("--projector", "projector_run", type=RUN_DIR, required=True,
+              help="Margin run of kind projector.")
+@click.option("--alpha", type=click.FloatRange(0, 1, min_open=True, max_open=True),
+              default=0.005, show_default=True, help="Miss rate: recall ≥ 1 − alpha.")
+@click.option("--radius", type=click.FloatRange(0, min_open=True), default=0.5,
+              show_default=True,
+              help="Pairs whose positions lie within this distance [m] are positive.")
+@click.option("--out", type=OUT_DIR, required=True, help="Folder for metrics.json.")
+@click.option("--data", type=RUN_DIR, default=None,
+              help="Labelled episode store. Default: the world model's training store, "
+                   "held-out episodes (another store: all its episodes).")
+@click.option("--frames", type=click.IntRange(min=2), default=3000, show_default=True,
+              help="Frames drawn from each of the calibration and test halves.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
+def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: float, out: Path,
+                      data: Path | None, frames: int, seed: int, device: str) -> None:
+    """Conformally calibrate a projector's threshold δ (recall ≥ 1 − alpha) on held-out pairs."""
+    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.data import EpisodeStore
+    from latentshield.margins.calibrate import calibrate_projector
+    from latentshield.margins.projector import SimilarityMargin
+    from latentshield.margins.run import load_margin
+    from latentshield.margins.train import eval_episodes, world_model_store
+    from latentshield.worldmodels.registry import load_world_model
+
+    try:
+        margin = load_margin(projector_run, device)
+        if not isinstance(margin, SimilarityMargin):
+            raise click.ClickException(f"{projector_run} is a {margin.kind} margin; calibrate "
+                                       "needs a run of kind projector")
+        wm = load_world_model(wm_run, device)
+        default_store, holdout = world_model_store(wm_run)
+        path = data if data is not None else default_store
+        store = EpisodeStore.open(path)
+        episodes, which = eval_episodes(path, default_store, len(store), holdout)
+        with progress_bar(int(episodes.size), "calibrate: encode", "episode") as bar:
+            result = calibrate_projector(wm, margin, store, episodes, alpha=alpha, radius=radius,
+                                         frames=frames, seed=seed, progress=bar)
+    except _errors() as err:
+        raise click.ClickException(_message(err)) from None
+    result |= {"store": str(Path(path).resolve()), "episodes": which,
+               "projector": str(projector_run.resolve()), "world_model": str(wm_run.resolve())}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(_finite(result), indent=2, sort_keys=True))
+    _echo_json({"out": str(out), **{k: result[k] for k in ("delta", "n_pairs", "recall", "fpr")}})
+
+
+def _finite(obj):
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    return obj
+
+
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise click.BadParameter(f"a point must be 'x,y', got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise click.BadParameter(f"a point must be finite, got {text!r}")
+    return x, y
+
+
+@click.command("plot-margins")
+@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
+@click.option("--margin", "margin_runs", type=RUN_DIR, multiple=True, required=True,
+              help="Margin run folder; repeat to compare (e.g. classifier and gp).")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="PNG file to write.")
+@click.option("--theta", type=float, default=0.0, show_default=True, help="Heading [rad].")
+@click.option("--grid", "n", type=click.IntRange(min=3), default=41, show_default=True,
+              help="Grid points per axis.")
+@click.option("--constraint", "constraints", multiple=True,
+              help="Constraint position 'x,y' for projector runs; repeat for several panels "
+                   "(default: the benchmark's constraint and (0.75, -0.6)).")
+@click.option("--delta", type=float, default=None,
+              help="Threshold δ of projector runs (default: the nominal δ of the benchmark's "
+                   "constraint radius).")
+@click.option("--history", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--device", default="cpu", show_default=True)
+def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path, theta: float,
+                         n: int, constraints: tuple[str, ...], delta: float | None,
+                         history: int, device: str) -> None:
+    """Margins over the (x, y) plane side by side (latent-cbf Fig. 2, anysafe Fig. 3)."""
+    import numpy as np
+
+    from latentshield.cli import _echo_json
+    from latentshield.data import EpisodeStore
+    from latentshield.eval.plots import plot_margin_slices
+    from latentshield.margins.encode import encode_states
+    from latentshield.margins.evaluate import margin_slice
+    from latentshield.margins.projector import SimilarityMargin, nominal_delta
+    from latentshield.margins.run import load_margin
+    from latentshield.margins.train import store_spec, world_model_store
+    from latentshield.worldmodels.registry import load_world_model
+
+    points = [_point(c) for c in constraints]
+    try:
+        wm = load_world_model(wm_run, device)
+        store_path, _ = world_model_store(wm_run)
+        spec = store_spec(EpisodeStore.open(store_path))
+        if spec is None:
+            raise click.ClickException(f"{store_path}: the store names no Dubins benchmark spec")
+        circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
+        panels = []
+        x = y = None
+        for run in margin_runs:
+            margin = load_margin(run, device)
+            if isinstance(margin, SimilarityMargin):
+                d = nominal_delta(spec.constraint_radius) if delta is None else delta
+                for cx, cy in points or [spec.constraint or (0.0, 0.0), (0.75, -0.6)]:
+                    zc = encode_states(wm, spec, np.array([[cx, cy, 0.0]]), history=history)[0]
+                    x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, constraint=zc,
+                                           delta=d, history=history)
+                    panels.append((f"{run.name}: constraint ({cx:.2f}, {cy:.2f}), δ = {d:.3f}",
+                                   v, [(cx, cy, spec.constraint_radius)]))
+            else:
+                x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, history=history)
+                panels.append((f"{run.name} ({margin.kind})", v, circles))
+        path = plot_margin_slices(x, y, panels, out, title=f"margins at θ = {theta:.2f} rad")
+    except _errors() as err:
+        raise click.ClickException(_message(err)) from None
+    _echo_json({"out": str(path), "panels": [p[0] for p in panels]})
+
+
+COMMANDS = (train_margin_command, calibrate_command, plot_margins_command)

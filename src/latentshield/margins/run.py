@@ -1,0 +1,96 @@
+"""Margin run folders: ``config.json`` + ``model.safetensors``, and `load_margin`.
+
+Layout of a run folder RUN::
+
+    RUN/config.json         format "latentshield.margin", version, kind, library version, the
+                            kind's config, feature_dim, the world-model run it was trained on
+                            and the data (store path, episodes, steps)
+    RUN/model.safetensors   the margin's weights (the projector's for kind "projector")
+    RUN/metrics.json        held-out metrics (written by `margins.train.train_margin`)
+    RUN/log.jsonl           training scalars ``margin/...``
+
+`load_margin(RUN)` needs nothing else and loads no pickle.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from latentshield import __version__
+from latentshield.checkpoint import CheckpointError, load_module, save_module
+from latentshield.margins.base import Margin
+from latentshield.margins.config import CONFIGS
+from latentshield.margins.network import MLPMargin
+from latentshield.margins.projector import FailureProjector, SimilarityMargin
+
+RUN_FORMAT = "latentshield.margin"
+RUN_VERSION = 1
+
+
+def build_margin(config: Any, feature_dim: int, *, delta: float = 0.0) -> Margin:
+    """An untrained margin of `config`'s kind for features of size `feature_dim`."""
+    kind = getattr(config, "kind", None)
+    if kind in ("classifier", "gp"):
+        return MLPMargin(feature_dim, config.hidden, kind=kind)
+    if kind == "projector":
+        return SimilarityMargin(FailureProjector(feature_dim, config.hidden, config.out_dim),
+                                delta=delta)
+    raise ValueError(f"not a margin config: {config!r}")
+
+
+def _weights_module(margin: Margin) -> torch.nn.Module:
+    return margin.projector if isinstance(margin, SimilarityMargin) else margin
+
+
+def save_margin_run(out: str | Path, margin: Margin, config: Any, *,
+                    world_model: dict[str, Any], data: dict[str, Any]) -> Path:
+    """Write ``config.json`` and ``model.safetensors`` of a trained margin to `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = {"format": RUN_FORMAT, "version": RUN_VERSION, "kind": config.kind,
+           "library_version": __version__, "config": config.to_dict(),
+           "feature_dim": int(margin.feature_dim), "world_model": world_model, "data": data}
+    save_module(_weights_module(margin), out / "model.safetensors")
+    (out / "config.json").write_text(json.dumps(cfg, indent=2))
+    return out
+
+
+def read_margin_config(run: str | Path) -> dict[str, Any]:
+    """The checked ``config.json`` of a margin run."""
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{run}: not a margin run (config.json missing)")
+    try:
+        cfg = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{path}: corrupted ({err})") from None
+    if cfg.get("format") != RUN_FORMAT:
+        raise CheckpointError(f"{path}: format {cfg.get('format')!r} is not {RUN_FORMAT!r}")
+    if int(cfg.get("version", 0)) > RUN_VERSION:
+        raise CheckpointError(f"{path}: margin run version {cfg['version']} is newer than this "
+                              f"latentshield ({__version__}) reads (≤ {RUN_VERSION}); upgrade")
+    if cfg.get("kind") not in CONFIGS:
+        raise CheckpointError(f"{path}: unknown margin kind {cfg.get('kind')!r}; known: "
+                              f"{sorted(CONFIGS)}")
+    return cfg
+
+
+def load_margin(run: str | Path, device: str | torch.device = "cpu", *,
+                delta: float = 0.0) -> Margin:
+    """The trained margin of a run folder, in eval mode on `device`.
+
+    `delta` is the threshold of a similarity margin (kind "projector"; e.g. the ``delta`` that
+    ``latentshield calibrate`` wrote); other kinds ignore it.
+    """
+    cfg = read_margin_config(run)
+    try:
+        config = CONFIGS[cfg["kind"]].from_dict(cfg["config"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{run}/config.json: bad {cfg['kind']} config: {err}") from None
+    margin = build_margin(config, int(cfg["feature_dim"]), delta=delta)
+    load_module(_weights_module(margin), Path(run) / "model.safetensors", device)
+    return margin.to(device).eval()
