@@ -98,25 +98,34 @@ def save_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.op
     return folder
 
 
-def read_checkpoint_state(folder: str | Path) -> dict[str, Any]:
-    """The checked ``state.json`` of a checkpoint folder."""
-    folder = Path(folder)
-    path = folder / "state.json"
+def read_record(path: str | Path, *, fmt: str, max_version: int, what: str) -> dict[str, Any]:
+    """A self-describing JSON record (``{"format": fmt, "version": v, ...}``), checked.
+
+    Raises `CheckpointError` naming the path when the file is missing (``not a <what>``), is not
+    valid JSON, carries another format tag, or a version newer than `max_version`.
+    """
+    path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{folder}: not a checkpoint (state.json missing)")
+        raise CheckpointError(f"{path.parent}: not a {what} ({path.name} missing)")
     try:
-        state = json.loads(path.read_text())
+        record = json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise CheckpointError(f"{path}: corrupted ({err})") from None
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: format {state.get('format')!r} is not "
-                              f"{CHECKPOINT_FORMAT!r}")
-    if int(state.get("version", 0)) > CHECKPOINT_VERSION:
+    got = record.get("format") if isinstance(record, dict) else None
+    if got != fmt:
+        raise CheckpointError(f"{path}: format {got!r} is not {fmt!r} (not a {what})")
+    if int(record.get("version", 0)) > max_version:
         raise CheckpointError(
-            f"{path}: checkpoint format version {state['version']} is newer than this "
-            f"latentshield ({__version__}) reads (≤ {CHECKPOINT_VERSION}); upgrade latentshield"
+            f"{path}: {what} format version {record['version']} is newer than this "
+            f"latentshield ({__version__}) reads (≤ {max_version}); upgrade latentshield"
         )
-    return state
+    return record
+
+
+def read_checkpoint_state(folder: str | Path) -> dict[str, Any]:
+    """The checked ``state.json`` of a checkpoint folder."""
+    return read_record(Path(folder) / "state.json", fmt=CHECKPOINT_FORMAT,
+                       max_version=CHECKPOINT_VERSION, what="checkpoint")
 
 
 def load_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.optim.Optimizer,

@@ -26,6 +26,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from latentshield import __version__
+from latentshield.checkpoint import read_record
 from latentshield.margins.encode import check_images, encode_observations
 
 FORMAT = "latentshield.constraints"
@@ -192,18 +193,8 @@ class ConstraintLibrary:
     def load(cls, folder: str | Path, *, world_model=None) -> ConstraintLibrary:
         """Read a library written by `save`; `world_model` (optional) lets it register more."""
         folder = Path(folder)
-        path = folder / "constraints.json"
-        if not path.is_file():
-            raise ValueError(f"{folder}: not a constraint library (constraints.json missing)")
-        try:
-            meta = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: corrupted ({err})") from None
-        if meta.get("format") != FORMAT:
-            raise ValueError(f"{path}: format {meta.get('format')!r} is not {FORMAT!r}")
-        if int(meta.get("version", 0)) > VERSION:
-            raise ValueError(f"{path}: version {meta['version']} is newer than this latentshield "
-                             f"reads (≤ {VERSION})")
+        meta = read_record(folder / "constraints.json", fmt=FORMAT, max_version=VERSION,
+                           what="constraint library")
         lib = cls(meta["feature_dim"], meta["image_size"], world_model=world_model,
                   world_model_run=meta.get("world_model_run"))
         weights = folder / "constraints.safetensors"

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from latentshield import __version__
-from latentshield.checkpoint import CheckpointError, load_module, save_module
+from latentshield.checkpoint import CheckpointError, load_module, read_record, save_module
 from latentshield.margins.base import Margin
 from latentshield.margins.config import CONFIGS
 from latentshield.margins.network import MLPMargin
@@ -62,17 +62,7 @@ def save_margin_run(out: str | Path, margin: Margin, config: Any, *,
 def read_margin_config(run: str | Path) -> dict[str, Any]:
     """The checked ``config.json`` of a margin run."""
     path = Path(run) / "config.json"
-    if not path.is_file():
-        raise CheckpointError(f"{run}: not a margin run (config.json missing)")
-    try:
-        cfg = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{path}: corrupted ({err})") from None
-    if cfg.get("format") != RUN_FORMAT:
-        raise CheckpointError(f"{path}: format {cfg.get('format')!r} is not {RUN_FORMAT!r}")
-    if int(cfg.get("version", 0)) > RUN_VERSION:
-        raise CheckpointError(f"{path}: margin run version {cfg['version']} is newer than this "
-                              f"latentshield ({__version__}) reads (≤ {RUN_VERSION}); upgrade")
+    cfg = read_record(path, fmt=RUN_FORMAT, max_version=RUN_VERSION, what="margin run")
     if cfg.get("kind") not in CONFIGS:
         raise CheckpointError(f"{path}: unknown margin kind {cfg.get('kind')!r}; known: "
                               f"{sorted(CONFIGS)}")

@@ -8,14 +8,13 @@ yet; the newest checkpoint's weights are loaded instead.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from latentshield import __version__
-from latentshield.checkpoint import CheckpointError, load_module
+from latentshield.checkpoint import CheckpointError, load_module, read_record
 from latentshield.worldmodels.rssm import RSSMConfig, RSSMWorldModel
 
 RUN_FORMAT = "latentshield.world-model"
@@ -42,18 +41,7 @@ def run_config(backend: str, config: Any, data: dict[str, Any]) -> dict[str, Any
 def read_run_config(run: str | Path, expect_backend: str | None = None) -> dict[str, Any]:
     """The checked ``config.json`` of a world-model run."""
     path = Path(run) / "config.json"
-    if not path.is_file():
-        raise CheckpointError(f"{run}: not a world-model run (config.json missing)")
-    try:
-        cfg = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{path}: corrupted ({err})") from None
-    if cfg.get("format") != RUN_FORMAT:
-        raise CheckpointError(f"{path}: format {cfg.get('format')!r} is not {RUN_FORMAT!r}")
-    if int(cfg.get("version", 0)) > RUN_VERSION:
-        raise CheckpointError(
-            f"{path}: run format version {cfg['version']} is newer than this latentshield "
-            f"({__version__}) reads (≤ {RUN_VERSION}); upgrade latentshield")
+    cfg = read_record(path, fmt=RUN_FORMAT, max_version=RUN_VERSION, what="world-model run")
     if cfg.get("backend") not in BACKENDS:
         raise CheckpointError(f"{path}: unknown world-model backend {cfg.get('backend')!r}; "
                               f"known: {sorted(BACKENDS)}")

@@ -110,10 +110,14 @@ class RSSMConfig:
 
     @classmethod
     def quick(cls, **overrides: Any) -> RSSMConfig:
-        """64², smaller widths and a schedule that trains in about 20 minutes on 2 CPU cores."""
+        """64², smaller widths and a schedule that trains in about 20 minutes on 2 CPU cores.
+
+        Departures from the paper schedule, for the CPU budget: lr 1e-3 (not 1e-4) and 32 × 8
+        windows (more distinct episodes per batch) so the small car is found within 4,000 steps.
+        """
         return cls(preset="quick", image_size=64, cnn_depth=16, mlp_units=128, mlp_layers=2,
-                   hidden=256, deter=256, stoch=32, batch_size=16, seq_len=16, steps=4000,
-                   lr=3e-4, checkpoint_every=500).replace(**overrides)
+                   hidden=256, deter=256, stoch=32, batch_size=32, seq_len=8, steps=4000,
+                   lr=1e-3, checkpoint_every=500).replace(**overrides)
 
     @classmethod
     def tiny(cls, **overrides: Any) -> RSSMConfig:
