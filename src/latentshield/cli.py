@@ -112,7 +112,8 @@ def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float
 @main.command()
 @click.option("--env", "env_name", required=True, help=ENV_HELP)
 @click.option("--policy", default="random", show_default=True,
-              help="Data-collection policy by name (see latentshield.data.policy_names()).")
+              help="Data-collection policy: random, mppi, or the path of a trained "
+                   "diffusion-policy run or one of its checkpoints.")
 @click.option("--episodes", type=click.IntRange(min=1), required=True,
               help="Number of episodes in the finished store.")
 @click.option("--max-steps", type=click.IntRange(min=1), default=None,
@@ -341,8 +342,9 @@ def _evaluate_run(run: Path, data: Path, device: str) -> dict:
 def _register_stage_commands() -> None:
     """Sub-commands defined beside their stage in `latentshield.commands`."""
     from latentshield.commands.margins import COMMANDS as margin_commands
+    from latentshield.commands.policies import eval_policy, rollout_checkpoints_cmd, train_policy
 
-    for command in margin_commands:
+    for command in (*margin_commands, train_policy, eval_policy, rollout_checkpoints_cmd):
         main.add_command(command)
 
 

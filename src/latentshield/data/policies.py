@@ -85,13 +85,29 @@ def policy_names() -> list[str]:
     return sorted(_POLICIES)
 
 
+def _trained_policy(name: str, action_space: spaces.Space) -> Policy | None:
+    """A trained policy named by its run path (``diffusion:RUN``, ``RUN`` or a checkpoint
+    ``RUN/checkpoints/step_N``), or None if `name` is no such thing."""
+    from latentshield.policies.diffusion.policy import policy_from_name  # lazy: torch
+
+    return policy_from_name(name, action_space)
+
+
 def make_policy(name: str, action_space: spaces.Space, seed: int | None = None) -> Policy:
-    """Build the policy registered as `name` for `action_space`; reset it with `seed` if given."""
-    try:
-        ctor = _POLICIES[name]
-    except KeyError:
-        raise ValueError(f"unknown policy {name!r}; valid policies are {policy_names()}") from None
-    policy = ctor(action_space)
+    """Build the policy registered as `name` for `action_space`; reset it with `seed` if given.
+
+    Besides the registered names, `name` may be a trained diffusion policy's run folder or
+    checkpoint folder, optionally prefixed ``diffusion:`` (bare ``diffusion`` is an error
+    asking for the path).
+    """
+    ctor = _POLICIES.get(name)
+    if ctor is not None:
+        policy = ctor(action_space)
+    else:
+        policy = _trained_policy(name, action_space)
+        if policy is None:
+            raise ValueError(f"unknown policy {name!r}; valid policies are {policy_names()}, "
+                             "or a trained policy's run folder (diffusion:RUN)")
     if seed is not None:
         policy.reset(seed)
     return policy

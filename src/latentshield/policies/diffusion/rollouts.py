@@ -1,0 +1,197 @@
+"""Closed-loop rollouts of a diffusion policy: evaluation, and §9.2's world-model data.
+
+* `rollout_metrics(store)`: safe rate (episodes that never entered the failure set), goal rate,
+  and how the other episodes ended.
+* `evaluate_policy`: collect episodes with a policy (by default from the start box of its
+  demonstrations) and compute those metrics.
+* `rollout_checkpoints`: latent-cbf-paper §9.2 (after Sun and Song 2025) adds to the world
+  model's data "trajectories of rolling out intermediate DP checkpoints at OOD initial
+  conditions". Every checkpoint of a run is rolled out for a number of episodes from an
+  out-of-distribution start box (default: the whole state space, x, y over the spec's bounds and
+  θ ∈ [−π, π), rather than the demonstrations' box), and all episodes go into one store whose
+  episodes record the ``checkpoint_step`` they came from.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from latentshield.data.collect import collect
+from latentshield.data.store import EpisodeStore
+from latentshield.policies.diffusion.policy import DiffusionPolicy, load_diffusion_policy
+from latentshield.policies.diffusion.run import checkpoint_step, checkpoints, read_run_config
+
+__all__ = ["evaluate_policy", "ood_start", "rollout_checkpoints", "rollout_metrics"]
+
+#: Seed of `evaluate_policy`'s collection: not 0, the seed the demonstrations are usually
+#: collected with, whose episode seeds would replay the training starts and goals.
+EVAL_SEED = 1000
+
+
+def rollout_metrics(store: EpisodeStore | str | Path) -> dict[str, Any]:
+    """Outcome rates of the episodes in `store` (a store or its path).
+
+    → episodes, safe_rate (never in failure, initial state included), goal_rate (terminated at
+    the goal), safe_goal_rate (both), out_of_bounds_rate, max_steps_rate (truncated),
+    mean_steps.
+    """
+    opened = not isinstance(store, EpisodeStore)
+    st = EpisodeStore.open(store) if opened else store
+    try:
+        n = len(st)
+        if n == 0:
+            raise ValueError(f"{st.path}: no episodes to evaluate")
+        failure = st.read("failure")
+        unsafe = np.logical_or.reduceat(failure, st.starts)
+        ends = [st.metadata(i).get("termination") for i in range(n)]
+        mean_steps = float(np.mean(st.lengths - 1))
+    finally:
+        if opened:
+            st.close()
+    goal = np.array([e == "goal_reached" for e in ends])
+    safe = ~unsafe
+    return {
+        "episodes": n,
+        "safe_rate": float(safe.mean()),
+        "goal_rate": float(goal.mean()),
+        "safe_goal_rate": float((safe & goal).mean()),
+        "out_of_bounds_rate": float(np.mean([e == "out_of_bounds" for e in ends])),
+        "max_steps_rate": float(np.mean([e == "max_steps" for e in ends])),
+        "mean_steps": mean_steps,
+    }
+
+
+def evaluate_policy(policy: DiffusionPolicy | str | Path, env_name: str, *, episodes: int,
+                    out: str | Path, seed: int = EVAL_SEED, workers: int = 1,
+                    max_steps: int | None = None, env_overrides: Mapping[str, Any] | None = None,
+                    overwrite: bool = False, progress: Callable[[int], None] | None = None,
+                    ) -> dict[str, Any]:
+    """Roll `policy` (a policy, or a run / checkpoint path) out unfiltered for `episodes`
+    episodes into the store `out`; → `rollout_metrics` plus ``collect`` (collect's summary).
+
+    Starts come from the policy's ``default_env_overrides`` (its demonstrations' start box)
+    unless `env_overrides` says otherwise.
+    """
+    if not isinstance(policy, DiffusionPolicy):
+        policy = load_diffusion_policy(policy)
+    summary = collect(env_name, policy, episodes=episodes, out=out, seed=seed, workers=workers,
+                      max_steps=max_steps, env_overrides=env_overrides, overwrite=overwrite,
+                      progress=progress)
+    return {**rollout_metrics(out), "collect": summary}
+
+
+def ood_start(env_name: str) -> dict[str, tuple[float, float]]:
+    """The out-of-distribution start box: x and y over the spec's bounds, θ over [−π, π)."""
+    from latentshield.benchmarks import registry
+
+    lo, hi = registry.spec(env_name).bounds
+    return {"init_x": (lo, hi), "init_y": (lo, hi), "init_theta": (-math.pi, math.pi)}
+
+
+def rollout_checkpoints(
+    run: str | Path,
+    env_name: str,
+    episodes_per_checkpoint: int,
+    out: str | Path,
+    *,
+    start: Mapping[str, tuple[float, float]] | None = None,
+    steps: Sequence[int] | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    max_steps: int | None = None,
+    env_overrides: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Roll out every checkpoint of diffusion-policy run `run` (or those whose step is in
+    `steps`) for `episodes_per_checkpoint` episodes from `start` (default `ood_start`) into one
+    new store `out`.
+
+    Checkpoint k (0-based, oldest first) is collected with seed ``seed · 1000 + k`` so that
+    checkpoints see different starts; `env_overrides` (e.g. ``image_size``) apply on top of
+    `start`. Episodes keep collect's metadata, plus ``checkpoint_step``; ``episode_index``
+    numbers them across the whole store. `progress(n)` counts episodes. → a summary: out, run,
+    checkpoints (steps), episodes, steps (rows), terminations, metrics (`rollout_metrics`).
+    """
+    run, out = Path(run), Path(out)
+    read_run_config(run)
+    chosen = checkpoints(run)
+    if steps is not None:
+        wanted = {int(s) for s in steps}
+        have = {checkpoint_step(p) for p in chosen}
+        missing = sorted(wanted - have)
+        if missing:
+            raise ValueError(f"{run}: no checkpoint at step(s) {missing}; it has "
+                             f"{sorted(have)}")
+        chosen = [p for p in chosen if checkpoint_step(p) in wanted]
+    if not chosen:
+        raise ValueError(f"{run}: no checkpoints to roll out (checkpoints/step_N)")
+    if isinstance(episodes_per_checkpoint, bool) or not isinstance(
+            episodes_per_checkpoint, int) or episodes_per_checkpoint < 1:
+        raise ValueError(f"episodes_per_checkpoint must be a positive integer, got "
+                         f"{episodes_per_checkpoint!r}")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out} is not empty; pass overwrite=True (--overwrite) to "
+                              "replace it")
+    overrides = {**(start or ood_start(env_name)), **(env_overrides or {})}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = Path(tempfile.mkdtemp(prefix=f".{out.name}.parts.", dir=out.parent))
+    store = None
+    terminations: dict[str, int] = {}
+    try:
+        for k, ckpt in enumerate(chosen):
+            policy = load_diffusion_policy(ckpt)
+            part = parts / ckpt.name
+            summary = collect(env_name, policy, episodes=episodes_per_checkpoint, out=part,
+                              seed=int(seed) * 1000 + k, workers=workers, max_steps=max_steps,
+                              env_overrides=overrides, progress=progress)
+            for key, count in summary["terminations"].items():
+                terminations[key] = terminations.get(key, 0) + count
+            with EpisodeStore.open(part) as src:
+                if store is None:
+                    store = EpisodeStore.create(
+                        out, image_size=src.image_size, proprio_dim=src.shape("proprio")[0],
+                        action_dim=src.shape("action")[0], state_dim=src.shape("state")[0],
+                        spec=src.spec, overwrite=overwrite,
+                        attrs={"collection": {**src.attrs["collection"],
+                                              "policy": f"diffusion-checkpoints:{run}",
+                                              "seed": int(seed)},
+                               "rollout_checkpoints": {
+                                   "run": str(run.resolve()),
+                                   "checkpoints": [checkpoint_step(p) for p in chosen],
+                                   "episodes_per_checkpoint": episodes_per_checkpoint}})
+                _copy_episodes(src, store, checkpoint_step(ckpt))
+            shutil.rmtree(part)
+    finally:
+        if store is not None:
+            store.close()
+        shutil.rmtree(parts, ignore_errors=True)
+    with EpisodeStore.open(out) as result:
+        n, rows = len(result), result.total_steps
+    return {"out": str(out), "run": str(run), "env": env_name,
+            "checkpoints": [checkpoint_step(p) for p in chosen],
+            "episodes_per_checkpoint": episodes_per_checkpoint, "episodes": n, "steps": rows,
+            "start": {k: list(v) for k, v in overrides.items() if k.startswith("init_")},
+            "terminations": dict(sorted(terminations.items())),
+            "metrics": rollout_metrics(out)}
+
+
+def _copy_episodes(src: EpisodeStore, dst: EpisodeStore, step: int, batch: int = 32) -> None:
+    for first in range(0, len(src), batch):
+        idx = range(first, min(first + batch, len(src)))
+        episodes = [src.episode(i) for i in idx]
+        metas = []
+        for i in idx:
+            meta = src.metadata(i)
+            meta["checkpoint_step"] = step
+            meta["checkpoint_episode"] = meta.get("episode_index", i)
+            meta["episode_index"] = len(dst) + len(metas)
+            metas.append(meta)
+        dst.append_many(episodes, metas)

@@ -1,0 +1,451 @@
+"""The diffusion nominal policy: data windows, noise schedule, training, sampling determinism,
+save/load, registration with the data stage, checkpoint rollouts, CLI and bad inputs."""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from gymnasium import spaces
+from safetensors.torch import load_file
+
+from latentshield import benchmarks
+from latentshield.checkpoint import CheckpointError
+from latentshield.data import EpisodeStore, collect, make_policy
+from latentshield.policies.diffusion import (
+    DataMismatchError,
+    DiffusionPolicy,
+    DiffusionPolicyConfig,
+    DiffusionPolicyModel,
+    load_diffusion_model,
+    load_diffusion_policy,
+    ood_start,
+    rollout_checkpoints,
+    rollout_metrics,
+    train_diffusion_policy,
+)
+from latentshield.policies.diffusion.data import WindowBatcher, window_rows
+from latentshield.policies.diffusion.schedule import (
+    alphas_cumprod,
+    betas,
+    ddim_step,
+    ddim_timesteps,
+    q_sample,
+)
+from latentshield.policies.diffusion.train import learning_rate
+
+SIZE = 16
+H = 16  # action chunk
+BOX = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+# ---------------------------------------------------------------------- helpers
+def synthetic_store(path: Path, lengths=(1, 3, 20), seed=0) -> list[dict]:
+    """A store whose actions are distinct numbers, so windows can be checked by value."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for n in lengths:
+        action = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+        action[0] = 0
+        eps.append({"image": rng.integers(0, 256, (n, SIZE, SIZE, 3), dtype=np.uint8),
+                    "proprio": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+                    "action": action, "state": rng.normal(size=(n, 3)),
+                    "failure": np.zeros(n, bool), "margin": np.ones(n, np.float32)})
+    with EpisodeStore.create(path, image_size=SIZE, proprio_dim=2, action_dim=1) as s:
+        s.append_many(eps, [{"termination": "max_steps"}] * len(eps))
+    return eps
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dp") / "demos"
+    collect("dubins-gap", "mppi", episodes=4, out=out, max_steps=20,
+            env_overrides={"image_size": SIZE})
+    return out
+
+
+@pytest.fixture(scope="module")
+def run(demos, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dp") / "run"
+    train_diffusion_policy(demos, out, DiffusionPolicyConfig.tiny())
+    return out
+
+
+def env16():
+    return benchmarks.make("dubins-gap", image_size=SIZE)
+
+
+def episode_actions(policy, seed: int, steps: int = 12) -> np.ndarray:
+    env = env16()
+    obs, _ = env.reset(seed=3)
+    policy.reset(seed)
+    out = []
+    for _ in range(steps):
+        a = policy(obs)
+        out.append(a)
+        obs, *_ = env.step(a)
+    return np.stack(out)
+
+
+# ---------------------------------------------------------------------- data windows
+def test_window_rows_match_a_naive_loop():
+    starts, lengths = np.array([0, 1, 4, 24]), np.array([1, 3, 20, 2])
+    obs, act = window_rows(starts, lengths, 2, H)
+    want_obs, want_act = [], []
+    for s, n in zip(starts, lengths, strict=True):
+        for t in range(n - 1):  # every observation followed by an action
+            want_obs.append([s + max(t - 1, 0), s + t])
+            want_act.append([s + min(t + 1 + k, n - 1) for k in range(H)])
+    np.testing.assert_array_equal(obs, want_obs)
+    np.testing.assert_array_equal(act, want_act)
+
+
+def test_batches_hold_the_future_actions_with_offset_and_padding(tmp_path):
+    eps = synthetic_store(tmp_path / "s")
+    with EpisodeStore.open(tmp_path / "s") as store:
+        b = WindowBatcher(store, 2, H)
+        assert len(b) == 0 + 2 + 19  # an episode of one row gives nothing
+        got = b.batch(np.arange(len(b)))
+    ep = eps[2]
+    actions_taken = ep["action"][1:, 0]  # a_0 … a_18: row t + 1 holds a_t
+    for t in range(19):
+        i = 2 + t
+        want = [actions_taken[min(t + k, 18)] for k in range(H)]  # last action repeated
+        np.testing.assert_array_equal(got["actions"][i, :, 0], want)
+        np.testing.assert_array_equal(got["images"][i, 1], ep["image"][t])
+        np.testing.assert_array_equal(got["images"][i, 0], ep["image"][max(t - 1, 0)])
+        np.testing.assert_array_equal(got["proprio"][i, 1], ep["proprio"][t])
+    # the 3-row episode: anchors t = 0, 1 → chunks (a_0, a_1, a_1, …) and (a_1, a_1, …)
+    a = eps[1]["action"][:, 0]
+    np.testing.assert_array_equal(got["actions"][0, :, 0], [a[1]] + [a[2]] * (H - 1))
+    np.testing.assert_array_equal(got["actions"][1, :, 0], [a[2]] * H)
+    assert got["images"].shape == (len(b), 2, SIZE, SIZE, 3)
+
+
+def test_random_shift_moves_both_frames_together(tmp_path):
+    synthetic_store(tmp_path / "s")
+    with EpisodeStore.open(tmp_path / "s") as store:
+        plain = WindowBatcher(store, 2, H, seed=1)
+        shifted = WindowBatcher(store, 2, H, seed=1, random_shift=2)
+    a, b = plain.sample(32), shifted.sample(32)
+    np.testing.assert_array_equal(a["actions"], b["actions"])  # same examples drawn
+    assert b["images"].shape == a["images"].shape
+    assert not np.array_equal(a["images"], b["images"])
+    # a shift (dy, dx) of the padded frame: some offset reproduces each example exactly
+    for i in range(4):
+        pad = np.pad(a["images"][i], ((0, 0), (2, 2), (2, 2), (0, 0)), mode="edge")
+        assert any(np.array_equal(pad[:, y:y + SIZE, x:x + SIZE], b["images"][i])
+                   for y in range(5) for x in range(5))
+
+
+# ---------------------------------------------------------------------- schedule
+def test_noise_schedules_by_hand():
+    for name in ("squaredcos", "linear"):
+        abar = alphas_cumprod(betas(name, 100))
+        assert abar.shape == (100,)
+        assert torch.all(abar[1:] < abar[:-1]) and 0 < abar[-1] and abar[0] < 1
+    # cosine: ᾱ_0 = f(1)/f(0), f(t) = cos²((t/T + s)/(1 + s) · π/2), s = 0.008, T = 100
+    f = [math.cos((t / 100 + 0.008) / 1.008 * math.pi / 2) ** 2 for t in (0, 1, 2)]
+    abar = alphas_cumprod(betas("squaredcos", 100))
+    assert abar[0].item() == pytest.approx(f[1] / f[0], rel=1e-12)
+    assert abar[1].item() == pytest.approx(f[2] / f[0], rel=1e-12)
+    assert abar[0].item() == pytest.approx(0.999369, abs=1e-6)  # cos²(.02805)/cos²(.01247)
+    # linear with T = 100: β from 1e-3 to 0.2 (Ho et al.'s range scaled by 1000/T)
+    b = betas("linear", 100)
+    assert b[0].item() == pytest.approx(1e-3) and b[-1].item() == pytest.approx(0.2)
+    assert alphas_cumprod(b)[1].item() == pytest.approx((1 - 1e-3) * (1 - b[1].item()))
+    with pytest.raises(ValueError, match="unknown beta schedule"):
+        betas("quadratic", 10)
+
+
+def test_forward_process_and_ddim_is_ddpm_at_eta_one():
+    abar = alphas_cumprod(betas("squaredcos", 100))
+    x0, eps = torch.randn(3, H, 1, dtype=torch.float64), torch.randn(3, H, 1, dtype=torch.float64)
+    t = torch.tensor([0, 50, 99])
+    xt = q_sample(x0, t, eps, abar)
+    a = abar[t].reshape(-1, 1, 1)
+    torch.testing.assert_close(xt, a.sqrt() * x0 + (1 - a).sqrt() * eps)
+    # η = 1, t → t − 1 with the true ε: DDPM posterior mean and variance β̃_t
+    k = 40
+    at, ap = abar[k].item(), abar[k - 1].item()
+    beta = 1 - at / ap
+    x = math.sqrt(at) * x0[1] + math.sqrt(1 - at) * eps[1]  # x_k
+    mean = (math.sqrt(ap) * beta / (1 - at)) * x0[1] + (math.sqrt(1 - beta) * (1 - ap)
+                                                       / (1 - at)) * x
+    zero = torch.zeros_like(x)
+    torch.testing.assert_close(ddim_step(x, eps[1], at, ap, 1.0, zero), mean)
+    var = (1 - ap) / (1 - at) * beta
+    one = torch.ones_like(x)
+    torch.testing.assert_close(ddim_step(x, eps[1], at, ap, 1.0, one) - mean,
+                               torch.full_like(x, math.sqrt(var)))
+    # η = 0 to the clean level recovers x_0 from the true ε
+    torch.testing.assert_close(ddim_step(x, eps[1], at, 1.0, 0.0, None), x0[1])
+    assert ddim_timesteps(100, 10) == [99, 89, 79, 69, 59, 49, 39, 29, 19, 9]
+    assert ddim_timesteps(100, 10, "leading") == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+    assert ddim_timesteps(5, 5) == ddim_timesteps(5, 5, "leading") == [4, 3, 2, 1, 0]
+    # clipping x̂_0: a step to the clean level returns the clipped estimate
+    big = torch.full((H, 1), 3.0, dtype=torch.float64)
+    x = math.sqrt(at) * big + math.sqrt(1 - at) * eps[1]
+    torch.testing.assert_close(ddim_step(x, eps[1], at, 1.0, 0.0, None, clip=1.0),
+                               torch.ones_like(x))
+
+
+def test_learning_rate_warmup_then_cosine():
+    cfg = DiffusionPolicyConfig.tiny(lr=1.0, warmup_steps=4, steps=14)
+    assert [learning_rate(s, cfg) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert learning_rate(9, cfg) == pytest.approx(0.5)
+    assert learning_rate(14, cfg) == pytest.approx(0.0)
+
+
+# ---------------------------------------------------------------------- model
+@pytest.mark.parametrize("denoiser", ["unet", "mlp"])
+def test_a_few_updates_reduce_the_loss_on_a_fixed_batch(tmp_path, denoiser):
+    synthetic_store(tmp_path / "s")
+    torch.manual_seed(0)
+    cfg = DiffusionPolicyConfig.tiny(denoiser=denoiser)
+    model = DiffusionPolicyModel(cfg)
+    with EpisodeStore.open(tmp_path / "s") as store:
+        batch = WindowBatcher(store, 2, H).batch(np.arange(16))
+    b = {k: torch.from_numpy(v) for k, v in batch.items()}
+
+    def fixed_loss() -> torch.Tensor:
+        gen = torch.Generator().manual_seed(7)  # the same levels and noise every time
+        return model.loss(b["images"], b["proprio"], b["actions"], generator=gen)[0]
+
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    before = fixed_loss().detach().item()
+    for _ in range(25):
+        loss = fixed_loss()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert fixed_loss().detach().item() < 0.7 * before
+
+
+def test_training_writes_a_self_describing_run(run):
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["format"] == "latentshield.diffusion-policy" and cfg["version"] == 1
+    assert "library_version" in cfg and cfg["config"]["action_horizon"] == H
+    assert cfg["data"]["start"]["init_x"] == [-1.5, -1.0]  # the demonstrations' box
+    steps = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert steps == ["step_00000003", "step_00000006"]
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [2, 4, 6] and all("policy/loss" in r for r in log)
+    # the final weights are the EMA weights of the last checkpoint
+    final = load_file(str(run / "model.safetensors"))
+    ckpt = load_file(str(run / "checkpoints/step_00000006/model.safetensors"))
+    for k, v in final.items():
+        torch.testing.assert_close(v, ckpt["ema." + k], rtol=0, atol=0)
+
+
+def test_resume_reaches_the_uninterrupted_weights(demos, run, tmp_path):
+    cfg = DiffusionPolicyConfig.tiny()
+    train_diffusion_policy(demos, tmp_path / "r", cfg, stop_after=3)
+    assert not (tmp_path / "r" / "model.safetensors").exists()
+    train_diffusion_policy(demos, tmp_path / "r", cfg, resume=True)
+    a = load_file(str(run / "model.safetensors"))
+    b = load_file(str(tmp_path / "r" / "model.safetensors"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train_diffusion_policy(demos, tmp_path / "r", cfg)
+    with pytest.raises(ValueError, match="different config"):
+        train_diffusion_policy(demos, tmp_path / "r", cfg.replace(lr=0.5), resume=True)
+
+
+# ---------------------------------------------------------------------- the policy
+def test_sampling_is_deterministic_under_seed_and_in_range(run):
+    policy = load_diffusion_policy(run)
+    assert policy.needs_observation and policy.default_env_overrides["image_size"] == SIZE
+    a, b = episode_actions(policy, 5), episode_actions(policy, 5)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, episode_actions(policy, 6))
+    assert a.shape == (12, 1) and a.dtype == np.float32
+    assert np.isfinite(a).all() and np.abs(a).max() <= 1
+    obs, _ = env16().reset(seed=0)
+    policy.reset(1)
+    chunk = policy.predict_chunk(obs)
+    policy.reset(1)
+    np.testing.assert_array_equal(policy.predict_chunk(obs), chunk)
+    assert chunk.shape == (H, 1) and np.abs(chunk).max() <= 1
+
+
+def test_receding_horizon_executes_n_action_steps_of_each_chunk(run):
+    policy = load_diffusion_policy(run, n_action_steps=4)
+    obs, _ = env16().reset(seed=0)
+    policy.reset(2)
+    first = [policy(obs) for _ in range(4)]  # one chunk, same history after the first call
+    policy.reset(2)
+    chunk = policy.predict_chunk(obs)
+    np.testing.assert_array_equal(np.stack(first), chunk[:4])
+    with pytest.raises(ValueError, match="n_action_steps"):
+        load_diffusion_policy(run, n_action_steps=H + 1)
+
+
+def test_samples_are_finite_and_the_returned_chunk_clipped():
+    torch.manual_seed(0)
+    model = DiffusionPolicyModel(DiffusionPolicyConfig.tiny(inference_steps=20, ddim_eta=1.0,
+                                                            clip_sample=False))
+    images = torch.randint(0, 256, (4, 2, SIZE, SIZE, 3), dtype=torch.uint8)
+    proprio = torch.zeros(4, 2, 2)
+    raw = model.sample(images, proprio, generator=torch.Generator().manual_seed(0))
+    assert raw.shape == (4, H, 1) and torch.isfinite(raw).all() and raw.abs().max() > 1
+    policy = DiffusionPolicy(model, seed=0)
+    obs = {"image": images[0, 0].numpy(), "proprio": np.array([1.0, 0.0], np.float32)}
+    chunk = policy.predict_chunk(obs)
+    assert np.abs(chunk).max() <= 1
+    clipped = model.sample(images, proprio, generator=torch.Generator().manual_seed(0),
+                           clip_sample=True)  # x̂_0 clipped in every step: already in range
+    assert clipped.abs().max() <= 1
+
+
+def test_save_load_round_trip_and_pickle(run):
+    obs, _ = env16().reset(seed=4)
+    a = load_diffusion_policy(run, seed=9)
+    b = load_diffusion_policy(run / "checkpoints" / "step_00000006", seed=9)
+    c = pickle.loads(pickle.dumps(a))  # what collect's worker processes receive
+    c.reset(9)
+    chunks = [p.predict_chunk(obs) for p in (a, b, c)]
+    np.testing.assert_array_equal(chunks[0], chunks[1])
+    np.testing.assert_array_equal(chunks[0], chunks[2])
+    model, info = load_diffusion_model(run / "checkpoints" / "step_00000003")
+    assert info["step"] == 3 and isinstance(model, DiffusionPolicyModel)
+
+
+def test_make_policy_with_a_run_path(run):
+    for name in (str(run), f"diffusion:{run}", str(run / "checkpoints" / "step_00000003")):
+        policy = make_policy(name, BOX, seed=0)
+        assert isinstance(policy, DiffusionPolicy)
+    assert make_policy(str(run), BOX).name == f"diffusion:{run}"
+    assert make_policy("random", BOX).name == "random"  # the registered names still work
+    with pytest.raises(ValueError, match="pass its run folder"):
+        make_policy("diffusion", BOX)
+    with pytest.raises(CheckpointError, match="no such diffusion-policy run"):
+        make_policy(f"diffusion:{run}_missing", BOX)
+    with pytest.raises(CheckpointError, match="no such"):
+        make_policy(str(run) + "_missing", BOX)
+    with pytest.raises(ValueError, match="action space"):
+        make_policy(str(run), spaces.Box(-2.0, 2.0, (1,), np.float32))
+
+
+def test_collect_with_the_policy_and_rollout_metrics(run, tmp_path):
+    summary = collect("dubins-gap", str(run), episodes=2, out=tmp_path / "roll", max_steps=8)
+    assert summary["policy"] == f"diffusion:{run}" and summary["fast"] is False
+    with EpisodeStore.open(tmp_path / "roll") as store:
+        assert store.image_size == SIZE  # the policy's default overrides
+        assert store.spec["init_x"] == [-1.5, -1.0]
+        assert len(store) == 2
+    metrics = rollout_metrics(tmp_path / "roll")
+    assert metrics["episodes"] == 2 and 0 <= metrics["safe_rate"] <= 1
+
+
+def test_rollout_metrics_by_hand(tmp_path):
+    synthetic_store(tmp_path / "s", lengths=(2, 3, 4))
+    with EpisodeStore.open(tmp_path / "s") as s:
+        path = s.path
+    # rewrite: second episode unsafe, first reaches the goal
+    eps = [EpisodeStore.open(path).episode(i) for i in range(3)]
+    eps[1]["failure"][2] = True
+    with EpisodeStore.create(tmp_path / "t", image_size=SIZE, proprio_dim=2,
+                             action_dim=1) as t:
+        t.append_many(eps, [{"termination": "goal_reached"}, {"termination": "max_steps"},
+                            {"termination": "out_of_bounds"}])
+    m = rollout_metrics(tmp_path / "t")
+    assert m["safe_rate"] == pytest.approx(2 / 3) and m["goal_rate"] == pytest.approx(1 / 3)
+    assert m["safe_goal_rate"] == pytest.approx(1 / 3) and m["mean_steps"] == pytest.approx(2)
+
+
+def test_rollout_checkpoints_writes_one_store(run, tmp_path):
+    out = tmp_path / "wm_data"
+    summary = rollout_checkpoints(run, "dubins-gap", 2, out, max_steps=6)
+    assert summary["checkpoints"] == [3, 6] and summary["episodes"] == 4
+    with EpisodeStore.open(out) as store:
+        metas = [store.metadata(i) for i in range(len(store))]
+        assert [m["checkpoint_step"] for m in metas] == [3, 3, 6, 6]
+        assert [m["episode_index"] for m in metas] == [0, 1, 2, 3]
+        assert store.spec["init_theta"] == pytest.approx([-math.pi, math.pi])  # OOD box
+        assert store.attrs["rollout_checkpoints"]["checkpoints"] == [3, 6]
+        assert store.image_size == SIZE
+    assert ood_start("dubins-gap")["init_x"] == (-1.5, 1.5)
+    assert not list(tmp_path.glob(".wm_data.parts.*"))  # temporary stores removed
+    with pytest.raises(FileExistsError):
+        rollout_checkpoints(run, "dubins-gap", 1, out)
+    with pytest.raises(ValueError, match="no checkpoint at step"):
+        rollout_checkpoints(run, "dubins-gap", 1, tmp_path / "x", steps=[4])
+
+
+# ---------------------------------------------------------------------- bad inputs
+def test_bad_inputs_give_clear_errors(demos, run, tmp_path):
+    with pytest.raises(DataMismatchError, match="image size 16 in the store vs 64"):
+        train_diffusion_policy(demos, tmp_path / "r", DiffusionPolicyConfig.quick(steps=1))
+    with pytest.raises(CheckpointError, match="no such diffusion-policy run"):
+        load_diffusion_policy(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="neither a diffusion-policy run"):
+        load_diffusion_policy(tmp_path / "empty")
+    with pytest.raises(ValueError, match="unknown DiffusionPolicyConfig field"):
+        DiffusionPolicyConfig.tiny(action_chunk=16)
+    with pytest.raises(ValueError, match="n_action_steps"):
+        DiffusionPolicyConfig.tiny(n_action_steps=17)
+    with pytest.raises(ValueError, match="divisible"):
+        DiffusionPolicyConfig.tiny(action_horizon=15)
+    with pytest.raises(ValueError, match="cnn_minres"):
+        DiffusionPolicyConfig.tiny(image_size=20)
+    policy = load_diffusion_policy(run)
+    obs, _ = benchmarks.make("dubins-gap", image_size=32).reset(seed=0)
+    with pytest.raises(ValueError, match="trained on 16² uint8 images"):
+        policy(obs)
+    with pytest.raises(ValueError, match="needs images"):
+        policy({"image": None, "proprio": obs["proprio"]})
+
+
+def test_config_round_trip_and_presets():
+    for name in ("tiny", "quick", "paper"):
+        cfg = DiffusionPolicyConfig.preset_named(name)
+        assert DiffusionPolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+        assert cfg.obs_horizon == 2 and cfg.action_horizon == H
+    paper = DiffusionPolicyConfig.paper()
+    assert (paper.batch_size, paper.lr, paper.steps, paper.image_size) == (100, 1e-4, 500_000,
+                                                                          128)
+
+
+# ---------------------------------------------------------------------- CLI
+def test_cli_train_eval_and_rollout(demos, tmp_path):
+    import click
+
+    from latentshield.commands.policies import (
+        eval_policy,
+        rollout_checkpoints_cmd,
+        train_policy,
+    )
+
+    group = click.Group(commands=[train_policy, eval_policy, rollout_checkpoints_cmd])
+    runner = CliRunner()
+    res = runner.invoke(group, ["train-policy", "--data", str(demos), "--preset", "tiny",
+                                "--steps", "2", "--checkpoint-every", "1",
+                                "--out", str(tmp_path / "run")])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["checkpoints"] == [1, 2]
+    res = runner.invoke(group, ["eval-policy", "--policy", str(tmp_path / "run"),
+                                "--episodes", "2", "--max-steps", "5",
+                                "--out", str(tmp_path / "eval")])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert metrics["episodes"] == 2 and "safe_rate" in metrics
+    res = runner.invoke(group, ["rollout-checkpoints", "--policy", str(tmp_path / "run"),
+                                "--episodes", "1", "--max-steps", "4", "--steps", "2",
+                                "--out", str(tmp_path / "ood")])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["episodes"] == 1
+    res = runner.invoke(group, ["train-policy", "--data", str(demos), "--preset", "quick",
+                                "--out", str(tmp_path / "bad")])
+    assert res.exit_code != 0 and "image size 16 in the store vs 64" in res.output
+    res = runner.invoke(group, ["eval-policy", "--policy", str(tmp_path / "none"),
+                                "--out", str(tmp_path / "e2")])
+    assert res.exit_code != 0 and "no such diffusion-policy run" in res.output
