@@ -32,6 +32,7 @@ import torch
 
 from latentshield.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, save_module
 from latentshield.data import EpisodeStore, WindowSampler
+from latentshield.data.compat import DataMismatchError, check_store_matches
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.worldmodels.registry import (
     build_world_model,
@@ -41,10 +42,6 @@ from latentshield.worldmodels.registry import (
 )
 
 BATCH_KEYS = ("image", "proprio", "action", "is_first")
-
-
-class DataMismatchError(ValueError):
-    """The episode store does not fit the world-model config (names what differs)."""
 
 
 @dataclass(frozen=True)
@@ -69,20 +66,6 @@ class DataSplit:
     @property
     def heldout(self) -> np.ndarray:
         return np.arange(self.n_episodes - self.holdout, self.n_episodes)
-
-
-def check_store_matches(store: EpisodeStore, config: Any) -> None:
-    """Raise `DataMismatchError` naming every mismatch between store and config."""
-    problems = []
-    if store.image_size != config.image_size:
-        problems.append(f"image size {store.image_size} in the store vs {config.image_size} in "
-                        "the config")
-    for key, want in (("action", config.action_dim), ("proprio", config.proprio_dim)):
-        have = store.shape(key)[0]
-        if have != want:
-            problems.append(f"{key} dimension {have} in the store vs {want} in the config")
-    if problems:
-        raise DataMismatchError(f"{store.path}: " + "; ".join(problems))
 
 
 def to_batch(arrays: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:

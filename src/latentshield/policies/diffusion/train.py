@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from latentshield.checkpoint import load_checkpoint, save_checkpoint, save_module
+from latentshield.data.compat import DataMismatchError, check_store_matches
 from latentshield.data.store import EpisodeStore
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
@@ -32,25 +33,6 @@ from latentshield.policies.diffusion.run import checkpoints, read_run_config, ru
 
 __all__ = ["DataMismatchError", "TrainState", "check_store_matches", "learning_rate",
            "train_diffusion_policy"]
-
-
-class DataMismatchError(ValueError):
-    """The episode store does not fit the policy config (names what differs)."""
-
-
-def check_store_matches(store: EpisodeStore, config: DiffusionPolicyConfig) -> None:
-    """Raise `DataMismatchError` naming every mismatch between store and config."""
-    problems = []
-    if store.image_size != config.image_size:
-        problems.append(f"image size {store.image_size} in the store vs {config.image_size} in "
-                        f"the config (collect with --size {config.image_size}, or choose a "
-                        "preset / image_size that matches)")
-    for key, want in (("action", config.action_dim), ("proprio", config.proprio_dim)):
-        have = store.shape(key)[0]
-        if have != want:
-            problems.append(f"{key} dimension {have} in the store vs {want} in the config")
-    if problems:
-        raise DataMismatchError(f"{store.path}: " + "; ".join(problems))
 
 
 def learning_rate(step: int, config: DiffusionPolicyConfig) -> float:
