@@ -1,0 +1,76 @@
+"""A fixed-capacity replay buffer of latent transitions (z, a, ℓ, z′, a′[, c]) on one device.
+
+Rows are stored in preallocated tensors and overwritten oldest-first once full; `sample` draws
+uniformly with the buffer's own generator, so a run is reproducible under its seed.
+"""
+
+from __future__ import annotations
+
+import torch
+
+FIELDS = ("features", "action", "margin", "next_features", "next_action", "done")
+
+
+class ReplayBuffer:
+    """Capacity `capacity` rows of feature size F, action size A and constraint size C (0: none).
+
+    Shapes: features (N, F), action (N, A), margin (N,), next_features (N, F), next_action (N, A),
+    done (N,) bool, and constraint (N, C) when C > 0.
+    """
+
+    def __init__(self, capacity: int, feature_dim: int, action_dim: int, constraint_dim: int = 0,
+                 *, device: str | torch.device = "cpu", seed: int = 0) -> None:
+        for name, value in (("capacity", capacity), ("feature_dim", feature_dim),
+                            ("action_dim", action_dim)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(constraint_dim, int) or constraint_dim < 0:
+            raise ValueError(f"constraint_dim must be a non-negative integer, got "
+                             f"{constraint_dim!r}")
+        self.capacity, self.device = capacity, torch.device(device)
+        f, a = feature_dim, action_dim
+        shapes = {"features": (f,), "action": (a,), "margin": (), "next_features": (f,),
+                  "next_action": (a,), "done": ()}
+        if constraint_dim:
+            shapes["constraint"] = (constraint_dim,)
+        self._shapes = shapes
+        self._data = {k: torch.zeros((capacity, *s), device=self.device,
+                                     dtype=torch.bool if k == "done" else torch.float32)
+                      for k, s in shapes.items()}
+        self._next = 0
+        self._size = 0
+        self._gen = torch.Generator(device="cpu").manual_seed(seed)
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, **batch: torch.Tensor) -> None:
+        """Append (B, …) rows; every field (and ``constraint`` when C > 0) must be given."""
+        missing = sorted(set(self._shapes) - set(batch))
+        extra = sorted(set(batch) - set(self._shapes))
+        if missing or extra:
+            raise ValueError(f"replay rows need exactly {sorted(self._shapes)}; missing {missing}, "
+                             f"unexpected {extra}")
+        n = batch["margin"].shape[0]
+        for k, shape in self._shapes.items():
+            v = batch[k]
+            if tuple(v.shape) != (n, *shape):
+                raise ValueError(f"{k} must have shape {(n, *shape)}, got {tuple(v.shape)}")
+            if v.dtype.is_floating_point and not torch.isfinite(v).all():
+                raise ValueError(f"non-finite value in replay field {k!r}")
+        if n > self.capacity:
+            batch = {k: v[-self.capacity:] for k, v in batch.items()}
+            n = self.capacity
+        idx = (self._next + torch.arange(n)) % self.capacity
+        for k, v in batch.items():
+            self._data[k][idx.to(self.device)] = v.to(self.device, self._data[k].dtype)
+        self._next = int((self._next + n) % self.capacity)
+        self._size = min(self.capacity, self._size + n)
+
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        """`batch_size` rows drawn uniformly with replacement."""
+        if self._size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        idx = torch.randint(0, self._size, (batch_size,), generator=self._gen)
+        idx = idx.to(self.device)
+        return {k: v[idx] for k, v in self._data.items()}

@@ -1,0 +1,110 @@
+"""Reachability building blocks: the avoid Bellman target, the γ schedule, the replay buffer."""
+
+import math
+
+import pytest
+import torch
+
+from latentshield.reach import GammaSchedule, ReplayBuffer, avoid_target
+
+
+def test_avoid_target_by_hand():
+    ell = torch.tensor([0.5, 0.5, -0.2, 0.3])
+    q_next = torch.tensor([0.8, -0.4, 0.9, 0.1])
+    # γ = 0.9: (0.1·0.5 + 0.9·min(0.5, 0.8)) = 0.5; 0.05 + 0.9·(−0.4) = −0.31;
+    # −0.02 + 0.9·(−0.2) = −0.2; 0.03 + 0.9·0.1 = 0.12
+    y = avoid_target(ell, q_next, 0.9)
+    torch.testing.assert_close(y, torch.tensor([0.5, -0.31, -0.2, 0.12]))
+    # γ = 0 fits the margin; γ = 1 is the undiscounted min{ℓ, Q̄}
+    torch.testing.assert_close(avoid_target(ell, q_next, 0.0), ell)
+    torch.testing.assert_close(avoid_target(ell, q_next, 1.0), torch.minimum(ell, q_next))
+    done = torch.tensor([False, True, False, True])
+    torch.testing.assert_close(avoid_target(ell, q_next, 0.9, done),
+                               torch.tensor([0.5, 0.5, -0.2, 0.3]))
+
+
+def test_avoid_target_matches_a_naive_loop():
+    g = torch.Generator().manual_seed(0)
+    ell, q = torch.randn(50, generator=g), torch.randn(50, generator=g)
+    y = avoid_target(ell, q, 0.97)
+    for i in range(50):
+        expect = (1 - 0.97) * float(ell[i]) + 0.97 * min(float(ell[i]), float(q[i]))
+        assert math.isclose(float(y[i]), expect, rel_tol=1e-5, abs_tol=1e-6)
+
+
+def test_avoid_target_fixed_point_is_never_above_the_margin():
+    # iterate y ← T(y) on a 1-state loop: the fixed point is ℓ when ℓ is constant
+    ell = torch.tensor([0.4])
+    q = torch.tensor([1.0])
+    for _ in range(200):
+        q = avoid_target(ell, q, 0.95)
+    torch.testing.assert_close(q, ell)
+
+
+def test_avoid_target_bad_input():
+    with pytest.raises(ValueError, match="must match"):
+        avoid_target(torch.zeros(3), torch.zeros(4), 0.9)
+    with pytest.raises(ValueError, match="gamma"):
+        avoid_target(torch.zeros(3), torch.zeros(3), 1.5)
+
+
+def test_gamma_schedule():
+    fixed = GammaSchedule(final=0.99, warmup=10)
+    assert fixed(0) == 0.0 and fixed(9) == 0.0 and fixed(10) == 0.99 and fixed(10**6) == 0.99
+    ann = GammaSchedule(final=0.9999, warmup=5, start=0.9, anneal=100)
+    assert ann(4) == 0.0
+    assert ann(5) == pytest.approx(0.9)
+    # halfway in log(1 − γ): 1 − sqrt(0.1 · 0.0001) = 1 − 0.0031623
+    assert ann(55) == pytest.approx(1 - math.sqrt(0.1 * 0.0001))
+    assert ann(105) == pytest.approx(0.9999) and ann(10**6) == pytest.approx(0.9999)
+    values = [ann(s) for s in range(5, 106)]
+    assert values == sorted(values)
+    with pytest.raises(ValueError, match="final"):
+        GammaSchedule(final=1.0)
+    with pytest.raises(ValueError, match="start"):
+        GammaSchedule(final=0.9, start=0.99, anneal=10)
+
+
+def _rows(n, f=4, a=1, c=0, offset=0.0):
+    rows = {"features": torch.arange(n * f, dtype=torch.float32).reshape(n, f) + offset,
+            "action": torch.zeros(n, a), "margin": torch.arange(n, dtype=torch.float32) + offset,
+            "next_features": torch.zeros(n, f), "next_action": torch.zeros(n, a),
+            "done": torch.zeros(n, dtype=torch.bool)}
+    if c:
+        rows["constraint"] = torch.ones(n, c)
+    return rows
+
+
+def test_replay_buffer_wraps_and_samples_deterministically():
+    buf = ReplayBuffer(5, 4, 1, seed=3)
+    with pytest.raises(ValueError, match="empty"):
+        buf.sample(2)
+    buf.add(**_rows(3))
+    assert len(buf) == 3
+    buf.add(**_rows(4, offset=100.0))  # 7 rows into 5: the oldest two are overwritten
+    assert len(buf) == 5
+    margins = sorted(float(m) for m in buf._data["margin"])
+    assert margins == [2.0, 100.0, 101.0, 102.0, 103.0]
+    a = ReplayBuffer(5, 4, 1, seed=3)
+    a.add(**_rows(5))
+    b = ReplayBuffer(5, 4, 1, seed=3)
+    b.add(**_rows(5))
+    sa, sb = a.sample(8), b.sample(8)
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert sa["features"].shape == (8, 4) and sa["done"].dtype == torch.bool
+
+
+def test_replay_buffer_bad_rows():
+    buf = ReplayBuffer(10, 4, 1, constraint_dim=2)
+    with pytest.raises(ValueError, match="missing \\['constraint'\\]"):
+        buf.add(**_rows(2))
+    rows = _rows(2, c=2)
+    rows["action"] = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match="action must have shape"):
+        buf.add(**rows)
+    rows = _rows(2, c=2)
+    rows["margin"][0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite value in replay field 'margin'"):
+        buf.add(**rows)
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(0, 4, 1)
