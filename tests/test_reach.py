@@ -108,3 +108,55 @@ def test_replay_buffer_bad_rows():
         buf.add(**rows)
     with pytest.raises(ValueError, match="capacity"):
         ReplayBuffer(0, 4, 1)
+
+
+# ---------------------------------------------------------------- imagination
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    from latentshield.data import EpisodeStore, collect
+    from latentshield.worldmodels.registry import load_world_model
+    from latentshield.worldmodels.rssm import RSSMConfig
+    from latentshield.worldmodels.train import train_world_model
+
+    root = tmp_path_factory.mktemp("reach")
+    collect("dubins-anysafe", "random", episodes=20, out=root / "store", max_steps=20,
+            env_overrides={"image_size": 16})
+    train_world_model(root / "store", root / "wm", RSSMConfig.tiny(steps=2))
+    return load_world_model(root / "wm"), EpisodeStore.open(root / "store")
+
+
+def test_imagination_env_resets_on_data_and_steps_with_the_prior(tiny_world):
+    from latentshield.reach.imagination import ImaginationEnv
+
+    wm, store = tiny_world
+    calls = []
+
+    def margin(feats, constraint):
+        calls.append(constraint)
+        return feats[:, 0].tanh() if constraint is None else (feats[:, 0] - constraint[:, 0])
+
+    env = ImaginationEnv(wm, margin, store, num_envs=6, horizon=3, context=2, seed=1)
+    f0, m0 = env.reset()
+    assert f0.shape == (6, wm.feature_dim) and m0.shape == (6,)
+    state0 = {k: v.clone() for k, v in env._state.items()}
+    a = torch.zeros(6, 1)
+    out = env.step(a)
+    # the step is exactly the world model's prior step
+    expect = wm.features(wm.imagine(state0, a))
+    torch.testing.assert_close(out.features, expect)
+    assert not out.done.any()
+    env.step(a)
+    last = env.step(a)
+    assert last.done.all()
+    with pytest.raises(RuntimeError, match="ended after 3 steps"):
+        env.step(a)
+    with pytest.raises(ValueError, match="in \\[-1, 1\\]"):
+        env.reset()
+        env.step(torch.full((6, 1), 2.0))
+    c = torch.ones(6, 3)
+    env.reset(constraint=c)
+    assert calls[-1] is not None and calls[-1].shape == (6, 3)
+    # same seed → same resets
+    e1 = ImaginationEnv(wm, margin, store, num_envs=4, horizon=2, context=2, seed=7)
+    e2 = ImaginationEnv(wm, margin, store, num_envs=4, horizon=2, context=2, seed=7)
+    torch.testing.assert_close(e1.reset()[0], e2.reset()[0])
