@@ -160,3 +160,81 @@ def test_imagination_env_resets_on_data_and_steps_with_the_prior(tiny_world):
     e1 = ImaginationEnv(wm, margin, store, num_envs=4, horizon=2, context=2, seed=7)
     e2 = ImaginationEnv(wm, margin, store, num_envs=4, horizon=2, context=2, seed=7)
     torch.testing.assert_close(e1.reset()[0], e2.reset()[0])
+
+
+# ---------------------------------------------------------------- DDPG
+def test_polyak_by_hand():
+    from latentshield.reach.ddpg import polyak
+
+    a, b = torch.nn.Linear(1, 1), torch.nn.Linear(1, 1)
+    with torch.no_grad():
+        a.weight.fill_(1.0), a.bias.fill_(0.0), b.weight.fill_(3.0), b.bias.fill_(2.0)
+    polyak(a, b, 0.25)  # 0.75·1 + 0.25·3 = 1.5; 0.75·0 + 0.25·2 = 0.5
+    assert float(a.weight.detach()) == pytest.approx(1.5)
+    assert float(a.bias.detach()) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="tau"):
+        polyak(a, b, 0.0)
+
+
+def _batch(n=64, f=3, c=0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    batch = {"features": torch.randn(n, f, generator=g),
+             "action": torch.rand(n, 1, generator=g) * 2 - 1,
+             "margin": torch.rand(n, generator=g) * 2 - 1,
+             "next_features": torch.randn(n, f, generator=g),
+             "next_action": torch.rand(n, 1, generator=g) * 2 - 1,
+             "done": torch.zeros(n, dtype=torch.bool)}
+    if c:
+        batch["constraint"] = torch.randn(n, c, generator=g)
+    return batch
+
+
+def test_critic_fits_the_margin_at_gamma_zero_and_actor_climbs_q():
+    from latentshield.reach.ddpg import DDPG, DDPGConfig
+
+    torch.manual_seed(0)
+    agent = DDPG(3, 1, config=DDPGConfig(hidden=(64, 64), critic_lr=3e-3, actor_lr=3e-3))
+    batch = _batch()
+    losses = [agent.update(batch, gamma=0.0, update_actor=False)["value/critic_loss"]
+              for _ in range(300)]
+    assert losses[-1] < 0.05 * losses[0]  # γ = 0: Q(z, a) → ℓ(z)
+    with torch.no_grad():
+        q0 = agent.critic.q(batch["features"], agent.actor.action(batch["features"])).mean()
+    for _ in range(100):
+        agent.update(batch, gamma=0.0)
+    with torch.no_grad():
+        q1 = agent.critic.q(batch["features"], agent.actor.action(batch["features"])).mean()
+        acts = agent.actor.action(batch["features"])
+    assert q1 >= q0 - 1e-3 and acts.abs().max() <= 1.0
+
+
+def test_bootstrap_option_chooses_the_next_action():
+    from latentshield.reach.ddpg import DDPG, DDPGConfig
+
+    def target_mean(bootstrap, next_action):
+        torch.manual_seed(0)
+        agent = DDPG(3, 1, config=DDPGConfig(hidden=(8,), bootstrap=bootstrap))
+        batch = _batch(16)
+        batch["margin"] = torch.full((16,), 5.0)  # min{ℓ, Q̄} = Q̄: the target shows Q̄
+        batch["next_action"] = next_action
+        return agent.update(batch, 0.9, update_actor=False)["value/target_mean"]
+
+    lo, hi = torch.full((16, 1), -1.0), torch.full((16, 1), 1.0)
+    # "stored": the target follows the stored next action; "actor": it ignores it
+    assert target_mean("stored", lo) != pytest.approx(target_mean("stored", hi), abs=1e-6)
+    assert target_mean("actor", lo) == pytest.approx(target_mean("actor", hi), abs=1e-6)
+    with pytest.raises(ValueError, match="bootstrap"):
+        DDPGConfig(bootstrap="mean")
+
+
+def test_conditioned_networks_need_their_constraint():
+    from latentshield.reach.ddpg import DDPG, DDPGConfig
+
+    agent = DDPG(3, 1, constraint_dim=2, config=DDPGConfig(hidden=(8,)))
+    batch = _batch(8, c=2)
+    agent.update(batch, 0.5)
+    assert agent.actor.action(batch["features"], batch["constraint"]).shape == (8, 1)
+    one = agent.critic.q(batch["features"], batch["action"], batch["constraint"][:1])
+    assert one.shape == (8,)
+    with pytest.raises(ValueError, match="needs a constraint"):
+        agent.actor.action(batch["features"])

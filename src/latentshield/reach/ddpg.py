@@ -1,0 +1,174 @@
+"""DDPG for the discounted avoid problem over world-model features (latent-cbf-paper Table 7).
+
+A deterministic actor π(f[, c]) → [-1, 1]^A and a single critic Q(f, a[, c]), each an MLP of
+[512, 512, 512] with LayerNorm and ReLU, with Polyak-averaged target networks. The critic
+regresses the avoid target y = (1 − γ)ℓ + γ·min{ℓ, Q̄(f′, a′)} (`targets.avoid_target`); the
+actor maximises Q(f, π(f)).
+
+Bootstrap action a′: with ``bootstrap="stored"`` it is the next action of the same policy that
+generated the transition (latent-cbf-paper §5: nominal-policy transitions bootstrap with the
+nominal policy's next action, so the critic evaluates *that* policy's actions); with
+``bootstrap="actor"`` it is the target actor's π̄(f′) for every transition (standard DDPG).
+
+The `Critic.q` and `Actor.action` methods match the protocols of `latentshield.filters`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from latentshield.reach.targets import avoid_target
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """(Linear → LayerNorm → ReLU) per hidden width, then a Linear to `out_dim`."""
+    layers: list[nn.Module] = []
+    d = in_dim
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()]
+        d = h
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+def _cat(features: torch.Tensor, constraint: torch.Tensor | None, expect: int) -> torch.Tensor:
+    if expect == 0:
+        if constraint is not None:
+            raise ValueError("this network takes no constraint")
+        return features
+    if constraint is None:
+        raise ValueError(f"this network needs a constraint (B, {expect})")
+    if constraint.shape[0] == 1 and features.shape[0] > 1:
+        constraint = constraint.expand(features.shape[0], -1)
+    return torch.cat([features, constraint], -1)
+
+
+class Critic(nn.Module):
+    """Q(f, a[, c]) → (B,)."""
+
+    def __init__(self, feature_dim: int, action_dim: int, constraint_dim: int = 0,
+                 hidden: tuple[int, ...] = (512, 512, 512)) -> None:
+        super().__init__()
+        self.constraint_dim = constraint_dim
+        self.net = mlp(feature_dim + constraint_dim + action_dim, hidden, 1)
+
+    def q(self, features: torch.Tensor, actions: torch.Tensor,
+          constraint: torch.Tensor | None = None) -> torch.Tensor:
+        x = _cat(features, constraint, self.constraint_dim)
+        return self.net(torch.cat([x, actions], -1)).squeeze(-1)
+
+
+class Actor(nn.Module):
+    """π(f[, c]) → (B, A) in [-1, 1] (tanh)."""
+
+    def __init__(self, feature_dim: int, action_dim: int, constraint_dim: int = 0,
+                 hidden: tuple[int, ...] = (512, 512, 512)) -> None:
+        super().__init__()
+        self.constraint_dim = constraint_dim
+        self.net = mlp(feature_dim + constraint_dim, hidden, action_dim)
+
+    def action(self, features: torch.Tensor, constraint: torch.Tensor | None = None
+               ) -> torch.Tensor:
+        return torch.tanh(self.net(_cat(features, constraint, self.constraint_dim)))
+
+
+@torch.no_grad()
+def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """target ← (1 − τ)·target + τ·online, parameter by parameter."""
+    if not 0 < tau <= 1:
+        raise ValueError(f"tau must be in (0, 1], got {tau}")
+    for pt, po in zip(target.parameters(), online.parameters(), strict=True):
+        pt.lerp_(po, tau)
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """latent-cbf-paper Table 7 defaults."""
+
+    hidden: tuple[int, ...] = (512, 512, 512)
+    critic_lr: float = 3e-4
+    actor_lr: float = 1e-4
+    tau: float = 0.005
+    batch_size: int = 512
+    replay_size: int = 100_000
+    exploration_std: float = 0.1
+    bootstrap: Literal["stored", "actor"] = "stored"
+
+    def __post_init__(self) -> None:
+        if self.bootstrap not in ("stored", "actor"):
+            raise ValueError(f"DDPGConfig.bootstrap must be 'stored' or 'actor', got "
+                             f"{self.bootstrap!r}")
+        for name in ("critic_lr", "actor_lr", "tau", "exploration_std"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or value < 0:
+                raise ValueError(f"DDPGConfig.{name} must be a non-negative number, got {value!r}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"DDPGConfig.tau must be in (0, 1], got {self.tau}")
+        for name in ("batch_size", "replay_size"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"DDPGConfig.{name} must be a positive integer")
+
+
+class DDPG(nn.Module):
+    """Actor, critic, their targets and optimisers; `update` does one DDPG step."""
+
+    def __init__(self, feature_dim: int, action_dim: int, constraint_dim: int = 0,
+                 config: DDPGConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or DDPGConfig()
+        h = self.config.hidden
+        self.actor = Actor(feature_dim, action_dim, constraint_dim, h)
+        self.critic = Critic(feature_dim, action_dim, constraint_dim, h)
+        self.actor_target = Actor(feature_dim, action_dim, constraint_dim, h)
+        self.critic_target = Critic(feature_dim, action_dim, constraint_dim, h)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.config.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=self.config.critic_lr)
+
+    @torch.no_grad()
+    def explore(self, features: torch.Tensor, constraint: torch.Tensor | None = None, *,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+        """π(f) plus Gaussian exploration noise, clipped to [-1, 1]."""
+        a = self.actor.action(features, constraint)
+        noise = torch.randn(a.shape, generator=generator, device="cpu").to(a.device)
+        return (a + self.config.exploration_std * noise).clamp(-1.0, 1.0)
+
+    def update(self, batch: dict[str, torch.Tensor], gamma: float, *,
+               update_actor: bool = True) -> dict[str, float]:
+        """One critic step on the avoid target, then (optionally) one actor step, then Polyak.
+
+        `batch` has features, action, margin, next_features, next_action, done and, for a
+        conditioned learner, constraint (see `ReplayBuffer`).
+        """
+        c = batch.get("constraint")
+        with torch.no_grad():
+            if self.config.bootstrap == "stored":
+                a_next = batch["next_action"]
+            else:
+                a_next = self.actor_target.action(batch["next_features"], c)
+            q_next = self.critic_target.q(batch["next_features"], a_next, c)
+            y = avoid_target(batch["margin"], q_next, gamma, batch["done"])
+        q = self.critic.q(batch["features"], batch["action"], c)
+        critic_loss = (q - y).square().mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        out = {"value/critic_loss": float(critic_loss.detach()),
+               "value/q_mean": float(q.detach().mean()), "value/target_mean": float(y.mean())}
+        if update_actor:
+            actor_loss = -self.critic.q(batch["features"],
+                                        self.actor.action(batch["features"], c), c).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            out["value/actor_loss"] = float(actor_loss.detach())
+        polyak(self.critic_target, self.critic, self.config.tau)
+        polyak(self.actor_target, self.actor, self.config.tau)
+        return out
