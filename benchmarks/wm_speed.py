@@ -58,7 +58,7 @@ def time_training(cfg: RSSMConfig, device: torch.device, steps: int, warmup: int
         "action": torch.rand(b, t, cfg.action_dim, device=device) * 2 - 1,
         "is_first": torch.zeros(b, t, dtype=torch.bool, device=device),
     }
-    use_amp = cfg.amp and device.type == "cuda"
+    use_amp = cfg.amp
     times = []
     for i in range(warmup + steps):
         if device.type == "cuda":
@@ -82,13 +82,16 @@ def time_imagination(cfg: RSSMConfig, device: torch.device, batch: int, steps: i
     model = RSSMWorldModel(cfg).to(device).eval()
     state = model.initial(batch)
     action = torch.zeros(batch, cfg.action_dim, device=device)
-    for _ in range(3):
-        state = model.imagine(state, action)
+    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp)
+    with amp:
+        for _ in range(3):
+            state = model.imagine(state, action)
     if device.type == "cuda":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
-    for _ in range(steps):
-        state = model.imagine(state, action)
+    with amp:
+        for _ in range(steps):
+            state = model.imagine(state, action)
     if device.type == "cuda":
         torch.cuda.synchronize()
     return steps / (time.perf_counter() - t0)
@@ -104,7 +107,8 @@ def main() -> None:
     ap.add_argument("--imagine-steps", type=int, default=50)
     ap.add_argument("--channels-last", action="store_true")
     ap.add_argument("--compile", action="store_true")
-    ap.add_argument("--amp", action="store_true")
+    ap.add_argument("--amp", action="store_true",
+                    help="bfloat16 autocast (CUDA, or CPUs with AMX / AVX512-BF16)")
     ap.add_argument("--no-fused", action="store_true", help="plain foreach Adam on CUDA")
     args = ap.parse_args()
     device = torch.device(args.device)

@@ -261,7 +261,8 @@ def demo(out: Path, work: Path, preset: str, experiment: str) -> None:
 @click.option("--compile", "compile_", is_flag=True, help="torch.compile the CNN encoder/decoder.")
 @click.option("--channels-last/--no-channels-last", default=None,
               help="channels-last convolutions (default: off; faster on GPU only).")
-@click.option("--amp", is_flag=True, help="bfloat16 autocast (CUDA only).")
+@click.option("--amp", is_flag=True,
+              help="bfloat16 autocast (CUDA, or CPUs with AMX / AVX512-BF16).")
 @click.option("--eval/--no-eval", "do_eval", default=True, show_default=True,
               help="Evaluate on held-out episodes afterwards (writes OUT/metrics.json).")
 def train_wm(data: Path, out: Path, preset: str, steps: int | None, batch_size: int | None,

@@ -168,7 +168,7 @@ def train_world_model(
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model)
-    use_amp = config.amp and device.type == "cuda"
+    use_amp = config.amp
     last = config.steps if stop_after is None else min(config.steps, stop_after)
     model.train()
     try:

@@ -57,7 +57,7 @@ class RSSMConfig:
     # speed switches
     channels_last: bool = False
     compile: bool = False
-    amp: bool = False
+    amp: bool = False  # bfloat16 autocast: CUDA, or CPUs with AMX / AVX512-BF16
     fused_adam: bool = True
 
     def __post_init__(self) -> None:
