@@ -21,6 +21,15 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: str | Path) -> Path:
+    """Write `fig` to `path` as a PNG (creating folders), close it, return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def plot_value_slices(
     x: np.ndarray,
     y: np.ndarray,
@@ -57,11 +66,7 @@ def plot_value_slices(
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="V")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_frames(images: np.ndarray, path: str | Path, *, ncols: int = 8, title: str = "") -> Path:
@@ -80,11 +85,7 @@ def plot_frames(images: np.ndarray, path: str | Path, *, ncols: int = 8, title: 
             ax.imshow(images[i], interpolation="nearest")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_open_loop(window: np.ndarray, true: np.ndarray, pred: np.ndarray, context: int,
@@ -112,11 +113,7 @@ def plot_open_loop(window: np.ndarray, true: np.ndarray, pred: np.ndarray, conte
     axes[0][1].set_ylabel("true", fontsize=8)
     axes[1][1].set_ylabel("imagined", fontsize=8)
     fig.suptitle("open-loop rollout: true (top) vs world model (bottom)", fontsize=9)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_margin_slices(
@@ -157,8 +154,4 @@ def plot_margin_slices(
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="ℓ")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)

@@ -101,8 +101,25 @@ class _ConfigMixin:
         return getattr(cls, name)(**overrides)
 
 
+class _MLPMarginPresets(_ConfigMixin):
+    """The presets shared by the two MLP margins (classifier and smooth)."""
+
+    @classmethod
+    def tiny(cls, **overrides: Any):
+        return cls(preset="tiny", hidden=(32, 32), lr=3e-3, batch_size=64, steps=60,
+                   log_every=20).replace(**overrides)
+
+    @classmethod
+    def quick(cls, **overrides: Any):
+        return cls(preset="quick", steps=4000, max_episodes=1500).replace(**overrides)
+
+    @classmethod
+    def paper(cls, **overrides: Any):
+        return cls(preset="paper", steps=20_000).replace(**overrides)
+
+
 @dataclass(frozen=True)
-class ClassifierConfig(_ConfigMixin):
+class ClassifierConfig(_MLPMarginPresets):
     """The classifier margin: hinge sign loss with margin `delta` (latent-cbf-paper eq. 6).
 
     The margin is tanh(MLP(z)) with SiLU hidden layers `hidden`; each batch holds
@@ -129,22 +146,10 @@ class ClassifierConfig(_ConfigMixin):
         if self.batch_size < 2:
             raise ValueError("ClassifierConfig.batch_size must be at least 2 (one per class)")
 
-    @classmethod
-    def tiny(cls, **overrides: Any) -> ClassifierConfig:
-        return cls(preset="tiny", hidden=(32, 32), lr=3e-3, batch_size=64, steps=60,
-                   log_every=20).replace(**overrides)
-
-    @classmethod
-    def quick(cls, **overrides: Any) -> ClassifierConfig:
-        return cls(preset="quick", steps=4000, max_episodes=1500).replace(**overrides)
-
-    @classmethod
-    def paper(cls, **overrides: Any) -> ClassifierConfig:
-        return cls(preset="paper", steps=20_000).replace(**overrides)
 
 
 @dataclass(frozen=True)
-class SmoothConfig(_ConfigMixin):
+class SmoothConfig(_MLPMarginPresets):
     """The smooth margin: WGAN-GP + sign loss (latent-cbf-paper eq. 8–9, §9.2 defaults).
 
     L = λ_w (E ℓ(z⁻) − E ℓ(z⁺)) + λ_gp E (‖∇ℓ(ẑ)‖ − β)² + λ_sign L_sign^{δ = sign_delta}, with ẑ
@@ -177,18 +182,6 @@ class SmoothConfig(_ConfigMixin):
         if self.batch_size < 2:
             raise ValueError("SmoothConfig.batch_size must be at least 2 (one per class)")
 
-    @classmethod
-    def tiny(cls, **overrides: Any) -> SmoothConfig:
-        return cls(preset="tiny", hidden=(32, 32), lr=3e-3, batch_size=64, steps=60,
-                   log_every=20).replace(**overrides)
-
-    @classmethod
-    def quick(cls, **overrides: Any) -> SmoothConfig:
-        return cls(preset="quick", steps=4000, max_episodes=1500).replace(**overrides)
-
-    @classmethod
-    def paper(cls, **overrides: Any) -> SmoothConfig:
-        return cls(preset="paper", steps=20_000).replace(**overrides)
 
 
 @dataclass(frozen=True)
