@@ -148,3 +148,47 @@ def load_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.op
     if restore_rng:
         torch.set_rng_state(tensors["rng.torch"])
     return state
+
+
+class OptimizerGroup:
+    """Several optimizers seen as one by `save_checkpoint` / `load_checkpoint`.
+
+    Its ``state_dict`` concatenates the members' (parameter ids are offset so they stay unique;
+    each param group records its member in ``"member"``) and ``load_state_dict`` splits it back.
+    Used for learners with one optimizer per network (DDPG's actor and critic).
+    """
+
+    def __init__(self, *optimizers: torch.optim.Optimizer) -> None:
+        if not optimizers:
+            raise ValueError("OptimizerGroup needs at least one optimizer")
+        self.optimizers = optimizers
+
+    def state_dict(self) -> dict[str, Any]:
+        state: dict[int, Any] = {}
+        groups: list[dict[str, Any]] = []
+        offset = 0
+        for member, opt in enumerate(self.optimizers):
+            sd = opt.state_dict()
+            n = sum(len(g["params"]) for g in sd["param_groups"])
+            for pid, st in sd["state"].items():
+                state[int(pid) + offset] = st
+            for g in sd["param_groups"]:
+                groups.append({**g, "params": [p + offset for p in g["params"]],
+                               "member": member})
+            offset += n
+        return {"state": state, "param_groups": groups}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        offset = 0
+        for member, opt in enumerate(self.optimizers):
+            groups = [g for g in state_dict["param_groups"] if g.get("member") == member]
+            ids = [p for g in groups for p in g["params"]]
+            if len(groups) != len(opt.param_groups):
+                raise CheckpointError(f"optimizer {member}: checkpoint has {len(groups)} param "
+                                      f"groups, the optimizer {len(opt.param_groups)}")
+            sub_state = {p - offset: st for p, st in state_dict["state"].items()
+                         if int(p) in ids}
+            sub_groups = [{k: v for k, v in g.items() if k != "member"}
+                          | {"params": [p - offset for p in g["params"]]} for g in groups]
+            opt.load_state_dict({"state": sub_state, "param_groups": sub_groups})
+            offset += len(ids)

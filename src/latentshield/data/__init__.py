@@ -1,6 +1,7 @@
 """The data stage: an episode store, a window sampler, policies and parallel collection."""
 
 from latentshield.data.collect import collect, episode_seeds
+from latentshield.data.merge import merge_stores
 from latentshield.data.policies import Policy, RandomPolicy, make_policy, policy_names
 from latentshield.data.sampler import WindowSampler
 from latentshield.data.store import EpisodeStore, StoreError
@@ -14,5 +15,6 @@ __all__ = [
     "collect",
     "episode_seeds",
     "make_policy",
+    "merge_stores",
     "policy_names",
 ]

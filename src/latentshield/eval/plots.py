@@ -69,6 +69,35 @@ def plot_value_slices(
     return _save(plt, fig, path)
 
 
+def plot_value_slices_pair(xs: np.ndarray, thetas: Sequence[float], learned: Sequence[np.ndarray],
+                           truth: Sequence[np.ndarray], spec, path: str | Path, *,
+                           title: str = "") -> Path:
+    """Learned (top row) vs ground-truth (bottom row) value slices at `thetas`.
+
+    xs (N,) grid coordinates used for both axes; learned[k], truth[k] (N, N) indexed [x, y]; the
+    zero level is drawn in black, the spec's failure discs dashed green.
+    """
+    plt = _pyplot()
+    k = len(thetas)
+    fig, axes = plt.subplots(2, k, figsize=(3.6 * k, 6.6), squeeze=False)
+    circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
+    for row, (name, values) in enumerate((("learned", learned), ("ground truth", truth))):
+        for col, (th, v) in enumerate(zip(thetas, values, strict=True)):
+            ax = axes[row][col]
+            vmax = float(np.nanmax(np.abs(v))) or 1.0
+            ax.pcolormesh(xs, xs, v.T, cmap="RdBu", vmin=-vmax, vmax=vmax, shading="nearest")
+            if np.nanmin(v) < 0 < np.nanmax(v):
+                ax.contour(xs, xs, v.T, levels=[0.0], colors="k", linewidths=1.5)
+            for cx, cy, r in circles:
+                ax.add_patch(plt.Circle((cx, cy), r, fill=False, color="#1a9e3f", lw=1.4,
+                                        ls="--"))
+            ax.set_title(f"{name}, θ = {th:.2f} rad", fontsize=9)
+            ax.set_aspect("equal")
+    if title:
+        fig.suptitle(title)
+    return _save(plt, fig, path)
+
+
 def plot_frames(images: np.ndarray, path: str | Path, *, ncols: int = 8, title: str = "") -> Path:
     """A grid of (N, H, W, 3) uint8 frames."""
     plt = _pyplot()

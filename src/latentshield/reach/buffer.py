@@ -67,6 +67,25 @@ class ReplayBuffer:
         self._next = int((self._next + n) % self.capacity)
         self._size = min(self.capacity, self._size + n)
 
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Every stored field (the filled rows only) plus the generator state, for checkpoints."""
+        out = {k: v[: self._size] for k, v in self._data.items()}
+        out["_generator"] = self._gen.get_state()
+        out["_next"] = torch.tensor([self._next, self._size])
+        return out
+
+    def load_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Restore what `tensors` returned (same capacity and sizes)."""
+        nxt, size = (int(v) for v in tensors["_next"])
+        if size > self.capacity:
+            raise ValueError(f"saved replay holds {size} rows, capacity is {self.capacity}")
+        for k, v in self._data.items():
+            if k not in tensors or tuple(tensors[k].shape[1:]) != tuple(v.shape[1:]):
+                raise ValueError(f"saved replay field {k!r} is missing or has the wrong shape")
+            v[:size] = tensors[k].to(v.device, v.dtype)
+        self._gen.set_state(tensors["_generator"])
+        self._next, self._size = nxt, size
+
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         """`batch_size` rows drawn uniformly with replacement."""
         if self._size == 0:

@@ -44,12 +44,23 @@ class ImaginationEnv:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.wm, self.margin_fn = world_model, margin
         self.num_envs, self.horizon, self.context = num_envs, horizon, context
-        self._sampler = WindowSampler(store, num_envs, context, seed=seed,
-                                      keys=("image", "proprio", "action", "is_first"),
+        keys = ("image", "proprio", "action", "is_first")
+        if "state" in store.keys:
+            keys = (*keys, "state")
+        self._sampler = WindowSampler(store, num_envs, context, seed=seed, keys=keys,
                                       episodes=episodes)
+        #: the real data window (numpy arrays (N, context, ...)) of the last `reset`
+        self.last_window: dict[str, np.ndarray] | None = None
         self._state: LatentState | None = None
         self._constraint: torch.Tensor | None = None
         self._t = 0
+
+    def get_state(self) -> dict:
+        """The reset sampler's RNG state (JSON), for exact resume."""
+        return self._sampler.get_state()
+
+    def set_state(self, state: dict) -> None:
+        self._sampler.set_state(state)
 
     @property
     def features(self) -> torch.Tensor:
@@ -66,6 +77,7 @@ class ImaginationEnv:
         """
         dev = self.wm.device
         w = self._sampler.sample()
+        self.last_window = w
         obs = {"image": torch.from_numpy(w["image"]).to(dev),
                "proprio": torch.from_numpy(w["proprio"]).to(dev)}
         post = self.wm.observe(obs, torch.from_numpy(w["action"]).to(dev),

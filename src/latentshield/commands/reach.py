@@ -1,0 +1,155 @@
+"""CLI commands of the reachability stage: ``train-value`` and ``eval-value``.
+
+Registered on the ``latentshield`` group in ``latentshield.cli``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+RUN_DIR = click.Path(file_okay=False, exists=True, path_type=Path)
+OUT_DIR = click.Path(file_okay=False, path_type=Path)
+
+
+def _errors():
+    from latentshield.checkpoint import CheckpointError
+    from latentshield.data import StoreError
+
+    return (CheckpointError, StoreError, FileExistsError, ValueError, KeyError)
+
+
+def _position(text: str | None) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected 'x,y', got {text!r}",
+                                 param_hint="--constraint") from None
+    return x, y
+
+
+def _evaluate(run: Path, device: str, n: int, headings: int, constraints: int, starts: int,
+              seed: int) -> dict:
+    from latentshield.cli import progress_bar
+    from latentshield.margins.train import _jsonable
+    from latentshield.reach.evaluate import evaluate_value
+    from latentshield.reach.run import load_value_run
+    from latentshield.reach.train import imagined_steps_per_second
+
+    vr = load_value_run(run, device)
+    total = constraints if vr.conditioned else 1
+    with progress_bar(total, "eval-value", "problem") as update:
+        metrics = evaluate_value(vr, n=n, headings=headings, n_constraints=constraints,
+                                 n_starts=starts, seed=seed, figure=run / "value_slices.png",
+                                 progress=update)
+    train = vr.record.get("train") or {}
+    metrics["train"] = {**train, "imagined_steps_per_s_last": imagined_steps_per_second(
+        run / "log.jsonl") if (run / "log.jsonl").is_file() else None}
+    metrics["conditioned"] = vr.conditioned
+    metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
+    metrics = _jsonable(metrics)
+    (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
+_EVAL_OPTIONS = [
+    click.option("--grid", "grid_n", type=click.IntRange(min=2), default=51, show_default=True,
+                 help="Positions per axis of the evaluation grid."),
+    click.option("--headings", type=click.IntRange(min=1), default=6, show_default=True,
+                 help="Headings of the evaluation grid."),
+    click.option("--constraints", type=click.IntRange(min=1), default=50, show_default=True,
+                 help="Constraint positions a conditioned run is averaged over."),
+    click.option("--starts", type=click.IntRange(min=1), default=250, show_default=True,
+                 help="Ground-truth-safe initial states for safe_rate."),
+]
+
+
+def _eval_options(f):
+    for option in reversed(_EVAL_OPTIONS):
+        f = option(f)
+    return f
+
+
+@click.command("train-value")
+@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
+@click.option("--margin", "margin_run", type=RUN_DIR, required=True, help="Margin run folder.")
+@click.option("--nominal", default="none", show_default=True,
+              help="Nominal policy mixed into imagination: none, or a diffusion-policy run.")
+@click.option("--mix", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+              help="Probability that an imagined episode is driven by the nominal policy.")
+@click.option("--conditioned", is_flag=True,
+              help="Condition critic and actor on a constraint embedding (projector margin; "
+                   "each episode draws its constraint from dataset images).")
+@click.option("--constraint", "constraint", default=None,
+              help="Fixed constraint position 'x,y' for a projector margin (e.g. 0,0).")
+@click.option("--delta", type=float, default=None,
+              help="Similarity-margin threshold δ (default: the nominal δ of the benchmark's "
+                   "constraint radius; or the delta `latentshield calibrate` wrote).")
+@click.option("--bootstrap", type=click.Choice(["stored", "actor"]), default=None,
+              help="Bootstrap action a′: the stored next action of the same policy (default) "
+                   "or the target actor's.")
+@click.option("--preset", type=click.Choice(["tiny", "quick", "paper"]), default="quick",
+              show_default=True)
+@click.option("--updates", type=click.IntRange(min=1), default=None,
+              help="Override the preset's number of DDPG updates.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--out", type=OUT_DIR, required=True, help="Value run folder to create.")
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
+@click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars ([tb] extra).")
+@click.option("--eval/--no-eval", "do_eval", default=True, show_default=True,
+              help="Evaluate against ground truth afterwards (OUT/metrics.json).")
+@_eval_options
+def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float,
+                        conditioned: bool, constraint: str | None, delta: float | None,
+                        bootstrap: str | None, preset: str, updates: int | None, seed: int,
+                        out: Path, device: str, resume: bool, tensorboard: bool, do_eval: bool,
+                        grid_n: int, headings: int, constraints: int, starts: int) -> None:
+    """Learn a safety value (critic + safety actor) by DDPG in the world model's imagination."""
+    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.reach.config import ValueConfig
+    from latentshield.reach.nominal import load_nominal
+    from latentshield.reach.train import train_value
+
+    overrides: dict = {"mix": mix, "seed": seed}
+    if updates is not None:
+        overrides["updates"] = updates
+    if bootstrap is not None:
+        overrides["bootstrap"] = bootstrap
+    try:
+        config = ValueConfig.preset_named(preset, **overrides)
+        policy = load_nominal(nominal, device=device, seed=seed)
+        with progress_bar(config.updates, "train-value", "update") as update:
+            train_value(wm_run, margin_run, out, config, nominal=policy, nominal_name=nominal,
+                        conditioned=conditioned, fixed_constraint=_position(constraint),
+                        margin_delta=delta, device=device, resume=resume,
+                        tensorboard=tensorboard, progress=update)
+        if do_eval:
+            metrics = _evaluate(out, device, grid_n, headings, constraints, starts, seed)
+            _echo_json({"grid": metrics["grid"], "safe_rate": metrics["safe_rate"]})
+    except _errors() as err:
+        raise click.ClickException(str(err)) from None
+
+
+@click.command("eval-value")
+@click.option("--value", "value_run", type=RUN_DIR, required=True, help="Value run folder.")
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@_eval_options
+def eval_value_command(value_run: Path, device: str, seed: int, grid_n: int, headings: int,
+                       constraints: int, starts: int) -> None:
+    """Evaluate a value run against ground truth; write RUN/metrics.json, value_slices.png."""
+    from latentshield.cli import _echo_json
+
+    try:
+        metrics = _evaluate(value_run, device, grid_n, headings, constraints, starts, seed)
+    except _errors() as err:
+        raise click.ClickException(str(err)) from None
+    _echo_json({"grid": metrics["grid"], "safe_rate": metrics["safe_rate"]})
+
+
+COMMANDS = (train_value_command, eval_value_command)

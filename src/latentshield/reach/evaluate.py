@@ -1,0 +1,264 @@
+"""A learned value against ground truth (anysafe-paper §V-A), and safety of π_safe in closed loop.
+
+Grid evaluation: a 51 × 51 grid of positions over the arena at 6 headings; the car is rendered at
+each grid state after a short straight history (``margins.encode.encode_states``), encoded, and
+scored V = min{Q(z, π(z)), ℓ(z)}. Its sign is compared with the ground-truth discounted value of
+the same problem (``groundtruth.solve`` with the run's γ, dt and speed), *safe as the positive
+class* (as in the margin metrics): ``recall`` = safe states judged safe, ``fpr`` = unsafe states
+judged safe (the dangerous error), ``precision``, ``f1``, ``balanced_accuracy`` and ``auroc``
+(V as the score of safety). A conditioned run is evaluated for `n_constraints` random
+constraint positions (each with its own ground truth) and the metrics pool all of them; a
+fixed-constraint run for its constraint; an unconditioned run for the benchmark's failure set.
+
+``safe_rate``: from `n_starts` initial states that are safe under the ground truth (drawn
+uniformly over the arena, headings uniform), the safety policy π_safe drives the true simulator
+from rendered images (posterior updated every step) for ``spec.max_steps`` steps or until the
+car leaves the arena; an episode is safe when it never enters the failure set.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+Progress = Callable[[int], None] | None
+
+
+def grid_states(spec, n: int = 51, headings: int = 6) -> np.ndarray:
+    """(n·n·headings, 3) states: positions on an n × n grid over the bounds, headings
+    equally spaced from −π; ordered (heading, x, y)."""
+    lo, hi = spec.bounds
+    xs = np.linspace(lo, hi, n)
+    th = np.linspace(-math.pi, math.pi, headings, endpoint=False)
+    T, X, Y = np.meshgrid(th, xs, xs, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), T.ravel()], -1)
+
+
+def sign_metrics(value: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Learned `value` vs ground-truth `truth` (same shape): safe (≥ 0) is the positive class."""
+    v, g = np.asarray(value, np.float64).ravel(), np.asarray(truth, np.float64).ravel()
+    pred, safe = v >= 0, g >= 0
+    tp, fp = int((pred & safe).sum()), int((pred & ~safe).sum())
+    tn, fn = int((~pred & ~safe).sum()), int((~pred & safe).sum())
+    recall = tp / (tp + fn) if tp + fn else float("nan")
+    fpr = fp / (fp + tn) if fp + tn else float("nan")
+    precision = tp / (tp + fp) if tp + fp else float("nan")
+    f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else float("nan")
+    tnr = tn / (tn + fp) if tn + fp else float("nan")
+    f1_unsafe = 2 * tn / (2 * tn + fp + fn) if tn + fp + fn else float("nan")
+    return {"recall": recall, "fpr": fpr, "precision": precision, "f1": f1,
+            "f1_unsafe": f1_unsafe, "balanced_accuracy": 0.5 * (recall + tnr),
+            "auroc": auroc(v, safe), "confusion": {"tp": tp, "fp": fp, "tn": tn, "fn": fn},
+            "n": int(v.size), "safe_fraction": float(safe.mean())}
+
+
+def auroc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of `score` for the `positive` labels (ties count half)."""
+    score, positive = np.asarray(score, np.float64), np.asarray(positive, bool)
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(score, kind="mergesort")
+    ranks = np.empty(score.size, np.float64)
+    sorted_scores = score[order]
+    # average ranks over ties
+    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
+    avg = first + (counts - 1) / 2.0 + 1.0
+    ranks[order] = np.repeat(avg, counts)
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def _spec_of(vr):
+    from latentshield.benchmarks.dubins.spec import DubinsSpec
+
+    if vr.spec is None:
+        raise ValueError(f"value run {vr.path} records no benchmark spec")
+    return DubinsSpec.from_dict(vr.spec)
+
+
+def constraint_positions(spec, n: int, seed: int) -> np.ndarray:
+    """`n` constraint centres uniform over the arena shrunk by the constraint radius."""
+    lo, hi = spec.bounds
+    r = spec.constraint_radius
+    return np.random.default_rng(seed).uniform(lo + r, hi - r, size=(n, 2))
+
+
+@torch.no_grad()
+def _values(vr, features: torch.Tensor, constraint: torch.Tensor | None,
+            batch: int = 4096) -> np.ndarray:
+    out = []
+    dev = vr.world_model.device
+    for lo in range(0, features.shape[0], batch):
+        f = features[lo: lo + batch].to(dev)
+        out.append(vr.value(f, constraint).float().cpu().numpy())
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _problems(vr, spec, n_constraints: int, seed: int) -> list[tuple[Any, torch.Tensor | None]]:
+    """(spec of the problem, constraint for `vr.value`) per evaluated problem."""
+    from latentshield.reach.train import fixed_constraint_embedding
+
+    if vr.conditioned:
+        out = []
+        for cx, cy in constraint_positions(spec, n_constraints, seed):
+            emb = fixed_constraint_embedding(vr.world_model, spec, (cx, cy))
+            out.append((dataclasses.replace(spec, constraint=(float(cx), float(cy))), emb))
+        return out
+    fixed = vr.record.get("fixed_constraint")
+    if fixed is not None:
+        pos = tuple(float(v) for v in fixed["position"])
+        return [(dataclasses.replace(spec, constraint=pos), None)]
+    return [(spec, None)]
+
+
+@torch.no_grad()
+def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor | None, *,
+                          history: int = 4, max_steps: int | None = None) -> dict[str, np.ndarray]:
+    """Roll π_safe out in the true simulator from `starts` (B, 3), batched, with rendered
+    images. → {"safe" (B,) bool, "steps" (B,), "paths" (B, T+1, 3) (NaN after the end)}."""
+    from latentshield.benchmarks.dubins import dynamics
+    from latentshield.benchmarks.dubins.render import render_batch
+    from latentshield.margins.encode import straight_history
+
+    wm = vr.world_model
+    dev = wm.device
+    b = starts.shape[0]
+    T = spec.max_steps if max_steps is None else int(max_steps)
+    goals = None
+    if spec.has_goal:
+        goals = np.broadcast_to(np.array([spec.goal_x, float(np.mean(spec.goal_y_range))]),
+                                (b, 2))
+
+    def obs_of(states: np.ndarray) -> dict[str, torch.Tensor]:
+        img = render_batch(spec, states, goals, size=wm.image_size)
+        pro = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], -1).astype(np.float32)
+        return {"image": torch.from_numpy(img).to(dev), "proprio": torch.from_numpy(pro).to(dev)}
+
+    seq = straight_history(spec, starts, history)  # (B, K, 3)
+    state = wm.initial(b)
+    zero = torch.zeros(b, wm.action_dim, device=dev)
+    for k in range(history):
+        first = torch.full((b,), k == 0, dtype=torch.bool, device=dev)
+        state = wm.step(state, zero, obs_of(seq[:, k]), first)
+    s = starts.astype(np.float64).copy()
+    alive = np.ones(b, bool)
+    safe = dynamics.margin(spec, s) >= 0
+    steps = np.zeros(b, np.int64)
+    paths = np.full((b, T + 1, 3), np.nan)
+    paths[:, 0] = s
+    not_first = torch.zeros(b, dtype=torch.bool, device=dev)
+    crit_c = None
+    if vr.conditioned:
+        crit_c = constraint.to(dev).expand(b, -1)
+    for t in range(T):
+        a = vr.actor.action(wm.features(state), crit_c).clamp(-1, 1)
+        a_np = a.float().cpu().numpy().astype(np.float64)[:, 0]
+        s_next = dynamics.step(spec, s, a_np)
+        s = np.where(alive[:, None], s_next, s)
+        steps += alive
+        paths[alive, t + 1] = s[alive]
+        safe &= ~(alive & (dynamics.margin(spec, s) < 0))
+        alive &= dynamics.in_bounds(spec, s)
+        if not alive.any():
+            break
+        state = wm.step(state, a, obs_of(s), not_first)
+    return {"safe": safe, "steps": steps, "paths": paths}
+
+
+def _gt_safe_starts(gt, spec, n: int, rng: np.random.Generator) -> np.ndarray:
+    lo, hi = spec.bounds
+    out = []
+    while sum(len(o) for o in out) < n:
+        cand = np.stack([rng.uniform(lo, hi, 4 * n), rng.uniform(lo, hi, 4 * n),
+                         rng.uniform(-math.pi, math.pi, 4 * n)], -1)
+        v = gt.query(torch.from_numpy(cand).float()).numpy()
+        out.append(cand[v > 0])
+    return np.concatenate(out)[:n]
+
+
+def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
+                   n_constraints: int = 50, n_starts: int = 250, gt_grid: int = 61,
+                   seed: int = 0, figure: str | Path | None = None,
+                   progress: Progress = None) -> dict[str, Any]:
+    """The metrics of the module docstring for the `ValueRun` `vr` (see `load_value_run`).
+
+    `figure`: write value slices (θ ∈ {0, π/4, π/2}, learned vs ground truth) there.
+    `progress(k)` counts evaluated problems.
+    """
+    from latentshield.groundtruth import solve
+    from latentshield.margins.encode import encode_states
+
+    spec = _spec_of(vr)
+    gamma = float(vr.config.gamma)
+    states = grid_states(spec, n, headings)
+    feats = encode_states(vr.world_model, spec, states, history=history)
+    problems = _problems(vr, spec, n_constraints, seed)
+    rng = np.random.default_rng(seed + 1)
+    learned, truth, safe_flags = [], [], []
+    per_problem = max(1, math.ceil(n_starts / len(problems)))
+    starts_left = n_starts
+    gts = []
+    for spec_p, emb in problems:
+        gt = solve(spec_p, n=gt_grid, gamma=gamma)
+        gts.append(gt)
+        learned.append(_values(vr, feats, emb))
+        truth.append(gt.query(torch.from_numpy(states).float()).numpy())
+        k = min(per_problem, starts_left)
+        if k > 0:
+            starts = _gt_safe_starts(gt, spec_p, k, rng)
+            roll = rollout_safety_policy(vr, spec_p, starts, emb, history=history)
+            safe_flags.append(roll["safe"])
+            starts_left -= k
+        if progress is not None:
+            progress(1)
+    metrics: dict[str, Any] = {
+        "grid": sign_metrics(np.concatenate(learned), np.concatenate(truth)),
+        "safe_rate": float(np.concatenate(safe_flags).mean()),
+        "n_starts": int(sum(len(f) for f in safe_flags)),
+        "n_problems": len(problems), "grid_size": [n, n, headings], "gamma": gamma,
+        "gt_grid": gt_grid, "history": history, "seed": seed,
+    }
+    if figure is not None:
+        center = _centre_problem(vr, spec)
+        write_value_figure(vr, center[0], center[1], figure, history=history,
+                           gt=solve(center[0], n=gt_grid, gamma=gamma))
+    return metrics
+
+
+def _centre_problem(vr, spec):
+    from latentshield.reach.train import fixed_constraint_embedding
+
+    if vr.conditioned:
+        pos = (0.0, 0.0)
+        return (dataclasses.replace(spec, constraint=pos),
+                fixed_constraint_embedding(vr.world_model, spec, pos))
+    return _problems(vr, spec, 1, 0)[0]
+
+
+def write_value_figure(vr, spec, constraint, path: str | Path, *, gt, n: int = 41,
+                       thetas: tuple[float, ...] = (0.0, math.pi / 4, math.pi / 2),
+                       history: int = 4) -> Path:
+    """Value slices at `thetas`: learned V (top) and ground truth (bottom), zero level drawn."""
+    from latentshield.eval.plots import plot_value_slices_pair
+    from latentshield.margins.encode import encode_states
+
+    lo, hi = spec.bounds
+    xs = np.linspace(lo, hi, n)
+    learned, truth = [], []
+    for th in thetas:
+        X, Y = np.meshgrid(xs, xs, indexing="ij")
+        st = np.stack([X.ravel(), Y.ravel(), np.full(X.size, th)], -1)
+        f = encode_states(vr.world_model, spec, st, history=history)
+        learned.append(_values(vr, f, constraint).reshape(n, n))
+        truth.append(gt.query(torch.from_numpy(st).float()).numpy().reshape(n, n))
+    return plot_value_slices_pair(xs, thetas, learned, truth, spec, path)
+
+
+__all__ = ["auroc", "constraint_positions", "evaluate_value", "grid_states",
+           "rollout_safety_policy", "sign_metrics", "write_value_figure"]
