@@ -164,6 +164,33 @@ def collect(env_name: str, policy: str, episodes: int, max_steps: int | None, ou
     _echo_json(summary)
 
 
+@main.command("merge-data")
+@click.argument("sources", nargs=-1, required=True,
+                type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Store directory to create.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the episode shuffle.")
+@click.option("--no-shuffle", is_flag=True, help="Keep the sources' order (no shuffle).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing store at --out.")
+def merge_data(sources: tuple[Path, ...], out: Path, seed: int, no_shuffle: bool,
+               overwrite: bool) -> None:
+    """Merge episode stores of one benchmark (e.g. random + nominal + checkpoint rollouts)."""
+    from latentshield.data import EpisodeStore, StoreError, merge_stores
+
+    try:
+        total = 0
+        for path in sources:
+            with EpisodeStore.open(path) as store:
+                total += len(store)
+        with progress_bar(total, "merge", "episode") as update:
+            summary = merge_stores(list(sources), out, shuffle=not no_shuffle, seed=seed,
+                                   overwrite=overwrite, progress=update)
+    except (StoreError, ValueError) as err:
+        raise click.ClickException(str(err)) from None
+    _echo_json(summary)
+
+
 @main.command()
 @click.option("--env", "env_name", required=True, help=ENV_HELP)
 @click.option("--constraint", default=None, help=CONSTRAINT_HELP)
@@ -344,8 +371,10 @@ def _register_stage_commands() -> None:
     """Sub-commands defined beside their stage in `latentshield.commands`."""
     from latentshield.commands.margins import COMMANDS as margin_commands
     from latentshield.commands.policies import eval_policy, rollout_checkpoints_cmd, train_policy
+    from latentshield.commands.reach import COMMANDS as reach_commands
 
-    for command in (*margin_commands, train_policy, eval_policy, rollout_checkpoints_cmd):
+    for command in (*margin_commands, train_policy, eval_policy, rollout_checkpoints_cmd,
+                    *reach_commands):
         main.add_command(command)
 
 
