@@ -1,4 +1,4 @@
-"""The demo runs every existing stage end to end (tiny preset), caches stages, reports."""
+"""The demo runs the whole pipeline end to end (tiny preset), caches stages, reports."""
 
 import json
 
@@ -6,7 +6,52 @@ import pytest
 from click.testing import CliRunner
 
 from latentshield.cli import main
-from latentshield.demo import DemoConfig, cached_stage
+from latentshield.demo import STAGE_FILE, DemoConfig, cached_stage, resume_attempt, run_demo
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+ANYSAFE_STAGES = ["collect", "gt", "wm", "proj", "calibrate", "value-cond", "value-fixed"]
+LATENT_CBF_STAGES = ["collect", "gt", "demos", "policy", "rollouts", "merge", "wm", "nominal",
+                     "margin-classifier", "value-nogp", "margin-gp", "value-gp", "filters"]
+
+
+def _stages(metrics, exp):
+    return [row["stage"] for row in metrics["stages"] if row["experiment"] == exp]
+
+
+def _check_value(v):
+    assert set(v["grid"]) >= {"recall", "fpr", "precision", "f1", "balanced_accuracy"}
+    assert 0.0 <= v["safe_rate"] <= 1.0 and v["n_starts"] == DemoConfig.tiny().eval_starts
+    assert v["train"]["updates"] == v["updates"]
+
+
+def _check_work(work):
+    """Every stage folder holds its record and outputs, and they parse."""
+    from latentshield.data import EpisodeStore
+    from latentshield.margins.run import load_margin
+    from latentshield.policies.diffusion import load_diffusion_policy
+    from latentshield.reach.run import load_value_run
+    from latentshield.worldmodels.registry import load_world_model
+
+    for exp, stages in (("anysafe", ANYSAFE_STAGES), ("latent-cbf", LATENT_CBF_STAGES)):
+        for stage in stages:
+            record = json.loads((work / exp / stage / STAGE_FILE).read_text())
+            assert record["metrics"]["stage_seconds"] >= 0
+        for stage in ("collect", "demos", "rollouts", "merge", "nominal"):
+            if (work / exp / stage).is_dir():
+                with EpisodeStore.open(work / exp / stage / "store") as store:
+                    assert len(store) > 0
+        load_world_model(work / exp / "wm" / "run")
+    for margin in ("anysafe/proj", "latent-cbf/margin-classifier", "latent-cbf/margin-gp"):
+        load_margin(work / margin / "run")
+        json.loads((work / margin / "run" / "metrics.json").read_text())
+    for value in ("anysafe/value-cond", "anysafe/value-fixed", "latent-cbf/value-gp",
+                  "latent-cbf/value-nogp"):
+        load_value_run(work / value / "run")
+        json.loads((work / value / "run" / "metrics.json").read_text())
+    load_diffusion_policy(work / "latent-cbf" / "policy" / "run")
+    json.loads((work / "anysafe" / "calibrate" / "calibration.json").read_text())
+    json.loads((work / "latent-cbf" / "filters" / "metrics.json").read_text())
 
 
 def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
@@ -15,24 +60,116 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["preset"] == "tiny" and metrics["seed"] == 0
+    tiny = DemoConfig.tiny()
     for key, env in (("latent_cbf", "dubins-gap"), ("anysafe", "dubins-anysafe")):
         m = metrics[key]
         assert m["env"] == env
-        assert m["collect"]["episodes"] == DemoConfig.tiny().episodes
+        assert m["collect"]["episodes"] == tiny.episodes
         assert m["gt"]["converged"] and m["gt"]["residual"] < 1e-5
-    wm = metrics["anysafe"]["wm"]
-    assert set(wm["probe_r2"]) == {"x", "y", "cos", "sin"} and 0 <= wm["recon_mse"] < 1
-    for name in ("latent-cbf_frames.png", "latent-cbf_gt_value.png", "anysafe_frames.png",
-                 "anysafe_gt_value.png", "anysafe_wm_open_loop.png"):
-        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        wm = m["wm"]
+        assert set(wm["probe_r2"]) == {"x", "y", "cos", "sin"} and 0 <= wm["recon_mse"] < 1
+    assert _stages(metrics, "anysafe") == ANYSAFE_STAGES
+    assert _stages(metrics, "latent-cbf") == LATENT_CBF_STAGES
+
+    a = metrics["anysafe"]
+    assert a["proj"]["kind"] == "projector" and a["proj"]["pair_mse"] >= 0
+    rows = a["calibrate"]["rows"]
+    assert [r["radius"] for r in rows] == list(tiny.calib_radii)
+    assert any("delta" in r for r in rows)
+    for r in rows:
+        if "delta" in r:
+            assert r["n_pairs"] > 0 and 0 <= r["recall"] <= 1 and 0 <= r["fpr"] <= 1
+    _check_value(a["value-cond"])
+    assert a["value-cond"]["conditioned"] and a["value-cond"]["n_problems"] == 2
+    _check_value(a["value-fixed"])
+    assert a["value-fixed"]["fixed_constraint"] == [0.0, 0.0]
+
+    c = metrics["latent_cbf"]
+    assert c["demos"]["episodes"] == tiny.demo_episodes and c["demos"]["policy"] == "mppi"
+    assert c["policy"]["finished"] and c["policy"]["checkpoints"]
+    n_ckpt = len(c["policy"]["checkpoints"])
+    assert c["rollouts"]["episodes"] == n_ckpt * tiny.rollout_episodes
+    assert c["merge"]["episodes"] == (tiny.episodes + tiny.demo_episodes
+                                      + c["rollouts"]["episodes"])
+    assert c["nominal"]["episodes"] == tiny.nominal_episodes
+    for kind in ("classifier", "gp"):
+        mm = c[f"margin-{kind}"]
+        assert mm["kind"] == kind and "f1" in mm and "smoothness_mean" in mm
+        assert mm["eval"]["episodes"] == "all"  # the nominal-policy rollouts
+    for tag in ("gp", "nogp"):
+        _check_value(c[f"value-{tag}"])
+        assert c[f"value-{tag}"]["nominal"] != "none"
+    names = [row["row"] for row in c["filters"]["rows"]]
+    assert names == ["none", "gp/lr", "gp/cbf_a0.7", "gp/cbf_a0.85", "gp/cbf_a0.95", "nogp/lr",
+                     "nogp/cbf_a0.95"]
+    for row in c["filters"]["rows"]:
+        assert row["episodes"] == tiny.filter_episodes and 0 <= row["safety_rate"] <= 1
+    _check_work(work)
+
+    figures = [f for figs in metrics["figures"].values() for f in figs.values()]
+    expected = {"latent-cbf_frames.png", "latent-cbf_gt_value.png", "latent-cbf_wm_open_loop.png",
+                "latent-cbf_margin_classifier.png", "latent-cbf_margin_gp.png",
+                "latent-cbf_value_gp.png", "latent-cbf_value_nogp.png",
+                "latent-cbf_filters_trajectories.png", "latent-cbf_filters_episode.gif",
+                "anysafe_frames.png", "anysafe_gt_value.png", "anysafe_wm_open_loop.png",
+                "anysafe_projector_margin.png", "anysafe_calibration.png",
+                "anysafe_value_cond.png", "anysafe_value_fixed.png"}
+    assert set(figures) == expected
+    for name in expected:
+        magic = (out / name).read_bytes()[:8]
+        assert magic == PNG if name.endswith(".png") else magic[:6] in (b"GIF89a", b"GIF87a")
     report = (out / "report.md").read_text()
     assert "dubins-gap" in report and "dubins-anysafe" in report
+    for text in ("Table III", "Table 8", "Closed-loop filtering", "0.991", "0.924", "tiny"):
+        assert text in report
+    assert all(f"]({name})" in report for name in expected)
     assert all(not row["cached"] for row in metrics["stages"])
 
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 0, again.output
     rerun = json.loads((out / "metrics.json").read_text())
+    assert [r["stage"] for r in rerun["stages"]] == [r["stage"] for r in metrics["stages"]]
     assert all(row["cached"] for row in rerun["stages"])
+
+
+def test_changed_stage_reruns_it_and_everything_downstream_only(tmp_path):
+    out, work = tmp_path / "report", tmp_path / "work"
+    cfg = DemoConfig.tiny()
+    run_demo(out, work, cfg, ("anysafe",))
+    assert not (out / "filter_latency.png").exists()
+    # a downstream parameter: only the stage that uses it; a bench JSON adds its figure
+    bench = {"device": "cpu", "ms_per_call": {"model_free": {
+        "10": {"median": 1.0, "p90": 1.2}, "3800": {"median": 40.0, "p90": 45.0}}}}
+    (work / "filter_speed.json").write_text(json.dumps(bench))
+    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1), ("anysafe",))
+    assert {r["stage"] for r in m["stages"] if not r["cached"]} == {"calibrate"}
+    assert m["anysafe"]["calibrate"]["alpha"] == 0.1
+    assert (out / "filter_latency.png").read_bytes()[:8] == PNG
+    assert "filter_latency.png" in (out / "report.md").read_text()
+    # an upstream parameter: that stage and everything below it
+    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin_steps=30),
+                 ("anysafe",))
+    assert {r["stage"] for r in m["stages"] if not r["cached"]} == {
+        "proj", "calibrate", "value-cond", "value-fixed"}
+    # a killed stage (no record) re-runs; the stages after it are still valid
+    (work / "anysafe" / "value-cond" / STAGE_FILE).unlink()
+    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin_steps=30),
+                 ("anysafe",))
+    assert {r["stage"] for r in m["stages"] if not r["cached"]} == {"value-cond"}
+
+
+def test_reproduce_runs_the_pipeline_with_a_device(tmp_path):
+    runner = CliRunner()
+    help_text = runner.invoke(main, ["reproduce", "--help"]).output
+    assert "not measured yet" in help_text and "--device" in help_text
+    result = runner.invoke(main, ["reproduce", "anysafe", "--preset", "tiny", "--device", "cpu",
+                                  "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["device"] == "cpu" and "latent_cbf" not in metrics
+    assert _stages(metrics, "anysafe") == ANYSAFE_STAGES
+    assert (tmp_path / "work" / "anysafe" / "value-fixed" / STAGE_FILE).is_file()
 
 
 def test_cached_stage_reruns_on_changed_key_or_missing_record(tmp_path):
@@ -52,8 +189,41 @@ def test_cached_stage_reruns_on_changed_key_or_missing_record(tmp_path):
     assert not skipped4 and len(calls) == 3
 
 
+def test_cached_stage_marks_a_retry_of_an_interrupted_attempt_resumable(tmp_path):
+    seen = []
+
+    def killed(folder):
+        seen.append(resume_attempt(folder))
+        raise KeyboardInterrupt
+
+    def finish(folder):
+        seen.append(resume_attempt(folder))
+        return {}
+
+    with pytest.raises(KeyboardInterrupt):
+        cached_stage(tmp_path / "s", {"a": 1}, killed)
+    cached_stage(tmp_path / "s", {"a": 1}, finish)  # same key: resume
+    with pytest.raises(KeyboardInterrupt):
+        cached_stage(tmp_path / "t", {"a": 1}, killed)
+    cached_stage(tmp_path / "t", {"a": 2}, finish)  # another key: start afresh
+    assert seen == [False, True, False, False]
+
+
+def test_demo_presets():
+    paper = DemoConfig.paper()
+    assert (paper.image_size, paper.episodes, paper.demo_episodes, paper.device) == (
+        128, 4000, 200, "cuda")
+    assert {paper.wm_preset, paper.margin_preset, paper.value_preset, paper.policy_preset} == {
+        "paper"}
+    assert DemoConfig.quick().policy_steps == 2000
+    assert DemoConfig.preset_named("paper", device="cpu").device == "cpu"
+
+
 def test_bad_demo_config():
     with pytest.raises(ValueError, match="unknown demo preset"):
         DemoConfig.preset_named("huge")
     with pytest.raises(ValueError, match="episodes"):
         DemoConfig("x", episodes=0, max_steps=1, image_size=16, grid=5, gamma=0.9)
+    with pytest.raises(ValueError, match="calib_alpha"):
+        DemoConfig("x", episodes=1, max_steps=1, image_size=16, grid=5, gamma=0.9,
+                   calib_alpha=0.0)

@@ -244,15 +244,25 @@ def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma
               default=Path("runs/demo"), show_default=True,
               help="Folder for stage outputs; finished stages found here are reused.")
 @click.option("--preset", type=click.Choice(["tiny", "quick"]), default="quick",
-              show_default=True, help="tiny: seconds, for tests; quick: the CPU demo.")
-@click.option("--experiment", type=click.Choice(["all", "latent-cbf", "anysafe"]), default="all",
-              show_default=True, help="Run one paper's experiment or both.")
-def demo(out: Path, work: Path, preset: str, experiment: str) -> None:
-    """Run the whole pipeline that exists so far and write a report."""
+              show_default=True, help="tiny: a few minutes, for tests; quick: the CPU demo.")
+@click.option("--experiment", type=click.Choice(["both", "all", "latent-cbf", "anysafe"]),
+              default="both", show_default=True,
+              help="Run one paper's experiment or both ('all' is an alias of 'both').")
+@click.option("--bench", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              default=None, help="Filter-latency JSON (benchmarks/filter_speed.py) to plot "
+                                 "(default: WORK/filter_speed.json if present).")
+def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None) -> None:
+    """Run the whole pipeline of both papers' experiments and write a report.
+
+    anysafe: collect → gt → hj → wm → proj → calibrate → value-cond, value-fixed.
+    latent-cbf: collect → gt → demos → policy → rollouts → merge → wm → nominal →
+    margin-classifier / margin-gp → value-nogp / value-gp → filters. Finished stages in WORK
+    are reused; a change upstream re-runs the stages below it (docs/pipeline.md).
+    """
     from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
 
     cfg = DemoConfig.preset_named(preset)
-    experiments = tuple(EXPERIMENTS) if experiment == "all" else (experiment,)
+    experiments = tuple(EXPERIMENTS) if experiment in ("all", "both") else (experiment,)
     bars: dict[str, object] = {}
 
     def progress(label: str, done: int, total: int) -> None:
@@ -260,13 +270,78 @@ def demo(out: Path, work: Path, preset: str, experiment: str) -> None:
 
         bar = bars.get(label)
         if bar is None:
-            bar = bars[label] = tqdm(total=total, desc=label, unit="episode", file=sys.stderr)
-        bar.update(done - bar.n)
-        if done >= total:
-            bar.close()
+            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr,
+                                     dynamic_ncols=True)
+        if not bar.disable and bar.n < total:
+            bar.update(done - bar.n)
+            if done >= total:
+                bar.close()
 
-    report = run_demo(out, work, cfg, experiments, progress=progress)
+    report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench)
     _echo_json({"out": str(out), "stages": report["stages"]})
+
+
+@main.command()
+@click.argument("experiment", type=click.Choice(["latent-cbf", "anysafe", "both"]))
+@click.option("--preset", type=click.Choice(["paper", "quick", "tiny"]), default="paper",
+              show_default=True, help="paper: the papers' sizes (GPU); quick / tiny: as demo.")
+@click.option("--device", default="cuda", show_default=True,
+              help="torch device every training and evaluation stage runs on.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Folder for the report (OUT/report) and the stages (OUT/work).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Simulation processes of the collection stages (default: the preset's).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--bench", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+              default=None, help="Filter-latency JSON to plot in the report.")
+def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int | None,
+              seed: int, bench: Path | None) -> None:
+    """Reproduce one paper's experiment at the paper's sizes (the demo's pipeline).
+
+    The paper preset: 128² images, 4000 random episodes, 200 MPPI demonstrations, 20 policy
+    checkpoints × 190 OOD rollouts, and the paper preset of every stage (world model 40k steps,
+    diffusion policy 500k steps, value 200k updates, margins and projector). Stages are cached
+    in OUT/work, so an interrupted run continues where it stopped.
+
+    Expected GPU time: not measured yet (no GPU in this project's sessions so far). Estimate
+    for one A100/H100-class GPU: latent-cbf about 12-25 h (diffusion policy 500k steps 5-10 h;
+    checkpoint rollouts, whose policy runs on the CPU, several hours; two value runs 1-2 h
+    each; filters 1-3 h; world model 0.5-1 h); anysafe about 1.5-3 h (world model, projector,
+    two value runs). The reasoning is in docs/pipeline.md.
+    """
+    from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
+
+    overrides: dict = {"device": device, "seed": seed}
+    if workers is not None:
+        overrides["workers"] = workers
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise click.UsageError(f"--device {device}: CUDA is not available here; pass "
+                                   "--device cpu (slow at the paper preset)")
+    try:
+        cfg = DemoConfig.preset_named(preset, **overrides)
+    except (TypeError, ValueError) as err:
+        raise click.UsageError(str(err)) from None
+    experiments = tuple(EXPERIMENTS) if experiment == "both" else (experiment,)
+    bars: dict[str, object] = {}
+
+    def progress(label: str, done: int, total: int) -> None:
+        from tqdm.auto import tqdm
+
+        bar = bars.get(label)
+        if bar is None:
+            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr,
+                                     dynamic_ncols=True)
+        if not bar.disable and bar.n < total:
+            bar.update(done - bar.n)
+            if done >= total:
+                bar.close()
+
+    report = run_demo(out / "report", out / "work", cfg, experiments, progress=progress,
+                      bench=bench)
+    _echo_json({"out": str(out / "report"), "stages": report["stages"]})
 
 
 @main.command("train-wm")
@@ -369,12 +444,13 @@ def _evaluate_run(run: Path, data: Path, device: str) -> dict:
 
 def _register_stage_commands() -> None:
     """Sub-commands defined beside their stage in `latentshield.commands`."""
+    from latentshield.commands.filters import COMMANDS as filter_commands
     from latentshield.commands.margins import COMMANDS as margin_commands
     from latentshield.commands.policies import eval_policy, rollout_checkpoints_cmd, train_policy
     from latentshield.commands.reach import COMMANDS as reach_commands
 
     for command in (*margin_commands, train_policy, eval_policy, rollout_checkpoints_cmd,
-                    *reach_commands):
+                    *reach_commands, *filter_commands):
         main.add_command(command)
 
 

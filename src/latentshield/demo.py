@@ -1,16 +1,39 @@
-"""The end-to-end demo: every pipeline stage that exists so far, for both papers' benchmarks.
+"""The end-to-end demo: the whole pipeline of both papers' experiments, stage by stage.
 
-Stages (each cached under a content hash of its config and inputs, so a re-run skips finished
-stages and a killed run resumes at the stage it stopped in):
+anysafe (``dubins-anysafe``, anysafe-paper §V):
 
-1. ``collect`` — the papers' random-action data (uniform initial states, uniform actions);
+1. ``collect`` — random-action data (uniform initial states, uniform actions);
 2. ``gt`` — the ground-truth discounted value function on an (x, y, θ) grid;
 3. ``hj`` — the cross-check of the undiscounted solution against hj_reachability (if installed);
-4. ``wm`` — a world model (RSSM) trained on the random-action data, evaluated on held-out
-   episodes (anysafe experiment; the latent-cbf world model needs the nominal-policy data).
+4. ``wm`` — the world model (RSSM), evaluated open loop on held-out episodes;
+5. ``proj`` — the failure projector (similarity margin, anysafe eq. 3–4);
+6. ``calibrate`` — conformal thresholds δ at radii 0.3 / 0.4 / 0.5 m (anysafe Table III);
+7. ``value-cond`` — the constraint-conditioned value (anysafe eq. 7), against ground truth;
+8. ``value-fixed`` — the same with one fixed constraint at (0, 0).
+
+latent-cbf (``dubins-gap``, latent-cbf-paper §6.1, §9.2):
+
+1. ``collect``, 2. ``gt`` — as above;
+3. ``demos`` — MPPI demonstrations from the demonstrator's start box;
+4. ``policy`` — the diffusion nominal policy trained on them;
+5. ``rollouts`` — its intermediate checkpoints rolled out from out-of-distribution starts;
+6. ``merge`` — random + demonstrations + rollouts in one store;
+7. ``wm`` — the world model on the merged store;
+8. ``nominal`` — unfiltered nominal-policy rollouts (the margins' and filters' test episodes);
+9. ``margin-classifier`` / ``margin-gp`` — the NoGP and GP margins;
+10. ``value-nogp`` / ``value-gp`` — values learned with nominal-policy mixing, against ground
+    truth;
+11. ``filters`` — closed-loop filtering of the nominal policy (none, least restrictive, sampled
+    CBF at several α), skipped with a record when the filter evaluation is not available.
+
+Each stage is cached under a content hash of its parameters and of its upstream stages' keys
+(`cached_stage`): a re-run skips finished stages, a change upstream re-runs everything below it,
+and a killed run resumes at the stage it stopped in (training stages continue from their last
+checkpoint when the interrupted attempt had the same key).
 
 The report folder gets ``report.md``, ``metrics.json`` (stage metrics under ``latent_cbf`` and
-``anysafe``) and PNG figures. Work products (stores, value grids) go under ``work``.
+``anysafe``) and PNG figures (and a GIF when the filters stage makes one). Work products go
+under ``work/<experiment>/<stage>``. See docs/pipeline.md.
 """
 
 from __future__ import annotations
@@ -19,8 +42,9 @@ import dataclasses
 import hashlib
 import json
 import math
+import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,14 +54,23 @@ import numpy as np
 from latentshield import __version__
 
 STAGE_FILE = "stage.json"
+ATTEMPT_FILE = "attempt.json"
 
 # The benchmark of each paper's experiment, as used by the demo.
 EXPERIMENTS = {"latent-cbf": "dubins-gap", "anysafe": "dubins-anysafe"}
 
+Progress = Callable[[str, int, int], None] | None
+
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of the demo's stages. Presets: `DemoConfig.tiny()` (tests), `DemoConfig.quick()`."""
+    """Sizes of the demo's stages.
+
+    Presets: `DemoConfig.tiny()` (tests, seconds), `DemoConfig.quick()` (the CPU demo),
+    `DemoConfig.paper()` (the papers' sizes, for a GPU: ``latentshield reproduce``).
+    ``*_preset`` name the presets of the library's stage configs (world model, margins, value,
+    diffusion policy); ``*_steps`` / ``value_updates`` override their training lengths.
+    """
 
     preset: str
     episodes: int
@@ -47,35 +80,98 @@ class DemoConfig:
     gamma: float
     wm_preset: str = "quick"
     wm_steps: int | None = None
+    wm_holdout: float | None = None
+    margin_preset: str = "quick"
+    margin_steps: int | None = None
+    value_preset: str = "quick"
+    value_updates: int | None = None
+    policy_preset: str = "quick"
+    policy_steps: int | None = 2000
+    demo_episodes: int = 200
+    rollout_episodes: int = 50
+    nominal_episodes: int = 100
+    calib_radii: tuple[float, ...] = (0.3, 0.4, 0.5)
+    calib_alpha: float = 0.005
+    calib_frames: int = 3000
+    eval_grid: int = 51
+    eval_headings: int = 6
+    eval_constraints: int = 50
+    eval_starts: int = 250
+    eval_gt_grid: int = 61
+    filter_episodes: int = 100
+    filter_alphas: tuple[float, ...] = (0.7, 0.85, 0.95)
+    filter_eps: float = 0.2
     workers: int = 2
     seed: int = 0
     hj_check: bool = True
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "max_steps", "image_size", "grid", "workers"):
+        for name in ("episodes", "max_steps", "image_size", "grid", "workers", "demo_episodes",
+                     "rollout_episodes", "nominal_episodes", "calib_frames", "eval_grid",
+                     "eval_headings", "eval_constraints", "eval_starts", "eval_gt_grid",
+                     "filter_episodes"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"DemoConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("wm_steps", "margin_steps", "value_updates", "policy_steps"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int)
+                                      or value < 1):
+                raise ValueError(f"DemoConfig.{name} must be a positive integer or None, got "
+                                 f"{value!r}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"DemoConfig.gamma must be in (0, 1], got {self.gamma!r}")
+        if not 0 < self.calib_alpha < 1:
+            raise ValueError(f"DemoConfig.calib_alpha must be in (0, 1), got "
+                             f"{self.calib_alpha!r}")
+        if self.wm_holdout is not None and not 0 < self.wm_holdout < 1:
+            raise ValueError(f"DemoConfig.wm_holdout must be in (0, 1), got {self.wm_holdout!r}")
+        for name in ("calib_radii", "filter_alphas"):
+            values = tuple(float(v) for v in getattr(self, name))
+            if not values or not all(v > 0 for v in values):
+                raise ValueError(f"DemoConfig.{name} must be non-empty positive numbers")
+            object.__setattr__(self, name, values)
 
     @classmethod
     def tiny(cls) -> DemoConfig:
+        """Every stage at the library's tiny presets, a few episodes and tiny grids."""
         return cls("tiny", episodes=24, max_steps=30, image_size=16, grid=21, gamma=0.9999,
-                   wm_preset="tiny", workers=1, hj_check=False)
+                   wm_preset="tiny", wm_holdout=0.34, margin_preset="tiny", value_preset="tiny",
+                   policy_preset="tiny", policy_steps=None, demo_episodes=4,
+                   rollout_episodes=2, nominal_episodes=3, calib_alpha=0.05, calib_frames=200,
+                   eval_grid=7, eval_headings=2, eval_constraints=2, eval_starts=6,
+                   eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False)
 
     @classmethod
     def quick(cls) -> DemoConfig:
+        """The CPU demo: 64² images, the stages' quick presets, a 2000-step diffusion policy."""
         return cls("quick", episodes=4000, max_steps=100, image_size=64, grid=61, gamma=0.9999)
 
     @classmethod
-    def preset_named(cls, name: str) -> DemoConfig:
-        presets = {"tiny": cls.tiny, "quick": cls.quick}
+    def paper(cls, device: str = "cuda") -> DemoConfig:
+        """The papers' sizes: 128² images, 4000 random episodes, 200 MPPI demonstrations, 20
+        checkpoints × 190 rollouts (3800, latent-cbf §9.2) and every stage's paper preset."""
+        return cls("paper", episodes=4000, max_steps=100, image_size=128, grid=61,
+                   gamma=0.9999, wm_preset="paper", margin_preset="paper",
+                   value_preset="paper", policy_preset="paper", policy_steps=None,
+                   demo_episodes=200, rollout_episodes=190, nominal_episodes=100,
+                   workers=8, device=device)
+
+    @classmethod
+    def preset_named(cls, name: str, **overrides: Any) -> DemoConfig:
+        presets = {"tiny": cls.tiny, "quick": cls.quick, "paper": cls.paper}
         if name not in presets:
             raise ValueError(f"unknown demo preset {name!r}; valid presets are {sorted(presets)}")
-        return presets[name]()
+        cfg = presets[name]()
+        return dataclasses.replace(cfg, **overrides) if overrides else cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
 
 
+# ---------------------------------------------------------------------- caching
 def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -85,6 +181,9 @@ def cached_stage(folder: Path, key: dict[str, Any], run: Callable[[Path], dict[s
     """Run `run(folder)` unless `folder` already holds a finished stage with the same `key`.
 
     Returns (metrics, skipped). The stage record is written last, so a killed stage re-runs.
+    Before running, ``folder/attempt.json`` records the key's digest and whether the previous,
+    unfinished attempt had the same one (``resume``): training stages then continue from their
+    checkpoints (`resume_attempt`).
     """
     record_path = folder / STAGE_FILE
     digest = _digest(key)
@@ -97,25 +196,108 @@ def cached_stage(folder: Path, key: dict[str, Any], run: Callable[[Path], dict[s
             return record["metrics"], True
     folder.mkdir(parents=True, exist_ok=True)
     record_path.unlink(missing_ok=True)
+    attempt_path = folder / ATTEMPT_FILE
+    previous = _read_json(attempt_path) or {}
+    attempt_path.write_text(json.dumps({"digest": digest,
+                                        "resume": previous.get("digest") == digest}))
     start = time.perf_counter()
     metrics = run(folder)
     metrics = {**metrics, "stage_seconds": time.perf_counter() - start}
     record = {"digest": digest, "key": key, "metrics": metrics, "version": __version__}
     tmp = record_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2, sort_keys=True))
+    tmp.write_text(json.dumps(_jsonable(record), indent=2, sort_keys=True))
     tmp.replace(record_path)
+    attempt_path.unlink(missing_ok=True)
     return metrics, False
 
 
-def _collect_stage(env: str, cfg: DemoConfig, progress) -> Callable[[Path], dict[str, Any]]:
+def resume_attempt(folder: Path) -> bool:
+    """Whether the stage in `folder` is re-running an interrupted attempt with the same key."""
+    return bool((_read_json(folder / ATTEMPT_FILE) or {}).get("resume"))
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _fresh(path: Path) -> Path:
+    if path.exists():
+        shutil.rmtree(path)
+    return path
+
+
+def _ticker(progress: Progress, label: str, total: int | None) -> Callable[[int], None]:
+    done = [0]
+
+    def tick(n: int = 1) -> None:
+        done[0] += int(n)
+        if progress is not None and total:
+            progress(label, min(done[0], total), total)
+
+    return tick
+
+
+def _last_log(path: Path, prefix: str) -> dict[str, float]:
+    """The last logged values of keys starting with `prefix` in a run's ``log.jsonl``."""
+    out: dict[str, float] = {}
+    if not path.is_file():
+        return out
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        out.update({k: v for k, v in row.items() if k.startswith(prefix)})
+    return out
+
+
+def _train_resumable(folder: Path, run_dir: Path, train: Callable[[bool], Any]) -> None:
+    """`train(resume)`: resume when the interrupted attempt had this key and left a run, else
+    (or if resuming fails) start the run afresh."""
+    if resume_attempt(folder) and (run_dir / "config.json").is_file():
+        try:
+            train(True)
+            return
+        except Exception:  # noqa: BLE001 — an unusable partial run: start again
+            pass
+    _fresh(run_dir)
+    train(False)
+
+
+# ---------------------------------------------------------------------- stages
+def _collect_stage(env: str, cfg: DemoConfig, progress: Callable[[int], None], *,
+                   policy: str = "random", episodes: int | None = None, seed: int | None = None
+                   ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.data import collect
 
-        summary = collect(env, "random", episodes=cfg.episodes, out=folder / "store",
-                          max_steps=cfg.max_steps, seed=cfg.seed, workers=cfg.workers,
-                          env_overrides={"image_size": cfg.image_size}, overwrite=True,
-                          progress=progress)
-        return {k: summary[k] for k in ("episodes", "steps", "seconds") if k in summary}
+        summary = collect(env, policy, episodes=episodes or cfg.episodes, out=folder / "store",
+                          max_steps=cfg.max_steps, seed=cfg.seed if seed is None else seed,
+                          workers=cfg.workers, env_overrides={"image_size": cfg.image_size},
+                          overwrite=True, progress=progress)
+        m = {k: summary[k] for k in ("episodes", "steps", "seconds", "terminations")
+             if k in summary}
+        m["policy"] = policy if policy in ("random", "mppi") else "diffusion"
+        return m
 
     return run
 
@@ -125,7 +307,7 @@ def _gt_stage(env: str, cfg: DemoConfig, gamma: float) -> Callable[[Path], dict[
         from latentshield import benchmarks
         from latentshield.groundtruth import solve
 
-        vf = solve(benchmarks.spec(env), n=cfg.grid, gamma=gamma)
+        vf = solve(benchmarks.spec(env), n=cfg.grid, gamma=gamma, device=cfg.device)
         vf.save(folder)
         return vf.metrics()
 
@@ -146,147 +328,625 @@ def _hj_stage(cfg: DemoConfig) -> Callable[[Path], dict[str, Any]]:
     return run
 
 
-def _wm_stage(cfg: DemoConfig, store: Path) -> Callable[[Path], dict[str, Any]]:
+def _wm_config(cfg: DemoConfig, store: Path):
+    from latentshield.data import EpisodeStore
+    from latentshield.worldmodels.rssm import RSSMConfig
+
+    with EpisodeStore.open(store) as data:
+        overrides: dict[str, Any] = {"image_size": cfg.image_size, "seed": cfg.seed,
+                                     "proprio_dim": data.shape("proprio")[0],
+                                     "action_dim": data.shape("action")[0]}
+    if cfg.wm_steps is not None:
+        overrides["steps"] = cfg.wm_steps
+    if cfg.wm_holdout is not None:
+        overrides["holdout_fraction"] = cfg.wm_holdout
+    return RSSMConfig.preset_named(cfg.wm_preset, **overrides)
+
+
+def _wm_stage(cfg: DemoConfig, store: Path, progress: Callable[[int], None]
+              ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.data import EpisodeStore
         from latentshield.worldmodels.evaluate import evaluate_world_model
         from latentshield.worldmodels.registry import load_world_model
-        from latentshield.worldmodels.rssm import RSSMConfig
         from latentshield.worldmodels.train import DataSplit, train_world_model
 
-        overrides: dict[str, Any] = {"image_size": cfg.image_size, "seed": cfg.seed}
-        if cfg.wm_steps is not None:
-            overrides["steps"] = cfg.wm_steps
-        wm_cfg = RSSMConfig.preset_named(cfg.wm_preset, **overrides)
+        wm_cfg = _wm_config(cfg, store)
         run_dir = folder / "run"
-        if run_dir.exists():
-            import shutil
-
-            shutil.rmtree(run_dir)
         start = time.perf_counter()
-        train_world_model(store, run_dir, wm_cfg)
+        _train_resumable(folder, run_dir, lambda resume: train_world_model(
+            store, run_dir, wm_cfg, resume=resume, device=cfg.device, progress=progress))
         train_seconds = time.perf_counter() - start
         data = EpisodeStore.open(store)
         split = DataSplit.of(len(data), wm_cfg.holdout_fraction)
         small = cfg.wm_preset == "tiny"
         metrics = evaluate_world_model(
-            load_world_model(run_dir), data, train_episodes=split.train,
+            load_world_model(run_dir, cfg.device), data, train_episodes=split.train,
             heldout_episodes=split.heldout, context=3 if small else 5,
             horizons=(1, 4) if small else (1, 8, 16), n_windows=8 if small else 64,
             probe_windows=32 if small else 256, probe_length=8 if small else 16,
             seed=cfg.seed, figure=folder / "open_loop.png")
-        (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+        (run_dir / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2,
+                                                         sort_keys=True))
         return {**metrics, "train_seconds": train_seconds, "steps": wm_cfg.steps,
-                "preset": wm_cfg.preset}
+                "preset": wm_cfg.preset, "holdout_fraction": wm_cfg.holdout_fraction}
 
     return run
 
 
+def _margin_config(cfg: DemoConfig, kind: str):
+    from latentshield.margins.config import config_for
+
+    overrides: dict[str, Any] = {"seed": cfg.seed}
+    if cfg.margin_steps is not None:
+        overrides["steps"] = cfg.margin_steps
+    return config_for(kind, cfg.margin_preset, **overrides)
+
+
+def _margin_stage(cfg: DemoConfig, kind: str, wm_run: Path, progress: Callable[[int], None],
+                  eval_data: Path | None = None) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.margins.train import train_margin
+
+        config = _margin_config(cfg, kind)
+        run_dir = _fresh(folder / "run")
+        metrics = train_margin(wm_run, run_dir, config, eval_data=eval_data, device=cfg.device,
+                               progress=progress)
+        return {**metrics, "steps": config.steps}
+
+    return run
+
+
+def _calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
+                     ) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.data import EpisodeStore
+        from latentshield.margins.calibrate import calibrate_projector
+        from latentshield.margins.run import load_margin
+        from latentshield.margins.train import eval_episodes, world_model_store
+        from latentshield.worldmodels.registry import load_world_model
+
+        margin = load_margin(proj_run, cfg.device)
+        wm = load_world_model(wm_run, cfg.device)
+        path, holdout = world_model_store(wm_run)
+        rows = []
+        with EpisodeStore.open(path) as store:
+            episodes, which = eval_episodes(path, path, len(store), holdout)
+            for radius in cfg.calib_radii:
+                try:
+                    r = calibrate_projector(wm, margin, store, episodes, alpha=cfg.calib_alpha,
+                                            radius=radius, frames=cfg.calib_frames,
+                                            seed=cfg.seed)
+                except ValueError as err:  # too few positive pairs for α at this size
+                    r = {"radius": radius, "alpha": cfg.calib_alpha, "error": str(err)}
+                rows.append(r)
+        result = {"alpha": cfg.calib_alpha, "episodes": which, "n_episodes": int(episodes.size),
+                  "rows": rows}
+        (folder / "calibration.json").write_text(json.dumps(_jsonable(result), indent=2))
+        _calibration_figure(rows, folder / "calibration.png", cfg.calib_alpha)
+        return result
+
+    return run
+
+
+def _evaluate_value(run: Path, cfg: DemoConfig) -> dict[str, Any]:
+    """`latentshield eval-value`'s evaluation (commands.reach._evaluate) at the demo's sizes."""
+    from latentshield.reach.evaluate import evaluate_value
+    from latentshield.reach.run import load_value_run
+    from latentshield.reach.train import imagined_steps_per_second
+
+    vr = load_value_run(run, cfg.device)
+    metrics = evaluate_value(vr, n=cfg.eval_grid, headings=cfg.eval_headings,
+                             n_constraints=cfg.eval_constraints, n_starts=cfg.eval_starts,
+                             gt_grid=cfg.eval_gt_grid, seed=cfg.seed,
+                             figure=run / "value_slices.png")
+    train = vr.record.get("train") or {}
+    log = run / "log.jsonl"
+    metrics["train"] = {**train, "imagined_steps_per_s_last": imagined_steps_per_second(log)
+                        if log.is_file() else None}
+    metrics["conditioned"] = vr.conditioned
+    metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
+    metrics["nominal"] = vr.record.get("nominal")
+    metrics = _jsonable(metrics)
+    (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
+def _value_config(cfg: DemoConfig):
+    from latentshield.reach.config import ValueConfig
+
+    overrides: dict[str, Any] = {"seed": cfg.seed}
+    if cfg.value_updates is not None:
+        overrides["updates"] = cfg.value_updates
+    return ValueConfig.preset_named(cfg.value_preset, **overrides)
+
+
+def _value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
+                 progress: Callable[[int], None], *, conditioned: bool = False,
+                 fixed_constraint: Sequence[float] | None = None,
+                 policy_run: Path | None = None) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.reach.nominal import load_nominal
+        from latentshield.reach.train import train_value
+
+        config = _value_config(cfg)
+        nominal_name = str(policy_run) if policy_run is not None else "none"
+        nominal = load_nominal(nominal_name, device=cfg.device, seed=cfg.seed)
+        run_dir = folder / "run"
+        _train_resumable(folder, run_dir, lambda resume: train_value(
+            wm_run, margin_run, run_dir, config, nominal=nominal, nominal_name=nominal_name,
+            conditioned=conditioned, fixed_constraint=fixed_constraint, device=cfg.device,
+            resume=resume, progress=progress))
+        metrics = _evaluate_value(run_dir, cfg)
+        return {**metrics, "updates": config.updates, "preset": config.preset,
+                "mix": config.mix if nominal is not None else 0.0}
+
+    return run
+
+
+def _policy_config(cfg: DemoConfig, store: Path):
+    from latentshield.data import EpisodeStore
+    from latentshield.policies.diffusion import DiffusionPolicyConfig
+
+    with EpisodeStore.open(store) as data:
+        overrides: dict[str, Any] = {"seed": cfg.seed, "proprio_dim": data.shape("proprio")[0],
+                                     "action_dim": data.shape("action")[0],
+                                     "image_size": data.image_size}
+    if cfg.policy_steps is not None:
+        overrides["steps"] = cfg.policy_steps
+    return DiffusionPolicyConfig.preset_named(cfg.policy_preset, **overrides)
+
+
+def _policy_stage(cfg: DemoConfig, demos: Path, progress: Callable[[int], None]
+                  ) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.policies.diffusion import train_diffusion_policy
+        from latentshield.policies.diffusion.run import run_summary
+
+        config = _policy_config(cfg, demos)
+        run_dir = folder / "run"
+        _train_resumable(folder, run_dir, lambda resume: train_diffusion_policy(
+            demos, run_dir, config, device=cfg.device, resume=resume, progress=progress))
+        summary = run_summary(run_dir)
+        return {"steps": config.steps, "preset": config.preset,
+                "checkpoints": summary["checkpoints"], "finished": summary["finished"],
+                "last_log": _last_log(run_dir / "log.jsonl", "policy/")}
+
+    return run
+
+
+def _rollouts_stage(cfg: DemoConfig, env: str, policy_run: Path,
+                    progress: Callable[[int], None]) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.policies.diffusion import rollout_checkpoints
+
+        summary = rollout_checkpoints(policy_run, env, cfg.rollout_episodes, folder / "store",
+                                      seed=cfg.seed, workers=cfg.workers,
+                                      max_steps=cfg.max_steps,
+                                      env_overrides={"image_size": cfg.image_size},
+                                      overwrite=True, progress=progress)
+        summary.pop("out", None)
+        summary.pop("run", None)
+        return summary
+
+    return run
+
+
+def _merge_stage(sources: list[Path], cfg: DemoConfig) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.data import merge_stores
+
+        summary = merge_stores(sources, folder / "store", seed=cfg.seed, overwrite=True)
+        return {k: v for k, v in summary.items() if k != "out"}
+
+    return run
+
+
+def _nominal_stage(cfg: DemoConfig, env: str, policy_run: Path,
+                   progress: Callable[[int], None]) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.data import collect
+        from latentshield.policies.diffusion import load_diffusion_policy, rollout_metrics
+        from latentshield.policies.diffusion.rollouts import EVAL_SEED
+
+        workers = cfg.workers
+        policy: Any = str(policy_run)
+        if cfg.device != "cpu":  # one process drives the policy on the accelerator
+            policy = load_diffusion_policy(policy_run, device=cfg.device, seed=cfg.seed)
+            workers = 1
+        summary = collect(env, policy, episodes=cfg.nominal_episodes, out=folder / "store",
+                          max_steps=cfg.max_steps, seed=EVAL_SEED + cfg.seed, workers=workers,
+                          env_overrides={"image_size": cfg.image_size}, overwrite=True,
+                          progress=progress)
+        return {**rollout_metrics(folder / "store"), "seconds": summary.get("seconds"),
+                "terminations": summary.get("terminations")}
+
+    return run
+
+
+FILTERS_MISSING = "the closed-loop filter evaluation (latentshield.filters.evaluate) is missing"
+
+
+def _filter_plan(cfg: DemoConfig) -> dict[str, dict[str, Any]]:
+    """value tag → the `standard_filters` rows evaluated with it (latent-cbf Table 1 / 9): the
+    unfiltered policy once, least restrictive and sampled CBF at every α for the GP value, least
+    restrictive and the largest-α CBF for the NoGP value."""
+    return {"gp": {"names": ["none", "lr", "cbf"], "alphas": list(cfg.filter_alphas)},
+            "nogp": {"names": ["lr", "cbf"], "alphas": [max(cfg.filter_alphas)]}}
+
+
+def _filters_stage(cfg: DemoConfig, env: str, value_runs: dict[str, Path], policy_run: Path,
+                   progress: Callable[[int], None]) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
+        from latentshield.filters.evaluate import evaluate_filters, standard_filters
+        from latentshield.policies.diffusion import load_diffusion_policy
+        from latentshield.policies.diffusion.rollouts import EVAL_SEED
+        from latentshield.reach.run import load_value_run
+
+        policy = load_diffusion_policy(policy_run, device=cfg.device, seed=cfg.seed)
+        seed = EVAL_SEED + cfg.seed  # the nominal stage's episodes: same starts and goals
+        rows: list[dict[str, Any]] = []
+        trajectories: dict[str, list] = {}
+        row_metrics: dict[str, Any] = {}
+        episodes: dict[str, Any] = {}
+        spec = None
+        for tag, plan in _filter_plan(cfg).items():
+            vr = load_value_run(value_runs[tag], cfg.device)
+            factories = standard_filters(vr, plan["names"], alphas=plan["alphas"],
+                                         eps=cfg.filter_eps)
+            result = evaluate_filters(env, vr, policy, factories, cfg.filter_episodes, seed,
+                                      max_steps=cfg.max_steps, progress=progress,
+                                      device=cfg.device)
+            spec = result["spec"]
+            for name, m in result["filters"].items():
+                label = name if name == "none" else f"{tag}/{name}"
+                kind = name.split("_a")[0]
+                alpha = None
+                if kind == "cbf":
+                    alpha = float(name.split("_a", 1)[1])
+                rows.append({"row": label, "filter": {"none": "none", "lr": "least_restrictive",
+                                                      "cbf": "sampled_cbf"}[kind],
+                             "value": tag, "alpha": alpha,
+                             "eps": None if kind == "none" else cfg.filter_eps, **m})
+                trajectories[label] = result["trajectories"][name]
+                row_metrics[label] = m
+                episodes[label] = result["episodes"][name]
+        results = {"filters": row_metrics, "trajectories": trajectories}
+        plot_filter_trajectories(spec, results, folder / "trajectories.png",
+                                 max_episodes=20,
+                                 title=f"{env}: nominal diffusion policy, filtered "
+                                       f"(ε = {cfg.filter_eps:g})")
+        gif_row = next((r["row"] for r in rows if r["filter"] == "sampled_cbf"), rows[0]["row"])
+        ep = trajectories[gif_row][0]
+        write_filter_gif(ep["states"], spec, folder / "episode.gif", goal=ep["goal"],
+                         intervened=ep["intervened"], failure=ep["failure"], title=gif_row)
+        out = {"rows": rows, "episodes_per_row": cfg.filter_episodes, "seed": seed,
+               "eps": cfg.filter_eps, "gif_row": gif_row}
+        (folder / "metrics.json").write_text(json.dumps(_jsonable({**out, "episodes": episodes,
+                                                                    "spec": spec}), indent=2))
+        return out
+
+    return run
+
+
+def _filters_available() -> str | None:
+    """None when the closed-loop filter evaluation can be imported, else why not."""
+    try:
+        import latentshield.eval.trajectories  # noqa: F401
+        import latentshield.filters.evaluate  # noqa: F401
+    except ImportError as err:
+        return f"{FILTERS_MISSING}: {err}"
+    return None
+
+
+# ---------------------------------------------------------------------- the pipeline
+class _Pipeline:
+    """Runs one experiment's stages, chaining each stage's key to its upstream stages' keys."""
+
+    def __init__(self, work: Path, exp: str, cfg: DemoConfig, rows: list, progress: Progress
+                 ) -> None:
+        self.work, self.exp, self.cfg, self.rows, self.progress = work, exp, cfg, rows, progress
+        self.keys: dict[str, str] = {}
+        self.metrics: dict[str, Any] = {}
+
+    def folder(self, stage: str) -> Path:
+        return self.work / self.exp / stage
+
+    def tick(self, stage: str, total: int | None) -> Callable[[int], None]:
+        return _ticker(self.progress, f"{self.exp}: {stage}", total)
+
+    def run(self, stage: str, params: dict[str, Any], upstream: Sequence[str],
+            fn: Callable[[Path], dict[str, Any]]) -> dict[str, Any]:
+        key = {"stage": stage, "experiment": self.exp, "version": __version__,
+               "params": _jsonable(params), "upstream": {u: self.keys[u] for u in upstream}}
+        m, skipped = cached_stage(self.folder(stage), key, fn)
+        self.keys[stage] = _digest(key)
+        self.metrics[stage] = m
+        self.rows.append((self.exp, stage, float(m["stage_seconds"]), skipped))
+        return m
+
+    def skip(self, stage: str, reason: str) -> None:
+        self.metrics[stage] = {"skipped": reason}
+
+
+def _anysafe(p: _Pipeline, spec, env: str) -> None:
+    cfg = p.cfg
+    p.run("collect", {"env": env, "spec": spec.to_dict(), "episodes": cfg.episodes,
+                      "max_steps": cfg.max_steps, "seed": cfg.seed}, [],
+          _collect_stage(env, cfg, p.tick("collect", cfg.episodes)))
+    p.run("gt", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma}, [],
+          _gt_stage(env, cfg, cfg.gamma))
+    if cfg.hj_check:
+        try:
+            import hj_reachability  # noqa: F401
+        except ImportError:
+            p.skip("hj", "hj_reachability not installed")
+        else:
+            p.run("hj", {"grid": cfg.grid}, [], _hj_stage(cfg))
+    store = p.folder("collect") / "store"
+    wm_cfg = _wm_config(cfg, store)
+    p.run("wm", {"config": wm_cfg.to_dict()}, ["collect"],
+          _wm_stage(cfg, store, p.tick("wm", wm_cfg.steps)))
+    wm_run = p.folder("wm") / "run"
+    proj_cfg = _margin_config(cfg, "projector")
+    p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
+          _margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
+    proj_run = p.folder("proj") / "run"
+    p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
+                        "frames": cfg.calib_frames, "seed": cfg.seed}, ["proj"],
+          _calibrate_stage(cfg, wm_run, proj_run))
+    value_cfg = _value_config(cfg)
+    evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_constraints",
+                                          "eval_starts", "eval_gt_grid")}
+    p.run("value-cond", {"config": value_cfg.to_dict(), "conditioned": True, **evals},
+          ["proj"], _value_stage(cfg, wm_run, proj_run, p.tick("value-cond", value_cfg.updates),
+                                 conditioned=True))
+    p.run("value-fixed", {"config": value_cfg.to_dict(), "fixed_constraint": [0.0, 0.0],
+                          **evals}, ["proj"],
+          _value_stage(cfg, wm_run, proj_run, p.tick("value-fixed", value_cfg.updates),
+                       fixed_constraint=(0.0, 0.0)))
+
+
+def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
+    cfg = p.cfg
+    base = {"env": env, "spec": spec.to_dict(), "max_steps": cfg.max_steps, "seed": cfg.seed}
+    p.run("collect", {**base, "episodes": cfg.episodes}, [],
+          _collect_stage(env, cfg, p.tick("collect", cfg.episodes)))
+    p.run("gt", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma}, [],
+          _gt_stage(env, cfg, cfg.gamma))
+    p.run("demos", {**base, "policy": "mppi", "episodes": cfg.demo_episodes}, [],
+          _collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy="mppi",
+                         episodes=cfg.demo_episodes))
+    demos = p.folder("demos") / "store"
+    policy_cfg = _policy_config(cfg, demos)
+    p.run("policy", {"config": policy_cfg.to_dict()}, ["demos"],
+          _policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
+    policy_run = p.folder("policy") / "run"
+    n_ckpt = len(p.metrics["policy"].get("checkpoints") or []) or 1
+    p.run("rollouts", {**base, "episodes_per_checkpoint": cfg.rollout_episodes}, ["policy"],
+          _rollouts_stage(cfg, env, policy_run,
+                          p.tick("rollouts", n_ckpt * cfg.rollout_episodes)))
+    sources = [p.folder(s) / "store" for s in ("collect", "demos", "rollouts")]
+    p.run("merge", {"seed": cfg.seed}, ["collect", "demos", "rollouts"],
+          _merge_stage(sources, cfg))
+    merged = p.folder("merge") / "store"
+    wm_cfg = _wm_config(cfg, merged)
+    p.run("wm", {"config": wm_cfg.to_dict()}, ["merge"],
+          _wm_stage(cfg, merged, p.tick("wm", wm_cfg.steps)))
+    wm_run = p.folder("wm") / "run"
+    p.run("nominal", {**base, "episodes": cfg.nominal_episodes}, ["policy"],
+          _nominal_stage(cfg, env, policy_run, p.tick("nominal", cfg.nominal_episodes)))
+    nominal_store = p.folder("nominal") / "store"
+    value_cfg = _value_config(cfg)
+    evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_gt_grid",
+                                          "eval_starts")}
+    for kind, tag in (("classifier", "nogp"), ("gp", "gp")):
+        margin_cfg = _margin_config(cfg, kind)
+        p.run(f"margin-{kind}", {"config": margin_cfg.to_dict()}, ["wm", "nominal"],
+              _margin_stage(cfg, kind, wm_run, p.tick(f"margin-{kind}", margin_cfg.steps),
+                            eval_data=nominal_store))
+        p.run(f"value-{tag}", {"config": value_cfg.to_dict(), **evals},
+              [f"margin-{kind}", "policy"],
+              _value_stage(cfg, wm_run, p.folder(f"margin-{kind}") / "run",
+                           p.tick(f"value-{tag}", value_cfg.updates), policy_run=policy_run))
+    missing = _filters_available()
+    if missing is not None:
+        p.skip("filters", missing)
+        return
+    value_runs = {"gp": p.folder("value-gp") / "run", "nogp": p.folder("value-nogp") / "run"}
+    n_rows = sum(len(plan["alphas"]) + len(plan["names"]) - 1
+                 for plan in _filter_plan(cfg).values())
+    p.run("filters", {"plan": _filter_plan(cfg), "episodes": cfg.filter_episodes,
+                      "eps": cfg.filter_eps, "max_steps": cfg.max_steps}, ["value-gp",
+                                                                           "value-nogp"],
+          _filters_stage(cfg, env, value_runs, policy_run,
+                         p.tick("filters", n_rows * cfg.filter_episodes)))
+
+
 def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
              experiments: tuple[str, ...] = ("latent-cbf", "anysafe"),
-             progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
-    """Run the demo's stages for `experiments` and write the report into `out`.
+             progress: Progress = None, bench: str | Path | None = None) -> dict[str, Any]:
+    """Run the stages of `experiments` and write the report into `out`.
 
-    `progress(stage_label, done, total)` is called as episodes are collected.
-    Returns the report's metrics dict (also written to ``out/metrics.json``).
+    `progress(label, done, total)` is called as stages advance (episodes, training steps).
+    `bench`: a filter-latency JSON (``benchmarks/filter_speed.py``) to plot in the report
+    (default: ``work/filter_speed.json`` when present). Returns the report's metrics dict (also
+    written to ``out/metrics.json``).
     """
     from latentshield import benchmarks
-    from latentshield.data import EpisodeStore
-    from latentshield.eval.plots import plot_frames, plot_value_slices
-    from latentshield.groundtruth import load
 
     unknown = sorted(set(experiments) - set(EXPERIMENTS))
     if unknown:
         raise ValueError(f"unknown experiment(s) {unknown}; valid: {sorted(EXPERIMENTS)}")
     out, work = Path(out), Path(work)
     out.mkdir(parents=True, exist_ok=True)
-    report: dict[str, Any] = {"preset": cfg.preset, "config": dataclasses.asdict(cfg),
-                              "version": __version__}
-    stage_rows: list[tuple[str, str, float, bool]] = []
+    report: dict[str, Any] = {"preset": cfg.preset, "config": cfg.to_dict(),
+                              "version": __version__, "seed": cfg.seed, "device": cfg.device}
+    rows: list[tuple[str, str, float, bool]] = []
     for exp in experiments:
         env = EXPERIMENTS[exp]
         spec = benchmarks.spec(env, image_size=cfg.image_size)
-        key_base = {"env": env, "spec": spec.to_dict(), "version": __version__}
-        metrics: dict[str, Any] = {"env": env}
-
-        done = [0]
-
-        def tick(n: int, exp=exp, done=done) -> None:
-            done[0] += n
-            if progress is not None:
-                progress(f"{exp}: collect", done[0], cfg.episodes)
-
-        collect_key = {**key_base, "stage": "collect", "episodes": cfg.episodes,
-                       "max_steps": cfg.max_steps, "seed": cfg.seed}
-        m, skipped = cached_stage(work / exp / "collect", collect_key,
-                                  _collect_stage(env, cfg, tick))
-        metrics["collect"] = m
-        stage_rows.append((exp, "collect", m["stage_seconds"], skipped))
-
-        gt_key = {**key_base, "stage": "gt", "grid": cfg.grid, "gamma": cfg.gamma}
-        m, skipped = cached_stage(work / exp / "gt", gt_key, _gt_stage(env, cfg, cfg.gamma))
-        metrics["gt"] = m
-        stage_rows.append((exp, "gt", m["stage_seconds"], skipped))
-
-        if exp == "anysafe" and cfg.hj_check:
-            try:
-                import hj_reachability  # noqa: F401
-            except ImportError:
-                metrics["hj"] = {"skipped": "hj_reachability not installed"}
-            else:
-                hj_key = {**key_base, "stage": "hj", "grid": cfg.grid}
-                m, skipped = cached_stage(work / exp / "hj", hj_key, _hj_stage(cfg))
-                metrics["hj"] = m
-                stage_rows.append((exp, "hj", m["stage_seconds"], skipped))
-
-        if exp == "anysafe":
-            wm_key = {**collect_key, "stage": "wm", "wm_preset": cfg.wm_preset,
-                      "wm_steps": cfg.wm_steps}
-            store = work / exp / "collect" / "store"
-            m, skipped = cached_stage(work / exp / "wm", wm_key, _wm_stage(cfg, store))
-            metrics["wm"] = m
-            stage_rows.append((exp, "wm", m["stage_seconds"], skipped))
-            import shutil
-
-            shutil.copyfile(work / exp / "wm" / "open_loop.png", out / f"{exp}_wm_open_loop.png")
-
-        # figures
-        with EpisodeStore.open(work / exp / "collect" / "store") as store:
-            longest = int(np.argmax(store.lengths))
-            frames = store.episode(longest, keys=["image"])["image"]
-        step = max(1, len(frames) // 16)
-        plot_frames(frames[::step][:16], out / f"{exp}_frames.png",
-                    title=f"{env}: a random-action episode ({len(frames)} frames)")
-        vf = load(work / exp / "gt")
-        plot_value_slices(
-            vf.grid.x.numpy(), vf.grid.y.numpy(), vf.grid.theta.numpy(), vf.V.cpu().numpy(),
-            out / f"{exp}_gt_value.png",
-            circles=[(c.cx, c.cy, c.r) for c in spec.failure_circles],
-            title=f"ground-truth V, {env}, γ = {cfg.gamma}",
-        )
-        report[exp.replace("-", "_")] = metrics
-
+        p = _Pipeline(work, exp, cfg, rows, progress)
+        (_anysafe if exp == "anysafe" else _latent_cbf)(p, spec, env)
+        report[exp.replace("-", "_")] = {"env": env, **p.metrics}
+        report.setdefault("figures", {})[exp] = _figures(p, spec, out)
+    bench_path = Path(bench) if bench is not None else work / "filter_speed.json"
+    if bench_path.is_file():
+        bench_data = _read_json(bench_path)
+        if isinstance(bench_data, dict) and "ms_per_call" in bench_data:
+            _bench_figure(bench_data, out / "filter_latency.png")
+            report["filter_speed"] = {"source": str(bench_path), **bench_data}
     report["stages"] = [
-        {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in stage_rows
+        {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows
     ]
+    report = _jsonable(report)
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True))
     (out / "report.md").write_text(_markdown(report, experiments))
     return report
 
 
+# ---------------------------------------------------------------------- figures
+def _copy(src: Path, dst: Path) -> str | None:
+    if src.is_file():
+        shutil.copyfile(src, dst)
+        return dst.name
+    return None
+
+
+def _figures(p: _Pipeline, spec, out: Path) -> dict[str, str]:
+    from latentshield.data import EpisodeStore
+    from latentshield.eval.plots import plot_frames, plot_value_slices
+    from latentshield.groundtruth import load
+
+    exp, cfg = p.exp, p.cfg
+    figs: dict[str, str] = {}
+    with EpisodeStore.open(p.folder("collect") / "store") as store:
+        longest = int(np.argmax(store.lengths))
+        frames = store.episode(longest, keys=["image"])["image"]
+    step = max(1, len(frames) // 16)
+    figs["frames"] = plot_frames(frames[::step][:16], out / f"{exp}_frames.png",
+                                 title=f"{spec.name}: a random-action episode "
+                                       f"({len(frames)} frames)").name
+    vf = load(p.folder("gt"))
+    figs["gt_value"] = plot_value_slices(
+        vf.grid.x.numpy(), vf.grid.y.numpy(), vf.grid.theta.numpy(), vf.V.cpu().numpy(),
+        out / f"{exp}_gt_value.png", circles=[(c.cx, c.cy, c.r) for c in spec.failure_circles],
+        title=f"ground-truth V, {spec.name}, γ = {cfg.gamma}").name
+    copies = {"wm_open_loop": "wm/open_loop.png"}
+    if exp == "anysafe":
+        copies |= {"projector_margin": "proj/run/margin_slices.png",
+                   "calibration": "calibrate/calibration.png",
+                   "value_cond": "value-cond/run/value_slices.png",
+                   "value_fixed": "value-fixed/run/value_slices.png"}
+    else:
+        copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
+                   "margin_gp": "margin-gp/run/margin_slices.png",
+                   "value_nogp": "value-nogp/run/value_slices.png",
+                   "value_gp": "value-gp/run/value_slices.png"}
+        filt = p.folder("filters")
+        if (filt / STAGE_FILE).is_file():
+            for src in sorted([*filt.glob("*.png"), *filt.glob("*.gif")]):
+                copies[f"filters_{src.stem}"] = f"filters/{src.name}"
+    for name, rel in copies.items():
+        suffix = Path(rel).suffix
+        got = _copy(p.work / exp / rel, out / f"{exp}_{name}{suffix}")
+        if got is not None:
+            figs[name] = got
+    return figs
+
+
+def _calibration_figure(rows: list[dict[str, Any]], path: Path, alpha: float) -> Path:
+    """anysafe Table III as a figure: ours (δ, pairs, recall, FPR) beside the paper's."""
+    from latentshield.eval.plots import _pyplot, _save
+
+    plt = _pyplot()
+    header = ["ε [m]", "δ", "pos. pairs", "recall", "FPR", "paper\nmin dist.",
+              "paper\nsafe rate"]
+    cells = []
+    for r in rows:
+        paper = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
+        if "error" in r:
+            ours = ["—", "—", "—", "—"]
+        else:
+            ours = [f"{r['delta']:.4f}", str(r["n_pairs"]), f"{r['recall']:.3f}",
+                    f"{r['fpr']:.3f}"]
+        cells.append([f"{r['radius']:.2f}", *ours, _fmt(paper.get("min_distance", "—")),
+                      _fmt(paper.get("safe_rate", "—"))])
+    fig, ax = plt.subplots(figsize=(9, 0.8 + 0.45 * (len(cells) + 1)))
+    ax.axis("off")
+    table = ax.table(cellText=cells, colLabels=header, loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(9)
+    table.scale(1, 1.6)
+    ax.set_title(f"calibration, α = {alpha} (anysafe Table III)", fontsize=10)
+    return _save(plt, fig, path)
+
+
+def _bench_figure(bench: dict[str, Any], path: Path) -> Path:
+    from latentshield.eval.plots import _pyplot, _save
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, cells in sorted(bench["ms_per_call"].items()):
+        ns = sorted(int(n) for n in cells)
+        ms = [cells[str(n)]["median"] if isinstance(cells[str(n)], dict) else cells[str(n)]
+              for n in ns]
+        ok = [(n, m) for n, m in zip(ns, ms, strict=True) if isinstance(m, int | float)]
+        if ok:
+            ax.plot(*zip(*ok, strict=True), marker="o", label=name)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("action samples")
+    ax.set_ylabel("ms per filter call (median)")
+    ax.set_title(f"sampled-CBF filter latency ({bench.get('device_name', bench.get('device'))})")
+    ax.legend(fontsize=7)
+    return _save(plt, fig, path)
+
+
+# ---------------------------------------------------------------------- the report
+#: anysafe Table III: minimum distance to the constraint and safe rate per calibration radius.
+PAPER_CALIBRATION = {0.3: {"min_distance": 0.377, "safe_rate": 0.908},
+                     0.4: {"min_distance": 0.477, "safe_rate": 0.880},
+                     0.5: {"min_distance": 0.569, "safe_rate": 0.924}}
+#: latent-cbf Table 8 (F1, smoothness mean ± std over 100 nominal trajectories).
+PAPER_MARGINS = {"classifier": (0.981, 1.2, 0.76), "gp": (0.991, 0.17, 0.065)}
+#: latent-cbf Table 1 / 9: (filter, value, α) → (override mean, std, safety rate).
+PAPER_FILTERS = {("least_restrictive", "nogp", None): (1.5, 1.1, 0.97),
+                 ("least_restrictive", "gp", None): (2.0, 1.3, 1.00),
+                 ("sampled_cbf", "nogp", 0.95): (1.3, 1.0, 0.97),
+                 ("sampled_cbf", "gp", 0.95): (1.1, 0.9, 1.00),
+                 ("sampled_cbf", "gp", 0.7): (1.3, 1.1, 1.00),
+                 ("none", "gp", None): (None, None, 0.41)}
+#: anysafe Table I rows: FPR, recall, precision, F1, balanced accuracy, safe rate.
+PAPER_VALUES = {"AnySafe": (0.082, 0.966, 0.977, 0.971, 0.942, 0.924),
+                "latent, fixed classifier": (0.041, 0.971, 0.988, 0.980, 0.965, 0.908)}
+
+
 def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value)
     if isinstance(value, float):
         return f"{value:.4g}" if math.isfinite(value) else str(value)
+    if value is None:
+        return "—"
     return str(value)
 
 
+def _num(m: dict[str, Any], key: str) -> str:
+    return _fmt(m.get(key)) if isinstance(m, dict) else "—"
+
+
 def _markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
+    cfg = report["config"]
     lines = [
         "# latentshield demo report",
         "",
-        f"Preset `{report['preset']}`, latentshield {report['version']}, "
-        f"seed {report['config']['seed']}. Stages that exist so far: data collection, ground "
-        "truth and its cross-check against hj_reachability, the world model.",
+        f"Profile (preset) `{report['preset']}` on `{report['device']}`, latentshield "
+        f"{report['version']}, seed {report['seed']} (every stage uses this seed; the "
+        f"nominal-policy test episodes use seed 1000 + seed). Numbers from the papers are from "
+        "their own setups (GPU, paper sizes); a tiny or quick profile is not expected to match "
+        "them. See docs/pipeline.md for the stages.",
         "",
         "## Stage times",
         "",
@@ -298,30 +958,151 @@ def _markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
                      f"{'yes' if row['cached'] else 'no'} |")
     for exp in experiments:
         m = report[exp.replace("-", "_")]
+        figs = report.get("figures", {}).get(exp, {})
         lines += ["", f"## {exp} ({m['env']})", ""]
-        c, g = m["collect"], m["gt"]
-        lines.append(f"- Random-action data: {c['episodes']} episodes, {c['steps']} steps.")
-        lines.append(
-            f"- Ground truth at {g['nx']}×{g['ny']}×{g['n_theta']}, γ = {_fmt(g['gamma'])}: "
-            f"{g['iterations']} sweeps, residual {_fmt(g['residual'])}, "
-            f"{_fmt(g['solve_seconds'])} s; unsafe fraction {_fmt(g['unsafe_fraction'])}."
-        )
-        if "hj" in m:
-            h = m["hj"]
-            if "iou" in h:
-                lines.append(f"- Unsafe-set IoU against hj_reachability (|x|, |y| ≤ 1): "
-                             f"{h['iou']:.4f} (hj solve {h['hj_seconds']:.1f} s).")
-            else:
-                lines.append(f"- hj_reachability cross-check skipped: {h['skipped']}.")
-        if "wm" in m:
-            w = m["wm"]
-            r2 = ", ".join(f"{k} {v:.3f}" for k, v in w["probe_r2"].items())
-            ol = ", ".join(f"{k}: {v:.4f}" for k, v in w["open_loop_mse"].items())
-            lines.append(f"- World model ({w['preset']} preset, {w['steps']} steps, "
-                         f"{w['train_seconds'] / 60:.1f} min): held-out reconstruction MSE "
-                         f"{w['recon_mse']:.4f}; open-loop MSE by horizon {ol}; "
-                         f"state-probe R² {r2}.")
-            lines += ["", f"![open loop]({exp}_wm_open_loop.png)"]
-        lines += ["", f"![frames]({exp}_frames.png)", "", f"![ground truth]({exp}_gt_value.png)"]
+        lines += _common_section(m)
+        if exp == "anysafe":
+            lines += _anysafe_section(m, cfg)
+        else:
+            lines += _latent_cbf_section(m, cfg)
+        lines += ["", "### Figures", ""]
+        for name, file in figs.items():
+            lines += [f"**{name}**", "", f"![{name}]({file})", ""]
+    if "filter_speed" in report:
+        fs = report["filter_speed"]
+        lines += ["", "## Filter latency", "",
+                  f"From `{fs['source']}` ({fs.get('device_name', fs.get('device'))}); the "
+                  "paper's Table 3 (A6000): model-free 0.33 / 0.32 / 1.85 / 3.96 / 9.60 ms at "
+                  "10 / 30 / 50 / 3,800 / 7,600 samples.", "", "![latency](filter_latency.png)"]
     lines.append("")
     return "\n".join(lines)
+
+
+def _common_section(m: dict[str, Any]) -> list[str]:
+    lines = []
+    c, g = m["collect"], m["gt"]
+    lines.append(f"- Random-action data: {c['episodes']} episodes, {c['steps']} steps.")
+    lines.append(
+        f"- Ground truth at {g['nx']}×{g['ny']}×{g['n_theta']}, γ = {_fmt(g['gamma'])}: "
+        f"{g['iterations']} sweeps, residual {_fmt(g['residual'])}, "
+        f"{_fmt(g['solve_seconds'])} s; unsafe fraction {_fmt(g['unsafe_fraction'])}."
+    )
+    if "hj" in m:
+        h = m["hj"]
+        if "iou" in h:
+            lines.append(f"- Unsafe-set IoU against hj_reachability (|x|, |y| ≤ 1): "
+                         f"{h['iou']:.4f} (hj solve {h['hj_seconds']:.1f} s).")
+        else:
+            lines.append(f"- hj_reachability cross-check skipped: {h['skipped']}.")
+    for key, label in (("demos", "MPPI demonstrations"), ("rollouts", "checkpoint rollouts"),
+                       ("merge", "merged world-model data")):
+        if key in m:
+            lines.append(f"- {label}: {m[key].get('episodes')} episodes, "
+                         f"{m[key].get('steps')} steps.")
+    if "policy" in m:
+        pol = m["policy"]
+        loss = pol.get("last_log", {}).get("policy/loss")
+        lines.append(f"- Diffusion policy ({pol['preset']} preset, {pol['steps']} steps, "
+                     f"checkpoints {pol['checkpoints']}): last logged loss {_fmt(loss)}.")
+    if "nominal" in m:
+        n = m["nominal"]
+        lines.append(f"- Unfiltered nominal policy, {n['episodes']} episodes: safe rate "
+                     f"{_fmt(n['safe_rate'])}, goal rate {_fmt(n['goal_rate'])} (paper: 41 % "
+                     "safe).")
+    if "wm" in m:
+        w = m["wm"]
+        r2 = ", ".join(f"{k} {v:.3f}" for k, v in w["probe_r2"].items())
+        ol = ", ".join(f"{k}: {v:.4f}" for k, v in w["open_loop_mse"].items())
+        lines.append(f"- World model ({w['preset']} preset, {w['steps']} steps, "
+                     f"{w['train_seconds'] / 60:.1f} min): held-out reconstruction MSE "
+                     f"{w['recon_mse']:.4f}; open-loop MSE by horizon {ol}; "
+                     f"state-probe R² {r2}.")
+    return lines
+
+
+def _value_table(rows: list[tuple[str, Any, str]]) -> list[str]:
+    lines = ["", "| value run | FPR ↓ | recall ↑ | precision ↑ | F1 ↑ | bal. acc ↑ | AUROC | "
+             "safe rate ↑ |", "|---|---|---|---|---|---|---|---|"]
+    for name, v, paper in rows:
+        if not isinstance(v, dict) or "grid" not in v:
+            continue
+        gr = v["grid"]
+        lines.append(f"| {name} (ours) | {_num(gr, 'fpr')} | {_num(gr, 'recall')} | "
+                     f"{_num(gr, 'precision')} | {_num(gr, 'f1')} | "
+                     f"{_num(gr, 'balanced_accuracy')} | {_num(gr, 'auroc')} | "
+                     f"{_num(v, 'safe_rate')} |")
+        if paper in PAPER_VALUES:
+            fpr, rec, prec, f1, bal, safe = PAPER_VALUES[paper]
+            lines.append(f"| paper: {paper} | {fpr} | {rec} | {prec} | {f1} | {bal} | — | "
+                         f"{safe} |")
+    lines += ["", "Safe is the positive class (`reach.evaluate`): FPR = unsafe states judged "
+              "safe; safe rate = π_safe's rollouts from ground-truth-safe starts that never fail."]
+    return lines
+
+
+def _anysafe_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
+    lines = []
+    proj = m.get("proj", {})
+    lines.append(f"- Failure projector ({proj.get('preset')} preset, {proj.get('steps')} "
+                 f"steps): held-out pair MSE {_num(proj, 'pair_mse')} (train "
+                 f"{_num(proj, 'train_pair_mse')}).")
+    cal = m.get("calibrate", {})
+    lines += ["", f"### Calibration (anysafe Table III), α = {cal.get('alpha')}", "",
+              "| ε [m] | δ | positive pairs | recall | FPR | paper min distance | "
+              "paper safe rate |", "|---|---|---|---|---|---|---|"]
+    for r in cal.get("rows", []):
+        paper = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
+        if "error" in r:
+            ours = f"— | — | — | — (not calibrated: {r['error']})"
+        else:
+            ours = (f"{_fmt(r['delta'])} | {r['n_pairs']} | {_fmt(r['recall'])} | "
+                    f"{_fmt(r['fpr'])}")
+        lines.append(f"| {r['radius']} | {ours} | {_fmt(paper.get('min_distance'))} | "
+                     f"{_fmt(paper.get('safe_rate'))} |")
+    lines += ["", "Recall and FPR are measured on the held-out test half of the world model's "
+              "held-out episodes (pairs of frames from different episodes). The paper's "
+              "columns are closed-loop minimum distances and safe rates of its filter with "
+              "each δ; the demo's value runs use the nominal δ of the constraint radius."]
+    lines += ["", "### Value functions against ground truth (anysafe Table I)"]
+    lines += _value_table([("conditioned (AnySafe)", m.get("value-cond"), "AnySafe"),
+                           ("fixed constraint (0, 0)", m.get("value-fixed"),
+                            "latent, fixed classifier")])
+    return lines
+
+
+def _latent_cbf_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
+    lines = ["", "### Margins on nominal-policy trajectories (latent-cbf Table 8)", "",
+             "| margin | F1 (ours) | F1 (paper) | smoothness max_t Δℓ (ours) | smoothness "
+             "(paper) |", "|---|---|---|---|---|"]
+    for kind, name in (("classifier", "classifier (NoGP)"), ("gp", "gradient penalty (GP)")):
+        mm = m.get(f"margin-{kind}", {})
+        f1, s, sd = PAPER_MARGINS[kind]
+        lines.append(f"| {name} | {_num(mm, 'f1')} | {f1} | {_num(mm, 'smoothness_mean')} ± "
+                     f"{_num(mm, 'smoothness_std')} | {s} ± {sd} |")
+    lines += ["", "### Value functions against ground truth"]
+    lines += _value_table([("GP margin, nominal mixing", m.get("value-gp"), ""),
+                           ("NoGP margin, nominal mixing", m.get("value-nogp"), "")])
+    lines += ["", "### Closed-loop filtering (latent-cbf Table 1 / 9)", ""]
+    filt = m.get("filters", {})
+    if "skipped" in filt:
+        lines.append(f"Skipped: {filt['skipped']}.")
+        return lines
+    lines += ["| filter | margin | α | avg override abs(Δa) [rad/s] (ours) | safety rate (ours) "
+              "| goal rate | intervention rate | latency ms | override (paper) | safety rate "
+              "(paper) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in filt.get("rows", []):
+        alpha = row.get("alpha")
+        paper = PAPER_FILTERS.get((row.get("filter"), row.get("value"), alpha),
+                                  (None, None, None))
+        none = row.get("filter") == "none"
+        ours_o = "—" if none else (f"{_fmt(row.get('override_mean'))} ± "
+                                   f"{_fmt(row.get('override_std'))}")
+        paper_o = f"{paper[0]} ± {paper[1]}" if paper[0] is not None else "—"
+        lines.append(f"| {row.get('filter')} | {'—' if none else row.get('value')} | "
+                     f"{_fmt(alpha)} | {ours_o} | {_fmt(row.get('safety_rate'))} | "
+                     f"{_fmt(row.get('goal_rate'))} | {_fmt(row.get('intervention_rate'))} | "
+                     f"{_fmt(row.get('latency_ms'))} | {paper_o} | {_fmt(paper[2])} |")
+    lines += ["", f"{filt.get('episodes_per_row')} episodes per row from the nominal policy's "
+              f"start box (seed {filt.get('seed')}; every row sees the same starts and goals), "
+              f"ε = {filt.get('eps')}. Override = ‖a_exec − a_nom‖ over intervened steps."]
+    return lines

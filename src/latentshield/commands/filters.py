@@ -1,0 +1,258 @@
+"""CLI commands of the filters stage: ``eval-filter`` and ``bench-filter``.
+
+Registered on the ``latentshield`` group by ``main.add_command`` in ``latentshield.cli``.
+
+* ``eval-filter``: closed-loop episodes of the true simulator with a nominal policy filtered by
+  each requested filter (`latentshield.filters.evaluate`); writes OUT/metrics.json,
+  OUT/trajectories.png and OUT/episode.gif.
+* ``bench-filter``: sampled-CBF latency against the number of action samples
+  (`latentshield.filters.bench`); writes a JSON file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+__all__ = ["COMMANDS", "bench_filter_command", "eval_filter_command"]
+
+OUT_DIR = click.Path(file_okay=False, path_type=Path)
+
+
+def _errors():
+    from latentshield.checkpoint import CheckpointError
+
+    return (CheckpointError, FileExistsError, TypeError, ValueError, KeyError)
+
+
+def _message(err: Exception) -> str:
+    return str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+
+
+def _split(text: str) -> list[str]:
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
+def _filter_names(text: str) -> list[str]:
+    from latentshield.filters.evaluate import FILTER_NAMES
+
+    names = _split(text)
+    if not names:
+        raise click.BadParameter("give at least one filter", param_hint="--filters")
+    for name in names:
+        if name not in FILTER_NAMES:
+            raise click.BadParameter(f"unknown filter {name!r}; valid filters are "
+                                     f"{', '.join(FILTER_NAMES)}", param_hint="--filters")
+    if len(set(names)) != len(names):
+        raise click.BadParameter(f"filters must be distinct, got {text!r}",
+                                 param_hint="--filters")
+    return names
+
+
+def _alphas(text: str) -> tuple[float, ...]:
+    from latentshield.filters.evaluate import parse_alphas
+
+    try:
+        values = [float(v) for v in _split(text)]
+    except ValueError:
+        raise click.BadParameter(f"must be comma-separated numbers, got {text!r}",
+                                 param_hint="--alphas") from None
+    for a in values:
+        if not math.isfinite(a) or not 0.0 < a <= 1.0:
+            raise click.BadParameter(f"each alpha must be in (0, 1], got {a:g}",
+                                     param_hint="--alphas")
+    try:
+        return parse_alphas(values)
+    except ValueError as err:
+        raise click.BadParameter(str(err), param_hint="--alphas") from None
+
+
+def _ints(text: str, hint: str) -> list[int]:
+    try:
+        values = [int(v) for v in _split(text)]
+    except ValueError:
+        raise click.BadParameter(f"must be comma-separated integers, got {text!r}",
+                                 param_hint=hint) from None
+    if not values or min(values) < 1:
+        raise click.BadParameter(f"must be positive integers, got {text!r}", param_hint=hint)
+    return values
+
+
+def _gif_row(names: list[str]) -> str:
+    """The row the GIF shows: the first CBF row, else lr, else the first row."""
+    for name in names:
+        if name.startswith("cbf"):
+            return name
+    return "lr" if "lr" in names else names[0]
+
+
+@click.command("eval-filter")
+@click.option("--env", "env_name", default="dubins-gap", show_default=True,
+              help="Benchmark name; must be the one the value run was trained on.")
+@click.option("--value", "value_path", type=click.Path(path_type=Path), required=True,
+              help="Value run folder (train-value): world model, margin, critic, actor.")
+@click.option("--policy", default="mppi", show_default=True,
+              help="Nominal policy: mppi, random, or a trained diffusion policy's run folder.")
+@click.option("--filters", "filter_list", default="none,lr,cbf", show_default=True,
+              help="Comma-separated rows: none, lr (least-restrictive), cbf (model-free sampled "
+                   "CBF, one row per alpha), cbf_mb (model-based sampled CBF, per alpha).")
+@click.option("--alphas", "alpha_list", default="0.7,0.85,0.95", show_default=True,
+              help="Comma-separated CBF rates α in (0, 1].")
+@click.option("--eps", type=float, default=0.1, show_default=True,
+              help="ε of the least-restrictive test Q ≥ ε and of the CBF test.")
+@click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Episodes per filter row (the same starts for every row).")
+@click.option("--seed", type=click.IntRange(min=0), default=1000, show_default=True,
+              help="Episode seeds as in collect / eval-policy (default as eval-policy's, not "
+                   "the demonstrations' 0).")
+@click.option("--max-steps", type=click.IntRange(min=1), default=None,
+              help="Steps after which an episode is truncated (default: the spec's).")
+@click.option("--ood", is_flag=True,
+              help="Start anywhere in the state space instead of the policy's start box.")
+@click.option("--precision", type=click.Choice(["float32", "bfloat16"]), default="float32",
+              show_default=True,
+              help="bfloat16: model-free CBF through a bf16 split critic confirmed in float32 "
+                   "near the threshold; model-based under bf16 autocast.")
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
+@click.option("--out", type=OUT_DIR, required=True,
+              help="Folder for metrics.json, trajectories.png and episode.gif.")
+@click.option("--gif/--no-gif", default=True, show_default=True, help="Write OUT/episode.gif.")
+def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_list: str,
+                        alpha_list: str, eps: float, episodes: int, seed: int,
+                        max_steps: int | None, ood: bool, precision: str, device: str,
+                        out: Path, gif: bool) -> None:
+    """Evaluate safety filters in closed loop on the true simulator."""
+    from latentshield.cli import _echo_json, progress_bar
+
+    names = _filter_names(filter_list)
+    alphas = _alphas(alpha_list) if any(n.startswith("cbf") for n in names) else ()
+    if not math.isfinite(eps):
+        raise click.BadParameter(f"must be finite, got {eps}", param_hint="--eps")
+    if not value_path.exists():
+        raise click.BadParameter(f"value run {str(value_path)!r} does not exist",
+                                 param_hint="--value")
+    from latentshield.benchmarks import registry
+    from latentshield.reach.run import load_value_run, read_value_config
+
+    if env_name not in registry.names():
+        raise click.BadParameter(f"unknown benchmark {env_name!r}; valid names are "
+                                 f"{registry.names()}", param_hint="--env")
+    try:
+        record = read_value_config(value_path)
+    except _errors() as err:
+        raise click.ClickException(f"--value: {_message(err)}") from None
+    trained_on = (record.get("spec") or {}).get("name")
+    if trained_on is not None and trained_on != env_name:
+        raise click.BadParameter(f"the value run {str(value_path)!r} was trained on "
+                                 f"{trained_on!r}, not {env_name!r}", param_hint="--env")
+
+    from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
+    from latentshield.filters.evaluate import evaluate_filters, standard_filters
+    from latentshield.policies.diffusion import ood_start
+
+    try:
+        run = load_value_run(value_path, device)
+        rows = standard_filters(run, names, alphas=alphas, eps=eps,
+                                precision=precision)
+        overrides = ood_start(env_name) if ood else None
+        with progress_bar(episodes * len(rows), "eval-filter", "episode") as bar:
+            results = evaluate_filters(env_name, run, policy, rows, episodes, seed,
+                                       max_steps=max_steps, progress=bar,
+                                       env_overrides=overrides, device=device)
+    except _errors() as err:
+        raise click.ClickException(_message(err)) from None
+
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {
+        "filters": results["filters"],
+        "config": {"env": env_name, "filters": names, "rows": list(rows), "alphas": list(alphas),
+                   "eps": eps, "episodes": episodes, "seed": seed,
+                   "max_steps": results["max_steps"], "ood": ood, "precision": precision,
+                   "device": device, "env_overrides": results["env_overrides"],
+                   "action_scale": results["action_scale"], "spec": results["spec"]},
+        "value_run": str(value_path),
+        "policy": policy,
+        "episodes": results["episodes"],
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    plot_filter_trajectories(results["spec"], results, out / "trajectories.png",
+                             title=f"{env_name}, nominal {policy}, ε = {eps:g}")
+    files = {"metrics": str(out / "metrics.json"), "trajectories": str(out / "trajectories.png")}
+    if gif:
+        row = _gif_row(list(rows))
+        ep = results["trajectories"][row][0]
+        write_filter_gif(ep["states"], results["spec"], out / "episode.gif",
+                         goal=ep["goal"], intervened=ep["intervened"], failure=ep["failure"],
+                         title=row)
+        files["gif"] = str(out / "episode.gif")
+    summary = {name: {k: m[k] for k in ("safety_rate", "goal_rate", "stall_rate",
+                                          "intervention_rate", "override_mean", "latency_ms")}
+               for name, m in results["filters"].items()}
+    _echo_json({"out": str(out), "files": files, "filters": summary})
+
+
+@click.command("bench-filter")
+@click.option("--samples", "sample_list", default="10,30,50,3800,7600", show_default=True,
+              help="Comma-separated sample counts (multiples of 19 use the Table 10 sampler).")
+@click.option("--action-dim", type=click.IntRange(min=1), default=7, show_default=True)
+@click.option("--device", default="cpu", show_default=True, help="cpu or cuda.")
+@click.option("--precision", type=click.Choice(["float32", "bfloat16", "both"]),
+              default="both", show_default=True)
+@click.option("--repeats", type=click.IntRange(min=1), default=15, show_default=True,
+              help="Timed filter calls per cell.")
+@click.option("--warmup", type=click.IntRange(min=0), default=3, show_default=True)
+@click.option("--kinds", "kind_list", default="model_free,model_based", show_default=True,
+              help="Comma-separated: model_free, model_based.")
+@click.option("--chunk", type=click.IntRange(min=1), default=1024, show_default=True,
+              help="Model-based imagination chunk size.")
+@click.option("--band", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="Float32 re-check band of the bf16 split critic (0: pure bf16).")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="torch CPU threads (default: torch's).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--feature-dim", type=click.IntRange(min=2), default=544, hidden=True)
+@click.option("--hidden", "hidden_list", default="512,512,512", hidden=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="JSON file to write.")
+def bench_filter_command(sample_list: str, action_dim: int, device: str, precision: str,
+                         repeats: int, warmup: int, kind_list: str, chunk: int, band: float,
+                         threads: int | None, seed: int, feature_dim: int, hidden_list: str,
+                         out: Path) -> None:
+    """Time sampled-CBF filter calls against the number of action samples."""
+    from latentshield.cli import _echo_json, progress_bar
+
+    samples = _ints(sample_list, "--samples")
+    hidden = _ints(hidden_list, "--hidden")
+    kinds = _split(kind_list)
+    import torch
+
+    from latentshield.filters.bench import KINDS, bench_filter, n_cells
+
+    bad = [k for k in kinds if k not in KINDS]
+    if bad or not kinds:
+        raise click.BadParameter(f"kinds must be among {', '.join(KINDS)}, got {kind_list!r}",
+                                 param_hint="--kinds")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise click.BadParameter("CUDA is not available here", param_hint="--device")
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        with progress_bar(n_cells(len(samples), precision, kinds), "bench-filter",
+                          "cell") as bar:
+            result = bench_filter(samples, action_dim, device, precision, repeats,
+                                  warmup=warmup, chunk_size=chunk, kinds=kinds,
+                                  feature_dim=feature_dim, hidden=hidden, seed=seed,
+                                  band=band, progress=bar)
+    except (RuntimeError, ValueError) as err:
+        raise click.ClickException(str(err)) from None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    _echo_json({"out": str(out), "device": result["device"], "threads": result["threads"],
+                "rows": [{k: r[k] for k in ("kind", "critic", "samples", "precision",
+                                            "median_ms", "p95_ms")} for r in result["rows"]]})
+
+
+COMMANDS = (eval_filter_command, bench_filter_command)

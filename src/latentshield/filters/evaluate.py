@@ -1,0 +1,416 @@
+"""Closed-loop evaluation of safety filters on the true simulator.
+
+`evaluate_filters` runs, for every filter, the same `episodes` episodes of a benchmark: episode
+i starts from the env seed and nominal-policy seed ``episode_seeds(seed, i)`` of
+`latentshield.data.collect` (the seeds `collect` and ``eval-policy`` use, so the ``none`` row
+reproduces an unfiltered ``eval-policy`` run with the same seed, start box and step limit). Each
+step the nominal policy acts on the observation (``policy.act(obs, info)`` for a privileged
+policy such as MPPI), the filter turns that nominal into the executed action, and the env steps
+with the executed action. Every filter row therefore sees the same starts, goals and nominal
+random streams, and rows are comparable episode by episode (until their trajectories diverge).
+
+Definitions (per episode, the same as `latentshield.policies.diffusion.rollout_metrics`):
+
+* safe: the state never entered the failure set, the initial state included;
+* goal reached: the episode terminated at the goal (``termination == "goal_reached"``);
+* stalled: the episode ran to the step limit (truncated) without ever failing — it neither
+  reached the goal nor failed (on a benchmark without a goal every safe, full-length episode
+  is stalled);
+* an intervention: a step whose executed action differs from the nominal action
+  (`FilterInfo.intervened`); its override |Δa| = ‖a_exec − a_nom‖₂ in physical units, i.e. the
+  normalised difference times ``spec.max_turn_rate`` (rad/s for the Dubins car);
+* latency: `FilterInfo.latency_ms`, wall time of one filter call (posterior update included).
+
+Metrics per filter row: ``safety_rate``, ``goal_rate``, ``safe_goal_rate``, ``stall_rate``,
+``out_of_bounds_rate`` (fractions of episodes); ``mean_steps``; ``override_mean`` /
+``override_std`` (rad/s, over intervened steps only; 0.0 / 0.0 when the filter never
+intervened); ``interventions`` (mean intervened steps per episode); ``intervention_rate``
+(intervened steps / all steps); ``fallback_rate`` (steps where the safety policy's action was
+executed because the nominal, or every sample, failed the filter's test); ``latency_ms`` /
+``latency_p95_ms`` (median / 95th percentile per-step filter latency, milliseconds);
+``episodes``.
+
+`standard_filters` builds the usual rows from a value run: ``none``; ``lr`` (least-restrictive,
+Q(z, a_nom) ≥ ε); ``cbf`` (model-free sampled CBF, one row ``cbf_a<α>`` per α); ``cbf_mb``
+(model-based sampled CBF, rows ``cbf_mb_a<α>``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from latentshield.benchmarks import registry
+from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.data.collect import _termination, episode_seeds
+from latentshield.filters.base import SafetyFilter
+from latentshield.filters.least_restrictive import LeastRestrictiveFilter
+from latentshield.filters.passthrough import NoFilter
+from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilter
+from latentshield.filters.samplers import GridSampler, InterpolationSampler
+
+__all__ = ["FILTER_NAMES", "FilterFactory", "default_sampler", "evaluate_filters",
+           "evaluation_spec", "filter_metrics", "nominal_policy", "parse_alphas",
+           "row_name", "standard_filters"]
+
+#: A zero-argument callable returning a fresh `SafetyFilter` (or a filter itself).
+FilterFactory = Callable[[], SafetyFilter]
+#: The filter names `standard_filters` accepts.
+FILTER_NAMES = ("none", "lr", "cbf", "cbf_mb")
+PRECISIONS = ("float32", "bfloat16")
+
+
+# ---------------------------------------------------------------------- the standard rows
+def parse_alphas(alphas: Sequence[float]) -> tuple[float, ...]:
+    """Check CBF rates α: each a number in (0, 1], no repeats. → a tuple of floats."""
+    out = []
+    for a in alphas:
+        if isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 < a <= 1.0:
+            raise ValueError(f"alpha must be a number in (0, 1], got {a!r}")
+        out.append(float(a))
+    if not out:
+        raise ValueError("give at least one alpha")
+    if len(set(out)) != len(out):
+        raise ValueError(f"alphas must be distinct, got {out}")
+    return tuple(out)
+
+
+def row_name(name: str, alpha: float | None = None) -> str:
+    """The row name of filter `name` at rate `alpha`: ``cbf_a0.7``, ``cbf_mb_a1``, ``lr``."""
+    return name if alpha is None else f"{name}_a{alpha:g}"
+
+
+def default_sampler(action_dim: int):
+    """The candidate actions of a sampled filter for A-D actions.
+
+    A = 1: `GridSampler(1, 25)` (25 + 2 samples, latent-cbf-paper §9.7); A ≥ 6: the paper's
+    Table 10 `InterpolationSampler` (7,600 samples); 2 ≤ A ≤ 5: a grid of ⌊1000^(1/A)⌋ points
+    per dimension (at most ~1,000 samples).
+    """
+    if action_dim == 1:
+        return GridSampler(1, 25)
+    if action_dim >= 6:
+        return InterpolationSampler.table10(action_dim=action_dim)
+    points = max(2, int(math.floor(1000 ** (1.0 / action_dim) + 1e-9)))
+    return GridSampler(action_dim, points)
+
+
+def _constraint_of(value_run: Any, constraint: Any) -> torch.Tensor | None:
+    """The (C,) constraint embedding the latent filters get, or None."""
+    c = value_run.constraint if constraint is None else constraint
+    needs = int(getattr(value_run.critic, "constraint_dim", 0))
+    if not needs:
+        return None
+    if c is None:
+        raise ValueError(f"value run {value_run.path} is constraint-conditioned "
+                         f"({needs}-d constraint) but records no fixed constraint; give one")
+    c = torch.as_tensor(c, dtype=torch.float32).reshape(-1)
+    if c.numel() != needs:
+        raise ValueError(f"the constraint must have {needs} values, got {c.numel()}")
+    return c
+
+
+def standard_filters(value_run: Any, names: Sequence[str], *,
+                     alphas: Sequence[float] = (0.7, 0.85, 0.95), eps: float = 0.1,
+                     precision: str = "float32", band: float = 0.02,
+                     chunk_size: int | None = 1024, constraint: Any = None,
+                     sampler: Any = None) -> dict[str, FilterFactory]:
+    """Filter rows (name → factory) of `names` ⊆ `FILTER_NAMES`, in the order given.
+
+    value_run: a `latentshield.reach.run.ValueRun` (world model, critic, safety actor and its
+    fixed constraint, which is passed to the latent filters when the critic is conditioned).
+    eps: ε of the least-restrictive test Q(z, a_nom) ≥ ε and of the CBF test
+    Q(z, a) − ε ≥ α(V(z) − ε); alphas: the CBF rates, each in (0, 1], one row per α for
+    ``cbf`` and ``cbf_mb``; sampler: the CBF candidates (default `default_sampler`).
+    precision "bfloat16": the model-free CBF scores through a bfloat16 `SplitCritic` screened
+    in float32 within `band` of the threshold (`latentshield.filters.split.fast_cbf_filter`),
+    the model-based one under bfloat16 autocast. chunk_size: model-based imagination chunk.
+    """
+    names = list(names)
+    unknown = [n for n in names if n not in FILTER_NAMES]
+    if unknown or not names:
+        raise ValueError(f"unknown filter name(s) {unknown}; valid names are "
+                         f"{list(FILTER_NAMES)}" if unknown else "give at least one filter")
+    if len(set(names)) != len(names):
+        raise ValueError(f"filter names must be distinct, got {names}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    if not isinstance(eps, int | float) or not math.isfinite(eps):
+        raise ValueError(f"eps must be a finite number, got {eps!r}")
+    rates = parse_alphas(alphas) if any(n.startswith("cbf") for n in names) else ()
+    wm, critic, actor = value_run.world_model, value_run.critic, value_run.actor
+    action_dim = int(wm.action_dim)
+    c = _constraint_of(value_run, constraint) if names != ["none"] else None
+    autocast = torch.bfloat16 if precision == "bfloat16" else None
+
+    def candidates():
+        return sampler if sampler is not None else default_sampler(action_dim)
+
+    rows: dict[str, FilterFactory] = {}
+    for name in names:
+        if name == "none":
+            rows[name] = lambda: NoFilter(action_dim)
+        elif name == "lr":
+            rows[name] = lambda: LeastRestrictiveFilter(wm, critic, actor, eps=float(eps),
+                                                        constraint=c)
+        elif name == "cbf":
+            for alpha in rates:
+                if precision == "bfloat16":
+                    from latentshield.filters.split import fast_cbf_filter
+
+                    def make(alpha: float = alpha) -> SafetyFilter:
+                        return fast_cbf_filter(wm, critic, actor, eps=float(eps), alpha=alpha,
+                                               sampler=candidates(), band=band, constraint=c)
+                else:
+                    def make(alpha: float = alpha) -> SafetyFilter:
+                        return SampledCBFFilter(wm, critic, actor, eps=float(eps), alpha=alpha,
+                                                sampler=candidates(), constraint=c)
+                rows[row_name(name, alpha)] = make
+        else:  # cbf_mb
+            for alpha in rates:
+                def make_mb(alpha: float = alpha) -> SafetyFilter:
+                    return ModelBasedCBFFilter(wm, critic, actor, eps=float(eps), alpha=alpha,
+                                               sampler=candidates(), chunk_size=chunk_size,
+                                               autocast=autocast, constraint=c)
+                rows[row_name(name, alpha)] = make_mb
+    return rows
+
+
+# ---------------------------------------------------------------------- env and policy
+def nominal_policy(name: str, spec: DubinsSpec, action_space: Any, *,
+                   device: str | torch.device = "cpu") -> Any:
+    """The nominal policy called `name`: ``mppi`` (planning on `spec`'s dynamics), ``random``,
+    or a trained diffusion policy's run / checkpoint folder (optionally ``diffusion:RUN``)."""
+    from latentshield.data.policies import make_policy, policy_names
+
+    if name == "mppi":
+        from latentshield.policies.mppi import MPPIPolicy
+
+        return MPPIPolicy(spec=spec, action_space=action_space)
+    if name in policy_names():
+        return make_policy(name, action_space)
+    from latentshield.policies.diffusion.policy import load_diffusion_policy
+
+    path = name.removeprefix("diffusion:")
+    return load_diffusion_policy(path, device=device)
+
+
+def _base_spec(env_name: str, value_run: Any) -> DubinsSpec:
+    default = registry.spec(env_name)  # KeyError naming the valid benchmarks
+    if value_run is None:
+        return default
+    recorded = value_run.spec
+    if recorded is None:
+        return default.replace(image_size=int(value_run.world_model.image_size))
+    try:
+        spec = DubinsSpec.from_dict(recorded)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"value run {value_run.path}: bad recorded spec: {err}") from None
+    if spec.name != env_name:
+        raise ValueError(f"value run {value_run.path} was trained on {spec.name!r}, not "
+                         f"{env_name!r}")
+    return spec
+
+
+def evaluation_spec(env_name: str, value_run: Any = None, policy: Any = None, *,
+                    env_overrides: Mapping[str, Any] | None = None,
+                    max_steps: int | None = None) -> tuple[DubinsSpec, dict[str, Any]]:
+    """(the spec episodes run on, the overrides applied to the value run's recorded spec).
+
+    Base: the value run's recorded benchmark spec (its name must be `env_name`), else the
+    registered spec at the world model's image size. On top, key by key: the policy's
+    ``default_env_overrides`` (e.g. the demonstrations' start box), then `env_overrides`, then
+    ``max_steps``. The image size must stay the world model's.
+    """
+    base = _base_spec(env_name, value_run)
+    overrides = dict(getattr(policy, "default_env_overrides", None) or {})
+    overrides.update(env_overrides or {})
+    if max_steps is not None:
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        overrides["max_steps"] = max_steps
+    spec = base.replace(**overrides) if overrides else base
+    if value_run is not None and spec.image_size != int(value_run.world_model.image_size):
+        raise ValueError(f"the episodes would render {spec.image_size}² images but the value "
+                         f"run's world model reads {value_run.world_model.image_size}² (check "
+                         "the policy's image size)")
+    return spec, overrides
+
+
+def _make_env(env_name: str, spec: DubinsSpec):
+    default = registry.spec(env_name)
+    diff = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
+            if getattr(spec, f.name) != getattr(default, f.name)}
+    env = registry.make(env_name, **diff)
+    assert env.spec_ == spec
+    return env
+
+
+# ---------------------------------------------------------------------- one episode
+def _run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_seed: int,
+                 scale: float) -> dict[str, Any]:
+    act = policy.act if getattr(policy, "needs_info", False) else None
+    a_dim = int(env.action_space.shape[0])
+    policy.reset(policy_seed)
+    obs, info = env.reset(seed=env_seed)
+    filt.reset(obs)
+    states, failure = [info["state"]], [bool(info["failure"])]
+    goal = info.get("goal")
+    nominal, executed, intervened, override, latency, fallback = [], [], [], [], [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        raw = policy(obs) if act is None else act(obs, info)
+        nom = np.asarray(raw, dtype=np.float32)
+        if nom.size == a_dim:
+            nom = nom.reshape(a_dim)
+        action, finfo = filt(obs, nom)
+        obs, _, terminated, truncated, info = env.step(action)
+        states.append(info["state"])
+        failure.append(bool(info["failure"]))
+        nominal.append(finfo.nominal)
+        executed.append(finfo.action)
+        intervened.append(finfo.intervened)
+        override.append(finfo.override * scale)
+        latency.append(finfo.latency_ms)
+        fallback.append(finfo.fallback)
+    termination = _termination(bool(terminated), bool(truncated), info)
+    safe = not any(failure)
+    return {
+        "env_seed": env_seed,
+        "policy_seed": policy_seed,
+        "states": np.asarray(states, dtype=np.float64),
+        "goal": None if goal is None else np.asarray(goal, dtype=np.float64),
+        "nominal": np.asarray(nominal, dtype=np.float32).reshape(-1, a_dim),
+        "actions": np.asarray(executed, dtype=np.float32).reshape(-1, a_dim),
+        "intervened": np.asarray(intervened, dtype=bool),
+        "override": np.asarray(override, dtype=np.float64),
+        "latency_ms": np.asarray(latency, dtype=np.float64),
+        "fallback": np.asarray(fallback, dtype=bool),
+        "failure": np.asarray(failure, dtype=bool),
+        "safe": safe,
+        "goal_reached": termination == "goal_reached",
+        "stalled": termination == "max_steps" and safe,
+        "termination": termination,
+        "steps": len(executed),
+    }
+
+
+def _summary(ep: Mapping[str, Any]) -> dict[str, Any]:
+    return {"env_seed": ep["env_seed"], "policy_seed": ep["policy_seed"],
+            "initial_state": ep["states"][0].tolist(), "safe": ep["safe"],
+            "goal_reached": ep["goal_reached"], "stalled": ep["stalled"],
+            "termination": ep["termination"], "steps": ep["steps"],
+            "interventions": int(ep["intervened"].sum())}
+
+
+def filter_metrics(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The metrics of one filter row from its episode records (see the module docstring)."""
+    n = len(episodes)
+    if n == 0:
+        raise ValueError("no episodes to summarise")
+    safe = np.array([e["safe"] for e in episodes])
+    goal = np.array([e["goal_reached"] for e in episodes])
+    stalled = np.array([e["stalled"] for e in episodes])
+    oob = np.array([e["termination"] == "out_of_bounds" for e in episodes])
+    intervened = np.concatenate([e["intervened"] for e in episodes])
+    override = np.concatenate([e["override"] for e in episodes])[intervened]
+    latency = np.concatenate([e["latency_ms"] for e in episodes])
+    fallback = np.concatenate([e["fallback"] for e in episodes])
+    steps = int(intervened.size)
+    return {
+        "episodes": n,
+        "safety_rate": float(safe.mean()),
+        "goal_rate": float(goal.mean()),
+        "safe_goal_rate": float((safe & goal).mean()),
+        "stall_rate": float(stalled.mean()),
+        "out_of_bounds_rate": float(oob.mean()),
+        "mean_steps": float(np.mean([e["steps"] for e in episodes])),
+        "override_mean": float(override.mean()) if override.size else 0.0,
+        "override_std": float(override.std()) if override.size else 0.0,
+        "interventions": float(np.mean([e["intervened"].sum() for e in episodes])),
+        "intervention_rate": float(intervened.mean()) if steps else 0.0,
+        "fallback_rate": float(fallback.mean()) if steps else 0.0,
+        "latency_ms": float(np.median(latency)) if steps else None,
+        "latency_p95_ms": float(np.percentile(latency, 95)) if steps else None,
+    }
+
+
+# ---------------------------------------------------------------------- the evaluation
+def evaluate_filters(env_name: str, value_run: Any, policy: Any,
+                     filters: Mapping[str, FilterFactory | SafetyFilter], episodes: int,
+                     seed: int, max_steps: int | None = None,
+                     progress: Callable[[int], None] | None = None,
+                     record_trajectories: bool = True, *,
+                     env_overrides: Mapping[str, Any] | None = None,
+                     device: str | torch.device = "cpu") -> dict[str, Any]:
+    """Run every filter row for `episodes` closed-loop episodes of benchmark `env_name`.
+
+    value_run: the `ValueRun` whose spec and world model the episodes must match (None: the
+    registered spec, unchecked); policy: a policy object (``reset(seed)``, ``__call__(obs)`` or
+    ``act(obs, info)``) or a name for `nominal_policy` (loaded on `device`); filters: row name →
+    `FilterFactory` (called once per row; the filter is reset every episode) or a filter;
+    seed: episode i uses ``episode_seeds(seed, i)``; max_steps: step limit (default: the
+    spec's). `progress(1)` after every episode of every row.
+
+    → {"filters": {row: metrics}, "episodes": {row: [per-episode outcome]}, "trajectories":
+    {row: [per-episode arrays: states (T+1, 3), goal, nominal / actions (T, A), intervened
+    (T,), override (T,) rad/s, latency_ms (T,), fallback (T,), failure (T+1,), outcome]} (only
+    with `record_trajectories`), "spec" (the spec dict episodes ran on), "env", "env_overrides",
+    "seed", "max_steps", "policy" (its name), "action_scale" (physical units per normalised
+    action unit)}.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if not filters:
+        raise ValueError("give at least one filter")
+    base = _base_spec(env_name, value_run)
+    if isinstance(policy, str):
+        probe = _make_env(env_name, base)
+        policy = nominal_policy(policy, base, probe.action_space, device=device)
+    spec, overrides = evaluation_spec(env_name, value_run, policy, env_overrides=env_overrides,
+                                      max_steps=max_steps)
+    env = _make_env(env_name, spec)
+    a_dim = int(env.action_space.shape[0])
+    scale = float(spec.max_turn_rate)
+    seeds = [episode_seeds(seed, i) for i in range(episodes)]
+    metrics: dict[str, Any] = {}
+    outcomes: dict[str, list] = {}
+    trajectories: dict[str, list] = {}
+    for name, factory in filters.items():
+        filt = factory if isinstance(factory, SafetyFilter) else factory()
+        if not isinstance(filt, SafetyFilter):
+            raise TypeError(f"filter {name!r}: the factory returned {type(filt).__name__}, "
+                            "not a SafetyFilter")
+        if filt.action_dim != a_dim:
+            raise ValueError(f"filter {name!r} has action dim {filt.action_dim}, the env "
+                             f"{a_dim}")
+        records = []
+        for env_seed, policy_seed in seeds:
+            records.append(_run_episode(env, policy, filt, env_seed=env_seed,
+                                        policy_seed=policy_seed, scale=scale))
+            if progress is not None:
+                progress(1)
+        metrics[name] = filter_metrics(records)
+        outcomes[name] = [_summary(r) for r in records]
+        if record_trajectories:
+            trajectories[name] = records
+    out: dict[str, Any] = {
+        "filters": metrics,
+        "episodes": outcomes,
+        "spec": spec.to_dict(),
+        "env": env_name,
+        "env_overrides": {k: list(v) if isinstance(v, tuple) else v
+                          for k, v in overrides.items()},
+        "seed": int(seed),
+        "max_steps": int(spec.max_steps),
+        "policy": str(getattr(policy, "name", type(policy).__name__)),
+        "action_scale": scale,
+    }
+    if record_trajectories:
+        out["trajectories"] = trajectories
+    return out

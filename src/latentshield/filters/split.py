@@ -1,0 +1,231 @@
+"""`SplitCritic`: the same Q(f, a[, c]) with the critic's first layer split, for sampled filters.
+
+A sampled filter scores N candidate actions at ONE latent state: `QScorer` hands the critic the
+features (and constraint) as a stride-0 expanded view of one row. A critic whose network starts
+with ``Linear(cat([f, c], a))`` then recomputes the same W_x·[f, c] N times. `SplitCritic`
+computes the first layer as
+
+    h₁ = W_x·[f, c] + b  (once, one row)   +   W_a·a_i  (per sample),
+
+followed by the rest of the critic's network unchanged, which is the same function (to float32
+rounding, about 1e-6) and saves the (F + C) × H multiply-adds per sample of the widest layer.
+Rows whose features are not shared (a real batch, e.g. the model-based scorer's imagined states)
+take the ordinary path, so the wrapper is a drop-in `Critic` everywhere.
+
+``dtype=torch.bfloat16`` runs the layers between the first and the last Linear (hidden
+Linears, normalisations, activations) on bfloat16 copies; the split first layer, its
+normalisation and the scalar head stay float32, and so does the output. On CPUs with AMX that is
+~3x faster than float32 (about as fast as `torch.autocast`, with half its error), at an error of
+about 1e-2 in Q for |Q| ≤ 1 (measured: up to 6e-3 on a random paper-sized critic), which moves
+decisions that lie that close to a threshold. `ScreenedQScorer` removes that: it screens all
+samples with the fast critic and re-scores in float32 only those whose score lies within a band
+of the CBF threshold, so the filter's decision is the float32 one. `fast_cbf_filter` builds a
+`SampledCBFFilter` so. Call `SplitCritic.sync()` after the wrapped critic's weights change (the
+float32 path reads them live).
+
+It wraps critics shaped like `latentshield.reach.ddpg.Critic`: an ``nn.Sequential`` ``net``
+whose first module is an ``nn.Linear`` fed ``cat([features, constraint?, actions], -1)``, and a
+``constraint_dim`` attribute (0 when unconditioned).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import nn
+
+from latentshield.filters.admissibility import check_alpha_eps
+from latentshield.filters.base import ActionSampler, Actor, Critic, checked_q
+from latentshield.filters.sampled_cbf import SampledCBFFilter
+from latentshield.worldmodels.base import LatentState, WorldModel
+
+__all__ = ["ScreenedQScorer", "SplitCritic", "fast_cbf_filter"]
+
+
+def _shared_rows(t: torch.Tensor | None) -> bool:
+    """All rows of (B, D) are one row: a stride-0 expanded view, or B == 1 (None is shared)."""
+    return t is None or t.shape[0] == 1 or t.stride(0) == 0
+
+
+class SplitCritic(nn.Module):
+    """A `Critic` view of `critic` that computes its first layer once per shared latent state.
+
+    critic: has ``net`` (nn.Sequential starting with nn.Linear) and ``constraint_dim``;
+    action_dim: A, the trailing input columns of the first layer; dtype: None (float32, exact
+    up to rounding) or a reduced precision such as ``torch.bfloat16`` for the per-sample part.
+    """
+
+    def __init__(self, critic: nn.Module, action_dim: int, *,
+                 dtype: torch.dtype | None = None) -> None:
+        super().__init__()
+        net = getattr(critic, "net", None)
+        if not isinstance(net, nn.Sequential) or len(net) < 1 or not isinstance(net[0],
+                                                                              nn.Linear):
+            raise TypeError("SplitCritic needs a critic whose `net` is an nn.Sequential "
+                            "starting with nn.Linear")
+        if not isinstance(action_dim, int) or not 1 <= action_dim < net[0].in_features:
+            raise ValueError(f"action_dim must be an integer in [1, {net[0].in_features}), "
+                             f"got {action_dim!r}")
+        if dtype is not None and (not isinstance(dtype, torch.dtype)
+                                  or not dtype.is_floating_point):
+            raise ValueError(f"dtype must be a floating torch.dtype or None, got {dtype!r}")
+        self.critic = critic
+        self.action_dim = action_dim
+        self.constraint_dim = int(getattr(critic, "constraint_dim", 0))
+        self.dtype = None if dtype == torch.float32 else dtype
+        self._low: nn.Module | None = None
+        self.sync()
+
+    # ------------------------------------------------------------------ weights
+    def sync(self) -> None:
+        """Refresh the reduced-precision copy from the wrapped critic's current weights."""
+        self._low = None if self.dtype is None else _LowPrecision(self.critic.net, self.dtype)
+
+    # ------------------------------------------------------------------ the Critic protocol
+    def q(self, features: torch.Tensor, actions: torch.Tensor,
+          constraint: torch.Tensor | None = None) -> torch.Tensor:
+        """features (B, F), actions (B, A), constraint (B, C) | (1, C) | None → Q (B,) float32.
+
+        When every row of `features` (and of `constraint`) is the same row (a stride-0
+        expanded view or B == 1), the feature part of the first layer is computed once.
+        """
+        net = self.critic.net
+        first: nn.Linear = net[0]
+        b = actions.shape[0]
+        if actions.shape[-1] != self.action_dim:
+            raise ValueError(f"actions must have {self.action_dim} columns, got "
+                             f"{tuple(actions.shape)}")
+        if self.constraint_dim == 0:
+            if constraint is not None:
+                raise ValueError("this critic takes no constraint")
+        elif constraint is None:
+            raise ValueError(f"this critic needs a constraint (B, {self.constraint_dim})")
+        shared = _shared_rows(features) and _shared_rows(constraint)
+        x = features[:1] if shared else features
+        if constraint is not None:
+            c = constraint[:1] if shared else constraint
+            if c.shape[0] == 1 and x.shape[0] > 1:
+                c = c.expand(x.shape[0], -1)
+            x = torch.cat([x, c], -1)
+        w_x = first.weight[:, :-self.action_dim]
+        h_x = nn.functional.linear(x.float(), w_x, first.bias)  # (1 or B, H) float32
+        # addmm: a skinny (B, A) @ (A, H) product through linear() is ~8x slower on CPU.
+        w_a = first.weight[:, -self.action_dim:].t().contiguous()
+        h = torch.addmm(h_x, actions.float(), w_a)
+        if self._low is None:
+            out = h
+            for layer in list(net)[1:]:
+                out = layer(out)
+        else:
+            out = self._low(h)
+        return out.reshape(b, -1)[:, 0].float()
+
+    def forward(self, features: torch.Tensor, actions: torch.Tensor,
+                constraint: torch.Tensor | None = None) -> torch.Tensor:
+        """Same as `q`."""
+        return self.q(features, actions, constraint)
+
+
+class _LowPrecision(nn.Module):
+    """The modules after the first Linear of a critic's ``net`` in a reduced precision.
+
+    Modules before the first hidden Linear (the first layer's normalisation and activation) run
+    in float32; the activation is then rounded to `dtype` and everything up to the last Linear
+    (hidden Linears, normalisations, activations: copies in `dtype`) runs in `dtype`; the last
+    Linear (the scalar head) runs in float32 on the rounded activation. Output float32.
+    """
+
+    def __init__(self, net: nn.Sequential, dtype: torch.dtype) -> None:
+        super().__init__()
+        layers = list(net)[1:]
+        linear = [i for i, m in enumerate(layers) if isinstance(m, nn.Linear)]
+        if not linear:
+            raise TypeError("SplitCritic needs a critic with more than one Linear layer")
+        start, last = (linear[0], linear[-1]) if len(linear) > 1 else (linear[0], linear[0])
+        self.head = copy.deepcopy(nn.Sequential(*layers[:start]))
+        self.body = copy.deepcopy(nn.Sequential(*layers[start:last])).to(dtype)
+        self.tail = copy.deepcopy(nn.Sequential(*layers[last:]))
+        self.dtype = dtype
+        self.eval().requires_grad_(False)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        h = self.head(h)
+        if len(self.body):
+            h = self.body(h.to(self.dtype)).float()
+        return self.tail(h)
+
+
+def _expand(t: torch.Tensor | None, n: int) -> torch.Tensor | None:
+    return None if t is None else t.expand(n, *t.shape[1:])
+
+
+class ScreenedQScorer:
+    """Model-free Q(z, a) scores for a sampled CBF: screened fast, confirmed in float32.
+
+    Every sample is scored with `fast` (e.g. a bfloat16 `SplitCritic`); V(z) = Q(z, π_safe) is
+    computed with `exact` (float32); the samples whose fast score lies within `band` of the CBF
+    threshold ε + α(V(z) − ε) are re-scored with `exact`. When the fast critic's error is below
+    `band` (absolute, in Q units; bfloat16 errs by ~1e-2 · |Q|), every feasibility test, and so
+    the filter's choice, equals the float32 one. ``band=0`` disables the re-check (pure fast
+    scores). `last_refined` holds how many samples the last call re-scored. eps and alpha must
+    be the filter's (`fast_cbf_filter` passes them).
+    """
+
+    model_based = False
+
+    def __init__(self, fast: Critic, exact: Critic, *, eps: float, alpha: float,
+                 band: float = 0.02) -> None:
+        check_alpha_eps(alpha, eps)
+        if not isinstance(band, int | float) or not band >= 0:
+            raise ValueError(f"band must be a non-negative number, got {band!r}")
+        self.fast, self.exact = fast, exact
+        self.eps, self.alpha, self.band = float(eps), float(alpha), float(band)
+        self.last_refined = 0
+
+    def __call__(self, state: LatentState, features: torch.Tensor, actions: torch.Tensor,
+                 safe: torch.Tensor, constraint: torch.Tensor | None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """features (1, F), actions (N, A), safe (A,), constraint (1, C) | None →
+        (scores (N,), V(z) ()), float32."""
+        n = actions.shape[0]
+        q = checked_q(self.fast, _expand(features, n), actions, _expand(constraint, n)).clone()
+        v = checked_q(self.exact, features, safe[None], constraint)[0]
+        self.last_refined = 0
+        if self.band > 0:
+            threshold = self.eps + self.alpha * (v - self.eps) if self.alpha else \
+                torch.full_like(v, self.eps)
+            near = ((q - threshold).abs() <= self.band) | ~torch.isfinite(q)
+            index = near.nonzero()[:, 0]
+            k = int(index.numel())
+            if k:
+                q[index] = checked_q(self.exact, _expand(features, k), actions[index],
+                                     _expand(constraint, k))
+            self.last_refined = k
+        return q, v
+
+
+def fast_cbf_filter(world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
+                    alpha: float, action_dim: int | None = None,
+                    sampler: ActionSampler | None = None, precision: str = "bfloat16",
+                    band: float = 0.02, constraint: Any = None) -> SampledCBFFilter:
+    """A model-free `SampledCBFFilter` scoring through `SplitCritic`.
+
+    precision "float32": the split critic alone (the same decisions as the plain critic, to
+    float32 rounding); "bfloat16": a bfloat16 split critic screened by `ScreenedQScorer` with
+    the float32 split critic confirming the samples within `band` of the threshold.
+    """
+    a = int(action_dim if action_dim is not None else world_model.action_dim)
+    exact = SplitCritic(critic, a)
+    if precision == "float32":
+        from latentshield.filters.scoring import QScorer
+
+        scorer: Any = QScorer(exact)
+    elif precision == "bfloat16":
+        fast = SplitCritic(critic, a, dtype=torch.bfloat16)
+        scorer = ScreenedQScorer(fast, exact, eps=eps, alpha=alpha, band=band)
+    else:
+        raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
+    return SampledCBFFilter(world_model, exact, actor, eps=eps, alpha=alpha, sampler=sampler,
+                            scorer=scorer, constraint=constraint)

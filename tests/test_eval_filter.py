@@ -1,0 +1,354 @@
+"""Closed-loop filter evaluation (`filters.evaluate`), its figures, the split / bf16 fast path
+(`filters.split`), the latency benchmark (`filters.bench`) and the eval-filter / bench-filter
+commands. Everything runs at toy sizes: a tiny world model, margin and untrained value networks."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from latentshield.benchmarks import spec as benchmark_spec
+from latentshield.commands.filters import bench_filter_command, eval_filter_command
+from latentshield.data import EpisodeStore, collect
+from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
+from latentshield.filters import (
+    GridSampler,
+    InterpolationSampler,
+    NoFilter,
+    SafetyFilter,
+    SampledCBFFilter,
+)
+from latentshield.filters.base import Decision
+from latentshield.filters.bench import bench_filter, bench_networks
+from latentshield.filters.evaluate import (
+    default_sampler,
+    evaluate_filters,
+    evaluation_spec,
+    filter_metrics,
+    parse_alphas,
+    standard_filters,
+)
+from latentshield.filters.split import ScreenedQScorer, SplitCritic, fast_cbf_filter
+from latentshield.margins import SmoothConfig
+from latentshield.margins.train import train_margin
+from latentshield.reach.config import ValueConfig
+from latentshield.reach.ddpg import Critic
+from latentshield.reach.run import load_value_run, networks, save_value_run
+from latentshield.worldmodels.registry import load_world_model
+from latentshield.worldmodels.rssm import RSSMConfig
+from latentshield.worldmodels.train import train_world_model
+
+EPISODES = 3
+MAX_STEPS = 12
+
+
+# ---------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def value_dir(tmp_path_factory):
+    """A tiny value run on dubins-gap (16² images): tiny world model and smooth margin, and
+    untrained actor/critic saved as a value run."""
+    root = tmp_path_factory.mktemp("evalfilter")
+    collect("dubins-gap", "random", episodes=24, out=root / "store", max_steps=30, seed=0,
+            env_overrides={"image_size": 16})
+    train_world_model(root / "store", root / "wm",
+                      RSSMConfig.tiny(proprio_dim=2, action_dim=1, holdout_fraction=0.25))
+    train_margin(root / "wm", root / "margin", SmoothConfig.tiny(steps=10), figure=False)
+    wm = load_world_model(root / "wm")
+    with EpisodeStore.open(root / "store") as store:
+        spec = store.spec
+    config = ValueConfig.tiny()
+    torch.manual_seed(0)
+    nets = networks(wm.feature_dim, 1, 0, config.hidden)
+    record = {"config": config.to_dict(), "feature_dim": wm.feature_dim, "action_dim": 1,
+              "constraint_dim": 0, "conditioned": False,
+              "world_model": {"run": str(root / "wm")},
+              "margin": {"run": str(root / "margin"), "kind": "gp"},
+              "margin_delta": 0.0, "fixed_constraint": None, "spec": spec}
+    return save_value_run(root / "value", nets, record)
+
+
+@pytest.fixture(scope="module")
+def value_run(value_dir):
+    return load_value_run(value_dir)
+
+
+@pytest.fixture(scope="module")
+def results(value_run):
+    rows = standard_filters(value_run, ["none", "lr", "cbf"], alphas=(0.7, 0.95), eps=0.1)
+    return evaluate_filters("dubins-gap", value_run, "mppi", rows, EPISODES, seed=0,
+                            max_steps=MAX_STEPS)
+
+
+class Echo(SafetyFilter):
+    """A hand-made filter that always executes the nominal (and says so)."""
+
+    kind = "echo"
+
+    def __init__(self, action_dim: int = 1) -> None:
+        self._a = action_dim
+        self.resets = 0
+
+    @property
+    def action_dim(self) -> int:
+        return self._a
+
+    def reset(self, obs: Mapping[str, Any]) -> None:
+        self.resets += 1
+
+    def _decide(self, obs, nominal):
+        return Decision(action=nominal.clone())
+
+
+# ---------------------------------------------------------------- evaluate_filters
+def test_metrics_keys_and_ranges(results):
+    assert list(results["filters"]) == ["none", "lr", "cbf_a0.7", "cbf_a0.95"]
+    for name, m in results["filters"].items():
+        assert m["episodes"] == EPISODES
+        for key in ("safety_rate", "goal_rate", "safe_goal_rate", "stall_rate",
+                    "out_of_bounds_rate", "intervention_rate", "fallback_rate"):
+            assert 0.0 <= m[key] <= 1.0, (name, key)
+        assert 0.0 <= m["interventions"] <= MAX_STEPS
+        assert 1 <= m["mean_steps"] <= MAX_STEPS
+        assert m["override_mean"] >= 0 and m["override_std"] >= 0
+        # |Δa| is physical: at most the full action range 2 × max_turn_rate (rad/s)
+        assert m["override_mean"] <= 2 * benchmark_spec("dubins-gap").max_turn_rate + 1e-6
+        assert 0 <= m["latency_ms"] <= m["latency_p95_ms"]
+        assert m["goal_rate"] + m["stall_rate"] <= 1.0
+    none = results["filters"]["none"]
+    assert none["interventions"] == 0 and none["override_mean"] == 0.0
+    assert results["max_steps"] == MAX_STEPS
+    # the MPPI demonstrations' start box was applied under the value run's spec
+    assert tuple(results["spec"]["init_x"]) == (-1.5, -1.0)
+    assert results["spec"]["image_size"] == 16
+    json.dumps(results["filters"])  # JSON-ready
+
+
+def test_rows_are_comparable(results):
+    trajs = results["trajectories"]
+    for name in ("lr", "cbf_a0.7", "cbf_a0.95"):
+        for a, b in zip(trajs["none"], trajs[name], strict=True):
+            assert a["env_seed"] == b["env_seed"] and a["policy_seed"] == b["policy_seed"]
+            np.testing.assert_array_equal(a["states"][0], b["states"][0])
+            np.testing.assert_array_equal(a["goal"], b["goal"])
+            # the first nominal is the same policy call on the same observation
+            np.testing.assert_array_equal(a["nominal"][0], b["nominal"][0])
+    starts = {tuple(e["initial_state"]) for e in results["episodes"]["none"]}
+    assert len(starts) == EPISODES  # different episodes start differently
+
+
+def test_per_episode_records_are_consistent(results):
+    scale = benchmark_spec("dubins-gap").max_turn_rate
+    for eps in results["trajectories"].values():
+        for ep in eps:
+            t = ep["steps"]
+            assert ep["states"].shape == (t + 1, 3) and ep["failure"].shape == (t + 1,)
+            assert ep["actions"].shape == ep["nominal"].shape == (t, 1)
+            changed = np.any(ep["actions"] != ep["nominal"], axis=1)
+            np.testing.assert_array_equal(changed, ep["intervened"])
+            np.testing.assert_allclose(ep["override"],
+                                       np.abs(ep["actions"] - ep["nominal"])[:, 0] * scale,
+                                       rtol=1e-6, atol=1e-9)
+            assert ep["safe"] == (not ep["failure"].any())
+            assert not (ep["goal_reached"] and ep["stalled"])
+    m = filter_metrics(results["trajectories"]["lr"])
+    assert m == results["filters"]["lr"]
+
+
+def test_none_row_matches_collect(value_run, tmp_path):
+    """The unfiltered row reproduces `collect` (what eval-policy runs) with the same seed."""
+    from latentshield.policies.diffusion import rollout_metrics
+
+    res = evaluate_filters("dubins-gap", value_run, "mppi", {"none": lambda: NoFilter(1)},
+                           EPISODES, seed=5, max_steps=MAX_STEPS)
+    collect("dubins-gap", "mppi", episodes=EPISODES, out=tmp_path / "store", seed=5,
+            max_steps=MAX_STEPS, env_overrides={"image_size": 16})
+    ref = rollout_metrics(tmp_path / "store")
+    m = res["filters"]["none"]
+    assert (m["safety_rate"], m["goal_rate"]) == (ref["safe_rate"], ref["goal_rate"])
+    assert m["mean_steps"] == ref["mean_steps"]
+    with EpisodeStore.open(tmp_path / "store") as store:
+        for i, ep in enumerate(res["trajectories"]["none"]):
+            np.testing.assert_allclose(ep["states"], store.episode(i)["state"])
+            assert store.metadata(i)["termination"] == ep["termination"]
+
+
+def test_echo_filter_matches_none(value_run):
+    echo = Echo()
+    rows = {"none": lambda: NoFilter(1), "echo": lambda: echo}
+    res = evaluate_filters("dubins-gap", value_run, "mppi", rows, EPISODES, seed=3,
+                           max_steps=MAX_STEPS, record_trajectories=False)
+    assert "trajectories" not in res
+    m, ref = res["filters"]["echo"], res["filters"]["none"]
+    assert m["override_mean"] == 0.0 and m["override_std"] == 0.0
+    assert m["interventions"] == 0.0 and m["intervention_rate"] == 0.0
+    for key in ("safety_rate", "goal_rate", "stall_rate", "mean_steps"):
+        assert m[key] == ref[key]
+    assert res["episodes"]["echo"] == res["episodes"]["none"]
+    assert echo.resets == EPISODES
+
+
+def test_evaluation_spec_and_bad_inputs(value_run):
+    spec, overrides = evaluation_spec("dubins-gap", value_run, None, max_steps=7)
+    assert spec.max_steps == 7 and spec.image_size == 16 and overrides == {"max_steps": 7}
+    with pytest.raises(ValueError, match="trained on 'dubins-gap'"):
+        evaluation_spec("dubins-anysafe", value_run)
+    with pytest.raises(ValueError, match="world model reads 16"):
+        evaluation_spec("dubins-gap", value_run, env_overrides={"image_size": 32})
+    with pytest.raises(ValueError, match="unknown filter"):
+        standard_filters(value_run, ["cbf", "mpc"])
+    for bad in ([0.0], [1.5], [0.5, 0.5], []):
+        with pytest.raises(ValueError, match="alpha"):
+            parse_alphas(bad)
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate_filters("dubins-gap", value_run, "mppi", {"none": lambda: NoFilter(1)}, 0, 0)
+    assert isinstance(default_sampler(1), GridSampler) and default_sampler(1).n_samples == 27
+    assert isinstance(default_sampler(7), InterpolationSampler)
+    assert default_sampler(3).n_samples == 2 + 10 ** 3
+
+
+# ---------------------------------------------------------------- figures
+def test_figures(results, tmp_path):
+    png = plot_filter_trajectories(results["spec"], results, tmp_path / "t.png")
+    assert png.stat().st_size > 1000
+    ep = results["trajectories"]["cbf_a0.7"][0]
+    gif = write_filter_gif(ep["states"], results["spec"], tmp_path / "e.gif", fps=5,
+                           goal=ep["goal"], intervened=ep["intervened"], failure=ep["failure"],
+                           size=32)
+    assert gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
+    from PIL import Image
+
+    with Image.open(gif) as im:
+        assert im.n_frames == ep["steps"] + 1
+    with pytest.raises(ValueError, match="no trajectories"):
+        plot_filter_trajectories(results["spec"], {"filters": {}, "episodes": {}},
+                                 tmp_path / "x.png")
+
+
+# ---------------------------------------------------------------- split critic and bf16
+def test_split_critic_equals_plain_critic():
+    torch.manual_seed(0)
+    for c_dim in (0, 3):
+        critic = Critic(40, 2, c_dim, (64, 64)).eval()
+        split = SplitCritic(critic, 2)
+        f = torch.randn(1, 40)
+        a = torch.rand(50, 2) * 2 - 1
+        c = torch.randn(1, c_dim) if c_dim else None
+        with torch.inference_mode():
+            ce = None if c is None else c.expand(50, -1)
+            ref = critic.q(f.expand(50, -1), a, ce)
+            torch.testing.assert_close(split.q(f.expand(50, -1), a, ce), ref, atol=1e-5,
+                                       rtol=0)
+            # a real batch (rows not shared) takes the ordinary path
+            fb, cb = torch.randn(50, 40), (None if c is None else torch.randn(50, c_dim))
+            torch.testing.assert_close(split.q(fb, a, cb), critic.q(fb, a, cb), atol=1e-5,
+                                       rtol=0)
+    with pytest.raises(TypeError):
+        SplitCritic(torch.nn.Linear(3, 1), 1)
+
+
+@pytest.mark.parametrize("action_dim", [1, 7])
+def test_bf16_fast_path_picks_the_float32_action(action_dim):
+    """200 random states: the bf16 split critic screened in float32 (`fast_cbf_filter`) executes
+    the same action as the plain float32 filter on ≥ 99 % of them, with a 27-sample grid
+    (A = 1) and 380 Table-10 interpolation samples (A = 7)."""
+    sampler = GridSampler(1, 25) if action_dim == 1 else InterpolationSampler.table10(20)
+    wm, critic, actor = bench_networks(action_dim, feature_dim=544, hidden=(256, 256, 256))
+    ref = SampledCBFFilter(wm, critic, actor, eps=0.0, alpha=0.9, sampler=sampler)
+    f32 = fast_cbf_filter(wm, critic, actor, eps=0.0, alpha=0.9, sampler=sampler,
+                          precision="float32")
+    fast = fast_cbf_filter(wm, critic, actor, eps=0.0, alpha=0.9, sampler=sampler)
+    assert isinstance(fast.scorer, ScreenedQScorer)
+    rng = np.random.default_rng(0)
+    same = same32 = moved = 0
+    for _ in range(200):
+        obs = {"image": np.zeros((64, 64, 3), np.uint8),
+               "proprio": rng.uniform(-1, 1, 7).astype(np.float32)}
+        nominal = rng.uniform(-1, 1, action_dim).astype(np.float32)
+        actions, infos = [], []
+        for filt in (ref, f32, fast):
+            filt.reset(obs)
+            action, info = filt(obs, nominal)
+            actions.append(action)
+            infos.append(info)
+        same += np.array_equal(actions[0], actions[2])
+        same32 += np.array_equal(actions[0], actions[1])
+        # the decisions that hinge on scores near the threshold: a sample other than the
+        # nominal and the safe action's fallback was chosen
+        moved += infos[0].intervened and not infos[0].fallback
+    assert same >= 198 and same32 >= 198
+    assert moved >= 20  # the test states are not trivial
+
+
+# ---------------------------------------------------------------- bench
+def test_bench_filter_tiny():
+    res = bench_filter([10, 30], 7, "cpu", "both", 2, warmup=1, feature_dim=48, hidden=(32, 32))
+    assert res["precisions"] == ["float32", "bfloat16"] and res["threads"] >= 1
+    kinds = {(r["kind"], r["critic"]) for r in res["rows"]}
+    assert kinds == {("model_free", "plain"), ("model_free", "split"),
+                     ("model_based", "plain")}
+    assert len(res["rows"]) == 3 * 2 * 2
+    for r in res["rows"]:
+        assert 0 < r["median_ms"] <= r["p95_ms"]
+
+
+# ---------------------------------------------------------------- commands
+def test_cli_eval_filter(value_dir, tmp_path):
+    out = tmp_path / "eval"
+    res = CliRunner().invoke(eval_filter_command, [
+        "--value", str(value_dir), "--policy", "mppi", "--filters", "none,lr,cbf",
+        "--alphas", "0.8", "--eps", "0.1", "--episodes", "2", "--seed", "0", "--max-steps",
+        "8", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["filters"]) == {"none", "lr", "cbf_a0.8"}
+    assert metrics["value_run"] == str(value_dir) and metrics["policy"] == "mppi"
+    assert metrics["config"]["eps"] == 0.1 and metrics["config"]["max_steps"] == 8
+    assert (out / "trajectories.png").stat().st_size > 1000
+    assert (out / "episode.gif").read_bytes()[:3] == b"GIF"
+    summary = json.loads(res.stdout[res.stdout.index("{"):])
+    assert summary["files"]["gif"].endswith("episode.gif")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--filters", "none,mpc"], "unknown filter 'mpc'"),
+    (["--alphas", "0"], "(0, 1]"),
+    (["--alphas", "1.5"], "(0, 1]"),
+    (["--alphas", "x"], "comma-separated numbers"),
+    (["--env", "dubins-anysafe"], "trained on 'dubins-gap'"),
+    (["--env", "nope"], "unknown benchmark"),
+])
+def test_cli_eval_filter_bad_inputs(value_dir, tmp_path, args, message):
+    res = CliRunner().invoke(eval_filter_command, ["--value", str(value_dir), "--episodes",
+                                                   "1", "--out", str(tmp_path / "o"), *args])
+    assert res.exit_code != 0
+    assert message in res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_eval_filter_missing_value_run(tmp_path):
+    res = CliRunner().invoke(eval_filter_command, ["--value", str(tmp_path / "none"),
+                                                   "--out", str(tmp_path / "o")])
+    assert res.exit_code != 0 and "does not exist" in res.output
+
+
+def test_cli_bench_filter(tmp_path):
+    out = tmp_path / "bench.json"
+    res = CliRunner().invoke(bench_filter_command, [
+        "--samples", "10,30", "--repeats", "2", "--warmup", "0", "--precision", "float32",
+        "--feature-dim", "48", "--hidden", "32,32", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["precision"] == "float32" and data["device"] == "cpu"
+    assert data["torch"] == torch.__version__ and data["threads"] >= 1
+    assert len(data["rows"]) == 3 * 2
+    for r in data["rows"]:
+        assert r["median_ms"] <= r["p95_ms"] and math.isfinite(r["median_ms"])
+    bad = CliRunner().invoke(bench_filter_command, ["--samples", "0", "--out", str(out)])
+    assert bad.exit_code != 0 and "positive integers" in bad.output
