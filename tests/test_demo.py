@@ -138,12 +138,14 @@ def test_changed_stage_reruns_it_and_everything_downstream_only(tmp_path):
     cfg = DemoConfig.tiny()
     run_demo(out, work, cfg, ("anysafe",))
     assert not (out / "filter_latency.png").exists()
-    # a downstream parameter: only the stage that uses it; a bench JSON adds its figure
+    # a downstream parameter: the stage that uses it and the stages that read its output (the
+    # value stages use the calibrated δ); a bench JSON adds its figure
     bench = {"device": "cpu", "ms_per_call": {"model_free": {
         "10": {"median": 1.0, "p90": 1.2}, "3800": {"median": 40.0, "p90": 45.0}}}}
     (work / "filter_speed.json").write_text(json.dumps(bench))
     m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1), ("anysafe",))
-    assert {r["stage"] for r in m["stages"] if not r["cached"]} == {"calibrate"}
+    assert {r["stage"] for r in m["stages"] if not r["cached"]} == {
+        "calibrate", "value-cond", "value-fixed"}
     assert m["anysafe"]["calibrate"]["alpha"] == 0.1
     assert (out / "filter_latency.png").read_bytes()[:8] == PNG
     assert "filter_latency.png" in (out / "report.md").read_text()

@@ -445,11 +445,24 @@ def _evaluate_value(run: Path, cfg: DemoConfig) -> dict[str, Any]:
     metrics["train"] = {**train, "imagined_steps_per_s_last": imagined_steps_per_second(log)
                         if log.is_file() else None}
     metrics["conditioned"] = vr.conditioned
+    metrics["margin_delta"] = vr.delta
     metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
     metrics["nominal"] = vr.record.get("nominal")
     metrics = _jsonable(metrics)
     (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     return metrics
+
+
+def _calibrated_delta(calibration: Path, radius: float) -> float | None:
+    """The conformal δ the calibrate stage found at `radius` (the benchmark's constraint
+    radius), or None (then train_value uses the nominal δ) when that row failed or is absent."""
+    path = calibration / "calibration.json"
+    if not path.is_file():
+        return None
+    for row in json.loads(path.read_text()).get("rows", []):
+        if abs(float(row.get("radius", -1)) - radius) < 1e-9 and "delta" in row:
+            return float(row["delta"])
+    return None
 
 
 def _value_config(cfg: DemoConfig):
@@ -464,19 +477,21 @@ def _value_config(cfg: DemoConfig):
 def _value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
                  progress: Callable[[int], None], *, conditioned: bool = False,
                  fixed_constraint: Sequence[float] | None = None,
-                 policy_run: Path | None = None) -> Callable[[Path], dict[str, Any]]:
+                 policy_run: Path | None = None,
+                 calibration: Path | None = None) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.reach.nominal import load_nominal
         from latentshield.reach.train import train_value
 
         config = _value_config(cfg)
+        delta = None if calibration is None else _calibrated_delta(calibration, 0.5)
         nominal_name = str(policy_run) if policy_run is not None else "none"
         nominal = load_nominal(nominal_name, device=cfg.device, seed=cfg.seed)
         run_dir = folder / "run"
         _train_resumable(folder, run_dir, lambda resume: train_value(
             wm_run, margin_run, run_dir, config, nominal=nominal, nominal_name=nominal_name,
             conditioned=conditioned, fixed_constraint=fixed_constraint, device=cfg.device,
-            resume=resume, progress=progress))
+            margin_delta=delta, resume=resume, progress=progress))
         metrics = _evaluate_value(run_dir, cfg)
         return {**metrics, "updates": config.updates, "preset": config.preset,
                 "mix": config.mix if nominal is not None else 0.0}
@@ -699,13 +714,16 @@ def _anysafe(p: _Pipeline, spec, env: str) -> None:
     value_cfg = _value_config(cfg)
     evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_constraints",
                                           "eval_starts", "eval_gt_grid")}
+    # The similarity margin's δ is the calibrated one at the constraint radius (0.5 m).
+    cal = p.folder("calibrate")
     p.run("value-cond", {"config": value_cfg.to_dict(), "conditioned": True, **evals},
-          ["proj"], _value_stage(cfg, wm_run, proj_run, p.tick("value-cond", value_cfg.updates),
-                                 conditioned=True))
+          ["proj", "calibrate"],
+          _value_stage(cfg, wm_run, proj_run, p.tick("value-cond", value_cfg.updates),
+                       conditioned=True, calibration=cal))
     p.run("value-fixed", {"config": value_cfg.to_dict(), "fixed_constraint": [0.0, 0.0],
-                          **evals}, ["proj"],
+                          **evals}, ["proj", "calibrate"],
           _value_stage(cfg, wm_run, proj_run, p.tick("value-fixed", value_cfg.updates),
-                       fixed_constraint=(0.0, 0.0)))
+                       fixed_constraint=(0.0, 0.0), calibration=cal))
 
 
 def _latent_cbf(p: _Pipeline, spec, env: str) -> None:

@@ -50,6 +50,7 @@ def _evaluate(run: Path, device: str, n: int, headings: int, constraints: int, s
     metrics["train"] = {**train, "imagined_steps_per_s_last": imagined_steps_per_second(
         run / "log.jsonl") if (run / "log.jsonl").is_file() else None}
     metrics["conditioned"] = vr.conditioned
+    metrics["margin_delta"] = vr.delta
     metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
     metrics = _jsonable(metrics)
     (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
