@@ -237,6 +237,25 @@ def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma
     _echo_json({"out": str(out), **metrics})
 
 
+def _stage_bars() -> Callable[[str, int, int], None]:
+    """`progress(label, done, total)` for `run_demo`: one tqdm bar per stage label."""
+    bars: dict[str, object] = {}
+
+    def progress(label: str, done: int, total: int) -> None:
+        from tqdm.auto import tqdm
+
+        bar = bars.get(label)
+        if bar is None:
+            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr,
+                                     dynamic_ncols=True)
+        if not bar.disable and bar.n < total:
+            bar.update(done - bar.n)
+            if done >= total:
+                bar.close()
+
+    return progress
+
+
 @main.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("report"),
               show_default=True, help="Report folder (report.md, metrics.json, figures).")
@@ -263,19 +282,7 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
 
     cfg = DemoConfig.preset_named(preset)
     experiments = tuple(EXPERIMENTS) if experiment in ("all", "both") else (experiment,)
-    bars: dict[str, object] = {}
-
-    def progress(label: str, done: int, total: int) -> None:
-        from tqdm.auto import tqdm
-
-        bar = bars.get(label)
-        if bar is None:
-            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr,
-                                     dynamic_ncols=True)
-        if not bar.disable and bar.n < total:
-            bar.update(done - bar.n)
-            if done >= total:
-                bar.close()
+    progress = _stage_bars()
 
     report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench)
     _echo_json({"out": str(out), "stages": report["stages"]})
@@ -325,19 +332,7 @@ def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int
     except (TypeError, ValueError) as err:
         raise click.UsageError(str(err)) from None
     experiments = tuple(EXPERIMENTS) if experiment == "both" else (experiment,)
-    bars: dict[str, object] = {}
-
-    def progress(label: str, done: int, total: int) -> None:
-        from tqdm.auto import tqdm
-
-        bar = bars.get(label)
-        if bar is None:
-            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr,
-                                     dynamic_ncols=True)
-        if not bar.disable and bar.n < total:
-            bar.update(done - bar.n)
-            if done >= total:
-                bar.close()
+    progress = _stage_bars()
 
     report = run_demo(out / "report", out / "work", cfg, experiments, progress=progress,
                       bench=bench)

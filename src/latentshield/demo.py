@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from latentshield import __version__
+from latentshield.serialize import jsonable as _jsonable
 
 STAGE_FILE = "stage.json"
 ATTEMPT_FILE = "attempt.json"
@@ -223,20 +224,6 @@ def _read_json(path: Path) -> Any:
         return None
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def _fresh(path: Path) -> Path:

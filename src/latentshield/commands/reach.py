@@ -35,10 +35,10 @@ def _position(text: str | None) -> tuple[float, float] | None:
 def _evaluate(run: Path, device: str, n: int, headings: int, constraints: int, starts: int,
               seed: int) -> dict:
     from latentshield.cli import progress_bar
-    from latentshield.margins.train import _jsonable
     from latentshield.reach.evaluate import evaluate_value
     from latentshield.reach.run import load_value_run
     from latentshield.reach.train import imagined_steps_per_second
+    from latentshield.serialize import jsonable as _jsonable
 
     vr = load_value_run(run, device)
     total = constraints if vr.conditioned else 1

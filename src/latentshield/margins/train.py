@@ -39,6 +39,7 @@ from latentshield.margins.projector import (
     similarity_target,
 )
 from latentshield.margins.smooth import wgan_gp_loss
+from latentshield.serialize import jsonable as _jsonable
 
 Progress = Callable[[int], None] | None
 
@@ -309,13 +310,3 @@ def write_margin_figure(wm, margin, spec, path: str | Path, *, n: int = 41,
                               title=f"{margin.kind} margin ℓ(z) over (x, y)")
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    return obj
