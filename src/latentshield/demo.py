@@ -102,6 +102,9 @@ class DemoConfig:
     filter_episodes: int = 100
     filter_alphas: tuple[float, ...] = (0.7, 0.85, 0.95)
     filter_eps: float = 0.2
+    #: δ of the similarity margin the anysafe values learn: "nominal" (the disc radius's δ; the
+    #: quick acceptance run) or "calibrated" (the conformal δ at 0.5 m: more conservative)
+    value_delta: str = "nominal"
     workers: int = 2
     seed: int = 0
     hj_check: bool = True
@@ -121,6 +124,9 @@ class DemoConfig:
                                       or value < 1):
                 raise ValueError(f"DemoConfig.{name} must be a positive integer or None, got "
                                  f"{value!r}")
+        if self.value_delta not in ("nominal", "calibrated"):
+            raise ValueError(f"DemoConfig.value_delta must be 'nominal' or 'calibrated', got "
+                             f"{self.value_delta!r}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"DemoConfig.gamma must be in (0, 1], got {self.gamma!r}")
         if not 0 < self.calib_alpha < 1:
@@ -701,8 +707,9 @@ def _anysafe(p: _Pipeline, spec, env: str) -> None:
     value_cfg = _value_config(cfg)
     evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_constraints",
                                           "eval_starts", "eval_gt_grid")}
-    # The similarity margin's δ is the calibrated one at the constraint radius (0.5 m).
-    cal = p.folder("calibrate")
+    # The similarity margin's δ: the nominal one, or the calibrated one at the constraint radius.
+    cal = p.folder("calibrate") if cfg.value_delta == "calibrated" else None
+    evals["value_delta"] = cfg.value_delta
     p.run("value-cond", {"config": value_cfg.to_dict(), "conditioned": True, **evals},
           ["proj", "calibrate"],
           _value_stage(cfg, wm_run, proj_run, p.tick("value-cond", value_cfg.updates),
