@@ -37,14 +37,15 @@ class ValueConfig:
     gamma_warmup: int = 1000
     gamma_start: float = 0.9
     gamma_anneal: int = 6000
-    hidden: tuple[int, ...] = (512, 512, 512)
-    critic_lr: float = 3e-4
-    actor_lr: float = 1e-4
-    tau: float = 0.005
-    batch_size: int = 512
-    replay_size: int = 100_000
+    # the learner's fields default to `DDPGConfig`'s (latent-cbf Table 7), except exploration
+    hidden: tuple[int, ...] = DDPGConfig.hidden
+    critic_lr: float = DDPGConfig.critic_lr
+    actor_lr: float = DDPGConfig.actor_lr
+    tau: float = DDPGConfig.tau
+    batch_size: int = DDPGConfig.batch_size
+    replay_size: int = DDPGConfig.replay_size
     exploration_std: float = 0.3
-    bootstrap: Literal["stored", "actor"] = "stored"
+    bootstrap: Literal["stored", "actor"] = DDPGConfig.bootstrap
     checkpoint_every: int = 2000
     log_every: int = 100
     seed: int = 0
