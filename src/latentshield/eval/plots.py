@@ -30,6 +30,19 @@ def _save(plt, fig, path: str | Path) -> Path:
     return path
 
 
+def _field_panel(plt, ax, x: np.ndarray, y: np.ndarray, values: np.ndarray, vmax: float,
+                 circles: Sequence[tuple[float, float, float]] = ()):
+    """One heat map of values (Nx, Ny) over the (x, y) plane, coloured in [−vmax, vmax], with
+    its zero level in black and `circles` (cx, cy, r) dashed green; returns the mesh."""
+    im = ax.pcolormesh(x, y, values.T, cmap="RdBu", vmin=-vmax, vmax=vmax, shading="nearest")
+    if np.nanmin(values) < 0 < np.nanmax(values):
+        ax.contour(x, y, values.T, levels=[0.0], colors="k", linewidths=1.5)
+    for cx, cy, r in circles:
+        ax.add_patch(plt.Circle((cx, cy), r, fill=False, color="#1a9e3f", lw=1.4, ls="--"))
+    ax.set_aspect("equal")
+    return im
+
+
 def plot_value_slices(
     x: np.ndarray,
     y: np.ndarray,
@@ -54,13 +67,8 @@ def plot_value_slices(
     fig, axes = plt.subplots(1, len(headings), figsize=(4 * len(headings), 3.6), squeeze=False)
     for ax, h in zip(axes[0], headings, strict=True):
         k = int(np.argmin(np.abs(np.angle(np.exp(1j * (theta - h))))))
-        im = ax.pcolormesh(x, y, V[:, :, k].T, cmap="RdBu", vmin=-vmax, vmax=vmax,
-                           shading="nearest")
-        ax.contour(x, y, V[:, :, k].T, levels=[0.0], colors="k", linewidths=1.5)
-        for cx, cy, r in circles:
-            ax.add_patch(plt.Circle((cx, cy), r, fill=False, color="#1a9e3f", lw=1.4, ls="--"))
+        im = _field_panel(plt, ax, x, y, V[:, :, k], vmax, circles)
         ax.set_title(f"θ = {theta[k]:.2f} rad")
-        ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
     axes[0][0].set_ylabel("y [m]")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="V")
@@ -84,15 +92,8 @@ def plot_value_slices_pair(xs: np.ndarray, thetas: Sequence[float], learned: Seq
     for row, (name, values) in enumerate((("learned", learned), ("ground truth", truth))):
         for col, (th, v) in enumerate(zip(thetas, values, strict=True)):
             ax = axes[row][col]
-            vmax = float(np.nanmax(np.abs(v))) or 1.0
-            ax.pcolormesh(xs, xs, v.T, cmap="RdBu", vmin=-vmax, vmax=vmax, shading="nearest")
-            if np.nanmin(v) < 0 < np.nanmax(v):
-                ax.contour(xs, xs, v.T, levels=[0.0], colors="k", linewidths=1.5)
-            for cx, cy, r in circles:
-                ax.add_patch(plt.Circle((cx, cy), r, fill=False, color="#1a9e3f", lw=1.4,
-                                        ls="--"))
+            _field_panel(plt, ax, xs, xs, v, float(np.nanmax(np.abs(v))) or 1.0, circles)
             ax.set_title(f"{name}, θ = {th:.2f} rad", fontsize=9)
-            ax.set_aspect("equal")
     if title:
         fig.suptitle(title)
     return _save(plt, fig, path)
@@ -171,13 +172,8 @@ def plot_margin_slices(
         if values.shape != (len(x), len(y)):
             raise ValueError(f"panel {name!r} has shape {values.shape}, expected "
                              f"{(len(x), len(y))}")
-        im = ax.pcolormesh(x, y, values.T, cmap="RdBu", vmin=-1.0, vmax=1.0, shading="nearest")
-        if np.nanmin(values) < 0 < np.nanmax(values):
-            ax.contour(x, y, values.T, levels=[0.0], colors="k", linewidths=1.5)
-        for cx, cy, r in (*circles, *own):
-            ax.add_patch(plt.Circle((cx, cy), r, fill=False, color="#1a9e3f", lw=1.4, ls="--"))
+        im = _field_panel(plt, ax, x, y, values, 1.0, (*circles, *own))
         ax.set_title(name, fontsize=9)
-        ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
     axes[0][0].set_ylabel("y [m]")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="ℓ")
