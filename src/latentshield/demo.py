@@ -423,27 +423,13 @@ def _calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
 
 
 def _evaluate_value(run: Path, cfg: DemoConfig) -> dict[str, Any]:
-    """`latentshield eval-value`'s evaluation (commands.reach._evaluate) at the demo's sizes."""
-    from latentshield.reach.evaluate import evaluate_value
-    from latentshield.reach.run import load_value_run
-    from latentshield.reach.train import imagined_steps_per_second
+    """`latentshield eval-value`'s evaluation (`reach.evaluate.evaluate_run`) at the demo's
+    sizes."""
+    from latentshield.reach.evaluate import evaluate_run
 
-    vr = load_value_run(run, cfg.device)
-    metrics = evaluate_value(vr, n=cfg.eval_grid, headings=cfg.eval_headings,
-                             n_constraints=cfg.eval_constraints, n_starts=cfg.eval_starts,
-                             gt_grid=cfg.eval_gt_grid, seed=cfg.seed,
-                             figure=run / "value_slices.png")
-    train = vr.record.get("train") or {}
-    log = run / "log.jsonl"
-    metrics["train"] = {**train, "imagined_steps_per_s_last": imagined_steps_per_second(log)
-                        if log.is_file() else None}
-    metrics["conditioned"] = vr.conditioned
-    metrics["margin_delta"] = vr.delta
-    metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
-    metrics["nominal"] = vr.record.get("nominal")
-    metrics = _jsonable(metrics)
-    (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
-    return metrics
+    return evaluate_run(run, device=cfg.device, n=cfg.eval_grid, headings=cfg.eval_headings,
+                        n_constraints=cfg.eval_constraints, n_starts=cfg.eval_starts,
+                        gt_grid=cfg.eval_gt_grid, seed=cfg.seed)
 
 
 def _calibrated_delta(calibration: Path, radius: float) -> float | None:

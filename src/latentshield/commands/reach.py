@@ -5,7 +5,6 @@ Registered on the ``latentshield`` group in ``latentshield.cli``.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
@@ -35,26 +34,14 @@ def _position(text: str | None) -> tuple[float, float] | None:
 def _evaluate(run: Path, device: str, n: int, headings: int, constraints: int, starts: int,
               seed: int) -> dict:
     from latentshield.cli import progress_bar
-    from latentshield.reach.evaluate import evaluate_value
-    from latentshield.reach.run import load_value_run
-    from latentshield.reach.train import imagined_steps_per_second
-    from latentshield.serialize import jsonable as _jsonable
+    from latentshield.reach.evaluate import evaluate_run
+    from latentshield.reach.run import read_value_config
 
-    vr = load_value_run(run, device)
-    total = constraints if vr.conditioned else 1
+    total = constraints if read_value_config(run)["conditioned"] else 1
     with progress_bar(total, "eval-value", "problem") as update:
-        metrics = evaluate_value(vr, n=n, headings=headings, n_constraints=constraints,
-                                 n_starts=starts, seed=seed, figure=run / "value_slices.png",
-                                 progress=update)
-    train = vr.record.get("train") or {}
-    metrics["train"] = {**train, "imagined_steps_per_s_last": imagined_steps_per_second(
-        run / "log.jsonl") if (run / "log.jsonl").is_file() else None}
-    metrics["conditioned"] = vr.conditioned
-    metrics["margin_delta"] = vr.delta
-    metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
-    metrics = _jsonable(metrics)
-    (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
-    return metrics
+        return evaluate_run(run, device=device, n=n, headings=headings,
+                            n_constraints=constraints, n_starts=starts, seed=seed,
+                            progress=update)
 
 
 _EVAL_OPTIONS = [

@@ -231,6 +231,35 @@ def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
     return metrics
 
 
+def evaluate_run(run: str | Path, *, device: str = "cpu", n: int = 51, headings: int = 6,
+                 n_constraints: int = 50, n_starts: int = 250, gt_grid: int = 61, seed: int = 0,
+                 progress: Progress = None) -> dict[str, Any]:
+    """`evaluate_value` of the value run folder `run`, plus its training record (time,
+    imagined steps/s), conditioning, δ, fixed constraint and nominal policy; written to
+    ``run/metrics.json`` (strict JSON) with the figure ``run/value_slices.png``."""
+    import json
+
+    from latentshield.reach.run import load_value_run
+    from latentshield.reach.train import imagined_steps_per_second
+    from latentshield.serialize import jsonable
+
+    run = Path(run)
+    vr = load_value_run(run, device)
+    metrics = evaluate_value(vr, n=n, headings=headings, n_constraints=n_constraints,
+                             n_starts=n_starts, gt_grid=gt_grid, seed=seed,
+                             figure=run / "value_slices.png", progress=progress)
+    log = run / "log.jsonl"
+    metrics["train"] = {**(vr.record.get("train") or {}), "imagined_steps_per_s_last":
+                        imagined_steps_per_second(log) if log.is_file() else None}
+    metrics["conditioned"] = vr.conditioned
+    metrics["margin_delta"] = vr.delta
+    metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
+    metrics["nominal"] = vr.record.get("nominal")
+    metrics = jsonable(metrics)
+    (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
 def _centre_problem(vr, spec):
     from latentshield.reach.train import fixed_constraint_embedding
 
@@ -260,5 +289,5 @@ def write_value_figure(vr, spec, constraint, path: str | Path, *, gt, n: int = 4
     return plot_value_slices_pair(xs, thetas, learned, truth, spec, path)
 
 
-__all__ = ["auroc", "constraint_positions", "evaluate_value", "grid_states",
+__all__ = ["auroc", "constraint_positions", "evaluate_run", "evaluate_value", "grid_states",
            "rollout_safety_policy", "sign_metrics", "write_value_figure"]
