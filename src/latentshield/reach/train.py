@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -45,7 +46,7 @@ from latentshield.reach.config import ValueConfig
 from latentshield.reach.ddpg import DDPG
 from latentshield.reach.imagination import ImaginationEnv
 from latentshield.reach.nominal import ChunkNominal, extend_chunk
-from latentshield.reach.run import networks, save_value_run
+from latentshield.reach.run import RUN_FORMAT, RUN_VERSION, networks, save_value_run
 
 Progress = Callable[[int], None] | None
 
@@ -216,7 +217,7 @@ def train_value(
             explore_gen.set_state(torch.tensor(extra["explore_generator"], dtype=torch.uint8))
             mix_rng.bit_generator.state = extra["mix_rng"]
     (out / "config.json").write_text(json.dumps(
-        {"format": "latentshield.value", "version": 1, "partial": True, **record}, indent=2))
+        {"format": RUN_FORMAT, "version": RUN_VERSION, "partial": True, **record}, indent=2))
 
     def checkpoint(seconds: float) -> None:
         folder = ckpt_dir / f"step_{step:08d}"
@@ -230,8 +231,6 @@ def train_value(
                   str(folder / "replay.safetensors"))
         for old in sorted(ckpt_dir.glob("step_*")):
             if old != folder and old.is_dir():
-                import shutil
-
                 shutil.rmtree(old)
 
     loggers: list[ScalarLogger] = [JsonlLogger(out / "log.jsonl")]
