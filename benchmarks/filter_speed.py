@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=15, help="timed calls per cell")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--chunk", type=int, default=1024, help="model-based chunk size")
-    parser.add_argument("--band", type=float, default=0.0,
+    parser.add_argument("--band", type=float, default=0.02,
                         help="float32 re-check band of the bf16 split critic (0: none)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

@@ -35,7 +35,7 @@ from latentshield.filters.evaluate import (
     parse_alphas,
     standard_filters,
 )
-from latentshield.filters.split import ScreenedQScorer, SplitCritic, fast_cbf_filter
+from latentshield.filters.split import ScreenedCBFFilter, SplitCritic, fast_cbf_filter
 from latentshield.margins import SmoothConfig
 from latentshield.margins.train import train_margin
 from latentshield.reach.config import ValueConfig
@@ -264,7 +264,7 @@ def test_bf16_fast_path_picks_the_float32_action(action_dim):
     f32 = fast_cbf_filter(wm, critic, actor, eps=0.0, alpha=0.9, sampler=sampler,
                           precision="float32")
     fast = fast_cbf_filter(wm, critic, actor, eps=0.0, alpha=0.9, sampler=sampler)
-    assert isinstance(fast.scorer, ScreenedQScorer)
+    assert isinstance(fast, ScreenedCBFFilter)
     rng = np.random.default_rng(0)
     same = same32 = moved = 0
     for _ in range(200):
@@ -284,6 +284,70 @@ def test_bf16_fast_path_picks_the_float32_action(action_dim):
         moved += infos[0].intervened and not infos[0].fallback
     assert same >= 198 and same32 >= 198
     assert moved >= 20  # the test states are not trivial
+
+
+class _OffsetCritic(torch.nn.Module):
+    """Q of `base` plus a fixed per-action offset: a stand-in for a reduced-precision critic."""
+
+    def __init__(self, base, offset_of):
+        super().__init__()
+        self.base, self.offset_of = base, offset_of
+        self.constraint_dim = 0
+
+    def q(self, features, actions, constraint=None):
+        return self.base.q(features, actions, constraint) + self.offset_of(actions)
+
+
+def test_screened_filter_rescores_only_what_can_change_the_choice():
+    """A fast critic that errs by up to 0.01 (band 0.02) never changes the executed action, and
+    only samples nearer the nominal than the answer are re-scored; an error larger than the band
+    can change it (the band is what makes the screen exact)."""
+    torch.manual_seed(0)
+    wm, critic, actor = bench_networks(1, feature_dim=48, hidden=(32, 32))
+    sampler = GridSampler(1, 401)
+    common = dict(eps=0.0, alpha=0.9, sampler=sampler)
+    ref = SampledCBFFilter(wm, critic, actor, **common)
+    wiggle = _OffsetCritic(critic, lambda a: 0.01 * torch.sin(37.0 * a[:, 0]))
+    screened = ScreenedCBFFilter(wm, critic, wiggle, actor, band=0.02, confirm_chunk=4,
+                                 **common)
+    rng = np.random.default_rng(0)
+    moved = 0
+    for _ in range(40):
+        obs = {"image": np.zeros((64, 64, 3), np.uint8),
+               "proprio": rng.uniform(-1, 1, 7).astype(np.float32)}
+        nominal = rng.uniform(-1, 1, 1).astype(np.float32)
+        ref.reset(obs)
+        screened.reset(obs)
+        a_ref, i_ref = ref(obs, nominal)
+        a_fast, i_fast = screened(obs, nominal)
+        assert np.array_equal(a_ref, a_fast)
+        assert i_fast.fallback == i_ref.fallback
+        assert math.isclose(i_fast.value, i_ref.value, abs_tol=1e-5)
+        assert screened.last_refined <= 403
+        moved += i_ref.intervened and not i_ref.fallback
+        if not i_ref.fallback:
+            # re-scored: only samples no farther from the nominal than the executed one (plus
+            # the rest of the last chunk of 4, plus the executed one)
+            grid = sampler(torch.as_tensor(nominal), torch.zeros(1))[:, 0].numpy()
+            nearer = int((np.abs(grid - nominal[0]) <= abs(a_ref[0] - nominal[0])).sum())
+            assert screened.last_refined <= nearer + 4
+    assert moved >= 5
+    # Q shifted up by 0.5 everywhere with band 0: samples the float32 filter rejects pass.
+    lying = ScreenedCBFFilter(wm, critic, _OffsetCritic(critic, lambda a: 0.5 + 0 * a[:, 0]),
+                              actor, band=0.0, **common)
+    differ = 0
+    for _ in range(40):
+        obs = {"image": np.zeros((64, 64, 3), np.uint8),
+               "proprio": rng.uniform(-1, 1, 7).astype(np.float32)}
+        nominal = rng.uniform(-1, 1, 1).astype(np.float32)
+        ref.reset(obs)
+        lying.reset(obs)
+        differ += not np.array_equal(ref(obs, nominal)[0], lying(obs, nominal)[0])
+    assert differ >= 1
+    with pytest.raises(ValueError, match="band"):
+        ScreenedCBFFilter(wm, critic, wiggle, actor, band=-1.0, **common)
+    with pytest.raises(ValueError, match="confirm_chunk"):
+        ScreenedCBFFilter(wm, critic, wiggle, actor, confirm_chunk=0, **common)
 
 
 # ---------------------------------------------------------------- bench

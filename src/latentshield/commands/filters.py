@@ -208,8 +208,8 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
               help="Comma-separated: model_free, model_based.")
 @click.option("--chunk", type=click.IntRange(min=1), default=1024, show_default=True,
               help="Model-based imagination chunk size.")
-@click.option("--band", type=click.FloatRange(min=0), default=0.0, show_default=True,
-              help="Float32 re-check band of the bf16 split critic (0: pure bf16).")
+@click.option("--band", type=click.FloatRange(min=0), default=0.02, show_default=True,
+              help="Float32 re-check band of the bf16 split critic (0: pure bf16 decisions).")
 @click.option("--threads", type=click.IntRange(min=1), default=None,
               help="torch CPU threads (default: torch's).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)

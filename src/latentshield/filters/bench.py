@@ -17,11 +17,11 @@ The posterior update inside each call is a cheap stub (no image encoder), so the
 the filter itself. A sample count divisible by 19 uses the paper's Table 10 sampler (19 rows;
 7,600 = 19 × 400) when A ≥ 6; other counts use a fixed random set that starts with the nominal
 and the safe action. ``bfloat16`` runs the plain critic and the model-based scorer under
-`torch.autocast(bfloat16)` and the split critic with its bfloat16 copy; with ``band > 0`` the
-split rows also re-score in float32 the samples within `band` of the threshold
-(`ScreenedQScorer`). The default ``band=0`` times pure bfloat16 scoring: how many samples the
-re-check touches depends on a trained critic's Q landscape (rows report ``refined_mean``), and
-random weights put nearly all samples near the threshold.
+`torch.autocast(bfloat16)`; the split rows run `ScreenedCBFFilter`: every sample scored by the
+split critic's bfloat16 copy, V(z), Q(z, a_nom) and the samples within `band` of the threshold
+that are nearer the nominal than the first surely-feasible one re-scored in float32 (rows report
+``refined_mean``), so the executed action is the float32 filter's. ``band=0`` times pure
+bfloat16 decisions.
 
 Times are wall-clock milliseconds per filter call (CUDA calls are synchronised by reading the
 action back to the host, which every filter call does).
@@ -171,15 +171,15 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
                  repeats: int = 15, *, warmup: int = 3, chunk_size: int = 1024,
                  kinds: Sequence[str] = KINDS, critics: Sequence[str] = ("plain", "split"),
                  feature_dim: int = 544, hidden: Sequence[int] = PAPER_HIDDEN, seed: int = 0,
-                 band: float = 0.0, progress: Callable[[int], None] | None = None
+                 band: float = 0.02, progress: Callable[[int], None] | None = None
                  ) -> dict[str, Any]:
     """Time sampled-CBF filter calls; → a JSON-ready dict with one row per cell.
 
     samples: sample counts N; precision: "float32", "bfloat16" or "both"; repeats: timed calls
     per cell after `warmup` untimed ones; kinds ⊆ {"model_free", "model_based"}; critics ⊆
     {"plain", "split"} (model-free rows only; model-based rows use the plain critic, whose
-    imagined features are not shared); band: `ScreenedQScorer`'s re-check band for the
-    reduced-precision split rows (0: none); feature_dim / hidden: network sizes (tests use tiny
+    imagined features are not shared); band: `ScreenedCBFFilter`'s float32 re-check band for
+    the reduced-precision split rows (0: pure bfloat16 decisions); feature_dim / hidden: network sizes (tests use tiny
     ones). `progress(1)` after each cell.
 
     Rows: kind, critic, samples, precision, sampler, median_ms, p95_ms (wall milliseconds per
@@ -234,7 +234,7 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
                     start = time.perf_counter()
                     _, info = filt(obs, nominal)
                     times.append((time.perf_counter() - start) * 1e3)
-                    refined.append(getattr(getattr(filt, "scorer", None), "last_refined", 0))
+                    refined.append(getattr(filt, "last_refined", 0))
                 assert info is not None and info.n_samples == n
                 row: dict[str, Any] = {
                     "kind": kind, "critic": critic_kind, "samples": n, "precision": prec,

@@ -17,10 +17,10 @@ Linears, normalisations, activations) on bfloat16 copies; the split first layer,
 normalisation and the scalar head stay float32, and so does the output. On CPUs with AMX that is
 ~3x faster than float32 (about as fast as `torch.autocast`, with half its error), at an error of
 about 1e-2 in Q for |Q| ≤ 1 (measured: up to 6e-3 on a random paper-sized critic), which moves
-decisions that lie that close to a threshold. `ScreenedQScorer` removes that: it screens all
-samples with the fast critic and re-scores in float32 only those whose score lies within a band
-of the CBF threshold, so the filter's decision is the float32 one. `fast_cbf_filter` builds a
-`SampledCBFFilter` so. Call `SplitCritic.sync()` after the wrapped critic's weights change (the
+decisions that lie that close to a threshold. `ScreenedCBFFilter` removes that: it scores all
+samples with the fast critic and re-scores in float32 only the few that can change the choice
+(within a band of the CBF threshold and nearer the nominal than the first surely-feasible
+sample), so the filter's decision is the float32 one. `fast_cbf_filter` builds it. Call `SplitCritic.sync()` after the wrapped critic's weights change (the
 float32 path reads them live).
 
 It wraps critics shaped like `latentshield.reach.ddpg.Critic`: an ``nn.Sequential`` ``net``
@@ -36,12 +36,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from latentshield.filters.admissibility import check_alpha_eps
-from latentshield.filters.base import ActionSampler, Actor, Critic, checked_q
+from latentshield.filters.admissibility import cbf_feasible
+from latentshield.filters.base import ActionSampler, Actor, Critic, Decision, checked_q
 from latentshield.filters.sampled_cbf import SampledCBFFilter
 from latentshield.worldmodels.base import LatentState, WorldModel
 
-__all__ = ["ScreenedQScorer", "SplitCritic", "fast_cbf_filter"]
+__all__ = ["ScreenedCBFFilter", "SplitCritic", "fast_cbf_filter"]
 
 
 def _shared_rows(t: torch.Tensor | None) -> bool:
@@ -170,49 +170,90 @@ def _expand(t: torch.Tensor | None, n: int) -> torch.Tensor | None:
     return None if t is None else t.expand(n, *t.shape[1:])
 
 
-class ScreenedQScorer:
-    """Model-free Q(z, a) scores for a sampled CBF: screened fast, confirmed in float32.
+class ScreenedCBFFilter(SampledCBFFilter):
+    """A model-free sampled CBF that scores in reduced precision and decides in float32.
 
-    Every sample is scored with `fast` (e.g. a bfloat16 `SplitCritic`); V(z) = Q(z, π_safe) is
-    computed with `exact` (float32); the samples whose fast score lies within `band` of the CBF
-    threshold ε + α(V(z) − ε) are re-scored with `exact`. When the fast critic's error is below
-    `band` (absolute, in Q units; bfloat16 errs by ~1e-2 · |Q|), every feasibility test, and so
-    the filter's choice, equals the float32 one. ``band=0`` disables the re-check (pure fast
-    scores). `last_refined` holds how many samples the last call re-scored. eps and alpha must
-    be the filter's (`fast_cbf_filter` passes them).
+    Each step scores every sample with `fast` (e.g. a bfloat16 `SplitCritic`), and V(z) =
+    Q(z, π_safe) and Q(z, a_nom) with `critic` (float32). The executed action is the feasible
+    sample nearest the nominal, so only samples nearer than the answer matter: walking the
+    samples from the nearest, a fast CBF margin (score minus threshold) above `band` is taken
+    as feasible, one below −band as infeasible, and the samples within `band` (or non-finite)
+    before the first surely-feasible one are re-scored in float32, `confirm_chunk` at a time in
+    order of distance, stopping at the first feasible one. When the fast critic errs by less
+    than `band` (bfloat16: ~1e-2 · |Q|), the executed action is the float32 filter's.
+
+    `FilterInfo.n_feasible` counts on the fast scores, replaced by the float32 ones where
+    re-scored. `last_refined` holds how many samples the last call re-scored. ``band=0`` is the
+    pure fast decision (only exact ties re-scored).
     """
 
-    model_based = False
+    kind = "sampled_cbf"
 
-    def __init__(self, fast: Critic, exact: Critic, *, eps: float, alpha: float,
-                 band: float = 0.02) -> None:
-        check_alpha_eps(alpha, eps)
+    def __init__(self, world_model: WorldModel, critic: Critic, fast: Critic, actor: Actor, *,
+                 eps: float, alpha: float, sampler: ActionSampler | None = None,
+                 band: float = 0.02, confirm_chunk: int = 64, constraint: Any = None) -> None:
         if not isinstance(band, int | float) or not band >= 0:
             raise ValueError(f"band must be a non-negative number, got {band!r}")
-        self.fast, self.exact = fast, exact
-        self.eps, self.alpha, self.band = float(eps), float(alpha), float(band)
+        if isinstance(confirm_chunk, bool) or not isinstance(confirm_chunk, int) \
+                or confirm_chunk < 1:
+            raise ValueError(f"confirm_chunk must be a positive integer, got {confirm_chunk!r}")
+        super().__init__(world_model, critic, actor, eps=eps, alpha=alpha, sampler=sampler,
+                         constraint=constraint)
+        self.fast = fast
+        self.band = float(band)
+        self.confirm_chunk = confirm_chunk
         self.last_refined = 0
 
-    def __call__(self, state: LatentState, features: torch.Tensor, actions: torch.Tensor,
-                 safe: torch.Tensor, constraint: torch.Tensor | None
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """features (1, F), actions (N, A), safe (A,), constraint (1, C) | None →
-        (scores (N,), V(z) ()), float32."""
-        n = actions.shape[0]
-        q = checked_q(self.fast, _expand(features, n), actions, _expand(constraint, n)).clone()
-        v = checked_q(self.exact, features, safe[None], constraint)[0]
-        self.last_refined = 0
-        if self.band > 0:
-            threshold = self.eps + self.alpha * (v - self.eps) if self.alpha else \
-                torch.full_like(v, self.eps)
-            near = ((q - threshold).abs() <= self.band) | ~torch.isfinite(q)
-            index = near.nonzero()[:, 0]
-            k = int(index.numel())
-            if k:
-                q[index] = checked_q(self.exact, _expand(features, k), actions[index],
-                                     _expand(constraint, k))
-            self.last_refined = k
-        return q, v
+    def _exact(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        k = actions.shape[0]
+        return checked_q(self.critic, _expand(features, k), actions, _expand(self._constraint, k))
+
+    def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
+                safe: torch.Tensor) -> Decision:
+        samples = self._samples(nominal, safe)
+        n = samples.shape[0]
+        q_nom, v = self._exact(features, torch.stack([nominal, safe])).unbind()
+        margin = checked_q(self.fast, _expand(features, n), samples,
+                           _expand(self._constraint, n)) - self.eps
+        rhs = self.alpha * (v - self.eps) if self.alpha else torch.zeros_like(v)
+        margin = margin - (torch.inf if bool(torch.isnan(v)) else rhs)
+        # the samples from the nearest to the farthest; ties keep the lower index first
+        order = torch.argsort((samples - nominal).square().sum(-1), stable=True)
+        m = margin[order]
+        finite = torch.isfinite(m)
+        sure = finite & (m > self.band)
+        first_sure = int(sure.to(torch.uint8).argmax()) if bool(sure.any()) else n
+        unsure = (~finite | (m.abs() <= self.band))[:first_sure]
+        candidates = order[:first_sure][unsure]
+        pick: int | None = None
+        value = v
+        refined = 0
+        for lo in range(0, int(candidates.numel()), self.confirm_chunk):
+            index = candidates[lo:lo + self.confirm_chunk]
+            q = self._exact(features, samples[index])
+            refined += int(index.numel())
+            feasible = cbf_feasible(q, v, self.alpha, self.eps)
+            margin[index] = torch.where(feasible, 1.0, -1.0)
+            if bool(feasible.any()):
+                k = int(feasible.to(torch.uint8).argmax())
+                pick, value = int(index[k]), q[k]
+                break
+        if pick is None and first_sure < n:
+            pick = int(order[first_sure])
+            value = self._exact(features, samples[pick:pick + 1])[0]
+            refined += 1
+        self.last_refined = refined
+        v_float, q_nom_f, value_f = torch.stack([v, q_nom, value]).tolist()
+        return Decision(
+            action=safe if pick is None else samples[pick],
+            value=value_f,
+            nominal_value=q_nom_f,
+            safe_value=v_float,
+            threshold=self.eps + (self.alpha * (v_float - self.eps) if self.alpha else 0.0),
+            n_feasible=int((torch.isfinite(margin) & (margin >= 0)).sum()),
+            n_samples=n,
+            fallback=pick is None,
+        )
 
 
 def fast_cbf_filter(world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
@@ -222,19 +263,17 @@ def fast_cbf_filter(world_model: WorldModel, critic: Critic, actor: Actor, *, ep
     """A model-free `SampledCBFFilter` scoring through `SplitCritic`.
 
     precision "float32": the split critic alone (the same decisions as the plain critic, to
-    float32 rounding); "bfloat16": a bfloat16 split critic screened by `ScreenedQScorer` with
-    the float32 split critic confirming the samples within `band` of the threshold.
+    float32 rounding); "bfloat16": `ScreenedCBFFilter` with a bfloat16 split critic, the
+    float32 split critic confirming the samples within `band` of the threshold that are nearer
+    the nominal than the first surely-feasible one.
     """
     a = int(action_dim if action_dim is not None else world_model.action_dim)
     exact = SplitCritic(critic, a)
     if precision == "float32":
-        from latentshield.filters.scoring import QScorer
-
-        scorer: Any = QScorer(exact)
-    elif precision == "bfloat16":
+        return SampledCBFFilter(world_model, exact, actor, eps=eps, alpha=alpha,
+                                sampler=sampler, constraint=constraint)
+    if precision == "bfloat16":
         fast = SplitCritic(critic, a, dtype=torch.bfloat16)
-        scorer = ScreenedQScorer(fast, exact, eps=eps, alpha=alpha, band=band)
-    else:
-        raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
-    return SampledCBFFilter(world_model, exact, actor, eps=eps, alpha=alpha, sampler=sampler,
-                            scorer=scorer, constraint=constraint)
+        return ScreenedCBFFilter(world_model, exact, fast, actor, eps=eps, alpha=alpha,
+                                 sampler=sampler, band=band, constraint=constraint)
+    raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
