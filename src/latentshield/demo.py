@@ -82,6 +82,8 @@ class DemoConfig:
     wm_preset: str = "quick"
     wm_steps: int | None = None
     wm_holdout: float | None = None
+    #: bfloat16 autocast for the world models (CPUs with AMX / AVX512-BF16, or CUDA)
+    wm_amp: bool = False
     margin_preset: str = "quick"
     margin_steps: int | None = None
     value_preset: str = "quick"
@@ -152,8 +154,10 @@ class DemoConfig:
 
     @classmethod
     def quick(cls) -> DemoConfig:
-        """The CPU demo: 64² images, the stages' quick presets, a 2000-step diffusion policy."""
-        return cls("quick", episodes=4000, max_steps=100, image_size=64, grid=61, gamma=0.9999)
+        """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
+        presets with bfloat16 world models, a 2000-step diffusion policy."""
+        return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
+                   wm_amp=True)
 
     @classmethod
     def paper(cls, device: str = "cuda") -> DemoConfig:
@@ -333,6 +337,8 @@ def _wm_config(cfg: DemoConfig, store: Path):
         overrides["steps"] = cfg.wm_steps
     if cfg.wm_holdout is not None:
         overrides["holdout_fraction"] = cfg.wm_holdout
+    if cfg.wm_amp:
+        overrides["amp"] = True
     return RSSMConfig.preset_named(cfg.wm_preset, **overrides)
 
 

@@ -12,9 +12,9 @@ rounding, about 1e-6) and saves the (F + C) × H multiply-adds per sample of the
 Rows whose features are not shared (a real batch, e.g. the model-based scorer's imagined states)
 take the ordinary path, so the wrapper is a drop-in `Critic` everywhere.
 
-``dtype=torch.bfloat16`` runs the layers between the first and the last Linear (hidden
-Linears, normalisations, activations) on bfloat16 copies; the split first layer, its
-normalisation and the scalar head stay float32, and so does the output. On CPUs with AMX that is
+``dtype=torch.bfloat16`` runs the layers after the first Linear and its normalisation (hidden
+Linears, normalisations, activations, the scalar head) on bfloat16 copies; the split first
+layer and its normalisation stay float32, and so does the output. On CPUs with AMX that is
 ~3x faster than float32 (about as fast as `torch.autocast`, with half its error), at an error of
 about 1e-2 in Q for |Q| ≤ 1 (measured: up to 6e-3 on a random paper-sized critic), which moves
 decisions that lie that close to a threshold. `ScreenedCBFFilter` removes that: it scores all
@@ -141,29 +141,29 @@ class _LowPrecision(nn.Module):
     """The modules after the first Linear of a critic's ``net`` in a reduced precision.
 
     Modules before the first hidden Linear (the first layer's normalisation and activation) run
-    in float32; the activation is then rounded to `dtype` and everything up to the last Linear
-    (hidden Linears, normalisations, activations: copies in `dtype`) runs in `dtype`; the last
-    Linear (the scalar head) runs in float32 on the rounded activation. Output float32.
+    in float32; the activation is then rounded to `dtype` and everything after it (hidden
+    Linears, normalisations, activations and the scalar head: copies in `dtype`, ReLUs in
+    place) runs in `dtype`. Output float32. At 7,600 samples on 2 CPU cores the in-place
+    activations and the bfloat16 head save about a quarter of the time of a float32 head fed
+    by a float32 copy of the last activation, for an error of ~1e-2 in Q.
     """
 
     def __init__(self, net: nn.Sequential, dtype: torch.dtype) -> None:
         super().__init__()
-        layers = list(net)[1:]
+        layers = [nn.ReLU(inplace=True) if isinstance(m, nn.ReLU) else m
+                  for m in list(net)[1:]]
         linear = [i for i, m in enumerate(layers) if isinstance(m, nn.Linear)]
         if not linear:
             raise TypeError("SplitCritic needs a critic with more than one Linear layer")
-        start, last = (linear[0], linear[-1]) if len(linear) > 1 else (linear[0], linear[0])
+        start = linear[0] if len(linear) > 1 else len(layers)
         self.head = copy.deepcopy(nn.Sequential(*layers[:start]))
-        self.body = copy.deepcopy(nn.Sequential(*layers[start:last])).to(dtype)
-        self.tail = copy.deepcopy(nn.Sequential(*layers[last:]))
+        self.body = copy.deepcopy(nn.Sequential(*layers[start:])).to(dtype)
         self.dtype = dtype
         self.eval().requires_grad_(False)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         h = self.head(h)
-        if len(self.body):
-            h = self.body(h.to(self.dtype)).float()
-        return self.tail(h)
+        return self.body(h.to(self.dtype)).float() if len(self.body) else h
 
 
 def _expand(t: torch.Tensor | None, n: int) -> torch.Tensor | None:

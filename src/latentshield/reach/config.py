@@ -100,7 +100,12 @@ class ValueConfig:
 
     @classmethod
     def quick(cls, **overrides: Any) -> ValueConfig:
-        return cls(**{"preset": "quick", **overrides})
+        """6k updates of 3 × 256 networks with a 500-update warm-up and a 3k-update γ anneal:
+        about 3 minutes on 2 CPU cores (grid F1 0.960 on the anysafe acceptance run, against
+        0.965 for 12k updates of the paper's 3 × 512 in 10 minutes)."""
+        base = dict(preset="quick", updates=6000, gamma_warmup=500, gamma_anneal=3000,
+                    hidden=(256, 256, 256))
+        return cls(**{**base, **overrides})
 
     @classmethod
     def paper(cls, **overrides: Any) -> ValueConfig:
