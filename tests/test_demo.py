@@ -12,7 +12,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 ANYSAFE_STAGES = ["collect", "gt", "wm", "proj", "calibrate", "value-cond", "value-fixed"]
 LATENT_CBF_STAGES = ["collect", "gt", "demos", "policy", "rollouts", "merge", "wm", "nominal",
-                     "margin-classifier", "value-nogp", "margin-gp", "value-gp", "filters"]
+                     "margin-classifier", "value-nogp", "margin-gp", "value-gp", "bench",
+                     "filters"]
 
 
 def _stages(metrics, exp):
@@ -52,6 +53,10 @@ def _check_work(work):
     load_diffusion_policy(work / "latent-cbf" / "policy" / "run")
     json.loads((work / "anysafe" / "calibrate" / "calibration.json").read_text())
     json.loads((work / "latent-cbf" / "filters" / "metrics.json").read_text())
+    bench = json.loads((work / "latent-cbf" / "bench" / "filter_speed.json").read_text())
+    assert {(r["kind"], r["critic"], r["precision"]) for r in bench["rows"]} == {
+        (k, c, p) for k, c in (("model_free", "plain"), ("model_free", "split"),
+                               ("model_based", "plain")) for p in ("float32", "bfloat16")}
 
 
 def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
@@ -71,6 +76,9 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
         assert set(wm["probe_r2"]) == {"x", "y", "cos", "sin"} and 0 <= wm["recon_mse"] < 1
     assert _stages(metrics, "anysafe") == ANYSAFE_STAGES
     assert _stages(metrics, "latent-cbf") == LATENT_CBF_STAGES
+    assert metrics["latent_cbf"]["bench"]["model_free/split/bfloat16_ms"] > 0
+    assert (out / "filter_latency.png").read_bytes()[:8] == PNG
+    assert "## Filter latency" in (out / "report.md").read_text()
 
     a = metrics["anysafe"]
     assert a["proj"]["kind"] == "projector" and a["proj"]["pair_mse"] >= 0
@@ -140,15 +148,22 @@ def test_changed_stage_reruns_it_and_everything_downstream_only(tmp_path):
     assert not (out / "filter_latency.png").exists()
     # a downstream parameter: the stage that uses it and the stages that read its output (the
     # value stages use the calibrated δ); a bench JSON adds its figure
-    bench = {"device": "cpu", "ms_per_call": {"model_free": {
-        "10": {"median": 1.0, "p90": 1.2}, "3800": {"median": 40.0, "p90": 45.0}}}}
-    (work / "filter_speed.json").write_text(json.dumps(bench))
-    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1), ("anysafe",))
+    bench = {"device": "cpu", "threads": 2, "rows": [
+        {"kind": "model_free", "critic": "split", "precision": "float32", "samples": n,
+         "median_ms": ms, "p95_ms": ms} for n, ms in ((10, 1.0), (3800, 40.0))]}
+    (tmp_path / "bench.json").write_text(json.dumps(bench))
+    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1), ("anysafe",),
+                 bench=tmp_path / "bench.json")
     assert {r["stage"] for r in m["stages"] if not r["cached"]} == {
         "calibrate", "value-cond", "value-fixed"}
     assert m["anysafe"]["calibrate"]["alpha"] == 0.1
     assert (out / "filter_latency.png").read_bytes()[:8] == PNG
     assert "filter_latency.png" in (out / "report.md").read_text()
+    assert "| model_free split float32 | 1 | 40 |" in (out / "report.md").read_text()
+    (tmp_path / "bad.json").write_text(json.dumps({"ms_per_call": {}}))
+    with pytest.raises(ValueError, match="rows"):
+        run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1), ("anysafe",),
+                 bench=tmp_path / "bad.json")
     # an upstream parameter: that stage and everything below it
     m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin_steps=30),
                  ("anysafe",))

@@ -268,8 +268,9 @@ def _stage_bars() -> Callable[[str, int, int], None]:
               default="both", show_default=True,
               help="Run one paper's experiment or both ('all' is an alias of 'both').")
 @click.option("--bench", type=click.Path(dir_okay=False, exists=True, path_type=Path),
-              default=None, help="Filter-latency JSON (benchmarks/filter_speed.py) to plot "
-                                 "(default: WORK/filter_speed.json if present).")
+              default=None, help="Filter-latency JSON (bench-filter / benchmarks/"
+                                 "filter_speed.py) to report instead of the bench stage's "
+                                 "(e.g. one measured on a GPU).")
 def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None) -> None:
     """Run the whole pipeline of both papers' experiments and write a report.
 

@@ -104,6 +104,12 @@ class DemoConfig:
     filter_episodes: int = 100
     filter_alphas: tuple[float, ...] = (0.7, 0.85, 0.95)
     filter_eps: float = 0.2
+    #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
+    #: timed calls per cell and network sizes (the paper's by default)
+    bench_samples: tuple[int, ...] = (10, 30, 50, 3800, 7600)
+    bench_repeats: int = 7
+    bench_hidden: tuple[int, ...] = (512, 512, 512)
+    bench_feature_dim: int = 544
     #: δ of the similarity margin the anysafe values learn: "nominal" (the disc radius's δ; the
     #: quick acceptance run) or "calibrated" (the conformal δ at 0.5 m: more conservative)
     value_delta: str = "nominal"
@@ -116,10 +122,17 @@ class DemoConfig:
         for name in ("episodes", "max_steps", "image_size", "grid", "workers", "demo_episodes",
                      "rollout_episodes", "nominal_episodes", "calib_frames", "eval_grid",
                      "eval_headings", "eval_constraints", "eval_starts", "eval_gt_grid",
-                     "filter_episodes"):
+                     "filter_episodes", "bench_repeats", "bench_feature_dim"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"DemoConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("bench_samples", "bench_hidden"):
+            values = tuple(getattr(self, name))
+            if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1
+                                     for v in values):
+                raise ValueError(f"DemoConfig.{name} must be non-empty positive integers, got "
+                                 f"{values!r}")
+            object.__setattr__(self, name, values)
         for name in ("wm_steps", "margin_steps", "value_updates", "policy_steps"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int)
@@ -150,7 +163,9 @@ class DemoConfig:
                    policy_preset="tiny", policy_steps=None, demo_episodes=4,
                    rollout_episodes=2, nominal_episodes=3, calib_alpha=0.05, calib_frames=200,
                    eval_grid=7, eval_headings=2, eval_constraints=2, eval_starts=6,
-                   eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False)
+                   eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False,
+                   bench_samples=(10, 30), bench_repeats=1, bench_hidden=(32, 32),
+                   bench_feature_dim=48)
 
     @classmethod
     def quick(cls) -> DemoConfig:
@@ -630,6 +645,31 @@ def _filters_stage(cfg: DemoConfig, env: str, value_runs: dict[str, Path], polic
     return run
 
 
+def _bench_stage(cfg: DemoConfig, progress: Callable[[int], None]
+                 ) -> Callable[[Path], dict[str, Any]]:
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.filters.bench import bench_filter
+
+        result = bench_filter(cfg.bench_samples, 7, cfg.device, "both", cfg.bench_repeats,
+                              warmup=1, hidden=cfg.bench_hidden,
+                              feature_dim=cfg.bench_feature_dim, seed=cfg.seed,
+                              progress=progress)
+        (folder / BENCH_FILE).write_text(json.dumps(_jsonable(result), indent=2))
+        n = max(cfg.bench_samples)
+        m: dict[str, Any] = {"device_name": result["device_name"],
+                             "threads": result["threads"], "samples": n}
+        for row in result["rows"]:
+            if row["samples"] == n:
+                m[f"{row['kind']}/{row['critic']}/{row['precision']}_ms"] = row["median_ms"]
+        return m
+
+    return run
+
+
+#: the filter-latency JSON the bench stage writes (`bench_filter`'s output)
+BENCH_FILE = "filter_speed.json"
+
+
 def _filters_available() -> str | None:
     """None when the closed-loop filter evaluation can be imported, else why not."""
     try:
@@ -754,6 +794,11 @@ def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
               [f"margin-{kind}", "policy"],
               _value_stage(cfg, wm_run, p.folder(f"margin-{kind}") / "run",
                            p.tick(f"value-{tag}", value_cfg.updates), policy_run=policy_run))
+    from latentshield.filters.bench import n_cells
+
+    p.run("bench", {k: getattr(cfg, k) for k in ("bench_samples", "bench_repeats",
+                                                 "bench_hidden", "bench_feature_dim")}, [],
+          _bench_stage(cfg, p.tick("bench", n_cells(len(cfg.bench_samples)))))
     missing = _filters_available()
     if missing is not None:
         p.skip("filters", missing)
@@ -774,8 +819,9 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     """Run the stages of `experiments` and write the report into `out`.
 
     `progress(label, done, total)` is called as stages advance (episodes, training steps).
-    `bench`: a filter-latency JSON (``benchmarks/filter_speed.py``) to plot in the report
-    (default: ``work/filter_speed.json`` when present). Returns the report's metrics dict (also
+    `bench`: a filter-latency JSON (``latentshield bench-filter`` / ``benchmarks/
+    filter_speed.py``) to report instead of the latent-cbf bench stage's (e.g. one measured on a
+    GPU). Returns the report's metrics dict (also
     written to ``out/metrics.json``).
     """
     from latentshield import benchmarks
@@ -795,12 +841,14 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
         (_anysafe if exp == "anysafe" else _latent_cbf)(p, spec, env)
         report[exp.replace("-", "_")] = {"env": env, **p.metrics}
         report.setdefault("figures", {})[exp] = _figures(p, spec, out)
-    bench_path = Path(bench) if bench is not None else work / "filter_speed.json"
+    bench_path = Path(bench) if bench is not None else work / "latent-cbf" / "bench" / BENCH_FILE
     if bench_path.is_file():
         bench_data = _read_json(bench_path)
-        if isinstance(bench_data, dict) and "ms_per_call" in bench_data:
-            _bench_figure(bench_data, out / "filter_latency.png")
-            report["filter_speed"] = {"source": str(bench_path), **bench_data}
+        if not (isinstance(bench_data, dict) and isinstance(bench_data.get("rows"), list)):
+            raise ValueError(f"{bench_path} is not a filter-latency JSON of `latentshield "
+                             "bench-filter` / benchmarks/filter_speed.py (no 'rows')")
+        _bench_figure(bench_data, out / "filter_latency.png")
+        report["filter_speed"] = {"source": str(bench_path), **bench_data}
     report["stages"] = [
         {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows
     ]
@@ -887,23 +935,29 @@ def _calibration_figure(rows: list[dict[str, Any]], path: Path, alpha: float) ->
     return _save(plt, fig, path)
 
 
+def _bench_series(bench: dict[str, Any]) -> dict[str, dict[int, float]]:
+    """{"model_free split bfloat16": {samples: median ms}} from `bench_filter`'s rows."""
+    series: dict[str, dict[int, float]] = {}
+    for row in bench["rows"]:
+        name = f"{row['kind']} {row.get('critic', 'plain')} {row['precision']}"
+        series.setdefault(name, {})[int(row["samples"])] = float(row["median_ms"])
+    return series
+
+
 def _bench_figure(bench: dict[str, Any], path: Path) -> Path:
     from latentshield.eval.plots import _pyplot, _save
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
-    for name, cells in sorted(bench["ms_per_call"].items()):
-        ns = sorted(int(n) for n in cells)
-        ms = [cells[str(n)]["median"] if isinstance(cells[str(n)], dict) else cells[str(n)]
-              for n in ns]
-        ok = [(n, m) for n, m in zip(ns, ms, strict=True) if isinstance(m, int | float)]
-        if ok:
-            ax.plot(*zip(*ok, strict=True), marker="o", label=name)
+    for name, cells in sorted(_bench_series(bench).items()):
+        ns = sorted(cells)
+        ax.plot(ns, [cells[n] for n in ns], marker="o", label=name)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("action samples")
     ax.set_ylabel("ms per filter call (median)")
-    ax.set_title(f"sampled-CBF filter latency ({bench.get('device_name', bench.get('device'))})")
+    ax.set_title(f"sampled-CBF filter latency ({bench.get('device_name', bench.get('device'))}, "
+                 f"{bench.get('threads', '?')} threads)")
     ax.legend(fontsize=7)
     return _save(plt, fig, path)
 
@@ -974,10 +1028,19 @@ def _markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
             lines += [f"**{name}**", "", f"![{name}]({file})", ""]
     if "filter_speed" in report:
         fs = report["filter_speed"]
+        series = _bench_series(fs)
+        ns = sorted({n for cells in series.values() for n in cells})
         lines += ["", "## Filter latency", "",
-                  f"From `{fs['source']}` ({fs.get('device_name', fs.get('device'))}); the "
-                  "paper's Table 3 (A6000): model-free 0.33 / 0.32 / 1.85 / 3.96 / 9.60 ms at "
-                  "10 / 30 / 50 / 3,800 / 7,600 samples.", "", "![latency](filter_latency.png)"]
+                  f"From `{fs['source']}` ({fs.get('device_name', fs.get('device'))}, "
+                  f"{fs.get('threads', '?')} threads; networks {fs.get('critic', '?')}, "
+                  f"{fs.get('action_dim', '?')}-D actions, untrained weights), median ms per "
+                  "filter call. The paper's Table 3 (A6000): model-free 0.33 / 0.32 / 1.85 / "
+                  "3.96 / 9.60 ms at 10 / 30 / 50 / 3,800 / 7,600 samples.", "",
+                  "| kind, critic, precision | " + " | ".join(str(n) for n in ns) + " |",
+                  "|---|" + "---|" * len(ns)]
+        for name, cells in sorted(series.items()):
+            lines.append(f"| {name} | " + " | ".join(_fmt(cells.get(n)) for n in ns) + " |")
+        lines += ["", "![latency](filter_latency.png)"]
     lines.append("")
     return "\n".join(lines)
 
