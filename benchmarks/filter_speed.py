@@ -9,7 +9,7 @@ bfloat16. See that module for what is timed.
 
 Usage: python benchmarks/filter_speed.py [--device cpu|cuda] [--threads 1]
        [--samples 10 30 50 3800 7600] [--precision float32|bfloat16|both] [--repeats 15]
-       [--kinds model_free model_based] [--band 0]
+       [--kinds model_free model_based] [--band 0.02] [--compile]
 """
 
 from __future__ import annotations
@@ -34,6 +34,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--chunk", type=int, default=1024, help="model-based chunk size")
     parser.add_argument("--band", type=float, default=0.02,
                         help="float32 re-check band of the bf16 split critic (0: none)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the bf16 split critic")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     result = bench_filter(args.samples, args.action_dim, device, args.precision, args.repeats,
                           warmup=args.warmup, chunk_size=args.chunk, kinds=args.kinds,
-                          seed=args.seed, band=args.band)
+                          seed=args.seed, band=args.band, compile=args.compile)
     json.dump(result, sys.stdout)
     sys.stdout.write("\n")
 

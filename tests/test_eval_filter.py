@@ -350,6 +350,35 @@ def test_screened_filter_rescores_only_what_can_change_the_choice():
         ScreenedCBFFilter(wm, critic, wiggle, actor, confirm_chunk=0, **common)
 
 
+def test_bf16_split_critic_is_close_and_compile_needs_a_low_precision():
+    torch.manual_seed(0)
+    critic = Critic(40, 2, 0, (64, 64, 64)).eval()
+    with pytest.raises(ValueError, match="compile"):
+        SplitCritic(critic, 2, compile=True)
+    eager = SplitCritic(critic, 2, dtype=torch.bfloat16)
+    f = torch.randn(1, 40).expand(300, -1)
+    a = torch.rand(300, 2) * 2 - 1
+    with torch.inference_mode():
+        ref = critic.q(f, a)
+        low = eager.q(f, a)
+    assert 0 < (low - ref).abs().max() < 0.05  # bf16: close, not equal
+
+
+@pytest.mark.slow
+def test_compiled_bf16_split_critic_matches_eager_compiled():
+    """torch.compile of the bf16 part (needs a C++ compiler; ~20 s of compilation)."""
+    torch.manual_seed(0)
+    critic = Critic(40, 2, 0, (64, 64, 64)).eval()
+    eager = SplitCritic(critic, 2, dtype=torch.bfloat16)
+    compiled = SplitCritic(critic, 2, dtype=torch.bfloat16, compile=True)
+    f = torch.randn(1, 40).expand(300, -1)
+    a = torch.rand(300, 2) * 2 - 1
+    with torch.inference_mode():
+        ref = critic.q(f, a)
+        torch.testing.assert_close(compiled.q(f, a), eager.q(f, a), atol=0.02, rtol=0)
+        assert (compiled.q(f, a) - ref).abs().max() < 0.05
+
+
 # ---------------------------------------------------------------- bench
 def test_bench_filter_tiny():
     res = bench_filter([10, 30], 7, "cpu", "both", 2, warmup=1, feature_dim=48, hidden=(32, 32))

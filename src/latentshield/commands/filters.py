@@ -210,6 +210,8 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
               help="Model-based imagination chunk size.")
 @click.option("--band", type=click.FloatRange(min=0), default=0.02, show_default=True,
               help="Float32 re-check band of the bf16 split critic (0: pure bf16 decisions).")
+@click.option("--compile", "compile_", is_flag=True,
+              help="torch.compile the bf16 split critic (compiles in the warm-up calls).")
 @click.option("--threads", type=click.IntRange(min=1), default=None,
               help="torch CPU threads (default: torch's).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
@@ -219,7 +221,8 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
               help="JSON file to write.")
 def bench_filter_command(sample_list: str, action_dim: int, device: str, precision: str,
                          repeats: int, warmup: int, kind_list: str, chunk: int, band: float,
-                         threads: int | None, seed: int, feature_dim: int, hidden_list: str,
+                         compile_: bool, threads: int | None, seed: int, feature_dim: int,
+                         hidden_list: str,
                          out: Path) -> None:
     """Time sampled-CBF filter calls against the number of action samples."""
     from latentshield.cli import _echo_json, progress_bar
@@ -245,7 +248,7 @@ def bench_filter_command(sample_list: str, action_dim: int, device: str, precisi
             result = bench_filter(samples, action_dim, device, precision, repeats,
                                   warmup=warmup, chunk_size=chunk, kinds=kinds,
                                   feature_dim=feature_dim, hidden=hidden, seed=seed,
-                                  band=band, progress=bar)
+                                  band=band, compile=compile_, progress=bar)
     except (RuntimeError, ValueError) as err:
         raise click.ClickException(str(err)) from None
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -154,12 +154,13 @@ def bench_networks(action_dim: int, *, feature_dim: int = 544,
 
 def _make_filter(kind: str, critic_kind: str, precision: str, wm: BenchWorldModel,
                  critic: Critic, actor: Actor, sampler: Callable, chunk_size: int,
-                 band: float) -> SafetyFilter:
+                 band: float, compile: bool) -> SafetyFilter:
     common: dict[str, Any] = {"eps": 0.05, "alpha": 0.9, "sampler": sampler}
     dtype = PRECISIONS[precision]
     if kind == "model_free":
         if critic_kind == "split":
-            return fast_cbf_filter(wm, critic, actor, precision=precision, band=band, **common)
+            return fast_cbf_filter(wm, critic, actor, precision=precision, band=band,
+                                   compile=compile and precision != "float32", **common)
         return SampledCBFFilter(wm, critic, actor, scorer=QScorer(critic, autocast=dtype),
                                 **common)
     return ModelBasedCBFFilter(wm, critic, actor, chunk_size=chunk_size, autocast=dtype,
@@ -171,16 +172,17 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
                  repeats: int = 15, *, warmup: int = 3, chunk_size: int = 1024,
                  kinds: Sequence[str] = KINDS, critics: Sequence[str] = ("plain", "split"),
                  feature_dim: int = 544, hidden: Sequence[int] = PAPER_HIDDEN, seed: int = 0,
-                 band: float = 0.02, progress: Callable[[int], None] | None = None
-                 ) -> dict[str, Any]:
+                 band: float = 0.02, compile: bool = False,
+                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Time sampled-CBF filter calls; → a JSON-ready dict with one row per cell.
 
     samples: sample counts N; precision: "float32", "bfloat16" or "both"; repeats: timed calls
     per cell after `warmup` untimed ones; kinds ⊆ {"model_free", "model_based"}; critics ⊆
     {"plain", "split"} (model-free rows only; model-based rows use the plain critic, whose
     imagined features are not shared); band: `ScreenedCBFFilter`'s float32 re-check band for
-    the reduced-precision split rows (0: pure bfloat16 decisions); feature_dim / hidden: network sizes (tests use tiny
-    ones). `progress(1)` after each cell.
+    the reduced-precision split rows (0: pure bfloat16 decisions); compile: `torch.compile`
+    the bfloat16 split critic (it compiles in the untimed warm-up calls); feature_dim /
+    hidden: network sizes (tests use tiny ones). `progress(1)` after each cell.
 
     Rows: kind, critic, samples, precision, sampler, median_ms, p95_ms (wall milliseconds per
     filter call), and peak_cuda_mb on CUDA. The dict also records device, device_name, threads
@@ -222,7 +224,7 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
                 sampler, sampler_names[str(n)] = sampler_for(n, action_dim, seed=seed,
                                                              device=device)
                 filt = _make_filter(kind, critic_kind, prec, wm, critic, actor, sampler,
-                                    chunk_size, band)
+                                    chunk_size, band, compile)
                 filt.reset(obs)
                 if device.type == "cuda":
                     torch.cuda.reset_peak_memory_stats(device)
@@ -244,6 +246,7 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
                 }
                 if kind == "model_free" and critic_kind == "split" and prec != "float32":
                     row["band"] = band
+                    row["compiled"] = compile
                     row["refined_mean"] = float(np.mean(refined))
                 if device.type == "cuda":
                     row["peak_cuda_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20,
@@ -264,6 +267,7 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
         "critic": f"MLP {list(int(h) for h in hidden)} LayerNorm ReLU (reach.ddpg.Critic)",
         "chunk_size": chunk_size,
         "band": band,
+        "compile": compile,
         "repeats": repeats,
         "warmup": warmup,
         "samplers": sampler_names,

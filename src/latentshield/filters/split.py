@@ -20,8 +20,9 @@ about 1e-2 in Q for |Q| ≤ 1 (measured: up to 6e-3 on a random paper-sized crit
 decisions that lie that close to a threshold. `ScreenedCBFFilter` removes that: it scores all
 samples with the fast critic and re-scores in float32 only the few that can change the choice
 (within a band of the CBF threshold and nearer the nominal than the first surely-feasible
-sample), so the filter's decision is the float32 one. `fast_cbf_filter` builds it. Call `SplitCritic.sync()` after the wrapped critic's weights change (the
-float32 path reads them live).
+sample), so the filter's decision is the float32 one. `fast_cbf_filter` builds it. Call
+`SplitCritic.sync()` after the wrapped critic's weights change (the float32 path reads them
+live).
 
 It wraps critics shaped like `latentshield.reach.ddpg.Critic`: an ``nn.Sequential`` ``net``
 whose first module is an ``nn.Linear`` fed ``cat([features, constraint?, actions], -1)``, and a
@@ -54,11 +55,14 @@ class SplitCritic(nn.Module):
 
     critic: has ``net`` (nn.Sequential starting with nn.Linear) and ``constraint_dim``;
     action_dim: A, the trailing input columns of the first layer; dtype: None (float32, exact
-    up to rounding) or a reduced precision such as ``torch.bfloat16`` for the per-sample part.
+    up to rounding) or a reduced precision such as ``torch.bfloat16`` for the per-sample part;
+    compile: `torch.compile` the reduced-precision part (fuses each normalisation, activation
+    and cast into one pass; the first call per input shape compiles, which takes seconds and
+    needs a C++ compiler on CPU).
     """
 
     def __init__(self, critic: nn.Module, action_dim: int, *,
-                 dtype: torch.dtype | None = None) -> None:
+                 dtype: torch.dtype | None = None, compile: bool = False) -> None:
         super().__init__()
         net = getattr(critic, "net", None)
         if not isinstance(net, nn.Sequential) or len(net) < 1 or not isinstance(net[0],
@@ -75,6 +79,10 @@ class SplitCritic(nn.Module):
         self.action_dim = action_dim
         self.constraint_dim = int(getattr(critic, "constraint_dim", 0))
         self.dtype = None if dtype == torch.float32 else dtype
+        if compile and self.dtype is None:
+            raise ValueError("compile=True needs a reduced-precision dtype (the float32 path "
+                             "reads the critic's weights live)")
+        self.compile = bool(compile)
         #: rows per pass through the network when the latent is shared
         self.chunk_rows = 2048
         self._low: nn.Module | None = None
@@ -84,6 +92,11 @@ class SplitCritic(nn.Module):
     def sync(self) -> None:
         """Refresh the reduced-precision copy from the wrapped critic's current weights."""
         self._low = None if self.dtype is None else _LowPrecision(self.critic.net, self.dtype)
+        fn = self._low
+        if fn is not None and self.compile:
+            fn = torch.compile(fn, dynamic=False)
+        # not registered as a submodule: the compiled wrapper would alias `_low`'s parameters
+        object.__setattr__(self, "_low_fn", fn)
 
     # ------------------------------------------------------------------ the Critic protocol
     def q(self, features: torch.Tensor, actions: torch.Tensor,
@@ -126,7 +139,7 @@ class SplitCritic(nn.Module):
                 for layer in list(net)[1:]:
                     h = layer(h)
             else:
-                h = self._low(h)
+                h = self._low_fn(h)
             outs.append(h)
         out = outs[0] if len(outs) == 1 else torch.cat(outs)
         return out.reshape(b, -1)[:, 0].float()
@@ -259,13 +272,15 @@ class ScreenedCBFFilter(SampledCBFFilter):
 def fast_cbf_filter(world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
                     alpha: float, action_dim: int | None = None,
                     sampler: ActionSampler | None = None, precision: str = "bfloat16",
-                    band: float = 0.02, constraint: Any = None) -> SampledCBFFilter:
+                    band: float = 0.02, constraint: Any = None,
+                    compile: bool = False) -> SampledCBFFilter:
     """A model-free `SampledCBFFilter` scoring through `SplitCritic`.
 
     precision "float32": the split critic alone (the same decisions as the plain critic, to
     float32 rounding); "bfloat16": `ScreenedCBFFilter` with a bfloat16 split critic, the
     float32 split critic confirming the samples within `band` of the threshold that are nearer
-    the nominal than the first surely-feasible one.
+    the nominal than the first surely-feasible one; compile: `torch.compile` the bfloat16
+    split critic (`SplitCritic`).
     """
     a = int(action_dim if action_dim is not None else world_model.action_dim)
     exact = SplitCritic(critic, a)
@@ -273,7 +288,7 @@ def fast_cbf_filter(world_model: WorldModel, critic: Critic, actor: Actor, *, ep
         return SampledCBFFilter(world_model, exact, actor, eps=eps, alpha=alpha,
                                 sampler=sampler, constraint=constraint)
     if precision == "bfloat16":
-        fast = SplitCritic(critic, a, dtype=torch.bfloat16)
+        fast = SplitCritic(critic, a, dtype=torch.bfloat16, compile=compile)
         return ScreenedCBFFilter(world_model, exact, fast, actor, eps=eps, alpha=alpha,
                                  sampler=sampler, band=band, constraint=constraint)
     raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
