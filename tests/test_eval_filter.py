@@ -268,22 +268,28 @@ def test_bf16_fast_path_picks_the_float32_action(action_dim):
     rng = np.random.default_rng(0)
     same = same32 = moved = 0
     for _ in range(200):
-        obs = {"image": np.zeros((64, 64, 3), np.uint8),
-               "proprio": rng.uniform(-1, 1, 7).astype(np.float32)}
-        nominal = rng.uniform(-1, 1, action_dim).astype(np.float32)
-        actions, infos = [], []
-        for filt in (ref, f32, fast):
-            filt.reset(obs)
-            action, info = filt(obs, nominal)
-            actions.append(action)
-            infos.append(info)
-        same += np.array_equal(actions[0], actions[2])
-        same32 += np.array_equal(actions[0], actions[1])
+        _, ((a_ref, info), (a_32, _), (a_fast, _)) = _on_random_state((ref, f32, fast), rng,
+                                                                        action_dim)
+        same += np.array_equal(a_ref, a_fast)
+        same32 += np.array_equal(a_ref, a_32)
         # the decisions that hinge on scores near the threshold: a sample other than the
         # nominal and the safe action's fallback was chosen
-        moved += infos[0].intervened and not infos[0].fallback
+        moved += info.intervened and not info.fallback
     assert same >= 198 and same32 >= 198
     assert moved >= 20  # the test states are not trivial
+
+
+def _on_random_state(filters, rng, action_dim):
+    """Reset every filter on one random bench state and filter one random nominal action:
+    [(action, info)] per filter."""
+    obs = {"image": np.zeros((64, 64, 3), np.uint8),
+           "proprio": rng.uniform(-1, 1, 7).astype(np.float32)}
+    nominal = rng.uniform(-1, 1, action_dim).astype(np.float32)
+    out = []
+    for filt in filters:
+        filt.reset(obs)
+        out.append(filt(obs, nominal))
+    return nominal, out
 
 
 class _OffsetCritic(torch.nn.Module):
@@ -313,13 +319,7 @@ def test_screened_filter_rescores_only_what_can_change_the_choice():
     rng = np.random.default_rng(0)
     moved = 0
     for _ in range(40):
-        obs = {"image": np.zeros((64, 64, 3), np.uint8),
-               "proprio": rng.uniform(-1, 1, 7).astype(np.float32)}
-        nominal = rng.uniform(-1, 1, 1).astype(np.float32)
-        ref.reset(obs)
-        screened.reset(obs)
-        a_ref, i_ref = ref(obs, nominal)
-        a_fast, i_fast = screened(obs, nominal)
+        nominal, ((a_ref, i_ref), (a_fast, i_fast)) = _on_random_state((ref, screened), rng, 1)
         assert np.array_equal(a_ref, a_fast)
         assert i_fast.fallback == i_ref.fallback
         assert math.isclose(i_fast.value, i_ref.value, abs_tol=1e-5)
@@ -337,17 +337,35 @@ def test_screened_filter_rescores_only_what_can_change_the_choice():
                               actor, band=0.0, **common)
     differ = 0
     for _ in range(40):
-        obs = {"image": np.zeros((64, 64, 3), np.uint8),
-               "proprio": rng.uniform(-1, 1, 7).astype(np.float32)}
-        nominal = rng.uniform(-1, 1, 1).astype(np.float32)
-        ref.reset(obs)
-        lying.reset(obs)
-        differ += not np.array_equal(ref(obs, nominal)[0], lying(obs, nominal)[0])
+        _, ((a_ref, _), (a_lie, _)) = _on_random_state((ref, lying), rng, 1)
+        differ += not np.array_equal(a_ref, a_lie)
     assert differ >= 1
     with pytest.raises(ValueError, match="band"):
         ScreenedCBFFilter(wm, critic, wiggle, actor, band=-1.0, **common)
     with pytest.raises(ValueError, match="confirm_chunk"):
         ScreenedCBFFilter(wm, critic, wiggle, actor, confirm_chunk=0, **common)
+
+
+def test_bf16_fast_path_at_the_benchmarked_size():
+    """The benchmarked configuration: paper-sized critic (3 × 512, 544-d features), 7-D
+    actions, 7,600 Table-10 samples; the screened bf16 filter executes the float32 filter's
+    action on ≥ 99 of 100 random states."""
+    sampler = InterpolationSampler.table10(400)
+    wm, critic, actor = bench_networks(7)
+    ref = fast_cbf_filter(wm, critic, actor, eps=0.05, alpha=0.9, sampler=sampler,
+                          precision="float32")
+    fast = fast_cbf_filter(wm, critic, actor, eps=0.05, alpha=0.9, sampler=sampler)
+    rng = np.random.default_rng(1)
+    same = moved = 0
+    refined = []
+    for _ in range(100):
+        _, ((a_ref, info), (a_fast, _)) = _on_random_state((ref, fast), rng, 7)
+        same += np.array_equal(a_ref, a_fast)
+        moved += info.intervened and not info.fallback
+        refined.append(fast.last_refined)
+    assert same >= 99
+    assert moved >= 10
+    assert np.median(refined) < 7600 / 10  # the float32 re-check touches few samples
 
 
 def test_bf16_split_critic_is_close_and_compile_needs_a_low_precision():
