@@ -346,15 +346,18 @@ def test_screened_filter_rescores_only_what_can_change_the_choice():
         ScreenedCBFFilter(wm, critic, wiggle, actor, confirm_chunk=0, **common)
 
 
-def test_bf16_fast_path_at_the_benchmarked_size():
+@pytest.mark.parametrize("compile_", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_bf16_fast_path_at_the_benchmarked_size(compile_):
     """The benchmarked configuration: paper-sized critic (3 × 512, 544-d features), 7-D
-    actions, 7,600 Table-10 samples; the screened bf16 filter executes the float32 filter's
-    action on ≥ 99 of 100 random states."""
+    actions, 7,600 Table-10 samples; the screened bf16 filter (eager, and compiled: the
+    ≤ 12 ms row of `bench-filter --compile`) executes the float32 filter's action on ≥ 99 of
+    100 random states."""
     sampler = InterpolationSampler.table10(400)
     wm, critic, actor = bench_networks(7)
     ref = fast_cbf_filter(wm, critic, actor, eps=0.05, alpha=0.9, sampler=sampler,
                           precision="float32")
-    fast = fast_cbf_filter(wm, critic, actor, eps=0.05, alpha=0.9, sampler=sampler)
+    fast = fast_cbf_filter(wm, critic, actor, eps=0.05, alpha=0.9, sampler=sampler,
+                           compile=compile_)
     rng = np.random.default_rng(1)
     same = moved = 0
     refined = []
