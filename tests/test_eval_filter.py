@@ -332,14 +332,22 @@ def test_screened_filter_rescores_only_what_can_change_the_choice():
             nearer = int((np.abs(grid - nominal[0]) <= abs(a_ref[0] - nominal[0])).sum())
             assert screened.last_refined <= nearer + 4
     assert moved >= 5
-    # Q shifted up by 0.5 everywhere with band 0: samples the float32 filter rejects pass.
+    # A fast critic that is 0.5 too optimistic everywhere (band 0): the samples it calls
+    # surely feasible fail the float32 confirmation of the executed one, and the step falls
+    # back to float32 scores of every sample, so the choice is still the float32 one; one 0.5
+    # too pessimistic skips feasible samples, and the choice can differ.
     lying = ScreenedCBFFilter(wm, critic, _OffsetCritic(critic, lambda a: 0.5 + 0 * a[:, 0]),
                               actor, band=0.0, **common)
-    differ = 0
+    gloomy = ScreenedCBFFilter(wm, critic, _OffsetCritic(critic, lambda a: -0.5 + 0 * a[:, 0]),
+                               actor, band=0.0, **common)
+    differ = full = 0
     for _ in range(40):
-        _, ((a_ref, _), (a_lie, _)) = _on_random_state((ref, lying), rng, 1)
-        differ += not np.array_equal(a_ref, a_lie)
-    assert differ >= 1
+        _, ((a_ref, _), (a_lie, _), (a_gloom, _)) = _on_random_state((ref, lying, gloomy), rng,
+                                                                       1)
+        assert np.array_equal(a_ref, a_lie)
+        full += lying.last_refined > 401
+        differ += not np.array_equal(a_ref, a_gloom)
+    assert full >= 1 and differ >= 1
     with pytest.raises(ValueError, match="band"):
         ScreenedCBFFilter(wm, critic, wiggle, actor, band=-1.0, **common)
     with pytest.raises(ValueError, match="confirm_chunk"):

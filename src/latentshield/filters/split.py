@@ -37,7 +37,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from latentshield.filters.admissibility import cbf_feasible
+from latentshield.filters.admissibility import cbf_feasible, nearest_feasible
 from latentshield.filters.base import ActionSampler, Actor, Critic, Decision, checked_q
 from latentshield.filters.sampled_cbf import SampledCBFFilter
 from latentshield.worldmodels.base import LatentState, WorldModel
@@ -195,9 +195,11 @@ class ScreenedCBFFilter(SampledCBFFilter):
     order of distance, stopping at the first feasible one. When the fast critic errs by less
     than `band` (bfloat16: ~1e-2 · |Q|), the executed action is the float32 filter's.
 
-    `FilterInfo.n_feasible` counts on the fast scores, replaced by the float32 ones where
-    re-scored. `last_refined` holds how many samples the last call re-scored. ``band=0`` is the
-    pure fast decision (only exact ties re-scored).
+    The surely-feasible sample that is executed is confirmed in float32 too; should it fail
+    (the fast critic erred by more than `band`), the step is decided on float32 scores of all
+    samples. `FilterInfo.n_feasible` counts on the fast scores, replaced by the float32 ones
+    where re-scored. `last_refined` holds how many samples the last call re-scored. ``band=0``
+    decides on the fast scores (only exact ties and the executed sample re-scored).
     """
 
     kind = "sampled_cbf"
@@ -255,6 +257,14 @@ class ScreenedCBFFilter(SampledCBFFilter):
             pick = int(order[first_sure])
             value = self._exact(features, samples[pick:pick + 1])[0]
             refined += 1
+            if not bool(cbf_feasible(value[None], v, self.alpha, self.eps)[0]):
+                # the fast critic erred by more than the band: decide on float32 scores
+                q = self._exact(features, samples)
+                refined += n
+                feasible = cbf_feasible(q, v, self.alpha, self.eps)
+                margin = torch.where(feasible, 1.0, -1.0)
+                pick = nearest_feasible(samples, feasible, nominal)
+                value = v if pick is None else q[pick]
         self.last_refined = refined
         v_float, q_nom_f, value_f = torch.stack([v, q_nom, value]).tolist()
         return Decision(
