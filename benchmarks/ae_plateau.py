@@ -13,7 +13,9 @@ loss of predicting the per-pixel median frame) and the first step whose loss fal
 
 Measured (dubins-anysafe, 4,000 random episodes at 64², depth 16, batch 256, lr 1e-3, one
 thread, 2026-12-13): loss 37–38 at step 600 against a plateau of 39.5, no escape; the same
-with lr 3e-4, depth 32 or no LayerNorm.
+with lr 3e-4, depth 32 or no LayerNorm; `--steps 2400` with seeds 0 and 1 (19 min each): loss
+36.7–37.4 throughout, no escape, while the RSSM on the same kind of data escapes in some runs
+between steps 1,250 and 2,800.
 """
 
 from __future__ import annotations
