@@ -22,12 +22,13 @@ import math
 import torch
 
 
-def cbf_feasible(q: torch.Tensor, v: torch.Tensor | float, alpha: float,
-                 eps: float) -> torch.Tensor:
-    """Which samples satisfy ``q − ε ≥ α (v − ε)``.
+def cbf_margin(q: torch.Tensor, v: torch.Tensor | float, alpha: float,
+               eps: float) -> torch.Tensor:
+    """How far each sample clears the CBF test: ``(q − ε) − α (v − ε)``.
 
     q: (N,) scores of the samples; v: () the value V(z) of the current state; alpha in [0, 1];
-    eps finite. Returns (N,) bool. A non-finite q, or a NaN v, is never feasible.
+    eps finite. Returns (N,); a sample is feasible when its margin is finite and ≥ 0. A NaN v
+    gives every sample a margin of −inf (or NaN), a non-finite q a non-finite margin.
     """
     q = torch.as_tensor(q)
     if q.ndim != 1:
@@ -38,7 +39,23 @@ def cbf_feasible(q: torch.Tensor, v: torch.Tensor | float, alpha: float,
     check_alpha_eps(alpha, eps)
     rhs = torch.zeros((), dtype=q.dtype, device=q.device) if alpha == 0 else alpha * (v - eps)
     rhs = torch.where(torch.isnan(v), torch.full_like(rhs, math.inf), rhs)
-    return torch.isfinite(q) & ((q - eps) >= rhs)
+    return (q - eps) - rhs
+
+
+def cbf_feasible(q: torch.Tensor, v: torch.Tensor | float, alpha: float,
+                 eps: float) -> torch.Tensor:
+    """Which samples satisfy ``q − ε ≥ α (v − ε)``.
+
+    q: (N,) scores of the samples; v: () the value V(z) of the current state; alpha in [0, 1];
+    eps finite. Returns (N,) bool. A non-finite q, or a NaN v, is never feasible.
+    """
+    margin = cbf_margin(q, v, alpha, eps)
+    return torch.isfinite(torch.as_tensor(q)) & (margin >= 0)
+
+
+def cbf_threshold(v: float, alpha: float, eps: float) -> float:
+    """The score a sample needs to pass the CBF test: ε + α (V(z) − ε)."""
+    return eps + (alpha * (v - eps) if alpha else 0.0)
 
 
 def nearest_feasible(samples: torch.Tensor, feasible: torch.Tensor,

@@ -160,7 +160,7 @@ def _make_filter(kind: str, critic_kind: str, precision: str, wm: BenchWorldMode
     if kind == "model_free":
         if critic_kind == "split":
             return fast_cbf_filter(wm, critic, actor, precision=precision, band=band,
-                                   compile=compile and precision != "float32", **common)
+                                   compile=compile, **common)
         return SampledCBFFilter(wm, critic, actor, scorer=QScorer(critic, autocast=dtype),
                                 **common)
     return ModelBasedCBFFilter(wm, critic, actor, chunk_size=chunk_size, autocast=dtype,

@@ -17,7 +17,12 @@ from typing import Any
 
 import torch
 
-from latentshield.filters.admissibility import cbf_feasible, check_alpha_eps, nearest_feasible
+from latentshield.filters.admissibility import (
+    cbf_feasible,
+    cbf_threshold,
+    check_alpha_eps,
+    nearest_feasible,
+)
 from latentshield.filters.base import ActionSampler, ActionScorer, Actor, Critic, Decision
 from latentshield.filters.latent import LatentFilter
 from latentshield.filters.samplers import GridSampler
@@ -70,16 +75,25 @@ class SampledCBFFilter(LatentFilter):
         feasible = cbf_feasible(scores[:n], v, self.alpha, self.eps)
         index = nearest_feasible(samples, feasible, nominal)
         pick = n + 1 if index is None else index  # row n + 1 is the safe action
-        value, q_nom, v_float, n_feasible = torch.stack(
-            [scores[pick], scores[n], v, feasible.sum().to(scores.dtype)]).tolist()
+        return self._decision(samples, safe, index, scores[pick], scores[n], v,
+                              feasible.sum().to(scores.dtype))
+
+    def _decision(self, samples: torch.Tensor, safe: torch.Tensor, index: int | None,
+                  value: torch.Tensor, nominal_value: torch.Tensor, v: torch.Tensor,
+                  n_feasible: torch.Tensor) -> Decision:
+        """The `Decision` for executing ``samples[index]`` (π_safe when `index` is None), from
+        scalar tensors: the executed action's value, Q(z, a_nom), V(z) and the feasible count
+        (read back to the host in one transfer)."""
+        value_f, q_nom, v_float, count = torch.stack(
+            [value, nominal_value, v, n_feasible.to(value.dtype)]).tolist()
         return Decision(
             action=safe if index is None else samples[index],
-            value=value,
+            value=value_f,
             nominal_value=q_nom,
             safe_value=v_float,
-            threshold=self.eps + (self.alpha * (v_float - self.eps) if self.alpha else 0.0),
-            n_feasible=int(n_feasible),
-            n_samples=n,
+            threshold=cbf_threshold(v_float, self.alpha, self.eps),
+            n_feasible=int(count),
+            n_samples=samples.shape[0],
             fallback=index is None,
         )
 

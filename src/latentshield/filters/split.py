@@ -37,7 +37,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from latentshield.filters.admissibility import cbf_feasible, nearest_feasible
+from latentshield.filters.admissibility import cbf_feasible, cbf_margin, nearest_feasible
 from latentshield.filters.base import ActionSampler, Actor, Critic, Decision, checked_q
 from latentshield.filters.sampled_cbf import SampledCBFFilter
 from latentshield.worldmodels.base import LatentState, WorldModel
@@ -228,10 +228,8 @@ class ScreenedCBFFilter(SampledCBFFilter):
         samples = self._samples(nominal, safe)
         n = samples.shape[0]
         q_nom, v = self._exact(features, torch.stack([nominal, safe])).unbind()
-        margin = checked_q(self.fast, _expand(features, n), samples,
-                           _expand(self._constraint, n)) - self.eps
-        rhs = self.alpha * (v - self.eps) if self.alpha else torch.zeros_like(v)
-        margin = margin - (torch.inf if bool(torch.isnan(v)) else rhs)
+        margin = cbf_margin(checked_q(self.fast, _expand(features, n), samples,
+                                      _expand(self._constraint, n)), v, self.alpha, self.eps)
         # the samples from the nearest to the farthest; ties keep the lower index first
         order = torch.argsort((samples - nominal).square().sum(-1), stable=True)
         m = margin[order]
@@ -248,7 +246,7 @@ class ScreenedCBFFilter(SampledCBFFilter):
             q = self._exact(features, samples[index])
             refined += int(index.numel())
             feasible = cbf_feasible(q, v, self.alpha, self.eps)
-            margin[index] = torch.where(feasible, 1.0, -1.0)
+            margin[index] = cbf_margin(q, v, self.alpha, self.eps)
             if bool(feasible.any()):
                 k = int(feasible.to(torch.uint8).argmax())
                 pick, value = int(index[k]), q[k]
@@ -262,21 +260,12 @@ class ScreenedCBFFilter(SampledCBFFilter):
                 q = self._exact(features, samples)
                 refined += n
                 feasible = cbf_feasible(q, v, self.alpha, self.eps)
-                margin = torch.where(feasible, 1.0, -1.0)
+                margin = cbf_margin(q, v, self.alpha, self.eps)
                 pick = nearest_feasible(samples, feasible, nominal)
                 value = v if pick is None else q[pick]
         self.last_refined = refined
-        v_float, q_nom_f, value_f = torch.stack([v, q_nom, value]).tolist()
-        return Decision(
-            action=safe if pick is None else samples[pick],
-            value=value_f,
-            nominal_value=q_nom_f,
-            safe_value=v_float,
-            threshold=self.eps + (self.alpha * (v_float - self.eps) if self.alpha else 0.0),
-            n_feasible=int((torch.isfinite(margin) & (margin >= 0)).sum()),
-            n_samples=n,
-            fallback=pick is None,
-        )
+        return self._decision(samples, safe, pick, value, q_nom, v,
+                              (torch.isfinite(margin) & (margin >= 0)).sum())
 
 
 def fast_cbf_filter(world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,

@@ -25,7 +25,7 @@ class ValueConfig:
     `GammaSchedule(final=gamma, warmup=gamma_warmup, start=gamma_start, anneal=gamma_anneal)`.
     """
 
-    preset: str = "quick"
+    preset: str = "custom"
     updates: int = 12_000
     num_envs: int = 128
     horizon: int = 8
