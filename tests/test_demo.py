@@ -66,6 +66,7 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["preset"] == "tiny" and metrics["seed"] == 0
+    assert metrics["jobs"] == 2 and metrics["wall_seconds"] > 0  # the CLI's default: concurrent
     tiny = DemoConfig.tiny()
     for key, env in (("latent_cbf", "dubins-gap"), ("anysafe", "dubins-anysafe")):
         m = metrics[key]
@@ -244,3 +245,12 @@ def test_bad_demo_config():
     with pytest.raises(ValueError, match="calib_alpha"):
         DemoConfig("x", episodes=1, max_steps=1, image_size=16, grid=5, gamma=0.9,
                    calib_alpha=0.0)
+
+
+def test_concurrent_experiment_failure_raises_with_the_child_traceback(tmp_path):
+    work = tmp_path / "work"
+    work.write_text("not a folder")  # every stage of every experiment fails to make its folder
+    with pytest.raises(RuntimeError, match=r"failed:[\s\S]*(anysafe|latent-cbf) ---[\s\S]*Error"):
+        run_demo(tmp_path / "report", work, DemoConfig.tiny(), jobs=2)
+    with pytest.raises(ValueError, match="jobs"):
+        run_demo(tmp_path / "report", tmp_path / "w2", DemoConfig.tiny(), jobs=0)

@@ -271,7 +271,11 @@ def _stage_bars() -> Callable[[str, int, int], None]:
               default=None, help="Filter-latency JSON (bench-filter / benchmarks/"
                                  "filter_speed.py) to report instead of the bench stage's "
                                  "(e.g. one measured on a GPU).")
-def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None) -> None:
+@click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Experiments run at the same time, each in its own process with an equal "
+                   "share of the torch threads (1: one after the other).")
+def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None,
+         jobs: int) -> None:
     """Run the whole pipeline of both papers' experiments and write a report.
 
     anysafe: collect → gt → hj → wm → proj → calibrate → value-cond, value-fixed.
@@ -285,8 +289,9 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
     experiments = tuple(EXPERIMENTS) if experiment in ("all", "both") else (experiment,)
     progress = _stage_bars()
 
-    report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench)
-    _echo_json({"out": str(out), "stages": report["stages"]})
+    report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench, jobs=jobs)
+    _echo_json({"out": str(out), "wall_seconds": report["wall_seconds"],
+                "stages": report["stages"]})
 
 
 @main.command()
@@ -302,8 +307,10 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--bench", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               default=None, help="Filter-latency JSON to plot in the report.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="With 'both': experiments run at the same time, one process each.")
 def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int | None,
-              seed: int, bench: Path | None) -> None:
+              seed: int, bench: Path | None, jobs: int) -> None:
     """Reproduce one paper's experiment at the paper's sizes (the demo's pipeline).
 
     The paper preset: 128² images, 4000 random episodes, 200 MPPI demonstrations, 20 policy
@@ -336,7 +343,7 @@ def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int
     progress = _stage_bars()
 
     report = run_demo(out / "report", out / "work", cfg, experiments, progress=progress,
-                      bench=bench)
+                      bench=bench, jobs=jobs)
     _echo_json({"out": str(out / "report"), "stages": report["stages"]})
 
 

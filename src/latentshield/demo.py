@@ -684,9 +684,12 @@ def _filters_available() -> str | None:
 class _Pipeline:
     """Runs one experiment's stages, chaining each stage's key to its upstream stages' keys."""
 
-    def __init__(self, work: Path, exp: str, cfg: DemoConfig, rows: list, progress: Progress
-                 ) -> None:
+    def __init__(self, work: Path, exp: str, cfg: DemoConfig, rows: list, progress: Progress,
+                 skip_stages: Sequence[str] = (),
+                 before_stage: Callable[[], None] | None = None) -> None:
         self.work, self.exp, self.cfg, self.rows, self.progress = work, exp, cfg, rows, progress
+        self.skip_stages = tuple(skip_stages)
+        self.before_stage = before_stage
         self.keys: dict[str, str] = {}
         self.metrics: dict[str, Any] = {}
 
@@ -700,6 +703,12 @@ class _Pipeline:
             fn: Callable[[Path], dict[str, Any]]) -> dict[str, Any]:
         key = {"stage": stage, "experiment": self.exp, "version": __version__,
                "params": _jsonable(params), "upstream": {u: self.keys[u] for u in upstream}}
+        if stage in self.skip_stages:  # left to another process; nothing downstream needs it
+            self.keys[stage] = _digest(key)
+            self.metrics[stage] = {}
+            return {}
+        if self.before_stage is not None:
+            self.before_stage()
         m, skipped = cached_stage(self.folder(stage), key, fn)
         self.keys[stage] = _digest(key)
         self.metrics[stage] = m
@@ -815,24 +824,36 @@ def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
 
 def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
              experiments: tuple[str, ...] = ("latent-cbf", "anysafe"),
-             progress: Progress = None, bench: str | Path | None = None) -> dict[str, Any]:
+             progress: Progress = None, bench: str | Path | None = None,
+             jobs: int = 1) -> dict[str, Any]:
     """Run the stages of `experiments` and write the report into `out`.
 
     `progress(label, done, total)` is called as stages advance (episodes, training steps).
     `bench`: a filter-latency JSON (``latentshield bench-filter`` / ``benchmarks/
     filter_speed.py``) to report instead of the latent-cbf bench stage's (e.g. one measured on a
-    GPU). Returns the report's metrics dict (also
-    written to ``out/metrics.json``).
+    GPU). `jobs` > 1 runs up to that many experiments at the same time, each in its own
+    (spawned) process; before each stage a process takes an equal share of
+    ``torch.get_num_threads()`` among the processes still running (on 2 CPU cores two 1-thread
+    processes get about 1.3 times the work done of one 2-thread process). The filter-latency
+    stage then runs afterwards, alone, with every thread. Returns the report's metrics dict
+    (also written to ``out/metrics.json``).
     """
     from latentshield import benchmarks
 
     unknown = sorted(set(experiments) - set(EXPERIMENTS))
     if unknown:
         raise ValueError(f"unknown experiment(s) {unknown}; valid: {sorted(EXPERIMENTS)}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
     out, work = Path(out), Path(work)
     out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
     report: dict[str, Any] = {"preset": cfg.preset, "config": cfg.to_dict(),
-                              "version": __version__, "seed": cfg.seed, "device": cfg.device}
+                              "version": __version__, "seed": cfg.seed, "device": cfg.device,
+                              "jobs": min(jobs, len(experiments))}
+    concurrent: dict[tuple[str, str], tuple[float, bool]] = {}
+    if jobs > 1 and len(experiments) > 1:
+        concurrent = _run_concurrently(work, cfg, experiments, progress, jobs)
     rows: list[tuple[str, str, float, bool]] = []
     for exp in experiments:
         env = EXPERIMENTS[exp]
@@ -841,6 +862,8 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
         (_anysafe if exp == "anysafe" else _latent_cbf)(p, spec, env)
         report[exp.replace("-", "_")] = {"env": env, **p.metrics}
         report.setdefault("figures", {})[exp] = _figures(p, spec, out)
+    # Stages the concurrent processes ran are cached above; report how those processes found them.
+    rows = [(e, s, *concurrent.get((e, s), (sec, c))) for e, s, sec, c in rows]
     bench_path = Path(bench) if bench is not None else work / "latent-cbf" / "bench" / BENCH_FILE
     if bench_path.is_file():
         bench_data = _read_json(bench_path)
@@ -852,10 +875,114 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     report["stages"] = [
         {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows
     ]
+    report["wall_seconds"] = time.perf_counter() - start
     report = _jsonable(report)
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True))
     (out / "report.md").write_text(_markdown(report, experiments))
     return report
+
+
+#: stages a concurrent experiment process leaves to the parent (timings need the whole machine)
+_ALONE_STAGES = ("bench",)
+
+
+def _run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
+                      progress: Progress, jobs: int) -> dict[tuple[str, str], tuple[float, bool]]:
+    """Run each experiment's stages (but `_ALONE_STAGES`) in a spawned process, `jobs` at a
+    time; forward their progress; return {(experiment, stage): (seconds, cached)}."""
+    import multiprocessing as mp
+    import queue as queue_mod
+
+    import torch
+
+    threads = torch.get_num_threads()
+    ctx = mp.get_context("spawn")
+    messages = ctx.Queue()
+    active = ctx.Value("i", 0)  # experiment processes running: each takes threads // active
+    waiting = list(experiments)
+    running: dict[str, Any] = {}
+    found: dict[tuple[str, str], tuple[float, bool]] = {}
+    failures: dict[str, str] = {}
+    try:
+        while waiting or running:
+            while waiting and len(running) < jobs:
+                exp = waiting.pop(0)
+                proc = ctx.Process(target=_experiment_process, name=f"latentshield-{exp}",
+                                   args=(str(work), exp, cfg.to_dict(), threads, active,
+                                         messages))
+                with active.get_lock():
+                    active.value += 1
+                proc.start()
+                running[exp] = proc
+            try:
+                kind, exp, *rest = messages.get(timeout=1.0)
+            except queue_mod.Empty:
+                for exp, proc in list(running.items()):
+                    if not proc.is_alive():  # died without a word (killed, out of memory)
+                        failures[exp] = f"the process exited with code {proc.exitcode}"
+                        running.pop(exp).join()
+                        with active.get_lock():
+                            active.value -= 1
+                continue
+            if kind == "progress":
+                if progress is not None:
+                    progress(*rest)
+                continue
+            running.pop(exp).join()
+            with active.get_lock():
+                active.value -= 1
+            if kind == "done":
+                found.update({(e, s): (sec, c) for e, s, sec, c in rest[0]})
+            else:
+                failures[exp] = rest[0]
+                for other in running.values():  # fail fast: the report needs every experiment
+                    other.terminate()
+    finally:
+        for proc in running.values():
+            proc.terminate()
+            proc.join()
+    if failures:
+        detail = "\n".join(f"--- {exp} ---\n{text}" for exp, text in failures.items())
+        raise RuntimeError(f"demo experiment(s) {sorted(failures)} failed:\n{detail}")
+    return found
+
+
+def _experiment_process(work: str, exp: str, cfg_dict: dict[str, Any], threads: int,
+                        active: Any, messages: Any) -> None:
+    """Body of one `_run_concurrently` process: the experiment's stages, reported on `messages`
+    as ("progress", exp, label, done, total), then ("done", exp, rows) or ("error", exp, text).
+    Before each stage it takes ``threads // active`` torch threads (`active`: the experiment
+    processes running), so the last one left gets the whole machine."""
+    import os
+    import traceback
+
+    def share() -> int:
+        return max(1, threads // max(1, active.value))
+
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(share())
+    try:
+        import torch
+
+        from latentshield import benchmarks
+
+        def before_stage() -> None:
+            torch.set_num_threads(share())
+
+        cfg = DemoConfig(**cfg_dict)
+        rows: list[tuple[str, str, float, bool]] = []
+
+        def progress(label: str, done: int, total: int) -> None:
+            messages.put(("progress", exp, label, done, total))
+
+        env = EXPERIMENTS[exp]
+        p = _Pipeline(Path(work), exp, cfg, rows, progress, skip_stages=_ALONE_STAGES,
+                      before_stage=before_stage)
+        (_anysafe if exp == "anysafe" else _latent_cbf)(
+            p, benchmarks.spec(env, image_size=cfg.image_size), env)
+        messages.put(("done", exp, rows))
+    except BaseException:  # noqa: BLE001 — reported to the parent, which raises
+        messages.put(("error", exp, traceback.format_exc()))
 
 
 # ---------------------------------------------------------------------- figures
@@ -1008,6 +1135,10 @@ def _markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         "",
         "## Stage times",
         "",
+        *([f"Wall time {report['wall_seconds'] / 60:.1f} min with {report.get('jobs', 1)} "
+           "experiment process(es) at a time (with more than one, the stages of different "
+           "experiments overlap, so the stage times add up to more than the wall time).", ""]
+          if "wall_seconds" in report else []),
         "| experiment | stage | seconds | cached |",
         "|---|---|---|---|",
     ]
