@@ -16,6 +16,11 @@ thread, 2026-12-13): loss 37–38 at step 600 against a plateau of 39.5, no esca
 with lr 3e-4, depth 32 or no LayerNorm; `--steps 2400` with seeds 0 and 1 (19 min each): loss
 36.7–37.4 throughout, no escape, while the RSSM on the same kind of data escapes in some runs
 between steps 1,250 and 2,800.
+
+The escape is bound by the number of updates, not by the frames seen (dubins-gap, the quick
+demo's 2,000 random episodes, one thread, seed 0): `--batch 32 --steps 4800` escaped at step
+1,247 and reached loss 9.6 against a plateau of 46.9 (268 s); `--batch 256 --lr 3e-3 --steps
+600`, the same number of frames, stayed at 45 (243 s).
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="escape = loss below this fraction of the plateau level")
     parser.add_argument("--log-every", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--amp", action="store_true",
+                        help="bfloat16 autocast of the encoder and decoder (as the demo's RSSM)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -78,7 +85,9 @@ def main(argv: list[str] | None = None) -> None:
     start = time.perf_counter()
     for step in range(1, args.steps + 1):
         x = to_net(frames[rng.integers(0, len(frames), args.batch)])
-        loss = (decoder(to_latent(encoder(x))) - x).square().sum((1, 2, 3)).mean()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.amp):
+            pred = decoder(to_latent(encoder(x)))
+        loss = (pred.float() - x).square().sum((1, 2, 3)).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -89,7 +98,8 @@ def main(argv: list[str] | None = None) -> None:
             curve.append({"step": step, "loss": round(value, 3)})
     json.dump({"benchmark": "ae_plateau", "data": args.data, "frames": int(len(frames)),
                "image_size": int(size), "depth": args.depth, "latent": args.latent,
-               "batch": args.batch, "lr": args.lr, "steps": args.steps, "seed": args.seed,
+               "batch": args.batch, "lr": args.lr, "amp": args.amp, "steps": args.steps,
+               "seed": args.seed,
                "threads": args.threads, "plateau_loss": round(plateau, 3),
                "escape_fraction": args.escape, "escape_step": escaped, "curve": curve,
                "seconds": round(time.perf_counter() - start, 1)}, sys.stdout)

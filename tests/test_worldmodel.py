@@ -254,3 +254,55 @@ def test_tensorboard_scalars_on_request(store_path, tmp_path):
     run = train_world_model(store_path, tmp_path / "tb", RSSMConfig.tiny(), tensorboard=True)
     events = list((run / "tensorboard").glob("events.out.tfevents.*"))
     assert events and events[0].stat().st_size > 0
+
+
+# ---------------------------------------------------------------- autoencoder pre-training
+def test_pretrain_autoencoder_trains_only_the_image_networks(store_path):
+    from latentshield.worldmodels.rssm.pretrain import pretrain_autoencoder
+
+    torch.manual_seed(0)
+    cfg = RSSMConfig.tiny()
+    model = BACKENDS["rssm"][1](cfg)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    frames = torch.as_tensor(_batch(store_path, 8, 4)["image"].reshape(-1, 16, 16, 3))
+    first, logged, ticks = [], [], []
+
+    def batches():
+        while True:
+            yield frames
+
+    pretrain_autoencoder(model, batches(), 1, lr=3e-3, log=lambda s, v: first.append(v))
+    last = pretrain_autoencoder(model, batches(), 100, lr=3e-3,
+                                log=lambda s, v: logged.append(s), progress=ticks.append)
+    assert last < 0.5 * first[0]  # the same 32 frames: the autoencoder fits them
+    assert logged == [50, 100] and ticks == [1] * 100
+    for name, value in model.state_dict().items():
+        changed = not torch.equal(value, before[name])
+        assert changed == name.startswith(("encoder.", "image_decoder.")), name
+    with pytest.raises(ValueError, match="steps"):
+        pretrain_autoencoder(model, batches(), 0, lr=1e-3)
+
+
+def test_pretraining_runs_once_is_logged_and_resumes_exactly(store_path, tmp_path):
+    cfg = RSSMConfig.tiny(steps=6, checkpoint_every=2, ae_pretrain_steps=60)
+    assert cfg.total_steps == 66
+    ticks = []
+    straight = train_world_model(store_path, tmp_path / "a", cfg, progress=ticks.append)
+    assert sum(ticks) == cfg.total_steps
+    rows = [json.loads(line) for line in (straight / "pretrain_log.jsonl").open()]
+    assert [r["step"] for r in rows] == [50, 60] and all("ae/image_loss" in r for r in rows)
+    plain = train_world_model(store_path, tmp_path / "c", RSSMConfig.tiny(steps=6))
+    assert not torch.equal(_params(straight)["encoder.net.0.weight"],
+                           _params(plain)["encoder.net.0.weight"])
+    # killed after step 4, resumed: the checkpoint holds the pre-trained weights, no second
+    # pre-training, and the result is bit-identical to the uninterrupted run
+    train_world_model(store_path, tmp_path / "b", cfg, stop_after=4)
+    ticks = []
+    train_world_model(store_path, tmp_path / "b", cfg, resume=True, progress=ticks.append)
+    assert sum(ticks) == 2
+    pa, pb = _params(straight), _params(tmp_path / "b")
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    for bad in ({"ae_pretrain_steps": -1}, {"ae_pretrain_batch": 0}, {"ae_pretrain_lr": 0.0}):
+        with pytest.raises(ValueError, match="ae_pretrain"):
+            RSSMConfig.tiny(**bad)

@@ -412,8 +412,8 @@ def train_wm(data: Path, out: Path, preset: str, steps: int | None, batch_size: 
             from latentshield.worldmodels.registry import latest_checkpoint
 
             if resume and (ck := latest_checkpoint(out)) is not None:
-                done = int(ck.name.split("_")[1])
-            with progress_bar(config.steps, "train-wm", "step") as bar:
+                done = config.ae_pretrain_steps + int(ck.name.split("_")[1])
+            with progress_bar(config.total_steps, "train-wm", "step") as bar:
                 bar(done)
                 train_world_model(data, out, config, resume=resume, device=device,
                                   progress=bar, tensorboard=tensorboard)

@@ -736,7 +736,7 @@ def _anysafe(p: _Pipeline, spec, env: str) -> None:
     store = p.folder("collect") / "store"
     wm_cfg = _wm_config(cfg, store)
     p.run("wm", {"config": wm_cfg.to_dict()}, ["collect"],
-          _wm_stage(cfg, store, p.tick("wm", wm_cfg.steps)))
+          _wm_stage(cfg, store, p.tick("wm", wm_cfg.total_steps)))
     wm_run = p.folder("wm") / "run"
     proj_cfg = _margin_config(cfg, "projector")
     p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
@@ -786,7 +786,7 @@ def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
     merged = p.folder("merge") / "store"
     wm_cfg = _wm_config(cfg, merged)
     p.run("wm", {"config": wm_cfg.to_dict()}, ["merge"],
-          _wm_stage(cfg, merged, p.tick("wm", wm_cfg.steps)))
+          _wm_stage(cfg, merged, p.tick("wm", wm_cfg.total_steps)))
     wm_run = p.folder("wm") / "run"
     p.run("nominal", {**base, "episodes": cfg.nominal_episodes}, ["policy"],
           _nominal_stage(cfg, env, policy_run, p.tick("nominal", cfg.nominal_episodes)))

@@ -42,6 +42,9 @@ from latentshield.worldmodels.registry import (
 )
 
 BATCH_KEYS = ("image", "proprio", "action", "is_first")
+#: memory for the frames of the autoencoder pre-training (`RSSMConfig.ae_pretrain_steps`):
+#: about 20k frames at 64², 5k at 128²
+PRETRAIN_FRAME_BYTES = 256 << 20
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,9 @@ def train_world_model(
             loggers.append(TensorBoardLogger(out / "tensorboard"))
     logger = MultiLogger(*loggers)
 
+    if ckpt is None and config.ae_pretrain_steps > 0:
+        _pretrain(model, store, split, config, out, writer, progress)
+
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model)
@@ -196,6 +202,49 @@ def train_world_model(
         if world > 1:
             torch.distributed.barrier()
     return out
+
+
+def _pretrain(model, store: EpisodeStore, split: DataSplit, config: Any, out: Path, writer: bool,
+              progress: Callable[[int], None] | None) -> None:
+    """`pretrain_autoencoder` on single frames of the training episodes, logged to
+    ``RUN/pretrain_log.jsonl``. The frames come from random training episodes read into memory
+    up to `PRETRAIN_FRAME_BYTES` (reading frames one by one from the store's compressed chunks
+    would cost more than the steps). Every rank draws the same frames (same seed), and
+    DistributedDataParallel then broadcasts rank 0's weights anyway."""
+    from latentshield.worldmodels.rssm.pretrain import pretrain_autoencoder
+
+    rng = np.random.default_rng(config.seed * 1000 + 999)
+    frame_bytes = int(np.prod(store.shape("image"))) * store.dtype("image").itemsize
+    chunks, total = [], 0
+    for episode in rng.permutation(split.train):
+        if total >= PRETRAIN_FRAME_BYTES:
+            break
+        chunks.append(store.episode(int(episode), keys=["image"])["image"])
+        total += len(chunks[-1]) * frame_bytes
+    frames = np.concatenate(chunks)
+    sample = frames[rng.integers(0, len(frames), min(len(frames), 2048))]
+    background = torch.from_numpy(np.median(sample, axis=0).astype(np.uint8))
+
+    def batches() -> Iterator[torch.Tensor]:
+        while True:
+            yield torch.from_numpy(frames[rng.integers(0, len(frames), config.ae_pretrain_batch)])
+
+    logger = None
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
+        logger = JsonlLogger(out / "pretrain_log.jsonl")
+        logger.truncate_after(0)
+    model.train()
+    try:
+        pretrain_autoencoder(
+            model, batches(), config.ae_pretrain_steps, lr=config.ae_pretrain_lr, amp=config.amp,
+            background=background, foreground_weight=config.ae_pretrain_fg_weight,
+            log=None if logger is None else (
+                lambda step, loss: logger.log(step, {"ae/image_loss": loss})),
+            progress=progress)
+    finally:
+        if logger is not None:
+            logger.close()
 
 
 def _checkpoint(out: Path, model, optimizer, step: int, sampler, rank: int, world: int,

@@ -48,6 +48,13 @@ class RSSMConfig:
     batch_size: int = 32
     seq_len: int = 16
     steps: int = 40_000
+    #: autoencoder pre-training of the image encoder/decoder on single frames before the RSSM's
+    #: own steps (`rssm/pretrain.py`; 0: none), its batch of independent frames and its lr
+    ae_pretrain_steps: int = 0
+    ae_pretrain_batch: int = 32
+    ae_pretrain_lr: float = 1e-3
+    #: gradient weight of pre-training pixels that differ from the data's median frame
+    ae_pretrain_fg_weight: float = 1.0
     # bookkeeping
     checkpoint_every: int = 1000
     log_every: int = 50
@@ -70,7 +77,19 @@ class RSSMConfig:
                 raise ValueError(f"RSSMConfig.{name} must be a positive integer, got {value!r}")
         if not isinstance(self.mlp_layers, int) or self.mlp_layers < 0:
             raise ValueError(f"RSSMConfig.mlp_layers must be >= 0, got {self.mlp_layers!r}")
-        for name in ("min_std", "lr", "adam_eps", "grad_clip", "image_scale", "proprio_scale"):
+        if (isinstance(self.ae_pretrain_steps, bool) or not isinstance(self.ae_pretrain_steps, int)
+                or self.ae_pretrain_steps < 0):
+            raise ValueError(f"RSSMConfig.ae_pretrain_steps must be an integer >= 0, got "
+                             f"{self.ae_pretrain_steps!r}")
+        if (isinstance(self.ae_pretrain_batch, bool) or not isinstance(self.ae_pretrain_batch, int)
+                or self.ae_pretrain_batch < 1):
+            raise ValueError(f"RSSMConfig.ae_pretrain_batch must be a positive integer, got "
+                             f"{self.ae_pretrain_batch!r}")
+        if not self.ae_pretrain_fg_weight >= 1:
+            raise ValueError(f"RSSMConfig.ae_pretrain_fg_weight must be >= 1, got "
+                             f"{self.ae_pretrain_fg_weight!r}")
+        for name in ("min_std", "lr", "adam_eps", "grad_clip", "image_scale", "proprio_scale",
+                     "ae_pretrain_lr"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"RSSMConfig.{name} must be a positive number, got {value!r}")
@@ -100,6 +119,11 @@ class RSSMConfig:
     def feature_dim(self) -> int:
         return self.deter + self.stoch
 
+    @property
+    def total_steps(self) -> int:
+        """Optimiser steps of a whole run: autoencoder pre-training plus the RSSM's steps."""
+        return self.ae_pretrain_steps + self.steps
+
     # ---------------------------------------------------------------- presets
     @classmethod
     def paper(cls, **overrides: Any) -> RSSMConfig:
@@ -110,13 +134,18 @@ class RSSMConfig:
 
     @classmethod
     def quick(cls, **overrides: Any) -> RSSMConfig:
-        """64², smaller widths and a schedule that trains in about 20 minutes on 2 CPU cores.
+        """64², smaller widths and a schedule that trains in about 20 minutes on one CPU core.
 
-        Departures from the paper schedule, for the CPU budget: lr 1e-3 (not 1e-4) and 32 × 8
-        windows (more distinct episodes per batch) so the small car is found within 4,000 steps.
+        Departures from the paper schedule, for the CPU budget: lr 1e-3 (not 1e-4); 8 × 8
+        windows, because on these scenes the number of updates, not the frames per update,
+        decides when the small car is found; and 3,000 steps of autoencoder pre-training on
+        single frames (foreground pixels weighted ×10) before 6,000 RSSM steps. Without the
+        pre-training the quick RSSM can stay on the "no car" reconstruction plateau for good
+        (`rssm/pretrain.py`).
         """
         return cls(preset="quick", image_size=64, cnn_depth=16, mlp_units=128, mlp_layers=2,
-                   hidden=256, deter=256, stoch=32, batch_size=32, seq_len=8, steps=4000,
+                   hidden=256, deter=256, stoch=32, batch_size=8, seq_len=8, steps=6000,
+                   ae_pretrain_steps=3000, ae_pretrain_fg_weight=10.0,
                    lr=1e-3, checkpoint_every=500).replace(**overrides)
 
     @classmethod
