@@ -254,3 +254,50 @@ def test_concurrent_experiment_failure_raises_with_the_child_traceback(tmp_path)
         run_demo(tmp_path / "report", work, DemoConfig.tiny(), jobs=2)
     with pytest.raises(ValueError, match="jobs"):
         run_demo(tmp_path / "report", tmp_path / "w2", DemoConfig.tiny(), jobs=0)
+
+
+def test_experiment_processes_do_not_outlive_a_killed_demo(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import sys\n"
+        "from latentshield.demo import DemoConfig, run_demo\n"
+        "run_demo(sys.argv[1] + '/report', sys.argv[1] + '/work',\n"
+        "         DemoConfig.preset_named('tiny', wm_steps=100000), jobs=2)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)])
+    try:
+        deadline = time.monotonic() + 120
+        children: list[int] = []
+        while time.monotonic() < deadline and len(children) < 2:
+            time.sleep(0.5)
+            out = subprocess.run(["pgrep", "-P", str(parent.pid)], capture_output=True,
+                                 text=True).stdout.split()
+            children = [int(c) for c in out]
+        assert len(children) >= 2, "the experiment processes did not start"
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        deadline = time.monotonic() + 30
+        alive = children
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.5)
+            alive = [c for c in alive if _running(c)]
+        assert not alive, f"experiment processes {alive} outlived the killed demo"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
+def _running(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie has exited already
+        return open(f"/proc/{pid}/stat").read().split()[2] != "Z"
+    except OSError:
+        return False

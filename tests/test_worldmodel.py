@@ -264,7 +264,9 @@ def test_pretrain_autoencoder_trains_only_the_image_networks(store_path):
     cfg = RSSMConfig.tiny()
     model = BACKENDS["rssm"][1](cfg)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    frames = torch.as_tensor(_batch(store_path, 8, 4)["image"].reshape(-1, 16, 16, 3))
+    batch = _batch(store_path, 8, 4)
+    frames = {"image": torch.as_tensor(batch["image"].reshape(-1, 16, 16, 3)),
+              "proprio": torch.as_tensor(batch["proprio"].reshape(32, -1))}
     first, logged, ticks = [], [], []
 
     def batches():
@@ -278,7 +280,8 @@ def test_pretrain_autoencoder_trains_only_the_image_networks(store_path):
     assert logged == [50, 100] and ticks == [1] * 100
     for name, value in model.state_dict().items():
         changed = not torch.equal(value, before[name])
-        assert changed == name.startswith(("encoder.", "image_decoder.")), name
+        assert changed == name.startswith(("encoder.", "proprio_encoder.", "post_head.",
+                                           "image_decoder.")), name
     with pytest.raises(ValueError, match="steps"):
         pretrain_autoencoder(model, batches(), 0, lr=1e-3)
 
@@ -305,4 +308,44 @@ def test_pretraining_runs_once_is_logged_and_resumes_exactly(store_path, tmp_pat
         assert torch.equal(pa[k], pb[k]), k
     for bad in ({"ae_pretrain_steps": -1}, {"ae_pretrain_batch": 0}, {"ae_pretrain_lr": 0.0}):
         with pytest.raises(ValueError, match="ae_pretrain"):
+            RSSMConfig.tiny(**bad)
+
+
+# ---------------------------------------------------------------- auxiliary (training-only) target
+def test_auxiliary_state_head_trains_and_is_not_needed_to_observe(store_path, tmp_path):
+    cfg = RSSMConfig.tiny(steps=40, lr=3e-3, aux_key="state", aux_dim=3, aux_angle_dims=[2])
+    assert cfg.aux_angle_dims == (2,) and cfg.aux_target_dim == 4
+    assert RSSMConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    torch.manual_seed(0)
+    model = BACKENDS["rssm"][1](cfg)
+    arrays = _batch(store_path, 8, 8)
+    # targets by hand: x, y, cos θ, sin θ
+    got = model.aux_targets(torch.as_tensor(arrays["state"][0, :2]))
+    s = arrays["state"][0, :2]
+    want = np.stack([s[:, 0], s[:, 1], np.cos(s[:, 2]), np.sin(s[:, 2])], -1)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-5, atol=1e-6)
+    batch = to_batch(arrays, torch.device("cpu"), ("state",))
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    aux = []
+    for _ in range(cfg.steps):
+        loss, metrics = model.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        aux.append(float(metrics["aux_loss"]))
+    assert aux[-1] < 0.5 * aux[0]
+    with pytest.raises(KeyError):
+        model.loss(to_batch(arrays, torch.device("cpu")))  # training needs the key ...
+    post = model.observe({"image": batch["image"], "proprio": batch["proprio"]},
+                         batch["action"], batch["is_first"])  # ... observing does not
+    assert post["deter"].shape[:2] == (8, 8)
+    run = train_world_model(store_path, tmp_path / "aux", RSSMConfig.tiny(
+        steps=4, log_every=2, aux_key="state", aux_dim=3, aux_angle_dims=(2,)))
+    rows = [json.loads(line) for line in (run / "log.jsonl").open()]
+    assert all("wm/aux_loss" in r for r in rows)
+    assert load_world_model(run).aux_decoder is not None
+    for bad in ({"aux_key": "state"}, {"aux_dim": 3}, {"aux_key": "state", "aux_dim": 3,
+                                                       "aux_angle_dims": (3,)},
+                {"aux_key": "state", "aux_dim": 3, "aux_scale": 0.0}):
+        with pytest.raises(ValueError, match="aux"):
             RSSMConfig.tiny(**bad)

@@ -84,6 +84,11 @@ class DemoConfig:
     wm_holdout: float | None = None
     #: bfloat16 autocast for the world models (CPUs with AMX / AVX512-BF16, or CUDA)
     wm_amp: bool = False
+    #: decode the simulator's privileged state (x, y, θ) from the world model's features as a
+    #: training-only auxiliary loss (`RSSMConfig.aux_key`); observing, imagining, margins,
+    #: values and filters still see only images and heading. The quick CPU schedule needs it:
+    #: without it the small car is found late or never (docs/pipeline.md, "world model")
+    wm_aux_state: bool = False
     margin_preset: str = "quick"
     margin_steps: int | None = None
     value_preset: str = "quick"
@@ -159,7 +164,8 @@ class DemoConfig:
     def tiny(cls) -> DemoConfig:
         """Every stage at the library's tiny presets, a few episodes and tiny grids."""
         return cls("tiny", episodes=24, max_steps=30, image_size=16, grid=21, gamma=0.9999,
-                   wm_preset="tiny", wm_holdout=0.34, margin_preset="tiny", value_preset="tiny",
+                   wm_preset="tiny", wm_holdout=0.34, wm_aux_state=True, margin_preset="tiny",
+                   value_preset="tiny",
                    policy_preset="tiny", policy_steps=None, demo_episodes=4,
                    rollout_episodes=2, nominal_episodes=3, calib_alpha=0.05, calib_frames=200,
                    eval_grid=7, eval_headings=2, eval_constraints=2, eval_starts=6,
@@ -170,9 +176,10 @@ class DemoConfig:
     @classmethod
     def quick(cls) -> DemoConfig:
         """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
-        presets with bfloat16 world models, a 2000-step diffusion policy."""
+        presets with bfloat16 world models trained with the privileged state as an auxiliary
+        target (`wm_aux_state`), a 2000-step diffusion policy."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
-                   wm_amp=True)
+                   wm_amp=True, wm_aux_state=True)
 
     @classmethod
     def paper(cls, device: str = "cuda") -> DemoConfig:
@@ -354,6 +361,8 @@ def _wm_config(cfg: DemoConfig, store: Path):
         overrides["holdout_fraction"] = cfg.wm_holdout
     if cfg.wm_amp:
         overrides["amp"] = True
+    if cfg.wm_aux_state:  # the simulator's (x, y, θ), a training-only target
+        overrides |= {"aux_key": "state", "aux_dim": 3, "aux_angle_dims": (2,)}
     return RSSMConfig.preset_named(cfg.wm_preset, **overrides)
 
 
@@ -383,6 +392,7 @@ def _wm_stage(cfg: DemoConfig, store: Path, progress: Callable[[int], None]
         (run_dir / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2,
                                                          sort_keys=True))
         return {**metrics, "train_seconds": train_seconds, "steps": wm_cfg.steps,
+                "ae_pretrain_steps": wm_cfg.ae_pretrain_steps, "aux_key": wm_cfg.aux_key,
                 "preset": wm_cfg.preset, "holdout_fraction": wm_cfg.holdout_fraction}
 
     return run
@@ -891,6 +901,7 @@ def _run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
     """Run each experiment's stages (but `_ALONE_STAGES`) in a spawned process, `jobs` at a
     time; forward their progress; return {(experiment, stage): (seconds, cached)}."""
     import multiprocessing as mp
+    import os
     import queue as queue_mod
 
     import torch
@@ -909,7 +920,7 @@ def _run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
                 exp = waiting.pop(0)
                 proc = ctx.Process(target=_experiment_process, name=f"latentshield-{exp}",
                                    args=(str(work), exp, cfg.to_dict(), threads, active,
-                                         messages))
+                                         messages, os.getpid()))
                 with active.get_lock():
                     active.value += 1
                 proc.start()
@@ -947,14 +958,31 @@ def _run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
     return found
 
 
+def _exit_with_parent(parent: int, period: float = 2.0) -> None:
+    """End this process (and so its stage) soon after the process `parent` is gone, even when
+    that one was killed without a chance to terminate it (SIGKILL, SIGTERM)."""
+    import os
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(period)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _experiment_process(work: str, exp: str, cfg_dict: dict[str, Any], threads: int,
-                        active: Any, messages: Any) -> None:
+                        active: Any, messages: Any, parent: int) -> None:
     """Body of one `_run_concurrently` process: the experiment's stages, reported on `messages`
     as ("progress", exp, label, done, total), then ("done", exp, rows) or ("error", exp, text).
     Before each stage it takes ``threads // active`` torch threads (`active`: the experiment
     processes running), so the last one left gets the whole machine."""
     import os
     import traceback
+
+    _exit_with_parent(parent)
 
     def share() -> int:
         return max(1, threads // max(1, active.value))
@@ -1211,10 +1239,16 @@ def _common_section(m: dict[str, Any]) -> list[str]:
         w = m["wm"]
         r2 = ", ".join(f"{k} {v:.3f}" for k, v in w["probe_r2"].items())
         ol = ", ".join(f"{k}: {v:.4f}" for k, v in w["open_loop_mse"].items())
-        lines.append(f"- World model ({w['preset']} preset, {w['steps']} steps, "
-                     f"{w['train_seconds'] / 60:.1f} min): held-out reconstruction MSE "
-                     f"{w['recon_mse']:.4f}; open-loop MSE by horizon {ol}; "
-                     f"state-probe R² {r2}.")
+        extras = []
+        if w.get("ae_pretrain_steps"):
+            extras.append(f"after {w['ae_pretrain_steps']} steps of autoencoder pre-training")
+        if w.get("aux_key"):
+            extras.append(f"with the privileged `{w['aux_key']}` as a training-only auxiliary "
+                          "target, so the probe R² is not an image-only result")
+        lines.append(f"- World model ({w['preset']} preset, {w['steps']} steps"
+                     f"{''.join(', ' + e for e in extras)}; {w['train_seconds'] / 60:.1f} min): "
+                     f"held-out reconstruction MSE {w['recon_mse']:.4f}; open-loop MSE by "
+                     f"horizon {ol}; state-probe R² {r2}.")
     return lines
 
 

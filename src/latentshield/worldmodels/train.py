@@ -71,10 +71,12 @@ class DataSplit:
         return np.arange(self.n_episodes - self.holdout, self.n_episodes)
 
 
-def to_batch(arrays: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
-    """Numpy windows → tensors, refusing non-finite values with the key named."""
+def to_batch(arrays: dict[str, np.ndarray], device: torch.device,
+             extra: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
+    """Numpy windows → tensors of `BATCH_KEYS` and `extra`, refusing non-finite values with the
+    key named."""
     out = {}
-    for k in BATCH_KEYS:
+    for k in (*BATCH_KEYS, *extra):
         a = arrays[k]
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             raise ValueError(f"non-finite value in batch key {k!r}")
@@ -143,10 +145,12 @@ def train_world_model(
     fused = config.fused_adam and device.type == "cuda"
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.adam_eps,
                                  foreach=not fused, fused=fused or None)
+    extra = (config.aux_key,) if getattr(config, "aux_key", "") else ()
     if batches is None:
         shard = split.train[rank::world]
         sampler = WindowSampler(store, config.batch_size, config.seq_len,
-                                seed=config.seed * 1000 + rank, keys=BATCH_KEYS, episodes=shard)
+                                seed=config.seed * 1000 + rank, keys=(*BATCH_KEYS, *extra),
+                                episodes=shard)
     else:
         sampler = None
 
@@ -180,7 +184,7 @@ def train_world_model(
     try:
         for step in range(start_step, last):
             arrays = next(batches) if batches is not None else sampler.sample()
-            batch = to_batch(arrays, device)
+            batch = to_batch(arrays, device, extra)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
                 loss, metrics = net(batch)  # forward() is the loss; DDP hooks need forward
             optimizer.zero_grad(set_to_none=True)
@@ -219,15 +223,17 @@ def _pretrain(model, store: EpisodeStore, split: DataSplit, config: Any, out: Pa
     for episode in rng.permutation(split.train):
         if total >= PRETRAIN_FRAME_BYTES:
             break
-        chunks.append(store.episode(int(episode), keys=["image"])["image"])
-        total += len(chunks[-1]) * frame_bytes
-    frames = np.concatenate(chunks)
-    sample = frames[rng.integers(0, len(frames), min(len(frames), 2048))]
+        chunks.append(store.episode(int(episode), keys=["image", "proprio"]))
+        total += len(chunks[-1]["image"]) * frame_bytes
+    frames = {k: np.concatenate([c[k] for c in chunks]) for k in ("image", "proprio")}
+    n = len(frames["image"])
+    sample = frames["image"][rng.integers(0, n, min(n, 2048))]
     background = torch.from_numpy(np.median(sample, axis=0).astype(np.uint8))
 
-    def batches() -> Iterator[torch.Tensor]:
+    def batches() -> Iterator[dict[str, torch.Tensor]]:
         while True:
-            yield torch.from_numpy(frames[rng.integers(0, len(frames), config.ae_pretrain_batch)])
+            rows = rng.integers(0, n, config.ae_pretrain_batch)
+            yield {k: torch.from_numpy(v[rows]) for k, v in frames.items()}
 
     logger = None
     if writer:

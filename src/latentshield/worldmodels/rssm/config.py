@@ -41,6 +41,14 @@ class RSSMConfig:
     image_scale: float = 1.0
     proprio_scale: float = 1.0
     sample_latent: bool = True
+    #: optional auxiliary target: a store array recorded in training data only (e.g. the
+    #: simulator's privileged "state"), decoded from the features with a squared-error loss ×
+    #: `aux_scale`; never an input, so a trained model needs it neither to observe nor to
+    #: imagine. `aux_angle_dims` of it are angles, predicted as (cos, sin). "" / 0: none.
+    aux_key: str = ""
+    aux_dim: int = 0
+    aux_angle_dims: tuple[int, ...] = ()
+    aux_scale: float = 1.0
     # optimisation
     lr: float = 1e-4
     adam_eps: float = 1e-8
@@ -85,6 +93,17 @@ class RSSMConfig:
                 or self.ae_pretrain_batch < 1):
             raise ValueError(f"RSSMConfig.ae_pretrain_batch must be a positive integer, got "
                              f"{self.ae_pretrain_batch!r}")
+        object.__setattr__(self, "aux_angle_dims", tuple(self.aux_angle_dims))
+        if (isinstance(self.aux_dim, bool) or not isinstance(self.aux_dim, int)
+                or self.aux_dim < 0 or bool(self.aux_key) != (self.aux_dim > 0)):
+            raise ValueError(f"RSSMConfig.aux_key and aux_dim go together (a store key and its "
+                             f"width >= 1, or '' and 0), got {self.aux_key!r}, {self.aux_dim!r}")
+        if not all(isinstance(d, int) and 0 <= d < self.aux_dim for d in self.aux_angle_dims) \
+                or len(set(self.aux_angle_dims)) != len(self.aux_angle_dims):
+            raise ValueError(f"RSSMConfig.aux_angle_dims must be distinct indices below aux_dim "
+                             f"= {self.aux_dim}, got {self.aux_angle_dims!r}")
+        if not self.aux_scale > 0:
+            raise ValueError(f"RSSMConfig.aux_scale must be positive, got {self.aux_scale!r}")
         if not self.ae_pretrain_fg_weight >= 1:
             raise ValueError(f"RSSMConfig.ae_pretrain_fg_weight must be >= 1, got "
                              f"{self.ae_pretrain_fg_weight!r}")
@@ -163,8 +182,14 @@ class RSSMConfig:
         return presets[name](**overrides)
 
     # ---------------------------------------------------------------- JSON
+    @property
+    def aux_target_dim(self) -> int:
+        """Width of the auxiliary head's output: aux_dim plus one per angle (cos and sin)."""
+        return self.aux_dim + len(self.aux_angle_dims)
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RSSMConfig:

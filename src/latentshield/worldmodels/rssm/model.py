@@ -48,6 +48,8 @@ class RSSMWorldModel(nn.Module):
         self.image_decoder = ConvDecoder(c.feature_dim, c.cnn_stages, c.cnn_depth, c.cnn_minres)
         self.proprio_decoder = mlp(c.feature_dim, c.mlp_units, max(c.mlp_layers, 1),
                                    c.proprio_dim)
+        self.aux_decoder = (mlp(c.feature_dim, c.mlp_units, max(c.mlp_layers, 1),
+                                c.aux_target_dim) if c.aux_dim else None)
         if c.channels_last:
             self.encoder.to(memory_format=torch.channels_last)
             self.image_decoder.to(memory_format=torch.channels_last)
@@ -170,6 +172,18 @@ class RSSMWorldModel(nn.Module):
                                                           self.image_size, 3)
         return {"image": img, "proprio": self.proprio_decoder(flat).reshape(*lead, -1)}
 
+    def aux_targets(self, values: torch.Tensor) -> torch.Tensor:
+        """Auxiliary array (..., aux_dim) → head targets (..., aux_target_dim): the non-angle
+        entries, then (cos, sin) of each of `aux_angle_dims`."""
+        c = self.config
+        values = values.to(self.device, torch.float32)
+        if values.shape[-1] != c.aux_dim:
+            raise ValueError(f"auxiliary key {c.aux_key!r} must have {c.aux_dim} entries per "
+                             f"step, got shape {tuple(values.shape)}")
+        plain = [d for d in range(c.aux_dim) if d not in c.aux_angle_dims]
+        angles = values[..., list(c.aux_angle_dims)]
+        return torch.cat([values[..., plain], angles.cos(), angles.sin()], -1)
+
     # ---------------------------------------------------------------- training loss
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """The training loss (so that DistributedDataParallel sees a forward call)."""
@@ -201,7 +215,13 @@ class RSSMWorldModel(nn.Module):
         rep = kl_rep.clamp(min=c.free_nats).mean()
         total = (c.image_scale * image_loss + c.proprio_scale * proprio_loss + c.kl_dyn * dyn
                  + c.kl_rep * rep)
-        metrics = {
+        aux = {}
+        if self.aux_decoder is not None:
+            aux_target = self.aux_targets(batch[c.aux_key]).reshape(b * t, -1)
+            aux_loss = (self.aux_decoder(flat) - aux_target).square().sum(-1).mean()
+            total = total + c.aux_scale * aux_loss
+            aux = {"aux_loss": aux_loss.detach()}
+        metrics = {**aux,
             "loss": total.detach(),
             "image_loss": image_loss.detach(),
             "proprio_loss": proprio_loss.detach(),
