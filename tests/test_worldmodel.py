@@ -92,16 +92,22 @@ def test_training_reduces_the_loss(store_path):
     torch.manual_seed(0)
     cfg = RSSMConfig.tiny(steps=40, lr=1e-3)
     model = BACKENDS["rssm"][1](cfg)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     batch = to_batch(_batch(store_path, 8, 8), torch.device("cpu"))
-    losses = []
-    for _ in range(cfg.steps):
-        loss, _ = model.loss(batch)
+    losses = [float(m["loss"]) for m in _fit(model, batch, cfg.steps, cfg.lr)]
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def _fit(model, batch, steps, lr):
+    """`steps` Adam steps of the model's loss on one batch; the metrics of every step."""
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    history = []
+    for _ in range(steps):
+        loss, metrics = model.loss(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss.detach()))
-    assert losses[-1] < 0.5 * losses[0]
+        history.append(metrics)
+    return history
 
 
 def _params(run):
@@ -325,14 +331,7 @@ def test_auxiliary_state_head_trains_and_is_not_needed_to_observe(store_path, tm
     want = np.stack([s[:, 0], s[:, 1], np.cos(s[:, 2]), np.sin(s[:, 2])], -1)
     np.testing.assert_allclose(got.numpy(), want, rtol=1e-5, atol=1e-6)
     batch = to_batch(arrays, torch.device("cpu"), ("state",))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    aux = []
-    for _ in range(cfg.steps):
-        loss, metrics = model.loss(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        aux.append(float(metrics["aux_loss"]))
+    aux = [float(m["aux_loss"]) for m in _fit(model, batch, cfg.steps, cfg.lr)]
     assert aux[-1] < 0.5 * aux[0]
     with pytest.raises(KeyError):
         model.loss(to_batch(arrays, torch.device("cpu")))  # training needs the key ...
