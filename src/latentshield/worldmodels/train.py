@@ -6,6 +6,11 @@ Run folder layout (see `worldmodels/registry.py` and `checkpoint.py`)::
     RUN/model.safetensors       final weights (written when training finishes)
     RUN/checkpoints/step_N/     periodic checkpoints (model, optimizer, RNG states)
     RUN/log.jsonl               training scalars (``wm/...``); TensorBoard on request
+    RUN/pretrain_log.jsonl      autoencoder pre-training losses (``ae/...``), when configured
+
+With ``ae_pretrain_steps`` > 0 a fresh run first pre-trains the image networks
+(`rssm/pretrain.py`); a resumed run finds them in its checkpoint and does not repeat it (a run
+killed during pre-training has no checkpoint and pre-trains again, identically).
 
 Resume restarts from the newest checkpoint with the model, optimizer, torch RNG and sampler RNG
 restored, so a killed-and-resumed run reaches exactly the parameters of an uninterrupted one.
