@@ -713,14 +713,13 @@ class _Pipeline:
             fn: Callable[[Path], dict[str, Any]]) -> dict[str, Any]:
         key = {"stage": stage, "experiment": self.exp, "version": __version__,
                "params": _jsonable(params), "upstream": {u: self.keys[u] for u in upstream}}
+        self.keys[stage] = _digest(key)
         if stage in self.skip_stages:  # left to another process; nothing downstream needs it
-            self.keys[stage] = _digest(key)
             self.metrics[stage] = {}
             return {}
         if self.before_stage is not None:
             self.before_stage()
         m, skipped = cached_stage(self.folder(stage), key, fn)
-        self.keys[stage] = _digest(key)
         self.metrics[stage] = m
         self.rows.append((self.exp, stage, float(m["stage_seconds"]), skipped))
         return m
@@ -848,8 +847,6 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     stage then runs afterwards, alone, with every thread. Returns the report's metrics dict
     (also written to ``out/metrics.json``).
     """
-    from latentshield import benchmarks
-
     unknown = sorted(set(experiments) - set(EXPERIMENTS))
     if unknown:
         raise ValueError(f"unknown experiment(s) {unknown}; valid: {sorted(EXPERIMENTS)}")
@@ -866,11 +863,8 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
         concurrent = _run_concurrently(work, cfg, experiments, progress, jobs)
     rows: list[tuple[str, str, float, bool]] = []
     for exp in experiments:
-        env = EXPERIMENTS[exp]
-        spec = benchmarks.spec(env, image_size=cfg.image_size)
-        p = _Pipeline(work, exp, cfg, rows, progress)
-        (_anysafe if exp == "anysafe" else _latent_cbf)(p, spec, env)
-        report[exp.replace("-", "_")] = {"env": env, **p.metrics}
+        p, spec = _run_experiment(_Pipeline(work, exp, cfg, rows, progress))
+        report[exp.replace("-", "_")] = {"env": EXPERIMENTS[exp], **p.metrics}
         report.setdefault("figures", {})[exp] = _figures(p, spec, out)
     # Stages the concurrent processes ran are cached above; report how those processes found them.
     rows = [(e, s, *concurrent.get((e, s), (sec, c))) for e, s, sec, c in rows]
@@ -890,6 +884,16 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True))
     (out / "report.md").write_text(_markdown(report, experiments))
     return report
+
+
+def _run_experiment(p: _Pipeline) -> tuple[_Pipeline, Any]:
+    """Run the stages of `p`'s experiment; → (p, the benchmark spec they used)."""
+    from latentshield import benchmarks
+
+    env = EXPERIMENTS[p.exp]
+    spec = benchmarks.spec(env, image_size=p.cfg.image_size)
+    (_anysafe if p.exp == "anysafe" else _latent_cbf)(p, spec, env)
+    return p, spec
 
 
 #: stages a concurrent experiment process leaves to the parent (timings need the whole machine)
@@ -914,6 +918,12 @@ def _run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
     running: dict[str, Any] = {}
     found: dict[tuple[str, str], tuple[float, bool]] = {}
     failures: dict[str, str] = {}
+
+    def retire(exp: str) -> None:
+        running.pop(exp).join()
+        with active.get_lock():
+            active.value -= 1
+
     try:
         while waiting or running:
             while waiting and len(running) < jobs:
@@ -931,17 +941,13 @@ def _run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
                 for exp, proc in list(running.items()):
                     if not proc.is_alive():  # died without a word (killed, out of memory)
                         failures[exp] = f"the process exited with code {proc.exitcode}"
-                        running.pop(exp).join()
-                        with active.get_lock():
-                            active.value -= 1
+                        retire(exp)
                 continue
             if kind == "progress":
                 if progress is not None:
                     progress(*rest)
                 continue
-            running.pop(exp).join()
-            with active.get_lock():
-                active.value -= 1
+            retire(exp)
             if kind == "done":
                 found.update({(e, s): (sec, c) for e, s, sec, c in rest[0]})
             else:
@@ -992,8 +998,6 @@ def _experiment_process(work: str, exp: str, cfg_dict: dict[str, Any], threads: 
     try:
         import torch
 
-        from latentshield import benchmarks
-
         def before_stage() -> None:
             torch.set_num_threads(share())
 
@@ -1003,11 +1007,8 @@ def _experiment_process(work: str, exp: str, cfg_dict: dict[str, Any], threads: 
         def progress(label: str, done: int, total: int) -> None:
             messages.put(("progress", exp, label, done, total))
 
-        env = EXPERIMENTS[exp]
-        p = _Pipeline(Path(work), exp, cfg, rows, progress, skip_stages=_ALONE_STAGES,
-                      before_stage=before_stage)
-        (_anysafe if exp == "anysafe" else _latent_cbf)(
-            p, benchmarks.spec(env, image_size=cfg.image_size), env)
+        _run_experiment(_Pipeline(Path(work), exp, cfg, rows, progress,
+                                  skip_stages=_ALONE_STAGES, before_stage=before_stage))
         messages.put(("done", exp, rows))
     except BaseException:  # noqa: BLE001 — reported to the parent, which raises
         messages.put(("error", exp, traceback.format_exc()))

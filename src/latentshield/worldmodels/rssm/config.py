@@ -78,7 +78,8 @@ class RSSMConfig:
     def __post_init__(self) -> None:
         positive_ints = ("image_size", "proprio_dim", "action_dim", "cnn_depth", "cnn_kernel",
                          "cnn_minres", "mlp_units", "hidden", "deter", "stoch", "batch_size",
-                         "seq_len", "steps", "checkpoint_every", "log_every", "keep_checkpoints")
+                         "seq_len", "steps", "checkpoint_every", "log_every", "keep_checkpoints",
+                         "ae_pretrain_batch")
         for name in positive_ints:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -89,10 +90,6 @@ class RSSMConfig:
                 or self.ae_pretrain_steps < 0):
             raise ValueError(f"RSSMConfig.ae_pretrain_steps must be an integer >= 0, got "
                              f"{self.ae_pretrain_steps!r}")
-        if (isinstance(self.ae_pretrain_batch, bool) or not isinstance(self.ae_pretrain_batch, int)
-                or self.ae_pretrain_batch < 1):
-            raise ValueError(f"RSSMConfig.ae_pretrain_batch must be a positive integer, got "
-                             f"{self.ae_pretrain_batch!r}")
         object.__setattr__(self, "aux_angle_dims", tuple(self.aux_angle_dims))
         if (isinstance(self.aux_dim, bool) or not isinstance(self.aux_dim, int)
                 or self.aux_dim < 0 or bool(self.aux_key) != (self.aux_dim > 0)):

@@ -10,7 +10,8 @@ before the RSSM's own training, through the RSSM's own first-step path: frame â†
 [h_0 | mean] â†’ image decoder, on batches of independent frames with the RSSM's summed squared
 image error (optionally with foreground pixels weighted up). The RSSM then starts from an
 encoder that locates the car, a posterior whose stochastic state carries it and a decoder that
-draws it from there: exactly the computation of the first step of every training window.
+draws it from there. (The first step of a training window differs only in its deterministic
+state: there h is one GRU step from h_0, not h_0 itself.)
 """
 
 from __future__ import annotations
