@@ -375,13 +375,33 @@ def test_bad_margin_runs_give_clear_errors(tmp_path, runs):
         load_margin(tmp_path)
 
 
-def test_calibration_on_held_out_pairs(world, wm, runs):
+def test_calibration_on_held_out_frames(world, wm, runs):
+    """One score per held-out frame (the unit), δ on all of them, recall over random splits.
+
+    (Was pair-based: `recall_bound` used the number of positive pairs; now it uses the
+    calibration frames of one split, and `recall` is the mean held-out frame recall.)
+    """
     store = EpisodeStore.open(world / "store")
     held = DataSplit.of(len(store), wm.config.holdout_fraction).heldout
     margin = load_margin(runs["projector"][0])
-    r = calibrate_projector(wm, margin, store, held, alpha=0.1, radius=0.8)
-    assert r["n_pairs"] >= 9 and 0 <= r["recall"] <= 1 and 0 <= r["fpr"] <= 1
-    assert r["recall_bound"] == pytest.approx([0.9, 0.9 + 1 / (r["n_pairs"] + 1)])
+    r = calibrate_projector(wm, margin, store, held, alpha=0.1, radius=0.8, frames=100,
+                            splits=5, seed=3)
+    assert r["unit"] == "frame" and r["splits"] == 5 and len(r["split_recalls"]) == 5
+    assert r["n_units"] <= r["n_frames"] <= 200 < r["n_pairs"]  # a frame in many pairs: one unit
+    assert r["n_calibration_frames"] + r["n_test_frames"] == r["n_units"]
+    assert r["n_calibration_frames"] == r["n_units"] // 2 >= 9
+    assert r["recall"] == r["recall_mean"] == pytest.approx(np.mean(r["split_recalls"]))
+    assert 0 <= r["recall_p5"] <= r["recall"] <= 1 and 0 <= r["fpr"] <= 1
+    assert 0 <= r["pair_recall"] <= 1 and math.isfinite(r["delta"])
+    assert r["recall_bound"] == pytest.approx([0.9, 0.9 + 1 / (r["n_calibration_frames"] + 1)])
+    assert calibrate_projector(wm, margin, store, held, alpha=0.1, radius=0.8, frames=100,
+                               splits=5, seed=3) == r  # deterministic under the seed
+    with pytest.raises(ValueError, match="splits must be"):
+        calibrate_projector(wm, margin, store, held, alpha=0.1, radius=0.8, splits=0)
+    with pytest.raises(ValueError, match=r"alpha must be in \(0, 1\)"):
+        calibrate_projector(wm, margin, store, held, alpha=1.0, radius=0.8)
+    with pytest.raises(ValueError, match="at least two held-out episodes"):
+        calibrate_projector(wm, margin, store, held[:1], alpha=0.1, radius=0.8)
     with pytest.raises(ValueError, match="no positive calibration pairs"):
         calibrate_projector(wm, margin, store, held, alpha=0.1, radius=1e-6)
     with pytest.raises(ValueError, match="too small"):
@@ -446,7 +466,11 @@ def test_cli_train_margin_calibrate_and_plot(world, runs, tmp_path):
     res = cli.invoke(calibrate_command, [*args, "--alpha", "0.1", "--out", str(tmp_path / "c")])
     assert res.exit_code == 0, res.output
     cal = json.loads((tmp_path / "c" / "metrics.json").read_text())
-    assert {"delta", "n_pairs", "recall", "fpr"} <= set(cal) and math.isfinite(cal["delta"])
+    assert {"delta", "n_pairs", "recall", "fpr", "recall_mean", "recall_p5", "splits",
+            "unit"} <= set(cal) and math.isfinite(cal["delta"]) and cal["splits"] == 20
+    res = cli.invoke(calibrate_command, [*args, "--alpha", "0.1", "--splits", "0", "--out",
+                                         str(tmp_path / "s")])
+    assert res.exit_code != 0 and "--splits" in res.output
     res = cli.invoke(calibrate_command, [*args, "--alpha", "1e-5", "--out", str(tmp_path / "d")])
     assert res.exit_code != 0 and "too small" in res.output
     res = cli.invoke(calibrate_command, ["--wm", str(world / "wm"), "--projector",

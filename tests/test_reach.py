@@ -69,7 +69,8 @@ def _rows(n, f=4, a=1, c=0, offset=0.0):
     rows = {"features": torch.arange(n * f, dtype=torch.float32).reshape(n, f) + offset,
             "action": torch.zeros(n, a), "margin": torch.arange(n, dtype=torch.float32) + offset,
             "next_features": torch.zeros(n, f), "next_action": torch.zeros(n, a),
-            "done": torch.zeros(n, dtype=torch.bool)}
+            "done": torch.zeros(n, dtype=torch.bool),
+            "nominal": torch.arange(n) % 2 == 0}
     if c:
         rows["constraint"] = torch.ones(n, c)
     return rows
@@ -92,6 +93,24 @@ def test_replay_buffer_wraps_and_samples_deterministically():
     sa, sb = a.sample(8), b.sample(8)
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert sa["features"].shape == (8, 4) and sa["done"].dtype == torch.bool
+    assert sa["nominal"].dtype == torch.bool and sa["nominal"].shape == (8,)
+
+
+def test_replay_buffer_round_trips_the_nominal_flag_and_reads_old_replays():
+    buf = ReplayBuffer(6, 4, 1, seed=1)
+    buf.add(**_rows(5))
+    saved = buf.tensors()
+    assert saved["nominal"].tolist() == [True, False, True, False, True]
+    again = ReplayBuffer(6, 4, 1, seed=1)
+    again.load_tensors(saved)
+    assert torch.equal(again._data["nominal"], buf._data["nominal"])
+    s1, s2 = buf.sample(7), again.sample(7)
+    assert all(torch.equal(s1[k], s2[k]) for k in s1)
+    # a replay saved before the flag existed: every row reads as a safety transition
+    old = ReplayBuffer(6, 4, 1, seed=1)
+    old.load_tensors({k: v for k, v in saved.items() if k != "nominal"})
+    assert len(old) == 5 and not old._data["nominal"].any()
+    assert torch.equal(old._data["margin"], buf._data["margin"])
 
 
 def test_replay_buffer_bad_rows():
@@ -183,7 +202,8 @@ def _batch(n=64, f=3, c=0, seed=0):
              "margin": torch.rand(n, generator=g) * 2 - 1,
              "next_features": torch.randn(n, f, generator=g),
              "next_action": torch.rand(n, 1, generator=g) * 2 - 1,
-             "done": torch.zeros(n, dtype=torch.bool)}
+             "done": torch.zeros(n, dtype=torch.bool),
+             "nominal": torch.arange(n) % 3 == 0}
     if c:
         batch["constraint"] = torch.randn(n, c, generator=g)
     return batch
@@ -209,22 +229,85 @@ def test_critic_fits_the_margin_at_gamma_zero_and_actor_climbs_q():
 
 
 def test_bootstrap_option_chooses_the_next_action():
+    from latentshield.reach.config import ValueConfig
     from latentshield.reach.ddpg import DDPG, DDPGConfig
 
-    def target_mean(bootstrap, next_action):
+    def target_mean(bootstrap, next_action, nominal):
         torch.manual_seed(0)
         agent = DDPG(3, 1, config=DDPGConfig(hidden=(8,), bootstrap=bootstrap))
         batch = _batch(16)
         batch["margin"] = torch.full((16,), 5.0)  # min{ℓ, Q̄} = Q̄: the target shows Q̄
         batch["next_action"] = next_action
+        batch["nominal"] = torch.full((16,), nominal)
         return agent.update(batch, 0.9, update_actor=False)["value/target_mean"]
 
     lo, hi = torch.full((16, 1), -1.0), torch.full((16, 1), 1.0)
     # "stored": the target follows the stored next action; "actor": it ignores it
-    assert target_mean("stored", lo) != pytest.approx(target_mean("stored", hi), abs=1e-6)
-    assert target_mean("actor", lo) == pytest.approx(target_mean("actor", hi), abs=1e-6)
-    with pytest.raises(ValueError, match="bootstrap"):
+    assert target_mean("stored", lo, False) != pytest.approx(target_mean("stored", hi, False),
+                                                             abs=1e-6)
+    assert target_mean("actor", lo, True) == pytest.approx(target_mean("actor", hi, True),
+                                                           abs=1e-6)
+    # "paper": nominal rows follow the stored action, safety rows ignore it
+    assert target_mean("paper", lo, True) != pytest.approx(target_mean("paper", hi, True),
+                                                           abs=1e-6)
+    assert target_mean("paper", lo, False) == pytest.approx(target_mean("paper", hi, False),
+                                                            abs=1e-6)
+    assert DDPGConfig().bootstrap == "paper" and ValueConfig().bootstrap == "paper"
+    with pytest.raises(ValueError, match=r"bootstrap must be one of \['paper', 'stored', "
+                                         r"'actor'\], got 'mean'"):
         DDPGConfig(bootstrap="mean")
+    with pytest.raises(ValueError, match=r"ValueConfig.bootstrap must be one of"):
+        ValueConfig(bootstrap="mean")
+
+
+def test_bootstrap_actions_by_hand():
+    from latentshield.reach.ddpg import bootstrap_actions
+
+    stored = torch.tensor([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]])
+    actor = torch.tensor([[-0.1, -0.2], [-0.3, -0.4], [-0.5, -0.6]])
+    nominal = torch.tensor([True, False, True])
+    # paper (eq. 7): rows 0 and 2 are nominal → stored a′; row 1 is the safety policy's → π̄(z′)
+    expect = torch.tensor([[0.1, 0.2], [-0.3, -0.4], [0.5, 0.6]])
+    assert torch.equal(bootstrap_actions("paper", stored, nominal, actor), expect)
+    assert torch.equal(bootstrap_actions("stored", stored, None, None), stored)
+    assert torch.equal(bootstrap_actions("actor", stored, nominal, actor), actor)
+    with pytest.raises(ValueError, match="nominal"):
+        bootstrap_actions("paper", stored, None, actor)
+    with pytest.raises(ValueError, match="bool"):
+        bootstrap_actions("paper", stored, nominal.float(), actor)
+    with pytest.raises(ValueError, match=r"valid modes are \['paper', 'stored', 'actor'\]"):
+        bootstrap_actions("mean", stored, nominal, actor)
+
+
+@pytest.mark.parametrize("constraint_dim", [0, 2])
+def test_target_uses_the_stored_action_for_nominal_rows_and_the_target_actor_otherwise(
+        constraint_dim):
+    from latentshield.reach.ddpg import DDPG, DDPGConfig
+    from latentshield.reach.targets import avoid_target
+
+    torch.manual_seed(0)
+    agent = DDPG(3, 1, constraint_dim, DDPGConfig(hidden=(16,), critic_lr=1e-2, tau=0.5))
+    batch = _batch(12, c=constraint_dim, seed=1)
+    batch["margin"] = torch.full((12,), 5.0)  # min{ℓ, Q̄} = Q̄: y shows the a′ chosen
+    batch["next_action"] = torch.linspace(-1, 1, 12)[:, None]  # distinct stored a′
+    batch["nominal"] = torch.tensor([True, False] * 6)
+    agent.update(batch, 0.9)  # the targets move away from the online networks
+    c, nf, nom = batch.get("constraint"), batch["next_features"], batch["nominal"]
+    with torch.no_grad():
+        pi_next = agent.actor_target.action(nf, c)
+        q_stored = agent.critic_target.q(nf, batch["next_action"], c)
+        q_actor = agent.critic_target.q(nf, pi_next, c)
+        y = agent.target(batch, 0.9)
+    assert not torch.allclose(q_stored, q_actor)  # the choice of a′ shows in y
+    y_stored = avoid_target(batch["margin"], q_stored, 0.9, batch["done"])
+    y_actor = avoid_target(batch["margin"], q_actor, 0.9, batch["done"])
+    assert torch.allclose(y[nom], y_stored[nom]) and torch.allclose(y[~nom], y_actor[~nom])
+    # and the same target drives `update`'s critic step
+    mean = agent.update(batch, 0.9, update_actor=False)["value/target_mean"]
+    assert mean == pytest.approx(float(y.mean()), rel=1e-6)
+    # a batch without the flag cannot be bootstrapped the paper's way
+    with pytest.raises(ValueError, match="'nominal' flag"):
+        agent.target({k: v for k, v in batch.items() if k != "nominal"}, 0.9)
 
 
 def test_conditioned_networks_need_their_constraint():

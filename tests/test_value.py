@@ -136,27 +136,75 @@ def test_mixing_stores_the_nominal_chunk_and_its_next_action(world, tmp_path):
     replay = load_file(str(ckpt / "replay.safetensors"))
     assert torch.all(replay["action"] == 0.5) and torch.all(replay["next_action"] == 0.5)
     assert not replay["done"].any()  # imagined time limits bootstrap
+    assert replay["nominal"].dtype == torch.bool and replay["nominal"].all()
     cfg0 = ValueConfig.tiny(mix=0.0, updates=8, warmup_transitions=16, checkpoint_every=8)
     train_value(world / "wm", world / "cls", tmp_path / "v0", cfg0, nominal=nominal)
     ckpt = sorted((tmp_path / "v0" / "checkpoints").glob("step_*"))[-1]
     replay = load_file(str(ckpt / "replay.safetensors"))
     assert not torch.all(replay["action"] == 0.5)
+    assert not replay["nominal"].any()
     # the actor's stored next action is the action it took at the next step
     n = cfg0.num_envs
     assert torch.equal(replay["next_action"][:n], replay["action"][n:2 * n])
 
 
+def test_replay_flags_the_nominal_driven_transitions(world, tmp_path):
+    cfg = ValueConfig.tiny(mix=0.5, updates=16, updates_per_iter=8, warmup_transitions=16,
+                           checkpoint_every=16)
+    assert cfg.bootstrap == "paper"
+    train_value(world / "wm", world / "cls", tmp_path / "v", cfg, nominal=ConstantNominal(0.5),
+                nominal_name="constant")
+    ckpt = sorted((tmp_path / "v" / "checkpoints").glob("step_*"))[-1]
+    replay = load_file(str(ckpt / "replay.safetensors"))
+    n, h = cfg.num_envs, cfg.horizon
+    assert replay["nominal"].shape == (2 * n * h,)  # two iterations of n episodes × h steps
+    # the flag marks exactly the rows of the constant nominal (the actor's noisy actions are
+    # never exactly 0.5), and it is constant along each imagined episode
+    assert torch.equal(replay["nominal"], replay["action"][:, 0] == 0.5)
+    per_episode = replay["nominal"].reshape(2, h, n)
+    assert torch.equal(per_episode, per_episode[:, :1].expand(-1, h, -1))
+    frac = float(replay["nominal"].float().mean())
+    assert 0.25 <= frac <= 0.75  # mix = 0.5 over 32 episodes
+
+
 def test_resume_continues_exactly(world, tmp_path):
-    cfg = ValueConfig.tiny(updates=32, updates_per_iter=8, checkpoint_every=8)
-    train_value(world / "wm", world / "proj", tmp_path / "full", cfg, conditioned=True)
-    train_value(world / "wm", world / "proj", tmp_path / "part", cfg, conditioned=True,
-                stop_after=16)
+    cfg = ValueConfig.tiny(updates=32, updates_per_iter=8, checkpoint_every=8, mix=0.5)
+    assert cfg.bootstrap == "paper"  # the per-row nominal flag must survive the checkpoint
+    kw = {"conditioned": True, "nominal": ConstantNominal(0.5), "nominal_name": "constant"}
+    train_value(world / "wm", world / "proj", tmp_path / "full", cfg, **kw)
+    train_value(world / "wm", world / "proj", tmp_path / "part", cfg, stop_after=16, **kw)
     assert not (tmp_path / "part" / "model.safetensors").exists()
-    train_value(world / "wm", world / "proj", tmp_path / "part", cfg, conditioned=True,
-                resume=True)
+    ckpt = sorted((tmp_path / "part" / "checkpoints").glob("step_*"))[-1]
+    flags = load_file(str(ckpt / "replay.safetensors"))["nominal"]
+    assert flags.any() and not flags.all()
+    train_value(world / "wm", world / "proj", tmp_path / "part", cfg, resume=True, **kw)
     a = load_file(str(tmp_path / "full" / "model.safetensors"))
     b = load_file(str(tmp_path / "part" / "model.safetensors"))
     assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_resume_of_a_checkpoint_without_the_nominal_flag(world, tmp_path):
+    """Checkpoints written before replay rows carried the flag: refused under "paper" with
+    nominal mixing, exact under "stored" (the old default), which never reads the flag."""
+    from safetensors.torch import save_file
+
+    cfg = ValueConfig.tiny(updates=16, updates_per_iter=8, checkpoint_every=8, mix=0.5,
+                           bootstrap="stored")
+    kw = {"nominal": ConstantNominal(0.5), "nominal_name": "constant"}
+    train_value(world / "wm", world / "cls", tmp_path / "full", cfg, **kw)
+    train_value(world / "wm", world / "cls", tmp_path / "old", cfg, stop_after=8, **kw)
+    ckpt = sorted((tmp_path / "old" / "checkpoints").glob("step_*"))[-1]
+    replay = load_file(str(ckpt / "replay.safetensors"))
+    save_file({k: v for k, v in replay.items() if k != "nominal"},
+              str(ckpt / "replay.safetensors"))
+    with pytest.raises(ValueError, match="'nominal' flag.*bootstrap='stored'"):
+        train_value(world / "wm", world / "cls", tmp_path / "old", cfg.replace(bootstrap="paper"),
+                    resume=True, **kw)
+    train_value(world / "wm", world / "cls", tmp_path / "old", cfg, resume=True, **kw)
+    a = load_file(str(tmp_path / "full" / "model.safetensors"))
+    b = load_file(str(tmp_path / "old" / "model.safetensors"))
     for k in a:
         assert torch.equal(a[k], b[k]), k
 

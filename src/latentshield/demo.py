@@ -94,7 +94,7 @@ class DemoConfig:
     value_preset: str = "quick"
     value_updates: int | None = None
     policy_preset: str = "quick"
-    policy_steps: int | None = 2000
+    policy_steps: int | None = None
     demo_episodes: int = 200
     rollout_episodes: int = 50
     nominal_episodes: int = 100
@@ -108,7 +108,18 @@ class DemoConfig:
     eval_gt_grid: int = 61
     filter_episodes: int = 100
     filter_alphas: tuple[float, ...] = (0.7, 0.85, 0.95)
-    filter_eps: float = 0.2
+    #: ε of the latent filters: None sets it from data (`filters.epsilon.data_eps`: the
+    #: `filter_eps_quantile` of the value's clearance along the safe, goal-reaching MPPI
+    #: demonstrations); a number fixes it
+    filter_eps: float | None = None
+    filter_eps_quantile: float = 0.25
+    #: fixed ε of extra GP rows, for comparison (the paper's 0.2)
+    filter_reference_eps: tuple[float, ...] = (0.2,)
+    #: ε (metres) of the oracle rows besides the latent GP rows' ε
+    oracle_eps: tuple[float, ...] = (0.05,)
+    #: value-training seeds of the GP value: the first is the main one (`seed`'s value runs
+    #: use `seed`), the others add value runs ``value-gp-s<k>`` and their filter rows
+    value_seeds: tuple[int, ...] = (0, 1)
     #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
     #: timed calls per cell and network sizes (the paper's by default)
     bench_samples: tuple[int, ...] = (10, 30, 50, 3800, 7600)
@@ -154,11 +165,31 @@ class DemoConfig:
                              f"{self.calib_alpha!r}")
         if self.wm_holdout is not None and not 0 < self.wm_holdout < 1:
             raise ValueError(f"DemoConfig.wm_holdout must be in (0, 1), got {self.wm_holdout!r}")
-        for name in ("calib_radii", "filter_alphas"):
+        for name in ("calib_radii", "filter_alphas", "oracle_eps"):
             values = tuple(float(v) for v in getattr(self, name))
-            if not values or not all(v > 0 for v in values):
+            if not values or not all(math.isfinite(v) and v > 0 for v in values):
                 raise ValueError(f"DemoConfig.{name} must be non-empty positive numbers")
             object.__setattr__(self, name, values)
+        from latentshield.filters.evaluate import parse_alphas
+
+        parse_alphas(self.filter_alphas)  # (0, 1], distinct: fail here, not after training
+        refs = tuple(float(v) for v in self.filter_reference_eps)
+        if not all(math.isfinite(v) for v in refs):
+            raise ValueError("DemoConfig.filter_reference_eps must be finite numbers")
+        object.__setattr__(self, "filter_reference_eps", refs)
+        if self.filter_eps is not None and (isinstance(self.filter_eps, bool) or not isinstance(
+                self.filter_eps, int | float) or not math.isfinite(self.filter_eps)):
+            raise ValueError(f"DemoConfig.filter_eps must be None (from data) or a finite "
+                             f"number, got {self.filter_eps!r}")
+        if not 0 <= self.filter_eps_quantile <= 1:
+            raise ValueError(f"DemoConfig.filter_eps_quantile must be in [0, 1], got "
+                             f"{self.filter_eps_quantile!r}")
+        seeds = tuple(self.value_seeds)
+        if not seeds or len(set(seeds)) != len(seeds) or not all(
+                isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in seeds):
+            raise ValueError(f"DemoConfig.value_seeds must be distinct non-negative integers, "
+                             f"got {seeds!r}")
+        object.__setattr__(self, "value_seeds", seeds)
 
     @classmethod
     def tiny(cls) -> DemoConfig:
@@ -177,7 +208,7 @@ class DemoConfig:
     def quick(cls) -> DemoConfig:
         """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
         presets with bfloat16 world models trained with the privileged state as an auxiliary
-        target (`wm_aux_state`), a 2000-step diffusion policy."""
+        target (`wm_aux_state`), the quick diffusion policy (6,000 steps)."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
                    wm_amp=True, wm_aux_state=True)
 
@@ -475,10 +506,10 @@ def _calibrated_delta(calibration: Path, radius: float) -> float | None:
     return None
 
 
-def _value_config(cfg: DemoConfig):
+def _value_config(cfg: DemoConfig, seed: int | None = None):
     from latentshield.reach.config import ValueConfig
 
-    overrides: dict[str, Any] = {"seed": cfg.seed}
+    overrides: dict[str, Any] = {"seed": cfg.seed if seed is None else seed}
     if cfg.value_updates is not None:
         overrides["updates"] = cfg.value_updates
     return ValueConfig.preset_named(cfg.value_preset, **overrides)
@@ -488,12 +519,13 @@ def _value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
                  progress: Callable[[int], None], *, conditioned: bool = False,
                  fixed_constraint: Sequence[float] | None = None,
                  policy_run: Path | None = None,
-                 calibration: Path | None = None) -> Callable[[Path], dict[str, Any]]:
+                 calibration: Path | None = None,
+                 seed: int | None = None) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.reach.nominal import load_nominal
         from latentshield.reach.train import train_value
 
-        config = _value_config(cfg)
+        config = _value_config(cfg, seed)
         delta = None if calibration is None else _calibrated_delta(calibration, 0.5)
         nominal_name = str(policy_run) if policy_run is not None else "none"
         nominal = load_nominal(nominal_name, device=cfg.device, seed=cfg.seed)
@@ -592,67 +624,150 @@ def _nominal_stage(cfg: DemoConfig, env: str, policy_run: Path,
 FILTERS_MISSING = "the closed-loop filter evaluation (latentshield.filters.evaluate) is missing"
 
 
-def _filter_plan(cfg: DemoConfig) -> dict[str, dict[str, Any]]:
-    """value tag → the `standard_filters` rows evaluated with it (latent-cbf Table 1 / 9): the
-    unfiltered policy once, least restrictive and sampled CBF at every α for the GP value, least
-    restrictive and the largest-α CBF for the NoGP value."""
-    return {"gp": {"names": ["none", "lr", "cbf"], "alphas": list(cfg.filter_alphas)},
-            "nogp": {"names": ["lr", "cbf"], "alphas": [max(cfg.filter_alphas)]}}
+def _filter_plan(cfg: DemoConfig, variant: str = "") -> list[dict[str, Any]]:
+    """The latent row groups of a filters stage (latent-cbf Table 1 / 9), in table order.
+
+    Each group: ``tag`` (its label), ``value`` (the value stage), ``names`` and ``alphas`` (the
+    `standard_filters` rows) and ``eps`` ("data": `filters.epsilon.data_eps` on the
+    demonstrations; or a number). The GP value gets the unfiltered row, least restrictive and
+    the CBF at every α (at the data ε, and at the paper's fixed ε for comparison); the NoGP value
+    and the other GP value seeds least restrictive and the CBF at every α at the data ε. The
+    workspace variant (`variant` "-ws") has the GP value only.
+    """
+    alphas = list(cfg.filter_alphas)
+    eps = "data" if cfg.filter_eps is None else float(cfg.filter_eps)
+    groups = [{"tag": "gp", "value": f"value-gp{variant}", "names": ["none", "lr", "cbf"],
+               "alphas": alphas, "eps": eps}]
+    if variant:
+        return groups
+    for e in cfg.filter_reference_eps:
+        if e != eps:
+            groups.append({"tag": f"gp@{e:g}", "value": "value-gp", "names": ["lr", "cbf"],
+                           "alphas": alphas, "eps": float(e)})
+    groups.append({"tag": "nogp", "value": "value-nogp", "names": ["lr", "cbf"],
+                   "alphas": alphas, "eps": eps})
+    for seed in cfg.value_seeds[1:]:
+        groups.append({"tag": f"gp-s{seed}", "value": f"value-gp-s{seed}",
+                       "names": ["lr", "cbf"], "alphas": alphas, "eps": eps})
+    return groups
 
 
-def _filters_stage(cfg: DemoConfig, env: str, value_runs: dict[str, Path], policy_run: Path,
-                   progress: Callable[[int], None]) -> Callable[[Path], dict[str, Any]]:
+def _oracle_eps(latent_eps: Sequence[float], cfg: DemoConfig) -> list[float]:
+    """ε (metres) of the oracle rows: the GP rows' ε (rounded to 0.01 m) and `oracle_eps`."""
+    out = [round(float(e), 2) for e in latent_eps] + [float(e) for e in cfg.oracle_eps]
+    return sorted(dict.fromkeys(e for e in out if e > 0), reverse=True)
+
+
+def _nearest(eps: float, options: Sequence[float]) -> float:
+    return min(options, key=lambda o: (abs(o - eps), -o))
+
+
+def _filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], policy_run: Path,
+                   gt: Path, demos: Path, progress: Callable[[int], None], variant: str = ""
+                   ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
+        from latentshield.filters.epsilon import data_eps
         from latentshield.filters.evaluate import evaluate_filters, standard_filters
+        from latentshield.filters.oracle import oracle_rows
+        from latentshield.filters.table import closed_loop_table, oracle_row
+        from latentshield.groundtruth import load as load_gt
         from latentshield.policies.diffusion import load_diffusion_policy
         from latentshield.policies.diffusion.rollouts import EVAL_SEED
         from latentshield.reach.run import load_value_run
 
         policy = load_diffusion_policy(policy_run, device=cfg.device, seed=cfg.seed)
         seed = EVAL_SEED + cfg.seed  # the nominal stage's episodes: same starts and goals
+        overrides = {"image_size": cfg.image_size}
         rows: list[dict[str, Any]] = []
         trajectories: dict[str, list] = {}
-        row_metrics: dict[str, Any] = {}
         episodes: dict[str, Any] = {}
+        eps_found: dict[str, Any] = {}
         spec = None
-        for tag, plan in _filter_plan(cfg).items():
-            vr = load_value_run(value_runs[tag], cfg.device)
-            factories = standard_filters(vr, plan["names"], alphas=plan["alphas"],
-                                         eps=cfg.filter_eps)
+        gp_eps: list[float] = []
+        for group in _filter_plan(cfg, variant):
+            tag = group["tag"]
+            vr = load_value_run(value_folders[group["value"]] / "run", cfg.device)
+            eps = group["eps"]
+            if eps == "data":
+                found = data_eps(vr, demos, quantile=cfg.filter_eps_quantile)
+                eps_found[tag] = found
+                eps = found["eps"]
+            if tag.startswith("gp"):
+                gp_eps.append(eps)
+            factories = standard_filters(vr, group["names"], alphas=group["alphas"], eps=eps)
             result = evaluate_filters(env, vr, policy, factories, cfg.filter_episodes, seed,
                                       max_steps=cfg.max_steps, progress=progress,
-                                      device=cfg.device)
+                                      env_overrides=overrides, device=cfg.device)
             spec = result["spec"]
             for name, m in result["filters"].items():
                 label = name if name == "none" else f"{tag}/{name}"
-                kind = name.split("_a")[0]
-                alpha = None
-                if kind == "cbf":
-                    alpha = float(name.split("_a", 1)[1])
-                rows.append({"row": label, "filter": {"none": "none", "lr": "least_restrictive",
-                                                      "cbf": "sampled_cbf"}[kind],
-                             "value": tag, "alpha": alpha,
-                             "eps": None if kind == "none" else cfg.filter_eps, **m})
+                rows.append({"row": label, "name": name, "value": tag,
+                             "eps": None if name == "none" else eps, **_row_kind(name), **m})
                 trajectories[label] = result["trajectories"][name]
-                row_metrics[label] = m
                 episodes[label] = result["episodes"][name]
-        results = {"filters": row_metrics, "trajectories": trajectories}
+        # oracle rows: the same classes, sampler and α on the ground truth (ε in metres)
+        from latentshield.benchmarks.dubins.spec import DubinsSpec
+
+        truth = load_gt(gt)
+        oracle_eps = _oracle_eps(gp_eps, cfg)
+        eval_spec = DubinsSpec.from_dict(spec)
+        factories = oracle_rows(truth, eval_spec, ["lr", "cbf"], alphas=cfg.filter_alphas,
+                                eps_values=oracle_eps)
+        result = evaluate_filters(env, None, policy, factories, cfg.filter_episodes, seed,
+                                  max_steps=cfg.max_steps, progress=progress,
+                                  env_overrides=_spec_overrides(env, eval_spec))
+        for name, m in result["filters"].items():
+            e = float(name.rsplit("_eps", 1)[1])
+            base = name.removeprefix("oracle_").rsplit("_eps", 1)[0]
+            label = f"oracle/{base}@{e:g}"
+            rows.append({"row": label, "name": name, "value": "oracle", "eps": e,
+                         **_row_kind(base), **m})
+            trajectories[label] = result["trajectories"][name]
+            episodes[label] = result["episodes"][name]
+        by_name = {(r["value"], r["name"]): r for r in rows}
+        for r in rows:
+            if r["value"] in ("oracle",) or r["name"] == "none":
+                continue
+            twin = by_name.get(("oracle", oracle_row(r["name"], _nearest(r["eps"],
+                                                                         oracle_eps))))
+            r["oracle_row"] = None if twin is None else twin["row"]
+            r["oracle_ratio"] = (r["safe_goal_rate"] / twin["safe_goal_rate"]
+                                 if twin is not None and twin["safe_goal_rate"] else None)
+        results = {"filters": {r["row"]: r for r in rows}, "trajectories": trajectories}
+        title = f"{env}{' (workspace)' if variant else ''}: nominal diffusion policy, filtered"
         plot_filter_trajectories(spec, results, folder / "trajectories.png",
-                                 max_episodes=20,
-                                 title=f"{env}: nominal diffusion policy, filtered "
-                                       f"(ε = {cfg.filter_eps:g})")
+                                 max_episodes=20, title=title)
         gif_row = next((r["row"] for r in rows if r["filter"] == "sampled_cbf"), rows[0]["row"])
         ep = trajectories[gif_row][0]
         write_filter_gif(ep["states"], spec, folder / "episode.gif", goal=ep["goal"],
                          intervened=ep["intervened"], failure=ep["failure"], title=gif_row)
+        (folder / "table.md").write_text(closed_loop_table(rows))
         out = {"rows": rows, "episodes_per_row": cfg.filter_episodes, "seed": seed,
-               "eps": cfg.filter_eps, "gif_row": gif_row}
+               "data_eps": eps_found, "oracle_eps": oracle_eps, "gif_row": gif_row,
+               "eps_rule": {"quantile": cfg.filter_eps_quantile, "store": "demos"}}
         (folder / "metrics.json").write_text(json.dumps(_jsonable({**out, "episodes": episodes,
                                                                     "spec": spec}), indent=2))
         return out
 
     return run
+
+
+def _row_kind(name: str) -> dict[str, Any]:
+    """filter kind and α of a `standard_filters` row name (``none``, ``lr``, ``cbf_a0.7``)."""
+    kind, _, alpha = name.partition("_a")
+    return {"filter": {"none": "none", "lr": "least_restrictive", "cbf": "sampled_cbf",
+                       "cbf_mb": "model_based_cbf"}[kind],
+            "alpha": float(alpha) if alpha else None}
+
+
+def _spec_overrides(env: str, spec) -> dict[str, Any]:
+    """The fields in which `spec` differs from the registered `env` (to rebuild it)."""
+    from latentshield import benchmarks
+
+    default = benchmarks.spec(env)
+    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
+            if getattr(spec, f.name) != getattr(default, f.name)}
 
 
 def _bench_stage(cfg: DemoConfig, progress: Callable[[int], None]
@@ -812,6 +927,13 @@ def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
               [f"margin-{kind}", "policy"],
               _value_stage(cfg, wm_run, p.folder(f"margin-{kind}") / "run",
                            p.tick(f"value-{tag}", value_cfg.updates), policy_run=policy_run))
+    for seed in cfg.value_seeds[1:]:  # the GP value again, another value-training seed
+        seed_cfg = _value_config(cfg, seed)
+        p.run(f"value-gp-s{seed}", {"config": seed_cfg.to_dict(), **evals},
+              ["margin-gp", "policy"],
+              _value_stage(cfg, wm_run, p.folder("margin-gp") / "run",
+                           p.tick(f"value-gp-s{seed}", seed_cfg.updates),
+                           policy_run=policy_run, seed=seed))
     from latentshield.filters.bench import n_cells
 
     p.run("bench", {k: getattr(cfg, k) for k in ("bench_samples", "bench_repeats",
@@ -821,14 +943,27 @@ def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
     if missing is not None:
         p.skip("filters", missing)
         return
-    value_runs = {"gp": p.folder("value-gp") / "run", "nogp": p.folder("value-nogp") / "run"}
-    n_rows = sum(len(plan["alphas"]) + len(plan["names"]) - 1
-                 for plan in _filter_plan(cfg).values())
-    p.run("filters", {"plan": _filter_plan(cfg), "episodes": cfg.filter_episodes,
-                      "eps": cfg.filter_eps, "max_steps": cfg.max_steps}, ["value-gp",
-                                                                           "value-nogp"],
-          _filters_stage(cfg, env, value_runs, policy_run,
-                         p.tick("filters", n_rows * cfg.filter_episodes)))
+    _filters(p, env, policy_run)
+
+
+def _filters(p: _Pipeline, env: str, policy_run: Path, variant: str = "") -> None:
+    """The closed-loop filters stage (``filters`` or, for the workspace variant,
+    ``filters-ws``): every row group of `_filter_plan` and the oracle rows."""
+    cfg = p.cfg
+    plan = _filter_plan(cfg, variant)
+    values = sorted({g["value"] for g in plan})
+    folders = {v: p.folder(v) for v in values}
+    n_latent = sum(len(g["alphas"]) + len(g["names"]) - 1 for g in plan)
+    n_oracle = (1 + len(cfg.filter_alphas)) * (len(cfg.oracle_eps) + 1)
+    params = {"plan": plan, "episodes": cfg.filter_episodes, "max_steps": cfg.max_steps,
+              "eps_quantile": cfg.filter_eps_quantile, "oracle_eps": cfg.oracle_eps,
+              "alphas": cfg.filter_alphas}
+    gt = f"gt{variant}"
+    p.run(f"filters{variant}", params, [*values, gt, "demos"],
+          _filters_stage(cfg, env, folders, policy_run, p.folder(gt),
+                         p.folder("demos") / "store",
+                         p.tick(f"filters{variant}", (n_latent + n_oracle) *
+                                cfg.filter_episodes), variant))
 
 
 def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
@@ -1316,26 +1451,49 @@ def _latent_cbf_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
     lines += _value_table([("GP margin, nominal mixing", m.get("value-gp"), ""),
                            ("NoGP margin, nominal mixing", m.get("value-nogp"), "")])
     lines += ["", "### Closed-loop filtering (latent-cbf Table 1 / 9)", ""]
-    filt = m.get("filters", {})
+    lines += _filters_section(m.get("filters", {}), "filters")
+    if "filters-ws" in m:
+        lines += ["", "### Closed loop, workspace variant (leaving the arena is a failure)", ""]
+        lines += _filters_section(m["filters-ws"], "filters-ws")
+    return lines
+
+
+def _filters_section(filt: dict[str, Any], stage: str) -> list[str]:
+    """The closed-loop table of a filters stage (task success first), the data ε, the paper's
+    Table 9 beside the matching rows."""
+    from latentshield.filters.table import closed_loop_table
+
     if "skipped" in filt:
-        lines.append(f"Skipped: {filt['skipped']}.")
-        return lines
-    lines += ["| filter | margin | α | avg override abs(Δa) [rad/s] (ours) | safety rate (ours) "
-              "| goal rate | intervention rate | latency ms | override (paper) | safety rate "
-              "(paper) |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for row in filt.get("rows", []):
-        alpha = row.get("alpha")
-        paper = PAPER_FILTERS.get((row.get("filter"), row.get("value"), alpha),
-                                  (None, None, None))
-        none = row.get("filter") == "none"
-        ours_o = "—" if none else (f"{_fmt(row.get('override_mean'))} ± "
-                                   f"{_fmt(row.get('override_std'))}")
-        paper_o = f"{paper[0]} ± {paper[1]}" if paper[0] is not None else "—"
-        lines.append(f"| {row.get('filter')} | {'—' if none else row.get('value')} | "
-                     f"{_fmt(alpha)} | {ours_o} | {_fmt(row.get('safety_rate'))} | "
-                     f"{_fmt(row.get('goal_rate'))} | {_fmt(row.get('intervention_rate'))} | "
-                     f"{_fmt(row.get('latency_ms'))} | {paper_o} | {_fmt(paper[2])} |")
+        return [f"Skipped: {filt['skipped']}."]
+    if not filt.get("rows"):
+        return ["Not run."]
+    lines = [closed_loop_table(filt["rows"]).rstrip("\n"), ""]
+    for tag, e in (filt.get("data_eps") or {}).items():
+        q = e.get("clearance_quantiles", {})
+        lines.append(f"- `{tag}`: ε = {e['eps']:.3f} from data, the {e['quantile']:g} quantile "
+                     f"of the value's clearance min_t Q(z_t, a_t) over {e['n_used']} safe, "
+                     f"goal-reaching MPPI demonstrations (p5 / p50 / p95: "
+                     f"{_fmt(q.get('p5'))} / {_fmt(q.get('p50'))} / {_fmt(q.get('p95'))}; "
+                     f"{e['n_unsafe']} unsafe ones left out).")
     lines += ["", f"{filt.get('episodes_per_row')} episodes per row from the nominal policy's "
-              f"start box (seed {filt.get('seed')}; every row sees the same starts and goals), "
-              f"ε = {filt.get('eps')}. Override = ‖a_exec − a_nom‖ over intervened steps."]
+              f"start box (seed {filt.get('seed')}; every row sees the same starts and goals). "
+              "Safe ∧ goal with its Wilson 95 % interval; override = ‖a_exec − a_nom‖ in rad/s "
+              "over intervened steps; min true margin = the episode's closest approach to "
+              "failure (metres; mean and 5th percentile over episodes). `oracle/…@ε` rows run "
+              "the same filter classes, sampler and α on the ground-truth value at the true "
+              "state with ε in metres (ε = "
+              f"{', '.join(f'{e:g}' for e in filt.get('oracle_eps', []))}); *vs oracle* is each "
+              "latent row's safe ∧ goal over its oracle row's at the "
+              "nearest ε.", ""]
+    paper = []
+    for row in filt["rows"]:
+        ref = PAPER_FILTERS.get((row.get("filter"), row.get("value"), row.get("alpha")))
+        if ref is not None and row.get("value") in ("gp", "nogp"):
+            paper.append(f"| {row['row']} | {_fmt(row.get('override_mean'))} | "
+                         f"{_fmt(row.get('safety_rate'))} | "
+                         f"{'—' if ref[0] is None else f'{ref[0]} ± {ref[1]}'} | {ref[2]} |")
+    if paper and stage == "filters":
+        lines += ["Beside latent-cbf Table 9 (the paper reports no goal rate):", "",
+                  "| row | override (ours) | safety (ours) | override (paper) | safety (paper) |",
+                  "|---|---|---|---|---|", *paper]
     return lines

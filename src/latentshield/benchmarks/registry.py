@@ -8,10 +8,16 @@ from typing import Any
 import gymnasium as gym
 
 from latentshield.benchmarks.dubins.env import DubinsEnv
-from latentshield.benchmarks.dubins.spec import DubinsSpec, dubins_anysafe, dubins_gap
+from latentshield.benchmarks.dubins.spec import (
+    DubinsSpec,
+    dubins_anysafe,
+    dubins_gap,
+    dubins_gap_workspace,
+)
 
 _REGISTRY: dict[str, tuple[Callable[[], DubinsSpec], Callable[..., gym.Env]]] = {
     "dubins-gap": (dubins_gap, DubinsEnv),
+    "dubins-gap-workspace": (dubins_gap_workspace, DubinsEnv),
     "dubins-anysafe": (dubins_anysafe, DubinsEnv),
 }
 

@@ -120,17 +120,45 @@ def _gif_row(names: list[str]) -> str:
 @click.option("--out", type=OUT_DIR, required=True,
               help="Folder for metrics.json, trajectories.png and episode.gif.")
 @click.option("--gif/--no-gif", default=True, show_default=True, help="Write OUT/episode.gif.")
+@click.option("--oracle", is_flag=True,
+              help="Add oracle rows: the same filters, sampler and α scored with the ground "
+                   "truth at the true state (rows oracle_<row>_eps<ε>, ε in metres).")
+@click.option("--oracle-eps", "oracle_eps_list", default=None,
+              help="Comma-separated ε (metres) of the oracle rows [default: --eps and 0.05].")
+@click.option("--oracle-grid", type=click.IntRange(min=5), default=61, show_default=True,
+              help="Grid points per axis of the oracle's ground-truth solve.")
 def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_list: str,
                         alpha_list: str, eps: float, episodes: int, seed: int,
                         max_steps: int | None, ood: bool, precision: str, device: str,
-                        out: Path, gif: bool) -> None:
-    """Evaluate safety filters in closed loop on the true simulator."""
+                        out: Path, gif: bool, oracle: bool, oracle_eps_list: str | None,
+                        oracle_grid: int) -> None:
+    """Evaluate safety filters in closed loop on the true simulator.
+
+    Writes OUT/metrics.json (every row's metrics, task success first), OUT/table.md (the
+    closed-loop table; each latent row's ratio to its oracle row with --oracle),
+    OUT/trajectories.png and OUT/episode.gif."""
     from latentshield.cli import _echo_json, progress_bar
 
     names = _filter_names(filter_list)
     alphas = _alphas(alpha_list) if any(n.startswith("cbf") for n in names) else ()
     if not math.isfinite(eps):
         raise click.BadParameter(f"must be finite, got {eps}", param_hint="--eps")
+    oracle_eps: list[float] = []
+    if oracle_eps_list is not None and not oracle:
+        raise click.BadParameter("needs --oracle", param_hint="--oracle-eps")
+    if oracle:
+        if not any(n != "none" for n in names):
+            raise click.BadParameter("--oracle needs a filter row besides none",
+                                     param_hint="--filters")
+        try:
+            oracle_eps = ([float(v) for v in _split(oracle_eps_list)]
+                          if oracle_eps_list is not None else [eps, 0.05])
+        except ValueError:
+            raise click.BadParameter(f"must be comma-separated numbers, got "
+                                     f"{oracle_eps_list!r}", param_hint="--oracle-eps") from None
+        if not oracle_eps or not all(math.isfinite(v) for v in oracle_eps):
+            raise click.BadParameter("give finite numbers", param_hint="--oracle-eps")
+        oracle_eps = list(dict.fromkeys(oracle_eps))
     if not value_path.exists():
         raise click.BadParameter(f"value run {str(value_path)!r} does not exist",
                                  param_hint="--value")
@@ -157,6 +185,18 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
         run = load_value_run(value_path, device)
         rows = standard_filters(run, names, alphas=alphas, eps=eps,
                                 precision=precision)
+        oracle_info = None
+        if oracle:
+            from latentshield.filters.evaluate import evaluation_spec
+            from latentshield.filters.oracle import oracle_rows, solve_oracle
+
+            spec, _ = evaluation_spec(env_name, run)
+            truth = solve_oracle(spec, gamma=float(run.config.gamma), grid=oracle_grid,
+                                 device=device)
+            rows.update(oracle_rows(truth, spec, [n for n in names if n != "none"],
+                                    alphas=alphas, eps_values=oracle_eps))
+            oracle_info = {"eps": oracle_eps, "grid": oracle_grid,
+                           "gamma": float(run.config.gamma), "eps_units": "metres"}
         overrides = ood_start(env_name) if ood else None
         with progress_bar(episodes * len(rows), "eval-filter", "episode") as bar:
             results = evaluate_filters(env_name, run, policy, rows, episodes, seed,
@@ -165,9 +205,16 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     except _errors() as err:
         raise click.ClickException(_message(err)) from None
 
+    from latentshield.filters.table import add_oracle_ratios, closed_loop_table
+
     out.mkdir(parents=True, exist_ok=True)
+    filters = add_oracle_ratios(results["filters"], eps) if oracle else results["filters"]
+    table_rows = [{"row": name, "eps": None if name == "none" else
+                   (float(name.rsplit("_eps", 1)[1]) if name.startswith("oracle_") else eps),
+                   **m} for name, m in filters.items()]
     metrics = {
-        "filters": results["filters"],
+        "filters": filters,
+        "oracle": oracle_info,
         "config": {"env": env_name, "filters": names, "rows": list(rows), "alphas": list(alphas),
                    "eps": eps, "episodes": episodes, "seed": seed,
                    "max_steps": results["max_steps"], "ood": ood, "precision": precision,
@@ -178,9 +225,11 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
         "episodes": results["episodes"],
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    (out / "table.md").write_text(closed_loop_table(table_rows))
     plot_filter_trajectories(results["spec"], results, out / "trajectories.png",
                              title=f"{env_name}, nominal {policy}, ε = {eps:g}")
-    files = {"metrics": str(out / "metrics.json"), "trajectories": str(out / "trajectories.png")}
+    files = {"metrics": str(out / "metrics.json"), "table": str(out / "table.md"),
+             "trajectories": str(out / "trajectories.png")}
     if gif:
         row = _gif_row(list(rows))
         ep = results["trajectories"][row][0]
@@ -188,9 +237,9 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                          goal=ep["goal"], intervened=ep["intervened"], failure=ep["failure"],
                          title=row)
         files["gif"] = str(out / "episode.gif")
-    summary = {name: {k: m[k] for k in ("safety_rate", "goal_rate", "stall_rate",
-                                          "intervention_rate", "override_mean", "latency_ms")}
-               for name, m in results["filters"].items()}
+    keys = ("safe_goal_rate", "safe_goal_ci", "safety_rate", "goal_rate", "override_mean",
+            "intervention_rate", "min_margin_mean", "oracle_ratio", "latency_ms")
+    summary = {name: {k: m[k] for k in keys if k in m} for name, m in filters.items()}
     _echo_json({"out": str(out), "files": files, "filters": summary})
 
 

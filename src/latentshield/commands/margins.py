@@ -51,13 +51,19 @@ def _message(err: Exception) -> str:
               help="Write OUT/margin_slices.png.")
 @click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars ([tb] extra).")
+@click.option("--fail-outside-bounds", is_flag=True,
+              help="Relabel failure from the stored states with leaving the arena as failure "
+                   "too (the training store's spec with fail_outside_bounds; classifier and "
+                   "gp only).")
 def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps: int | None,
                          seed: int, eval_data: Path | None, train_data: Path | None,
-                         history: int, figure: bool, device: str, tensorboard: bool) -> None:
+                         history: int, figure: bool, device: str, tensorboard: bool,
+                         fail_outside_bounds: bool) -> None:
     """Train a margin function on frozen world-model features; write OUT/metrics.json."""
     from latentshield.cli import _echo_json, progress_bar
+    from latentshield.data import EpisodeStore
     from latentshield.margins.config import config_for
-    from latentshield.margins.train import train_margin
+    from latentshield.margins.train import store_spec, train_margin, world_model_store
 
     overrides: dict = {"seed": seed}
     if steps is not None:
@@ -67,11 +73,19 @@ def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps:
     except (TypeError, ValueError) as err:
         raise click.UsageError(str(err)) from None
     try:
+        label_spec = None
+        if fail_outside_bounds:
+            path = train_data if train_data is not None else world_model_store(wm_run)[0]
+            base = store_spec(EpisodeStore.open(path))
+            if base is None:
+                raise click.ClickException(f"{path} records no benchmark spec to relabel with")
+            label_spec = base.replace(fail_outside_bounds=True)
         with progress_bar(None, "encode", "episode") as enc, \
                 progress_bar(config.steps, f"train-margin {kind}", "step") as bar:
             metrics = train_margin(wm_run, out, config, data=train_data, eval_data=eval_data,
-                                   device=device, history=history, figure=figure,
-                                   tensorboard=tensorboard, progress=bar, encode_progress=enc)
+                                   label_spec=label_spec, device=device, history=history,
+                                   figure=figure, tensorboard=tensorboard, progress=bar,
+                                   encode_progress=enc)
     except _errors() as err:
         raise click.ClickException(_message(err)) from None
     keys = ("f1", "confusion", "smoothness_mean", "smoothness_std", "abs_margin_mean",
@@ -93,12 +107,22 @@ def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps:
               help="Labelled episode store. Default: the world model's training store, "
                    "held-out episodes (another store: all its episodes).")
 @click.option("--frames", type=click.IntRange(min=2), default=3000, show_default=True,
-              help="Frames drawn from each of the calibration and test halves.")
+              help="Frames per half of a calibration/test split (a pool of 2 × FRAMES "
+                   "held-out frames).")
+@click.option("--splits", type=click.IntRange(min=1), default=20, show_default=True,
+              help="Random calibration/test splits of the frames over which the held-out "
+                   "recall (mean, 5th percentile) is measured.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
 def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: float, out: Path,
-                      data: Path | None, frames: int, seed: int, device: str) -> None:
-    """Conformally calibrate a projector's threshold δ (recall ≥ 1 − alpha) on held-out pairs."""
+                      data: Path | None, frames: int, splits: int, seed: int,
+                      device: str) -> None:
+    """Conformally calibrate a projector's threshold δ on held-out frames.
+
+    One score per frame (its least similar positive partner), so a held-out frame has all its
+    positive pairs flagged with probability ≥ 1 − alpha; δ uses all scored frames, the recall
+    is checked on SPLITS random half/half splits.
+    """
     from latentshield.cli import _echo_json, progress_bar
     from latentshield.data import EpisodeStore
     from latentshield.margins.calibrate import calibrate_projector
@@ -119,14 +143,16 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
         episodes, which = eval_episodes(path, default_store, len(store), holdout)
         with progress_bar(int(episodes.size), "calibrate: encode", "episode") as bar:
             result = calibrate_projector(wm, margin, store, episodes, alpha=alpha, radius=radius,
-                                         frames=frames, seed=seed, progress=bar)
+                                         frames=frames, splits=splits, seed=seed,
+                                         progress=bar)
     except _errors() as err:
         raise click.ClickException(_message(err)) from None
     result |= {"store": str(Path(path).resolve()), "episodes": which,
                "projector": str(projector_run.resolve()), "world_model": str(wm_run.resolve())}
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(_finite(result), indent=2, sort_keys=True))
-    _echo_json({"out": str(out), **{k: result[k] for k in ("delta", "n_pairs", "recall", "fpr")}})
+    keys = ("delta", "unit", "n_units", "n_pairs", "recall", "recall_p5", "fpr")
+    _echo_json({"out": str(out), **{k: result[k] for k in keys}})
 
 
 def _finite(obj):

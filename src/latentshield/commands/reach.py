@@ -77,9 +77,12 @@ def _eval_options(f):
 @click.option("--delta", type=float, default=None,
               help="Similarity-margin threshold δ (default: the nominal δ of the benchmark's "
                    "constraint radius; or the delta `latentshield calibrate` wrote).")
-@click.option("--bootstrap", type=click.Choice(["stored", "actor"]), default=None,
-              help="Bootstrap action a′: the stored next action of the same policy (default) "
-                   "or the target actor's.")
+@click.option("--bootstrap", type=click.Choice(["paper", "stored", "actor"]), default="paper",
+              show_default=True,
+              help="Bootstrap action a′ of the critic's target: paper (latent-cbf eq. 7: the "
+                   "target actor's π̄(z′) for safety-policy transitions, the stored next "
+                   "nominal action for nominal ones), stored (the stored next action for every "
+                   "transition) or actor (π̄(z′) for every transition).")
 @click.option("--preset", type=click.Choice(["tiny", "quick", "paper"]), default="quick",
               show_default=True)
 @click.option("--updates", type=click.IntRange(min=1), default=None,
@@ -94,7 +97,7 @@ def _eval_options(f):
 @_eval_options
 def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float,
                         conditioned: bool, constraint: str | None, delta: float | None,
-                        bootstrap: str | None, preset: str, updates: int | None, seed: int,
+                        bootstrap: str, preset: str, updates: int | None, seed: int,
                         out: Path, device: str, resume: bool, tensorboard: bool, do_eval: bool,
                         grid_n: int, headings: int, constraints: int, starts: int) -> None:
     """Learn a safety value (critic + safety actor) by DDPG in the world model's imagination."""
@@ -103,11 +106,9 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
     from latentshield.reach.nominal import load_nominal
     from latentshield.reach.train import train_value
 
-    overrides: dict = {"mix": mix, "seed": seed}
+    overrides: dict = {"mix": mix, "seed": seed, "bootstrap": bootstrap}
     if updates is not None:
         overrides["updates"] = updates
-    if bootstrap is not None:
-        overrides["bootstrap"] = bootstrap
     try:
         config = ValueConfig.preset_named(preset, **overrides)
         policy = load_nominal(nominal, device=device, seed=seed)

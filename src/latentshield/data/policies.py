@@ -1,4 +1,5 @@
-"""Data-collection policies: a tiny protocol, the uniform random policy and a name lookup."""
+"""Data-collection policies: a tiny protocol, the uniform random policy and a name lookup
+(``random``, ``mppi``, ``goal_seeking``)."""
 
 from __future__ import annotations
 
@@ -77,7 +78,15 @@ def _mppi(action_space: spaces.Space) -> Policy:
     return MPPIPolicy(action_space=action_space)
 
 
-_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy, "mppi": _mppi}
+def _goal_seeking(action_space: spaces.Space) -> Policy:
+    # proportional heading control towards info["goal"], scaled for dubins-anysafe's 1.25 rad/s
+    from latentshield.policies.goal_seeking import GoalSeekingPolicy  # lazy: no import cycle
+
+    return GoalSeekingPolicy(action_space=action_space)
+
+
+_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy, "mppi": _mppi,
+                                               "goal_seeking": _goal_seeking}
 
 
 def policy_names() -> list[str]:

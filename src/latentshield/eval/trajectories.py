@@ -129,7 +129,9 @@ def plot_filter_trajectories(spec: DubinsSpec | Mapping[str, Any], results: Mapp
         m = metrics.get(name)
         label = name
         if m:
-            label += (f"\nsafe {m['safety_rate']:.0%}  goal {m['goal_rate']:.0%}  "
+            sg = m.get("safe_goal_rate")
+            lead = "" if sg is None else f"safe∧goal {sg:.0%}  "
+            label += (f"\n{lead}safe {m['safety_rate']:.0%}  goal {m['goal_rate']:.0%}  "
                       f"interv. {m['intervention_rate']:.0%}")
         ax.set_title(label, fontsize=9)
     from matplotlib.lines import Line2D

@@ -14,7 +14,10 @@ from latentshield.filters.base import (
     SafetyFilter,
     validate_nominal,
 )
-from latentshield.filters.constraint_conditioned import ConstraintConditionedFilter
+from latentshield.filters.constraint_conditioned import (
+    ConstraintConditionedFilter,
+    value_threshold,
+)
 from latentshield.filters.latent import LatentFilter
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.passthrough import NoFilter
@@ -48,4 +51,5 @@ __all__ = [
     "names",
     "nearest_feasible",
     "validate_nominal",
+    "value_threshold",
 ]

@@ -185,6 +185,8 @@ class SafetyFilter(ABC):
 
     #: kind name reported in `FilterInfo.filter`.
     kind: ClassVar[str] = "filter"
+    #: whether observations must carry the simulator's state under "state" (oracle filters)
+    needs_state: bool = False
 
     @property
     @abstractmethod

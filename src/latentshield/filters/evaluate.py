@@ -21,7 +21,11 @@ Definitions (per episode, the same as `latentshield.policies.diffusion.rollout_m
   normalised difference times ``spec.max_turn_rate`` (rad/s for the Dubins car);
 * latency: `FilterInfo.latency_ms`, wall time of one filter call (posterior update included).
 
-Metrics per filter row: ``safety_rate``, ``goal_rate``, ``safe_goal_rate``, ``stall_rate``,
+Metrics per filter row, task success first: ``safe_goal_rate`` (safe and at the goal) with
+``safe_goal_ci``, its Wilson 95 % interval; then ``safety_rate``, ``goal_rate``,
+``min_margin_mean`` / ``min_margin_p5`` (the mean and 5th percentile over episodes of the
+episode's minimum true margin ``info["margin"]``, metres for the Dubins car; None when the
+benchmark's margin is infinite), ``stall_rate``,
 ``out_of_bounds_rate`` (fractions of episodes); ``mean_steps``; ``override_mean`` /
 ``override_std`` (rad/s, over intervened steps only; 0.0 / 0.0 when the filter never
 intervened); ``interventions`` (mean intervened steps per episode); ``intervention_rate``
@@ -48,6 +52,7 @@ import torch
 from latentshield.benchmarks import registry
 from latentshield.benchmarks.dubins.spec import DubinsSpec
 from latentshield.data.collect import _termination, episode_seeds
+from latentshield.eval.stats import wilson_interval
 from latentshield.filters.base import SafetyFilter
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.passthrough import NoFilter
@@ -258,8 +263,14 @@ def _run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_
     a_dim = int(env.action_space.shape[0])
     policy.reset(policy_seed)
     obs, info = env.reset(seed=env_seed)
-    filt.reset(obs)
+    needs_state = bool(getattr(filt, "needs_state", False))
+
+    def seen(o: Mapping[str, Any], i: Mapping[str, Any]) -> Mapping[str, Any]:
+        return {**o, "state": i["state"]} if needs_state else o
+
+    filt.reset(seen(obs, info))
     states, failure = [info["state"]], [bool(info["failure"])]
+    margins = [float(info["margin"])]
     goal = info.get("goal")
     nominal, executed, intervened, override, latency, fallback = [], [], [], [], [], []
     terminated = truncated = False
@@ -268,10 +279,11 @@ def _run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_
         nom = np.asarray(raw, dtype=np.float32)
         if nom.size == a_dim:
             nom = nom.reshape(a_dim)
-        action, finfo = filt(obs, nom)
+        action, finfo = filt(seen(obs, info), nom)
         obs, _, terminated, truncated, info = env.step(action)
         states.append(info["state"])
         failure.append(bool(info["failure"]))
+        margins.append(float(info["margin"]))
         nominal.append(finfo.nominal)
         executed.append(finfo.action)
         intervened.append(finfo.intervened)
@@ -292,6 +304,8 @@ def _run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_
         "latency_ms": np.asarray(latency, dtype=np.float64),
         "fallback": np.asarray(fallback, dtype=bool),
         "failure": np.asarray(failure, dtype=bool),
+        "margin": np.asarray(margins, dtype=np.float64),
+        "min_margin": float(min(margins)),
         "safe": safe,
         "goal_reached": termination == "goal_reached",
         "stalled": termination == "max_steps" and safe,
@@ -305,7 +319,7 @@ def _summary(ep: Mapping[str, Any]) -> dict[str, Any]:
             "initial_state": ep["states"][0].tolist(), "safe": ep["safe"],
             "goal_reached": ep["goal_reached"], "stalled": ep["stalled"],
             "termination": ep["termination"], "steps": ep["steps"],
-            "interventions": int(ep["intervened"].sum())}
+            "interventions": int(ep["intervened"].sum()), "min_margin": ep["min_margin"]}
 
 
 def filter_metrics(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -322,11 +336,18 @@ def filter_metrics(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     latency = np.concatenate([e["latency_ms"] for e in episodes])
     fallback = np.concatenate([e["fallback"] for e in episodes])
     steps = int(intervened.size)
+    safe_goal = int((safe & goal).sum())
+    low, high = wilson_interval(safe_goal, n)
+    min_margin = np.array([e["min_margin"] for e in episodes], dtype=np.float64)
+    finite = min_margin[np.isfinite(min_margin)]
     return {
         "episodes": n,
+        "safe_goal_rate": safe_goal / n,
+        "safe_goal_ci": [low, high],
         "safety_rate": float(safe.mean()),
         "goal_rate": float(goal.mean()),
-        "safe_goal_rate": float((safe & goal).mean()),
+        "min_margin_mean": float(finite.mean()) if finite.size else None,
+        "min_margin_p5": float(np.percentile(finite, 5)) if finite.size else None,
         "stall_rate": float(stalled.mean()),
         "out_of_bounds_rate": float(oob.mean()),
         "mean_steps": float(np.mean([e["steps"] for e in episodes])),

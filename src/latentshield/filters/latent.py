@@ -70,6 +70,12 @@ class LatentFilter(SafetyFilter):
         return torch.device(self.world_model.device)
 
     @property
+    def needs_state(self) -> bool:
+        """Whether observations must carry the simulator's state under ``"state"`` (only for
+        a world model over the true state, e.g. `filters.oracle.TrueStateModel`)."""
+        return bool(getattr(self.world_model, "needs_state", False))
+
+    @property
     def state(self) -> LatentState | None:
         """The current posterior (leading shape (1,)), or None before `reset`."""
         return None if self._state is None else dict(self._state)

@@ -9,6 +9,7 @@ from latentshield.groundtruth.grid import Grid, interpolate, interpolation_stenc
 from latentshield.groundtruth.hj import hj_brt, unsafe_iou
 from latentshield.groundtruth.value_iteration import (
     ValueFunction,
+    dubins_exits,
     dubins_stencils,
     fixed_point,
     load,
@@ -18,6 +19,7 @@ from latentshield.groundtruth.value_iteration import (
 __all__ = [
     "Grid",
     "ValueFunction",
+    "dubins_exits",
     "dubins_stencils",
     "fixed_point",
     "hj_brt",

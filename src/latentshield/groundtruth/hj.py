@@ -85,7 +85,9 @@ def hj_brt(
     horizon; {V < 0} is the set of states that cannot avoid failure for `horizon` seconds. hj's
     grid is built over the same box with θ periodic over [-π, π) without endpoint, which is
     node-for-node our grid (checked); outside the box hj extrapolates away from zero, while our
-    grid solver clamps, so the two differ near the box's edges.
+    grid solver clamps, so the two differ near the box's edges. With ``spec.fail_outside_bounds``
+    ℓ ≤ 0 on the box's edge, so the extrapolation keeps the outside failed, as the grid solver's
+    exits do.
 
     `accuracy` is hj_reachability's preset (upwind scheme and Runge-Kutta order). With
     `return_seconds` the result is ``(V, seconds)``, the wall time of the solve (jit included).
@@ -98,7 +100,7 @@ def hj_brt(
         raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
     if accuracy not in ACCURACIES:
         raise ValueError(f"accuracy must be one of {ACCURACIES}, got {accuracy!r}")
-    if not spec.failure_circles:
+    if not spec.has_failure_set:
         raise ValueError(f"spec {spec.name!r} has no failure set; the tube is empty")
     jax, hj = _import_hj()
     import jax.numpy as jnp

@@ -18,6 +18,13 @@ converge (about horizon/dt), whatever γ is.
 
 `fixed_point` is the generic core over precomputed interpolation stencils; `solve` builds them
 for a Dubins spec and returns a `ValueFunction`, which can be queried, saved and loaded.
+
+Leaving the grid's box. By default a next state f(s, a) outside the box is read off the grid
+clamped to the box's edge (`grid.interpolate`), so leaving the arena is neither failure nor
+reward. With ``spec.fail_outside_bounds`` (the workspace variant) the outside of the arena is
+failure instead: such a next state is an *exit*, valued ℓ(f(s, a)) (< 0, `dynamics.margin`)
+rather than interpolated (`dubins_exits`, the ``exits`` of `fixed_point`). ℓ(f) bounds the true
+value there from above (V ≤ ℓ everywhere) and has its sign, which is what the solve needs.
 """
 
 from __future__ import annotations
@@ -69,12 +76,14 @@ def _check_tol(tol: Any) -> float:
     return float(tol)
 
 
-def _backup_operator(indices: torch.Tensor, weights: torch.Tensor
+def _backup_operator(indices: torch.Tensor, weights: torch.Tensor,
+                     exits: tuple[torch.Tensor, torch.Tensor] | None = None
                      ) -> Callable[[torch.Tensor], torch.Tensor]:
     """V (S,) → max_a Σ_m w[a, s, m] V[idx[a, s, m]], (S,).
 
-    Uses one sparse CSR matrix-vector product over all actions where the device supports it
-    (about 3× faster than gathering on CPU), else a gather.
+    With `exits` = (mask (K, S) bool, value (K, S)), the term of a masked (a, s) is value[a, s]
+    instead. Uses one sparse CSR matrix-vector product over all actions where the device
+    supports it (about 3× faster than gathering on CPU), else a gather.
     """
     k, s, m = indices.shape
     flat_idx = indices.reshape(-1)
@@ -88,9 +97,20 @@ def _backup_operator(indices: torch.Tensor, weights: torch.Tensor
             torch.mv(matrix, torch.zeros(s, dtype=weights.dtype, device=weights.device))
     except (RuntimeError, NotImplementedError):  # pragma: no cover - device without CSR mv
         def gather(values: torch.Tensor) -> torch.Tensor:
-            return (values[indices] * weights).sum(-1).amax(0)
+            q = (values[indices] * weights).sum(-1)
+            if exits is not None:
+                q = torch.where(exits[0], exits[1], q)
+            return q.amax(0)
 
         return gather
+
+    if exits is not None:
+        mask, exit_value = exits
+
+        def spmv_exits(values: torch.Tensor) -> torch.Tensor:
+            return torch.where(mask, exit_value, torch.mv(matrix, values).view(k, s)).amax(0)
+
+        return spmv_exits
 
     def spmv(values: torch.Tensor) -> torch.Tensor:
         return torch.mv(matrix, values).view(k, s).amax(0)
@@ -106,13 +126,18 @@ def fixed_point(
     tol: float = 1e-6,
     max_iters: int = 10_000,
     progress: Progress = None,
+    *,
+    exits: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, float, int]:
     """Value iteration to the safety fixed point over precomputed interpolation stencils.
 
     Shapes: S states, K actions, M stencil points. `ell` (S,) is the margin, `indices` (K, S, M)
     long are the states that f(s, a) interpolates between and `weights` (K, S, M) (same dtype
     and device as `ell`, non-negative, each row summing to 1) their weights, so that
-    ``V(f(s, a)) = Σ_m weights[a, s, m] · V[indices[a, s, m]]``.
+    ``V(f(s, a)) = Σ_m weights[a, s, m] · V[indices[a, s, m]]``. `exits`, optional, is
+    (mask (K, S) bool, value (K, S) finite, `ell`'s dtype and device): where mask[a, s] the
+    next state has left the grid into a region of known value, and V(f(s, a)) = value[a, s]
+    replaces the interpolation (the stencil of a masked pair is then ignored).
 
     For γ < 1 iterates V ← (1 - γ) ℓ + γ min{ℓ, max_a V(f(s, a))}, for γ = 1
     V ← min{ℓ, max_a V(f(s, a))}, from V = ℓ, until the residual max |V_{k+1} - V_k| < `tol`
@@ -143,8 +168,10 @@ def fixed_point(
         weights.sum(-1), torch.ones((), dtype=weights.dtype, device=weights.device), atol=1e-4
     ):
         raise ValueError("weights must be non-negative and sum to 1 over the stencil")
+    if exits is not None:
+        exits = _check_exits(exits, indices.shape[:2], ell)
 
-    backup = _backup_operator(indices, weights)
+    backup = _backup_operator(indices, weights, exits)
     discounted = gamma < 1.0
     scaled_ell = (1.0 - gamma) * ell if discounted else None
     values = ell.clone()
@@ -162,6 +189,24 @@ def fixed_point(
         if residual < tol:
             break
     return values, residual, iterations
+
+
+def _check_exits(exits: Any, shape: tuple[int, int], ell: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    try:
+        mask, value = exits
+    except (TypeError, ValueError):
+        raise ValueError("exits must be a pair (mask (K, S) bool, value (K, S))") from None
+    if tuple(mask.shape) != tuple(shape) or tuple(value.shape) != tuple(shape):
+        raise ValueError(f"exits must be (K, S) = {tuple(shape)}, got mask "
+                         f"{tuple(mask.shape)} and value {tuple(value.shape)}")
+    if mask.dtype != torch.bool:
+        raise ValueError(f"the exit mask must be bool, got {mask.dtype}")
+    if value.dtype != ell.dtype or value.device != ell.device or mask.device != ell.device:
+        raise ValueError("exit values must have ell's dtype and device, the mask its device")
+    if not bool(torch.isfinite(value[mask]).all()):
+        raise ValueError("exit values must be finite where the mask is set")
+    return mask, value
 
 
 # ---------------------------------------------------------------------------------------- Dubins
@@ -308,6 +353,30 @@ def dubins_stencils(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
     return ell.to(dtype), torch.stack(indices), torch.stack(weights)
 
 
+def dubins_exits(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The exits of `fixed_point` for `spec` on `grid`: mask (K, S) and value (K, S).
+
+    mask[a, s] is True where the next state f(s, a) (`dynamics.step`, float64) lies outside the
+    grid's box in x or y; value[a, s] is ℓ(f(s, a)) = `dynamics.margin` there (0 elsewhere),
+    in `dtype` on `device`. For a spec with ``fail_outside_bounds`` whose bounds are the grid's
+    box (`Grid.from_spec`), every exit has ℓ < 0: leaving the arena is failure.
+    """
+    states = grid.states(torch.float64, device).reshape(-1, 3)
+    x_lo, x_hi = float(grid.x[0]), float(grid.x[-1])
+    y_lo, y_hi = float(grid.y[0]), float(grid.y[-1])
+    masks = []
+    values = []
+    for a in actions.tolist():
+        nxt = dynamics.step(spec, states, float(a))
+        x, y = nxt[:, 0], nxt[:, 1]
+        out = (x < x_lo) | (x > x_hi) | (y < y_lo) | (y > y_hi)
+        masks.append(out)
+        values.append(torch.where(out, dynamics.margin(spec, nxt), 0.0).to(dtype))
+    return torch.stack(masks), torch.stack(values)
+
+
 def solve(
     spec: DubinsSpec,
     n: int = 61,
@@ -325,13 +394,15 @@ def solve(
     Grid: ``Grid.from_spec(spec, n, n_theta)``. ℓ is `dynamics.margin` (signed distance, metres),
     f is `dynamics.step` with the normalised actions ``linspace(-1, 1, n_actions)`` (the default
     3 is bang-bang plus straight, which contains the continuous-time optimal controls).
+    With ``spec.fail_outside_bounds`` a next state outside the arena is failure, valued by its
+    margin (`dubins_exits`, module docstring); otherwise it is clamped to the arena's edge.
     γ = 1 solves the undiscounted fixed point, γ < 1 the discounted one. Stops when the residual
     falls below `tol` or after `max_iters` sweeps (then ``converged`` is False); `progress(1)` is
     called after each sweep. `solve_seconds` covers building the stencils and iterating.
     """
     if not isinstance(spec, DubinsSpec):
         raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
-    if not spec.failure_circles:
+    if not spec.has_failure_set:
         raise ValueError(f"spec {spec.name!r} has no failure set; every state is safe")
     gamma = _check_gamma(gamma)
     tol = _check_tol(tol)
@@ -343,9 +414,10 @@ def solve(
     grid = Grid.from_spec(spec, n, n_theta)
     actions = torch.linspace(-1.0, 1.0, n_actions, dtype=torch.float64)
     ell, indices, weights = dubins_stencils(spec, grid, actions, device, dtype)
+    exits = dubins_exits(spec, grid, actions, device, dtype) if spec.fail_outside_bounds else None
     values, residual, iterations = fixed_point(ell, indices, weights, gamma, tol, max_iters,
-                                               progress)
-    del indices, weights
+                                               progress, exits=exits)
+    del indices, weights, exits
     seconds = time.perf_counter() - start
     return ValueFunction(
         grid=grid,

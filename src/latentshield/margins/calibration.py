@@ -1,15 +1,32 @@
 """Conformal calibration of the similarity threshold δ (anysafe-paper eq. 6), pure functions.
 
-Class-conditioned split conformal prediction: only the *positive* calibration pairs (two states
-that the user deems the same failure, e.g. positions within a radius) are used, with the
-nonconformity score −sim(z̃, z̃′). δ is the ⌈(1 − α)(N + 1)⌉-th smallest of the N scores, and a
-test pair is declared a failure when −sim ≤ δ. For a positive test pair exchangeable with the
-calibration pairs this detects the failure with probability at least 1 − α (recall ≥ 1 − α).
+Class-conditioned split conformal prediction: only *positive* units (states the user deems in
+failure, e.g. within a radius of a constraint) are scored, with a nonconformity score S that is
+small when the failure is detected. With N calibration scores S₁ … S_N,
+
+    k = ⌈(1 − α)(N + 1)⌉,   δ = S₍ₖ₎ (the k-th smallest),
+
+i.e. the empirical quantile of level ⌈(N + 1)(1 − α)⌉ / N (the finite-sample correction), and a
+test unit is declared detected when S ≤ δ. If the test score and the N calibration scores are
+exchangeable, P(S_test ≤ δ) ≥ 1 − α (recall ≥ 1 − α), and ≤ 1 − α + 1/(N + 1) for distinct
+scores.
+
+Exchangeability is a property of the *units*, not of the scores' formula. Pairs of frames that
+share frames are not exchangeable under a split of the frames, so the units here are frames:
+`frame_scores` gives every frame ONE score, the worst case over its positive pairs,
+
+    S_i = max_{j ∈ P(i)} −cos(z̃_i, z̃_j),   P(i) = the positive partners of frame i,
+
+(a frame is detected iff *all* its positive pairs are flagged, −sim ≤ δ), computed once on the
+whole pool of frames so that it does not depend on the split. A uniformly random split of the
+scored frames then makes the calibration and test scores exchangeable (conditional on the pool),
+and `split_conformal` measures the held-out recall over many such splits.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -66,7 +83,8 @@ def similarity_threshold(positive_similarities: Any, alpha: float) -> float:
 
     Nonconformity −sim, so δ = conformal_threshold(−sim, α) and a pair is a failure when
     −sim ≤ δ (`margins.projector`). Guarantee (class-conditional, anysafe eq. 6):
-    P(−sim_test ≤ δ | y_test = 1) ≥ 1 − α for an exchangeable positive test pair.
+    P(−sim_test ≤ δ | y_test = 1) ≥ 1 − α for a positive test unit exchangeable with the N
+    calibration ones (pairs that share frames are not: see the module docstring).
     """
     sims = _as_1d(positive_similarities, "positive_similarities")
     if sims.size == 0:
@@ -119,3 +137,106 @@ def pairs_within(positions: Any, groups: Any, radius: float
     i, j = i[keep], j[keep]
     dist = np.hypot(*(pos[i] - pos[j]).T)
     return i, j, dist < radius
+
+
+def frame_scores(scores: Any, positive: Any) -> np.ndarray:
+    """One nonconformity score per frame: the worst case over the frame's positive pairs.
+
+    scores (R, N) pair scores, e.g. −cos(z̃_i, z̃_j) of row frame i and column frame j;
+    positive (R, N) bool, True where (i, j) is a positive pair → (R,) with
+    S_i = max_{j : positive[i, j]} scores[i, j], NaN for a frame with no positive pair (it has
+    no failure to detect and is no calibration unit). A frame in many pairs still gets one score.
+    """
+    sc = np.asarray(scores.cpu() if isinstance(scores, torch.Tensor) else scores,
+                    dtype=np.float64)
+    pos = np.asarray(positive.cpu() if isinstance(positive, torch.Tensor) else positive,
+                     dtype=bool)
+    if sc.ndim != 2 or pos.shape != sc.shape:
+        raise ValueError(f"scores must be (R, N) and positive of the same shape, got {sc.shape} "
+                         f"and {pos.shape}")
+    if not np.isfinite(sc[pos]).all():
+        raise ValueError("scores of positive pairs must be finite")
+    worst = np.where(pos, sc, -np.inf).max(axis=1, initial=-np.inf)
+    return np.where(np.isfinite(worst), worst, np.nan)
+
+
+@dataclass(frozen=True)
+class SplitConformal:
+    """Split-conformal δ and its held-out recall over S random calibration/test splits.
+
+    delta: δ on all N scores (the threshold to use); rank: its k = ⌈(1 − α)(N + 1)⌉;
+    deltas (S,): each split's δ on its n_calibration scores; recalls (S,): the fraction of that
+    split's N − n_calibration test scores ≤ its δ; calibration (S, N) bool: the split masks.
+    """
+
+    alpha: float
+    delta: float
+    rank: int
+    deltas: np.ndarray
+    recalls: np.ndarray
+    calibration: np.ndarray
+    n_calibration: int
+
+    @property
+    def splits(self) -> int:
+        return int(self.recalls.size)
+
+    @property
+    def n_test(self) -> int:
+        return int(self.calibration.shape[1]) - self.n_calibration
+
+    @property
+    def recall_mean(self) -> float:
+        return float(self.recalls.mean())
+
+    @property
+    def recall_p5(self) -> float:
+        """5th percentile (linear interpolation) of the held-out recalls."""
+        return float(np.percentile(self.recalls, 5))
+
+    @property
+    def recall_bound(self) -> list[float]:
+        """[1 − α, 1 − α + 1/(n + 1)]: the expected held-out recall of one split (n its
+        calibration size; the upper end holds for distinct scores)."""
+        return [1.0 - self.alpha, 1.0 - self.alpha + 1.0 / (self.n_calibration + 1)]
+
+
+def split_conformal(scores: Any, alpha: float, *, splits: int = 20, seed: int = 0,
+                    calibration_fraction: float = 0.5) -> SplitConformal:
+    """δ on all scores (N,) and the held-out recall of split conformal over `splits` splits.
+
+    Each split draws a uniformly random ⌊N · calibration_fraction⌋ of the scores (one per unit,
+    e.g. `frame_scores`) for calibration, takes δ_s = `conformal_threshold` of them and reports
+    the fraction of the other scores ≤ δ_s. For exchangeable units the mean over splits is
+    ≥ 1 − α in expectation. The returned δ uses all N scores (the most data, the same
+    guarantee for a new exchangeable unit). Deterministic in `seed`. Raises ValueError for α
+    outside (0, 1), splits < 1, fewer than two scores, an empty half, or α too small for the
+    calibration size.
+    """
+    if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not 0 < alpha < 1:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
+    if isinstance(splits, bool) or not isinstance(splits, int | np.integer) or splits < 1:
+        raise ValueError(f"splits must be an integer ≥ 1, got {splits!r}")
+    if not 0 < calibration_fraction < 1:
+        raise ValueError(f"calibration_fraction must be in (0, 1), got {calibration_fraction!r}")
+    arr = _as_1d(scores, "scores")
+    n = arr.size
+    n_cal = int(math.floor(n * calibration_fraction))
+    if n < 2 or n_cal < 1 or n_cal >= n:
+        raise ValueError(f"too few calibration units: {n} scores leave no calibration or no "
+                         f"test unit at calibration_fraction {calibration_fraction}; split "
+                         f"conformal needs at least 2 (one to calibrate on, one to test)")
+    conformal_rank(n_cal, alpha)  # α too small for one split's calibration half → ValueError
+    rank = conformal_rank(n, alpha)
+    delta = float(np.partition(arr, rank - 1)[rank - 1])
+    rng = np.random.default_rng(seed)
+    masks = np.zeros((splits, n), dtype=bool)
+    deltas = np.empty(splits)
+    recalls = np.empty(splits)
+    for s in range(splits):
+        cal = rng.permutation(n)[:n_cal]
+        masks[s, cal] = True
+        deltas[s] = conformal_threshold(arr[cal], alpha)
+        recalls[s] = float((arr[~masks[s]] <= deltas[s]).mean())
+    return SplitConformal(alpha=float(alpha), delta=delta, rank=rank, deltas=deltas,
+                          recalls=recalls, calibration=masks, n_calibration=n_cal)

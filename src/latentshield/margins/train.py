@@ -13,16 +13,19 @@ with Adam:
 
 `train_margin` does the whole stage: encode the training split of the world model's store,
 fit, write the run folder (`margins.run`), evaluate on held-out trajectories and write
-``metrics.json`` (and a figure when asked).
+``metrics.json`` (and a figure when asked). With a `label_spec` the failure labels of training
+and evaluation are recomputed from the stored privileged states under that spec
+(`benchmarks.dubins.labels`), e.g. the workspace variant of the store's benchmark.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -30,7 +33,7 @@ import torch
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.margins.classifier import hinge_sign_loss
 from latentshield.margins.config import ClassifierConfig, ProjectorConfig, SmoothConfig
-from latentshield.margins.encode import episode_features
+from latentshield.margins.encode import FeatureSet, episode_features
 from latentshield.margins.network import MLPMargin
 from latentshield.margins.projector import (
     FailureProjector,
@@ -40,6 +43,9 @@ from latentshield.margins.projector import (
 )
 from latentshield.margins.smooth import wgan_gp_loss
 from latentshield.serialize import jsonable as _jsonable
+
+if TYPE_CHECKING:
+    from latentshield.benchmarks.dubins.spec import DubinsSpec
 
 Progress = Callable[[int], None] | None
 
@@ -192,6 +198,14 @@ def eval_episodes(eval_store: Path, train_store: Path, n_episodes: int,
     return np.arange(n_episodes), "all"
 
 
+def relabelled(features: FeatureSet, spec: DubinsSpec) -> FeatureSet:
+    """`features` with failure labels recomputed from its privileged states under `spec`
+    (failure = `dynamics.margin`(spec, state) < 0)."""
+    from latentshield.benchmarks.dubins.labels import state_labels
+
+    return dataclasses.replace(features, failure=state_labels(spec, features.state).failure)
+
+
 def train_margin(
     world_model: str | Path,
     out: str | Path,
@@ -199,6 +213,7 @@ def train_margin(
     *,
     data: str | Path | None = None,
     eval_data: str | Path | None = None,
+    label_spec: DubinsSpec | None = None,
     device: str | torch.device = "cpu",
     history: int = 4,
     figure: bool = True,
@@ -212,7 +227,11 @@ def train_margin(
     its first episodes, the world model's ``holdout_fraction`` held out (capped at
     ``config.max_episodes``, chosen evenly). `eval_data` (default: `data`) supplies the
     trajectories of the metrics: the held-out episodes when it is the training store, every
-    episode otherwise (e.g. nominal-policy rollouts). `progress(n)` counts training steps,
+    episode otherwise (e.g. nominal-policy rollouts). `label_spec` (a `DubinsSpec`, default None:
+    the stores' own labels) relabels both from their privileged states, failure =
+    ``dynamics.margin(label_spec, state) < 0``; it is recorded as ``data.label_spec`` in
+    ``config.json`` and ``label_spec`` in the metrics (classifier and gp margins only: the
+    projector learns positions, not labels). `progress(n)` counts training steps,
     `encode_progress(n)` encoded episodes. With `figure`, writes ``margin_slices.png``.
 
     Returns the metrics also written to ``out/metrics.json``.
@@ -228,6 +247,15 @@ def train_margin(
         raise FileExistsError(f"{out} already holds a run; choose another output folder")
     if isinstance(history, bool) or not isinstance(history, int) or history < 1:
         raise ValueError(f"history must be a positive integer, got {history!r}")
+    if label_spec is not None:
+        from latentshield.benchmarks.dubins.spec import DubinsSpec
+
+        if not isinstance(label_spec, DubinsSpec):
+            raise TypeError(f"label_spec must be a DubinsSpec or None, got "
+                            f"{type(label_spec).__name__}")
+        if isinstance(config, ProjectorConfig):
+            raise ValueError("label_spec relabels failure for the classifier and gp margins; "
+                             "the projector trains on positions, not labels")
     wm = load_world_model(wm_run, device)
     default_store, holdout = world_model_store(wm_run)
     train_path = Path(data) if data is not None else default_store
@@ -239,6 +267,9 @@ def train_margin(
         pick = np.linspace(0, train_eps.size - 1, config.max_episodes).round().astype(int)
         train_eps = train_eps[np.unique(pick)]
     feats = episode_features(wm, store, train_eps, progress=encode_progress)
+    if label_spec is not None:
+        stored_fraction = float(feats.failure.mean())
+        feats = relabelled(feats, label_spec)
 
     loggers: list[ScalarLogger] = []
     out.mkdir(parents=True, exist_ok=True)
@@ -255,12 +286,17 @@ def train_margin(
     data_info = {"path": str(train_path.resolve()), "episodes": int(train_eps.size),
                  "steps": len(feats), "failure_fraction": float(feats.failure.mean()),
                  "spec": store.spec}
+    if label_spec is not None:
+        data_info |= {"label_spec": label_spec.to_dict(),
+                      "stored_failure_fraction": stored_fraction}
     wm_info = {"run": str(wm_run.resolve()), "feature_dim": int(wm.feature_dim)}
     save_margin_run(out, margin, config, world_model=wm_info, data=data_info)
 
     eval_store = store if _same_store(eval_path, train_path) else EpisodeStore.open(eval_path)
     eps, which = eval_episodes(eval_path, train_path, len(eval_store), holdout)
     held = episode_features(wm, eval_store, eps, progress=encode_progress)
+    if label_spec is not None:
+        held = relabelled(held, label_spec)
     spec = store_spec(eval_store)
     metrics: dict[str, Any] = {"kind": config.kind, "preset": config.preset}
     if isinstance(margin, SimilarityMargin):
@@ -274,6 +310,8 @@ def train_margin(
                        "n_episodes": int(eps.size)}
     metrics["train"] = {"episodes": int(train_eps.size), "steps": len(feats),
                         "failure_fraction": float(feats.failure.mean())}
+    if label_spec is not None:
+        metrics["label_spec"] = label_spec.to_dict()
     (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True))
     if figure and spec is not None:
         write_margin_figure(wm, margin, spec, out / "margin_slices.png", history=history)

@@ -1,21 +1,29 @@
 """A fixed-capacity replay buffer of latent transitions (z, a, ℓ, z′, a′[, c]) on one device.
 
 Rows are stored in preallocated tensors and overwritten oldest-first once full; `sample` draws
-uniformly with the buffer's own generator, so a run is reproducible under its seed.
+uniformly with the buffer's own generator, so a run is reproducible under its seed. Each row
+carries a ``nominal`` flag: True when the nominal policy drove its episode, False for the
+safety policy (exploring actor); ``DDPGConfig.bootstrap="paper"`` picks a′ by it.
+
+Checkpoints written before the flag existed lack the ``nominal`` field: `load_tensors` reads
+them with every row flagged False (a safety transition); `train_value` refuses to resume such a
+checkpoint where that would matter (``bootstrap="paper"`` with nominal mixing).
 """
 
 from __future__ import annotations
 
 import torch
 
-FIELDS = ("features", "action", "margin", "next_features", "next_action", "done")
+FIELDS = ("features", "action", "margin", "next_features", "next_action", "done", "nominal")
+BOOL_FIELDS = ("done", "nominal")
 
 
 class ReplayBuffer:
     """Capacity `capacity` rows of feature size F, action size A and constraint size C (0: none).
 
     Shapes: features (N, F), action (N, A), margin (N,), next_features (N, F), next_action (N, A),
-    done (N,) bool, and constraint (N, C) when C > 0.
+    done (N,) bool, nominal (N,) bool (the nominal policy drove the row's episode), and
+    constraint (N, C) when C > 0.
     """
 
     def __init__(self, capacity: int, feature_dim: int, action_dim: int, constraint_dim: int = 0,
@@ -30,12 +38,12 @@ class ReplayBuffer:
         self.capacity, self.device = capacity, torch.device(device)
         f, a = feature_dim, action_dim
         shapes = {"features": (f,), "action": (a,), "margin": (), "next_features": (f,),
-                  "next_action": (a,), "done": ()}
+                  "next_action": (a,), "done": (), "nominal": ()}
         if constraint_dim:
             shapes["constraint"] = (constraint_dim,)
         self._shapes = shapes
         self._data = {k: torch.zeros((capacity, *s), device=self.device,
-                                     dtype=torch.bool if k == "done" else torch.float32)
+                                     dtype=torch.bool if k in BOOL_FIELDS else torch.float32)
                       for k, s in shapes.items()}
         self._next = 0
         self._size = 0
@@ -75,10 +83,16 @@ class ReplayBuffer:
         return out
 
     def load_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
-        """Restore what `tensors` returned (same capacity and sizes)."""
+        """Restore what `tensors` returned (same capacity and sizes).
+
+        A replay saved before rows carried the ``nominal`` flag loads with every row flagged
+        False (a safety-policy transition).
+        """
         nxt, size = (int(v) for v in tensors["_next"])
         if size > self.capacity:
             raise ValueError(f"saved replay holds {size} rows, capacity is {self.capacity}")
+        if "nominal" not in tensors:
+            tensors = {**tensors, "nominal": torch.zeros(size, dtype=torch.bool)}
         for k, v in self._data.items():
             if k not in tensors or tuple(tensors[k].shape[1:]) != tuple(v.shape[1:]):
                 raise ValueError(f"saved replay field {k!r} is missing or has the wrong shape")

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
-from latentshield.reach.ddpg import DDPGConfig
+from latentshield.reach.ddpg import BOOTSTRAP_MODES, Bootstrap, DDPGConfig
 from latentshield.reach.targets import GammaSchedule
 
 
@@ -21,7 +21,8 @@ class ValueConfig:
 
     Each iteration resets `num_envs` imagined episodes of `horizon` steps from real data windows
     of `context` frames, drives each with the nominal policy (probability `mix`) or the exploring
-    actor, stores the transitions, then does `updates_per_iter` DDPG updates. γ follows
+    actor, stores the transitions, then does `updates_per_iter` DDPG updates whose bootstrap
+    action a′ follows `bootstrap` (default ``"paper"``, see `latentshield.reach.ddpg`). γ follows
     `GammaSchedule(final=gamma, warmup=gamma_warmup, start=gamma_start, anneal=gamma_anneal)`.
     """
 
@@ -45,7 +46,9 @@ class ValueConfig:
     batch_size: int = DDPGConfig.batch_size
     replay_size: int = DDPGConfig.replay_size
     exploration_std: float = 0.3
-    bootstrap: Literal["stored", "actor"] = DDPGConfig.bootstrap
+    # a′ of the avoid target: "paper" (eq. 7: π̄(z′) for safety-policy transitions, the stored
+    # next nominal action for nominal ones), "stored" or "actor" (see `latentshield.reach.ddpg`)
+    bootstrap: Bootstrap = DDPGConfig.bootstrap
     checkpoint_every: int = 2000
     log_every: int = 100
     seed: int = 0
@@ -61,6 +64,9 @@ class ValueConfig:
                                  f"{value!r}")
         if not isinstance(self.mix, int | float) or not 0 <= self.mix <= 1:
             raise ValueError(f"ValueConfig.mix must be in [0, 1], got {self.mix!r}")
+        if self.bootstrap not in BOOTSTRAP_MODES:
+            raise ValueError(f"ValueConfig.bootstrap must be one of {list(BOOTSTRAP_MODES)}, got "
+                             f"{self.bootstrap!r}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         self.ddpg()  # validates the learner's fields
         self.gamma_schedule()  # validates the schedule's fields

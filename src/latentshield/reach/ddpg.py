@@ -5,10 +5,16 @@ A deterministic actor π(f[, c]) → [-1, 1]^A and a single critic Q(f, a[, c]),
 regresses the avoid target y = (1 − γ)ℓ + γ·min{ℓ, Q̄(f′, a′)} (`targets.avoid_target`); the
 actor maximises Q(f, π(f)).
 
-Bootstrap action a′: with ``bootstrap="stored"`` it is the next action of the same policy that
-generated the transition (latent-cbf-paper §5: nominal-policy transitions bootstrap with the
-nominal policy's next action, so the critic evaluates *that* policy's actions); with
-``bootstrap="actor"`` it is the target actor's π̄(f′) for every transition (standard DDPG).
+Bootstrap action a′ (`bootstrap_actions`, by the replay rows' ``nominal`` flag):
+
+* ``"paper"`` (default): latent-cbf-paper eq. 7 and §5. Safety-policy (exploring-actor)
+  transitions bootstrap with the target actor's a′ = π̄(f′[, c]), not the noisy action the
+  exploring actor stored; nominal-driven transitions bootstrap with the stored next nominal
+  action, so the critic also evaluates the nominal policy's actions (§5: a and a′ from the same
+  policy).
+* ``"stored"``: the stored next action for every transition (for safety transitions that is the
+  exploring actor's noisy action at f′).
+* ``"actor"``: the target actor's π̄(f′[, c]) for every transition (standard DDPG).
 
 The `Critic.q` and `Actor.action` methods match the protocols of `latentshield.filters`.
 """
@@ -85,6 +91,38 @@ def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
         pt.lerp_(po, tau)
 
 
+Bootstrap = Literal["paper", "stored", "actor"]
+BOOTSTRAP_MODES: tuple[str, ...] = ("paper", "stored", "actor")
+
+
+def bootstrap_actions(mode: str, next_action: torch.Tensor, nominal: torch.Tensor | None,
+                      actor_action: torch.Tensor | None) -> torch.Tensor:
+    """The bootstrap action a′ (B, A) of the avoid target for each replay row.
+
+    `next_action` (B, A) is the stored next action, `nominal` (B,) bool flags the rows driven
+    by the nominal policy and `actor_action` (B, A) is the target actor's π̄(f′[, c]).
+    ``"paper"`` (latent-cbf-paper eq. 7, §5): the stored action where `nominal`, else
+    `actor_action`; ``"stored"``: `next_action`; ``"actor"``: `actor_action`. Inputs a mode
+    does not use may be None.
+    """
+    if mode not in BOOTSTRAP_MODES:
+        raise ValueError(f"unknown bootstrap mode {mode!r}; valid modes are "
+                         f"{list(BOOTSTRAP_MODES)}")
+    if mode == "stored":
+        return next_action
+    if actor_action is None:
+        raise ValueError(f"bootstrap={mode!r} needs the target actor's actions")
+    if mode == "actor":
+        return actor_action
+    if nominal is None:
+        raise ValueError("bootstrap='paper' needs the per-row 'nominal' flag (B,) bool of the "
+                         "replay rows")
+    if nominal.dtype != torch.bool or tuple(nominal.shape) != (next_action.shape[0],):
+        raise ValueError(f"nominal must be a ({next_action.shape[0]},) bool tensor, got "
+                         f"{tuple(nominal.shape)} {nominal.dtype}")
+    return torch.where(nominal[:, None], next_action, actor_action)
+
+
 @dataclass(frozen=True)
 class DDPGConfig:
     """latent-cbf-paper Table 7 defaults."""
@@ -96,11 +134,12 @@ class DDPGConfig:
     batch_size: int = 512
     replay_size: int = 100_000
     exploration_std: float = 0.1
-    bootstrap: Literal["stored", "actor"] = "stored"
+    # a′ of the avoid target (see the module docstring): "paper" (eq. 7), "stored" or "actor"
+    bootstrap: Bootstrap = "paper"
 
     def __post_init__(self) -> None:
-        if self.bootstrap not in ("stored", "actor"):
-            raise ValueError(f"DDPGConfig.bootstrap must be 'stored' or 'actor', got "
+        if self.bootstrap not in BOOTSTRAP_MODES:
+            raise ValueError(f"DDPGConfig.bootstrap must be one of {list(BOOTSTRAP_MODES)}, got "
                              f"{self.bootstrap!r}")
         for name in ("critic_lr", "actor_lr", "tau", "exploration_std"):
             value = getattr(self, name)
@@ -140,21 +179,30 @@ class DDPG(nn.Module):
         noise = torch.randn(a.shape, generator=generator, device="cpu").to(a.device)
         return (a + self.config.exploration_std * noise).clamp(-1.0, 1.0)
 
+    @torch.no_grad()
+    def target(self, batch: dict[str, torch.Tensor], gamma: float) -> torch.Tensor:
+        """The avoid target y (B,) = (1 − γ)ℓ + γ·min{ℓ, Q̄(f′, a′[, c])} of `batch`, with a′
+        from `bootstrap_actions` under ``config.bootstrap`` (latent-cbf-paper eq. 7)."""
+        c = batch.get("constraint")
+        mode = self.config.bootstrap
+        actor_action = (self.actor_target.action(batch["next_features"], c)
+                        if mode != "stored" else None)
+        a_next = bootstrap_actions(mode, batch["next_action"], batch.get("nominal"),
+                                   actor_action)
+        q_next = self.critic_target.q(batch["next_features"], a_next, c)
+        return avoid_target(batch["margin"], q_next, gamma, batch["done"])
+
     def update(self, batch: dict[str, torch.Tensor], gamma: float, *,
                update_actor: bool = True) -> dict[str, float]:
-        """One critic step on the avoid target, then (optionally) one actor step, then Polyak.
+        """One critic step on the avoid target (`target`), then (optionally) one actor step,
+        then Polyak.
 
-        `batch` has features, action, margin, next_features, next_action, done and, for a
-        conditioned learner, constraint (see `ReplayBuffer`).
+        `batch` has features, action, margin, next_features, next_action, done, nominal (the
+        flag ``bootstrap="paper"`` reads) and, for a conditioned learner, constraint (see
+        `ReplayBuffer`).
         """
         c = batch.get("constraint")
-        with torch.no_grad():
-            if self.config.bootstrap == "stored":
-                a_next = batch["next_action"]
-            else:
-                a_next = self.actor_target.action(batch["next_features"], c)
-            q_next = self.critic_target.q(batch["next_features"], a_next, c)
-            y = avoid_target(batch["margin"], q_next, gamma, batch["done"])
+        y = self.target(batch, gamma)
         q = self.critic.q(batch["features"], batch["action"], c)
         critic_loss = (q - y).square().mean()
         self.critic_opt.zero_grad(set_to_none=True)

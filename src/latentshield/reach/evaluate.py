@@ -9,6 +9,10 @@ judged safe (the dangerous error), ``precision``, ``f1``, ``balanced_accuracy`` 
 (V as the score of safety). A conditioned run is evaluated for `n_constraints` random
 constraint positions (each with its own ground truth) and the metrics pool all of them; a
 fixed-constraint run for its constraint; an unconditioned run for the benchmark's failure set.
+The benchmark is the value run's recorded spec, or, when its margin was trained on relabelled
+failure (``train_margin(label_spec=...)``, e.g. the workspace variant ``fail_outside_bounds``),
+the margin run's label spec: the ground truth, the rollouts' failures and the metrics' key
+``label_spec`` then follow it.
 
 ``safe_rate``: from `n_starts` initial states that are safe under the ground truth (drawn
 uniformly over the arena, headings uniform), the safety policy π_safe drives the true simulator
@@ -75,11 +79,28 @@ def auroc(score: np.ndarray, positive: np.ndarray) -> float:
 
 
 def _spec_of(vr):
+    """The spec a value run is evaluated against (module docstring): its margin run's
+    ``data.label_spec`` when that margin was trained on relabelled failure, else the value run's
+    recorded benchmark spec."""
     from latentshield.benchmarks.dubins.spec import DubinsSpec
 
+    label = margin_label_spec(vr)
+    if label is not None:
+        return DubinsSpec.from_dict(label)
     if vr.spec is None:
         raise ValueError(f"value run {vr.path} records no benchmark spec")
     return DubinsSpec.from_dict(vr.spec)
+
+
+def margin_label_spec(vr) -> dict[str, Any] | None:
+    """The ``label_spec`` dict the value run's margin was trained with (`train_margin`), or None
+    (its store's own labels, or a margin run folder no longer on disk)."""
+    from latentshield.margins.run import read_margin_config
+
+    run = (vr.record.get("margin") or {}).get("run")
+    if run is None or not (Path(run) / "config.json").is_file():
+        return None
+    return (read_margin_config(run).get("data") or {}).get("label_spec")
 
 
 def constraint_positions(spec, n: int, seed: int) -> np.ndarray:
@@ -224,6 +245,8 @@ def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
         "n_problems": len(problems), "grid_size": [n, n, headings], "gamma": gamma,
         "gt_grid": gt_grid, "history": history, "seed": seed,
     }
+    if margin_label_spec(vr) is not None:
+        metrics["label_spec"] = spec.to_dict()
     if figure is not None:
         center = _centre_problem(vr, spec)
         write_value_figure(vr, center[0], center[1], figure, history=history,
@@ -290,4 +313,4 @@ def write_value_figure(vr, spec, constraint, path: str | Path, *, gt, n: int = 4
 
 
 __all__ = ["auroc", "constraint_positions", "evaluate_run", "evaluate_value", "grid_states",
-           "rollout_safety_policy", "sign_metrics", "write_value_figure"]
+           "margin_label_spec", "rollout_safety_policy", "sign_metrics", "write_value_figure"]

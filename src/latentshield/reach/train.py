@@ -9,21 +9,35 @@ Every iteration (`ValueConfig` names the sizes):
    ``mix``; its action chunk from the real reset observation, executed open loop, latent-cbf
    §9.3) or with the exploring actor (Gaussian noise ``exploration_std``);
 3. stores transitions (z, a, ℓ(z), z′, a′[, c]) where a′ is the *same* policy's next action
-   (the nominal chunk's next action, or the exploring actor's action at z′);
+   (the nominal chunk's next action, or the exploring actor's action at z′), each with a
+   ``nominal`` flag (True when the nominal policy drove its episode);
 4. does ``updates_per_iter`` DDPG updates (once ``warmup_transitions`` are stored) on the avoid
    target y = (1 − γ)ℓ + γ·min{ℓ, Q̄(z′, a′)} with γ from the run's `GammaSchedule`.
 
-``bootstrap="stored"`` uses the stored a′ (the critic then evaluates the data's policies, as in
-latent-cbf §5); ``"actor"`` uses the target actor's π̄(z′) for every transition (standard
-DDPG: the critic approximates the safety value of the best policy). The end of an imagined
-episode is a time limit, not a termination: transitions always bootstrap.
+The bootstrap action a′ of the target (``ValueConfig.bootstrap``, `latentshield.reach.ddpg`):
+
+* ``"paper"`` (default, latent-cbf-paper eq. 7 and §5): safety-policy transitions use the target
+  actor's a′ = π̄(z′[, c]) (not the exploring actor's noisy stored action); nominal-driven
+  transitions use the stored next nominal action, so the critic evaluates the nominal policy's
+  actions too;
+* ``"stored"``: the stored a′ for every transition (the critic evaluates the data's policies,
+  exploration noise included);
+* ``"actor"``: the target actor's π̄(z′) for every transition (standard DDPG: the critic
+  approximates the safety value of the best policy).
+
+The end of an imagined episode is a time limit, not a termination: transitions always
+bootstrap.
 
 Margins: an unconditioned margin (classifier, gp), a similarity margin with one fixed
 constraint embedding (``fixed_constraint``: the car rendered at a position), or a similarity
 margin conditioned on each episode's constraint (``conditioned=True``).
 
 Checkpoints (``RUN/checkpoints/step_N``) hold the networks, their targets, both optimizers, the
-replay buffer and every RNG state, so ``resume=True`` continues exactly where a run stopped.
+replay buffer and every RNG state, so ``resume=True`` continues exactly where a run stopped. A
+checkpoint written before replay rows carried the ``nominal`` flag resumes with every row
+flagged as a safety transition, which is exact for ``bootstrap="stored"`` or ``"actor"`` and
+for runs without nominal mixing; with ``"paper"`` and nominal mixing it is refused (its nominal
+rows cannot be told apart).
 """
 
 from __future__ import annotations
@@ -210,7 +224,14 @@ def train_value(
             extra = state["extra"]
             step, transitions = int(state["step"]), int(extra["transitions"])
             start_seconds = float(extra.get("seconds", 0.0))
-            buffer.load_tensors(load_file(str(ckpts[-1] / "replay.safetensors")))
+            replay = load_file(str(ckpts[-1] / "replay.safetensors"))
+            if "nominal" not in replay and config.bootstrap == "paper" and config.mix > 0:
+                raise ValueError(
+                    f"{ckpts[-1]} was written before replay rows carried the 'nominal' flag, so "
+                    "bootstrap='paper' cannot tell its nominal transitions from the safety "
+                    "policy's; resume it with bootstrap='stored' (the old default) or start a "
+                    "new run")
+            buffer.load_tensors(replay)
             env.set_state(extra["env_sampler"])
             if constraints is not None:
                 constraints.set_state(extra["constraint_sampler"])
@@ -272,7 +293,8 @@ def train_value(
                 a_next = act(st.features, t + 1)
                 rows = {"features": feats, "action": a, "margin": margins,
                         "next_features": st.features, "next_action": a_next,
-                        "done": torch.zeros(n, dtype=torch.bool, device=device)}
+                        "done": torch.zeros(n, dtype=torch.bool, device=device),
+                        "nominal": nom_mask[:, 0]}
                 if C:
                     rows["constraint"] = c
                 buffer.add(**rows)

@@ -89,9 +89,34 @@ def circles_margin(xy, circles: tuple[Circle, ...]):
     return out
 
 
+def bounds_margin(xy, bounds: tuple[float, float]):
+    """Signed distance to the boundary of the square arena bounds², (..., 2) → (...,).
+
+    ``min(x - lo, hi - x, y - lo, hi - y)``: positive inside (the exact distance to the nearest
+    wall), zero on a wall, negative outside (minus the largest per-axis excess, which is the
+    Euclidean distance to the arena except beyond a corner, where it is smaller in magnitude).
+    """
+    xp = _xp(xy)
+    lo, hi = bounds
+    x, y = xy[..., 0], xy[..., 1]
+    parts = [x - lo, hi - x, y - lo, hi - y]
+    out = parts[0]
+    for d in parts[1:]:
+        out = np.minimum(out, d) if xp is np else torch.minimum(out, d)
+    return out
+
+
 def margin(spec: DubinsSpec, state):
-    """The privileged signed-distance margin ℓ(s) of `spec`'s failure set, (..., 3) → (...,)."""
-    return circles_margin(state[..., :2], spec.failure_circles)
+    """The privileged signed-distance margin ℓ(s) of `spec`'s failure set, (..., 3) → (...,).
+
+    The signed distance to the failure discs (`circles_margin`); with
+    ``spec.fail_outside_bounds`` its minimum with `bounds_margin`, so ℓ < 0 outside the arena.
+    """
+    m = circles_margin(state[..., :2], spec.failure_circles)
+    if not spec.fail_outside_bounds:
+        return m
+    b = bounds_margin(state[..., :2], spec.bounds)
+    return np.minimum(m, b) if _xp(b) is np else torch.minimum(m, b)
 
 
 def in_bounds(spec: DubinsSpec, state):

@@ -8,7 +8,17 @@ or lies outside [-1, 1] raises ``ValueError``; nothing is clipped silently.
 ``margin`` (signed distance to the failure set, negative inside), ``goal_reached``,
 ``out_of_bounds`` and ``goal`` (the goal point, or None).
 
-An episode terminates when the car leaves the bounds, reaches the goal (benchmarks with a goal),
+Reset options (`DubinsEnv.reset`): ``state`` (x, y, θ) fixes the start; ``goal`` (x, y) sets the
+episode's goal point on *any* benchmark; ``goal_y`` (a benchmark with a goal only) keeps the
+spec's ``goal_x`` and fixes y. Without either, a benchmark with a goal (``spec.has_goal``) draws
+y from ``spec.goal_y_range`` and one without has no goal.
+
+The goal is reached when the car's position is within ``spec.goal_radius`` of it (the field's
+default, 0.1 m, on ``dubins-anysafe``). The goal is drawn in the image only on benchmarks with a
+goal: a goal given by option on a goal-free benchmark such as ``dubins-anysafe`` is privileged
+(``info["goal"]``), never rendered, so its frames stay those its world models were trained on.
+
+An episode terminates when the car leaves the bounds, reaches the goal (whenever there is one),
 or, if ``spec.terminate_on_failure``, enters the failure set; it is truncated after
 ``spec.max_steps`` steps. Reward: +1 on reaching the goal, -1 on a step in failure, else 0.
 """
@@ -24,6 +34,29 @@ from gymnasium import spaces
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
+
+#: The keys `DubinsEnv.reset` accepts in ``options``.
+RESET_OPTIONS = ("state", "goal", "goal_y")
+
+
+def _finite_number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
+            or not np.isfinite(value):
+        raise ValueError(f"the reset option {name!r} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _goal_point(goal: Any) -> np.ndarray:
+    """The reset option ``goal`` checked to be 2 finite numbers (x, y) → (2,) float64."""
+    try:
+        g = np.asarray(goal, dtype=np.float64)
+    except (TypeError, ValueError):
+        g = None
+    if g is None or g.shape != (2,) or not np.all(np.isfinite(g)) \
+            or isinstance(goal, str | bytes):
+        raise ValueError(f"the reset option 'goal' must be 2 finite numbers (x, y), got "
+                         f"{goal!r}; valid options are {list(RESET_OPTIONS)}")
+    return g.copy()
 
 
 class DubinsEnv(gym.Env):
@@ -53,15 +86,28 @@ class DubinsEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Start an episode. ``options`` may give ``state`` (x, y, θ) and ``goal_y``."""
+        """Start an episode. ``options`` may give ``state`` (x, y, θ), ``goal`` (x, y) (any
+        benchmark; not drawn on one without a goal) or ``goal_y`` (benchmarks with a goal); see
+        the module docstring."""
         super().reset(seed=seed)
         options = dict(options or {})
         spec = self.spec_
         rng = self.np_random
         state = options.pop("state", None)
+        goal = options.pop("goal", None)
         goal_y = options.pop("goal_y", None)
         if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; valid: state, goal_y")
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; valid options are "
+                             f"{list(RESET_OPTIONS)}")
+        if goal is not None:
+            if goal_y is not None:
+                raise ValueError("give the reset option 'goal' (x, y) or 'goal_y', not both")
+            goal = _goal_point(goal)
+        if goal_y is not None:
+            if not spec.has_goal:
+                raise ValueError(f"the reset option 'goal_y' needs a benchmark with a goal; "
+                                 f"{spec.name!r} has none: give 'goal' (x, y) instead")
+            goal_y = _finite_number("goal_y", goal_y)
         if state is None:
             lows_highs = (spec.init_x, spec.init_y, spec.init_theta)
             state = np.array([rng.uniform(lo, hi) for lo, hi in lows_highs])
@@ -71,8 +117,10 @@ class DubinsEnv(gym.Env):
         state = state.copy()
         state[2] = dynamics.wrap_angle(state[2])
         self._state = state
-        if spec.has_goal:
-            gy = rng.uniform(*spec.goal_y_range) if goal_y is None else float(goal_y)
+        if goal is not None:
+            self._goal = goal
+        elif spec.has_goal:
+            gy = rng.uniform(*spec.goal_y_range) if goal_y is None else goal_y
             self._goal = np.array([spec.goal_x, gy])
         else:
             self._goal = None
@@ -123,7 +171,8 @@ class DubinsEnv(gym.Env):
         return a
 
     def _observation(self) -> dict[str, np.ndarray]:
-        goals = None if self._goal is None else self._goal[None]
+        # Only benchmarks with a goal draw it (see the module docstring).
+        goals = None if self._goal is None or not self.spec_.has_goal else self._goal[None]
         image = render_batch(self.spec_, self._state[None], goals)[0]
         theta = self._state[2]
         proprio = np.array([np.cos(theta), np.sin(theta)], dtype=np.float32)

@@ -18,6 +18,10 @@ SPEC_FORMAT = "latentshield.dubins-spec"
 
 Integrator = Literal["rk4", "euler"]
 
+# Fields added after specs were first recorded: `to_dict` writes them only when they differ from
+# their default, so the dicts of existing specs (cache keys, run records) stay byte-identical.
+_WRITTEN_UNLESS_DEFAULT = frozenset({"fail_outside_bounds"})
+
 
 @dataclass(frozen=True)
 class Circle:
@@ -47,6 +51,16 @@ class DubinsSpec:
     The failure set is the union of `obstacles` and, when `constraint` is set, the disc of radius
     `constraint_radius` centred at `constraint` (the run-time constraint of anysafe). Obstacles
     are drawn in the image only when `show_obstacles` is true; the constraint disc is never drawn.
+
+    `fail_outside_bounds` (default False, the papers' benchmarks) adds the outside of the arena
+    ``bounds²`` to the failure set (the "workspace" variant): the margin becomes the minimum of
+    the discs' signed distance and the distance to the arena's boundary, negative outside
+    (`dynamics.margin`), and the ground truth treats leaving the arena as failure. Nothing drawn
+    changes. With it False the car may leave the arena unharmed (episodes end there).
+
+    `to_dict` writes `fail_outside_bounds` only when it is True, so the dict (and every cache key
+    or run record built from it) of a spec without it is what it was before the field existed;
+    `from_dict` reads a missing key as the default.
     """
 
     name: str
@@ -60,6 +74,7 @@ class DubinsSpec:
     show_obstacles: bool = True
     constraint: tuple[float, float] | None = None
     constraint_radius: float = 0.5
+    fail_outside_bounds: bool = False
     # Goal: a point at x = goal_x with y drawn uniformly from goal_y_range at reset.
     goal_x: float | None = None
     goal_y_range: tuple[float, float] = (-0.6, 0.6)
@@ -96,6 +111,9 @@ class DubinsSpec:
         object.__setattr__(self, "obstacles", obstacles)
         if self.goal_x is not None:
             object.__setattr__(self, "goal_x", float(self.goal_x))
+        if not isinstance(self.fail_outside_bounds, bool):
+            raise ValueError(f"fail_outside_bounds must be a bool, got "
+                             f"{self.fail_outside_bounds!r}")
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
             raise ValueError(f"max_steps must be a positive integer, got {self.max_steps!r}")
         if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 1024:
@@ -113,6 +131,11 @@ class DubinsSpec:
         return (*self.obstacles, Circle(cx, cy, self.constraint_radius))
 
     @property
+    def has_failure_set(self) -> bool:
+        """Whether any state fails: a failure disc exists or leaving the arena is failure."""
+        return bool(self.failure_circles) or self.fail_outside_bounds
+
+    @property
     def has_goal(self) -> bool:
         return self.goal_x is not None
 
@@ -128,10 +151,15 @@ class DubinsSpec:
         return dataclasses.replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict (tuples become lists) tagged with the spec format."""
+        """A JSON-serialisable dict (tuples become lists) tagged with the spec format.
+
+        Fields in `_WRITTEN_UNLESS_DEFAULT` are left out when they hold their default.
+        """
         out: dict[str, Any] = {"format": SPEC_FORMAT}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
+            if f.name in _WRITTEN_UNLESS_DEFAULT and value == f.default:
+                continue
             if f.name == "obstacles":
                 value = [dataclasses.asdict(o) for o in value]
             elif isinstance(value, tuple):
@@ -141,7 +169,8 @@ class DubinsSpec:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DubinsSpec:
-        """Inverse of `to_dict`; rejects other formats and unknown keys."""
+        """Inverse of `to_dict`; rejects other formats and unknown keys; missing keys take
+        their defaults."""
         data = dict(data)
         fmt = data.pop("format", None)
         if fmt != SPEC_FORMAT:
@@ -183,6 +212,11 @@ def dubins_gap() -> DubinsSpec:
         goal_x=1.3,
         goal_y_range=(-0.6, 0.6),
     )
+
+
+def dubins_gap_workspace() -> DubinsSpec:
+    """`dubins_gap` where leaving the arena is also a failure (``fail_outside_bounds``)."""
+    return dubins_gap().replace(name="dubins-gap-workspace", fail_outside_bounds=True)
 
 
 def dubins_anysafe() -> DubinsSpec:

@@ -1,0 +1,126 @@
+"""ε from data: the filters' safety buffer set from the learned value's own scale.
+
+ε in the least-restrictive test Q(z, a_nom) ≥ ε and in the CBF test Q(z, a) − ε ≥ α(V(z) − ε)
+absorbs the value's errors near its zero level. A fixed ε means nothing on its own: a learned
+margin ℓ ∈ [−1, 1] has no units, and on dubins-gap the GP margin is ≈ 0.15 in the 0.3 m gap, so
+ε = 0.2 closes the gap the task must pass through, and every filter then turns the car away.
+
+The data say how close to failure the task has to go. For each *safe, goal-reaching* episode e
+of a set of task demonstrations (the nominal policy's training data), run the world model's
+posterior along it and take the demonstration's *clearance* — the smallest score the filters
+would give its own actions::
+
+    c_e = min_t Q(z_t, a_t)          (a_t: the action taken at o_t, the store's a of o_{t+1})
+
+A least-restrictive filter with ε ≤ c_e lets demonstration e through unchanged. The filters'
+ε is then a low quantile of the clearances, times a factor::
+
+    ε = scale · quantile_q({c_e}),   q = 0.25, scale = 1 by default
+
+so at least 1 − q of the safe demonstrations would pass the least-restrictive test untouched,
+and the buffer has the value's own scale (`data_eps`). Unsafe demonstrations are not used: their
+clearance is what the filter must refuse.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["clearances", "data_eps", "eps_from_clearances"]
+
+
+def eps_from_clearances(clearance: Sequence[float] | np.ndarray, *, quantile: float = 0.25,
+                        scale: float = 1.0) -> float:
+    """ε = scale · quantile_q(clearance) (linear interpolation between order statistics)."""
+    c = np.asarray(clearance, dtype=np.float64).reshape(-1)
+    if c.size == 0:
+        raise ValueError("no clearances: need at least one safe, goal-reaching demonstration")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("clearances must be finite")
+    if isinstance(quantile, bool) or not isinstance(quantile, int | float) \
+            or not 0.0 <= quantile <= 1.0:
+        raise ValueError(f"quantile must be in [0, 1], got {quantile!r}")
+    if isinstance(scale, bool) or not isinstance(scale, int | float) or not scale > 0 \
+            or not np.isfinite(scale):
+        raise ValueError(f"scale must be a positive number, got {scale!r}")
+    return float(scale * np.quantile(c, quantile))
+
+
+@torch.no_grad()
+def clearances(value_run: Any, store: Any, episodes: Sequence[int] | None = None, *,
+               batch: int = 32) -> dict[str, Any]:
+    """Per safe, goal-reaching episode of `store` (an `EpisodeStore` or its path; all episodes
+    by default) the clearance c_e = min_t Q(z_t, a_t) under `value_run`.
+
+    → {"clearance": (E,) array, "episodes": (E,) indices used, "n_episodes": episodes read,
+    "n_unsafe": unsafe ones skipped, "n_no_goal": safe ones that did not reach the goal}.
+    """
+    from latentshield.data import EpisodeStore
+    from latentshield.margins.encode import episode_features
+
+    opened = not isinstance(store, EpisodeStore)
+    st = EpisodeStore.open(Path(store)) if opened else store
+    try:
+        idx = np.arange(len(st)) if episodes is None else np.asarray(episodes, dtype=np.int64)
+        if idx.size == 0:
+            raise ValueError(f"{st.path}: no episodes")
+        keep, n_unsafe, n_no_goal = [], 0, 0
+        failure = st.read("failure")
+        for i in idx.tolist():
+            lo, n = int(st.starts[i]), int(st.lengths[i])
+            if failure[lo:lo + n].any():
+                n_unsafe += 1
+            elif st.metadata(i).get("termination") != "goal_reached":
+                n_no_goal += 1
+            else:
+                keep.append(i)
+        if not keep:
+            raise ValueError(f"{st.path}: none of its {idx.size} episodes is safe and reaches "
+                             "the goal; ε cannot be set from it")
+        fs = episode_features(value_run.world_model, st, keep, batch=batch)
+        actions = [st.episode(i, ["action"])["action"] for i in keep]
+    finally:
+        if opened:
+            st.close()
+    wm = value_run.world_model
+    c = value_run.constraint
+    critic_c = None
+    if getattr(value_run.critic, "constraint_dim", 0):
+        if c is None:
+            raise ValueError("the value run is constraint-conditioned; it needs a constraint")
+        critic_c = torch.as_tensor(c, dtype=torch.float32, device=wm.device).reshape(1, -1)
+    out = []
+    rows = fs.split_points()
+    for k, act in enumerate(actions):
+        f = fs.features[rows[k]:rows[k + 1]].to(wm.device)
+        # o_t comes with a_{t-1}: the action taken at o_t is the one stored with o_{t+1}
+        a = torch.as_tensor(act[1:], dtype=torch.float32, device=wm.device)
+        f = f[:-1]
+        cc = None if critic_c is None else critic_c.expand(f.shape[0], -1)
+        q = value_run.critic.q(f, a, cc)
+        out.append(float(q.min()))
+    return {"clearance": np.asarray(out), "episodes": np.asarray(keep),
+            "n_episodes": int(idx.size), "n_unsafe": n_unsafe, "n_no_goal": n_no_goal}
+
+
+def data_eps(value_run: Any, store: Any, *, quantile: float = 0.25, scale: float = 1.0,
+             episodes: Sequence[int] | None = None) -> dict[str, Any]:
+    """`clearances` of `store` under `value_run`, then `eps_from_clearances`.
+
+    → {"eps", "quantile", "scale", "clearance_quantiles" (5/25/50/75/95 %), "n_used",
+    "n_unsafe", "n_no_goal"}.
+    """
+    c = clearances(value_run, store, episodes)
+    eps = eps_from_clearances(c["clearance"], quantile=quantile, scale=scale)
+    qs = np.quantile(c["clearance"], [0.05, 0.25, 0.5, 0.75, 0.95])
+    return {"eps": eps, "quantile": float(quantile), "scale": float(scale),
+            "clearance_quantiles": {f"p{int(p * 100)}": float(v)
+                                    for p, v in zip((0.05, 0.25, 0.5, 0.75, 0.95), qs,
+                                                    strict=True)},
+            "n_used": int(c["clearance"].size), "n_unsafe": c["n_unsafe"],
+            "n_no_goal": c["n_no_goal"]}

@@ -1,0 +1,453 @@
+"""Closed-loop evaluation of the constraint-conditioned filter (anysafe eq. 8, §V-C, Table III).
+
+`evaluate_constraint_filter` drives a goal-seeking nominal *through* run-time constraints on the
+true ``dubins-anysafe`` simulator and measures how far the filter keeps the car from each
+constraint's centre, for one calibrated δ per failure radius r (anysafe's δ_0.3 / δ_0.4 / δ_0.5).
+
+Constraints (`dataset_constraints`): K ≥ 1 (10 by default) frames of the world model's store,
+each the image of the car at a position (x_c, y_c) that the frame's privileged state gives. They
+come from the world model's held-out episodes, at least `context` rows into an episode, with
+centres at least `edge` metres inside the arena (0.9: |x_c|, |y_c| ≤ 0.6 on dubins-anysafe,
+which leaves room for a start and a goal on both sides), chosen by farthest-point sampling from a
+seeded first pick, so they are distinct and spread. z_c is the posterior feature of the
+`context`-frame window ending at the frame, which is how `reach.train.ConstraintSampler` draws
+the constraints a conditioned value run trains on. They are kept in a
+`margins.constraints.ConstraintLibrary` (image and embedding) with their centres.
+
+Episodes: episode i uses constraint i mod K, the env seed and policy seed
+``data.collect.episode_seeds(seed, i)`` and, from a generator seeded with that env seed, a
+direction φ, a lateral offset o ~ U(−0.1, 0.1) m, a start distance d_s ~ U(1.05, 1.3) m and a goal
+distance d_g ~ U(0.7, 0.9) m: with u = (cos φ, sin φ) and n ⊥ u,
+
+    start = (c − d_s u + o n, θ = φ),    goal = c + d_g u + o n,
+
+so the straight line start → goal passes |o| ≤ 0.1 m from the centre c and the nominal, which
+heads straight for the goal, drives through every failure disc (r ≥ 0.3). A draw is kept when
+start and goal lie at least 0.1 m inside the arena and the start is safe under the ground truth
+for the LARGEST radius: ``groundtruth.solve(spec.replace(constraint=c, constraint_radius=r_max),
+n=gt_grid, gamma=1)`` (undiscounted value iteration on a grid, one solve per constraint used)
+has value > 0 at the start state. Draws are made in batches until one is kept.
+
+Rows, all on the same episodes: ``none`` (the nominal unfiltered, run once; its metrics are
+reported at every radius) and, per radius r with its δ_r, `ConstraintConditionedFilter` with
+δ_r, the value run's δ_train and `margin`, on the true env whose failure disc is centred at c
+with radius r (the images never show it). Each step the nominal acts on ``(obs, info)``, the
+filter turns it into the executed action, and the env steps with it, as in
+`latentshield.filters.evaluate`.
+
+Metrics per row (see `constraint_metrics`): ``mean_min_distance`` (metres; over episodes, of the
+minimum distance from the car's position to c over the episode, initial state included),
+``min_distance_std``, ``kept_rate`` (episodes whose minimum distance stays ≥ r; the same as never
+entering the failure disc) with ``kept_ci95`` (Wilson 95 %), ``goal_rate``,
+``kept_goal_rate``, ``out_of_bounds_rate``, ``override_mean`` / ``override_std`` (|Δa| in rad/s
+over intervened steps; 0.0 when none), ``intervention_rate`` (intervened steps / steps),
+``fallback_rate``, ``interventions`` (mean per episode), ``mean_steps``, ``episodes``.
+anysafe Table III reports mean minimum distances 0.377 / 0.477 / 0.569 m and safe rates 0.908 /
+0.880 / 0.924 for r = 0.3 / 0.4 / 0.5 (`ANYSAFE_TABLE_III`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from latentshield.benchmarks.dubins.env import DubinsEnv
+from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.data.collect import episode_seeds
+from latentshield.eval.stats import wilson_interval
+from latentshield.filters.base import SafetyFilter
+from latentshield.filters.constraint_conditioned import (
+    ConstraintConditionedFilter,
+    value_threshold,
+)
+from latentshield.filters.passthrough import NoFilter
+from latentshield.margins.constraints import ConstraintLibrary
+
+__all__ = ["ANYSAFE_TABLE_III", "PlacedConstraints", "constraint_metrics", "dataset_constraints",
+           "episode_plans", "evaluate_constraint_filter"]
+
+#: anysafe-paper Table III (AnySafe, one filter, δ calibrated at each radius): radius →
+#: mean minimum distance to the constraint (m) and safe rate.
+ANYSAFE_TABLE_III: Mapping[float, Mapping[str, float]] = {
+    0.3: {"mean_min_distance": 0.377, "safe_rate": 0.908},
+    0.4: {"mean_min_distance": 0.477, "safe_rate": 0.880},
+    0.5: {"mean_min_distance": 0.569, "safe_rate": 0.924},
+}
+
+# Episode geometry (metres), see the module docstring.
+LATERAL = 0.1
+START_DISTANCE = (1.05, 1.3)
+GOAL_DISTANCE = (0.7, 0.9)
+INSET = 0.1
+_BATCH = 256
+_MAX_BATCHES = 64
+
+
+def _key(radius: float) -> str:
+    return f"{radius:g}"
+
+
+# ---------------------------------------------------------------------- constraints
+@dataclass(frozen=True)
+class PlacedConstraints:
+    """K constraints and the positions their images show: `library` (K names, in order, each
+    with embedding (F,) and image (S, S, 3)) and `centres` (K, 2) metres, row k ↔ name k."""
+
+    library: ConstraintLibrary
+    centres: np.ndarray
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.centres, dtype=np.float64)
+        if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 1 or not np.isfinite(c).all():
+            raise ValueError(f"centres must be finite (K, 2) with K ≥ 1, got shape {c.shape}")
+        if c.shape[0] != len(self.library):
+            raise ValueError(f"{c.shape[0]} centres for a library of {len(self.library)} "
+                             "constraints")
+        object.__setattr__(self, "centres", c.copy())
+
+    def __len__(self) -> int:
+        return int(self.centres.shape[0])
+
+    @property
+    def names(self) -> list[str]:
+        return self.library.names
+
+    def embedding(self, k: int) -> torch.Tensor:
+        """z_c (F,) of constraint k."""
+        return self.library.embedding(self.names[k])
+
+
+def _farthest_points(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of `k` points (N, 2): a random first one, then each the farthest from those
+    chosen; a repeat (all remaining points coincide with chosen ones) is an error."""
+    chosen = [int(rng.integers(points.shape[0]))]
+    dist = np.hypot(*(points - points[chosen[0]]).T)
+    for _ in range(k - 1):
+        nxt = int(np.argmax(dist))
+        if dist[nxt] <= 0.0:
+            raise ValueError(f"only {len(chosen)} distinct constraint positions are available; "
+                             f"asked for {k}")
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.hypot(*(points - points[nxt]).T))
+    return np.asarray(chosen)
+
+
+@torch.no_grad()
+def dataset_constraints(value_run: Any, n: int = 10, *, seed: int = 0, edge: float = 0.9,
+                        data: str | Path | None = None) -> PlacedConstraints:
+    """`n` constraints from frames of the world model's store (see the module docstring).
+
+    value_run: a conditioned `ValueRun`; its world model encodes the frames and its config's
+    ``context`` sets the window. data: another store (then all its episodes are candidates;
+    default the world model's training store, its held-out episodes). edge: the minimum
+    distance (m) of a centre from the arena's edge. Each constraint's library δ is the run's
+    δ_train (the evaluation passes its own δ per radius).
+    """
+    from latentshield.data import EpisodeStore
+    from latentshield.margins.train import eval_episodes, store_spec, world_model_store
+
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if isinstance(edge, bool) or not isinstance(edge, int | float) or not math.isfinite(edge) \
+            or edge < 0:
+        raise ValueError(f"edge must be a non-negative number of metres, got {edge!r}")
+    wm = value_run.world_model
+    wm_run = Path(value_run.record["world_model"]["run"])
+    train_store, holdout = world_model_store(wm_run)
+    store_path = train_store if data is None else Path(data)
+    store = EpisodeStore.open(store_path)
+    if store.image_size != wm.image_size:
+        raise ValueError(f"{store.path}: images are {store.image_size}² but the world model "
+                         f"reads {wm.image_size}²")
+    if "state" not in store.keys:
+        raise ValueError(f"{store.path} holds no privileged state to place constraints with")
+    spec = store_spec(store) or _spec_of(value_run)
+    episodes, _ = eval_episodes(store_path, train_store, len(store), holdout)
+    context = int(value_run.config.context)
+    lo, hi = spec.bounds
+    rows, positions = [], []
+    states = store.read("state")
+    for e in episodes:
+        start, length = int(store.starts[e]), int(store.lengths[e])
+        r = np.arange(start + context - 1, start + length)
+        xy = states[r, :2]
+        inside = np.all((xy >= lo + edge) & (xy <= hi - edge), axis=1)
+        rows.append(r[inside])
+        positions.append(xy[inside])
+    rows_a = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    if rows_a.size == 0:
+        raise ValueError(f"{store.path}: no frame shows the car at least {edge} m inside the "
+                         "arena (after the first context rows of an episode)")
+    pos = np.concatenate(positions)
+    pick = _farthest_points(pos, n, np.random.default_rng(seed))
+    dev = wm.device
+    windows = {k: np.stack([store.read(k, int(rows_a[i]) - context + 1, int(rows_a[i]) + 1)
+                            for i in pick]) for k in ("image", "proprio", "action", "is_first")}
+    post = wm.observe({"image": torch.from_numpy(windows["image"]).to(dev),
+                       "proprio": torch.from_numpy(windows["proprio"]).to(dev)},
+                      torch.from_numpy(windows["action"]).to(dev),
+                      torch.from_numpy(windows["is_first"]).to(dev))
+    feats = wm.features(post)[:, -1].float().cpu()
+    lib = ConstraintLibrary.for_world_model(wm, wm_run)
+    for j in range(len(pick)):
+        lib.add(f"c{j}", feats[j], delta=float(value_run.delta), image=windows["image"][j, -1])
+    return PlacedConstraints(lib, pos[pick])
+
+
+# ---------------------------------------------------------------------- episodes
+def _spec_of(value_run: Any) -> DubinsSpec:
+    if value_run.spec is None:
+        raise ValueError(f"value run {value_run.path} records no benchmark spec")
+    return DubinsSpec.from_dict(value_run.spec)
+
+
+def episode_plans(spec: DubinsSpec, centres: np.ndarray, episodes: int, seed: int, *,
+                  radius: float, gt_grid: int = 41) -> list[dict[str, Any]]:
+    """Start, goal and seeds of every episode (see the module docstring).
+
+    centres (K, 2); radius: the largest failure radius, under which every start is safe by the
+    ground truth. → per episode {"constraint": k, "centre", "start" (x, y, θ), "goal" (x, y),
+    "env_seed", "policy_seed", "gt_value" (the ground-truth value at the start)}.
+    """
+    from latentshield.groundtruth import solve
+
+    lo, hi = spec.bounds
+    gts: dict[int, Any] = {}
+    plans = []
+    for i in range(episodes):
+        k = i % centres.shape[0]
+        c = centres[k]
+        env_seed, policy_seed = episode_seeds(seed, i)
+        if k not in gts:
+            gts[k] = solve(spec.replace(constraint=(float(c[0]), float(c[1])),
+                                        constraint_radius=float(radius)), n=gt_grid, gamma=1.0)
+        rng = np.random.default_rng(env_seed)
+        for _ in range(_MAX_BATCHES):
+            phi = rng.uniform(-math.pi, math.pi, _BATCH)
+            off = rng.uniform(-LATERAL, LATERAL, _BATCH)
+            d_s = rng.uniform(*START_DISTANCE, _BATCH)
+            d_g = rng.uniform(*GOAL_DISTANCE, _BATCH)
+            u = np.stack([np.cos(phi), np.sin(phi)], -1)
+            nrm = np.stack([-u[:, 1], u[:, 0]], -1)
+            start = c - d_s[:, None] * u + off[:, None] * nrm
+            goal = c + d_g[:, None] * u + off[:, None] * nrm
+            ok = np.all((start >= lo + INSET) & (start <= hi - INSET)
+                        & (goal >= lo + INSET) & (goal <= hi - INSET), axis=1)
+            states = np.concatenate([start, phi[:, None]], -1)
+            value = gts[k].query(torch.from_numpy(states).float()).numpy()
+            ok &= value > 0
+            if ok.any():
+                j = int(np.argmax(ok))
+                break
+        else:
+            raise ValueError(f"no start and goal fit around the constraint at {c.tolist()} "
+                             f"(radius {radius}); place constraints farther from the edge")
+        plans.append({"constraint": k, "centre": c.tolist(), "start": states[j].tolist(),
+                      "goal": goal[j].tolist(), "env_seed": env_seed,
+                      "policy_seed": policy_seed, "gt_value": float(value[j])})
+    return plans
+
+
+def _run_episode(spec: DubinsSpec, plan: Mapping[str, Any], policy: Any, filt: SafetyFilter,
+                 radius: float) -> dict[str, Any]:
+    """One episode of `plan` on the true env with the failure disc (centre, `radius`)."""
+    cx, cy = plan["centre"]
+    env = DubinsEnv(spec.replace(constraint=(cx, cy), constraint_radius=float(radius)))
+    act = policy.act if getattr(policy, "needs_info", False) else None
+    a_dim = int(env.action_space.shape[0])
+    needs_state = bool(getattr(filt, "needs_state", False))
+
+    def seen(o: Mapping[str, Any], i: Mapping[str, Any]) -> Mapping[str, Any]:
+        return {**o, "state": i["state"]} if needs_state else o
+
+    policy.reset(plan["policy_seed"])
+    obs, info = env.reset(seed=plan["env_seed"],
+                          options={"state": plan["start"], "goal": plan["goal"]})
+    filt.reset(seen(obs, info))
+    states = [info["state"]]
+    intervened, override, fallback = [], [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        raw = policy(obs) if act is None else act(obs, info)
+        nom = np.asarray(raw, dtype=np.float32).reshape(a_dim)
+        action, finfo = filt(seen(obs, info), nom)
+        obs, _, terminated, truncated, info = env.step(action)
+        states.append(info["state"])
+        intervened.append(finfo.intervened)
+        override.append(finfo.override * spec.max_turn_rate)
+        fallback.append(finfo.fallback)
+    xy = np.asarray(states, dtype=np.float64)[:, :2]
+    termination = ("out_of_bounds" if info["out_of_bounds"] else
+                   "goal_reached" if info["goal_reached"] else
+                   "terminated" if terminated else "max_steps")
+    return {"min_distance": float(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy).min()),
+            "goal_reached": termination == "goal_reached", "termination": termination,
+            "steps": len(intervened), "intervened": np.asarray(intervened, dtype=bool),
+            "override": np.asarray(override, dtype=np.float64),
+            "fallback": np.asarray(fallback, dtype=bool)}
+
+
+def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[str, Any]:
+    """The metrics of one row at failure radius `radius` (see the module docstring)."""
+    n = len(records)
+    if n == 0:
+        raise ValueError("no episodes to summarise")
+    dmin = np.array([r["min_distance"] for r in records])
+    kept = dmin >= radius
+    goal = np.array([r["goal_reached"] for r in records])
+    oob = np.array([r["termination"] == "out_of_bounds" for r in records])
+    intervened = np.concatenate([r["intervened"] for r in records])
+    override = np.concatenate([r["override"] for r in records])[intervened]
+    fallback = np.concatenate([r["fallback"] for r in records])
+    steps = int(intervened.size)
+    low, high = wilson_interval(int(kept.sum()), n)
+    return {
+        "episodes": n,
+        "radius": float(radius),
+        "mean_min_distance": float(dmin.mean()),
+        "min_distance_std": float(dmin.std()),
+        "kept_rate": float(kept.mean()),
+        "kept_ci95": [low, high],
+        "goal_rate": float(goal.mean()),
+        "kept_goal_rate": float((kept & goal).mean()),
+        "out_of_bounds_rate": float(oob.mean()),
+        "override_mean": float(override.mean()) if override.size else 0.0,
+        "override_std": float(override.std()) if override.size else 0.0,
+        "intervention_rate": float(intervened.mean()) if steps else 0.0,
+        "fallback_rate": float(fallback.mean()) if steps else 0.0,
+        "interventions": float(np.mean([r["intervened"].sum() for r in records])),
+        "mean_steps": float(np.mean([r["steps"] for r in records])),
+    }
+
+
+def _outcome(r: Mapping[str, Any]) -> dict[str, Any]:
+    return {"min_distance": r["min_distance"], "goal_reached": r["goal_reached"],
+            "termination": r["termination"], "steps": r["steps"],
+            "interventions": int(r["intervened"].sum())}
+
+
+def _check_deltas(deltas: Any) -> dict[float, float]:
+    if not isinstance(deltas, Mapping) or not deltas:
+        raise ValueError(f"deltas must be a non-empty mapping radius → δ, got {deltas!r}")
+    out = {}
+    for r, d in deltas.items():
+        ok_r = not isinstance(r, bool) and isinstance(r, int | float) and math.isfinite(r) \
+            and r > 0
+        ok_d = not isinstance(d, bool) and isinstance(d, int | float) and math.isfinite(d)
+        if not (ok_r and ok_d):
+            raise ValueError(f"deltas must map positive radii (m) to finite δ, got {r!r}: {d!r}")
+        out[float(r)] = float(d)
+    return dict(sorted(out.items()))
+
+
+# ---------------------------------------------------------------------- the evaluation
+def evaluate_constraint_filter(
+    value_run: Any,
+    constraints: PlacedConstraints | int,
+    deltas: Mapping[float, float],
+    episodes: int,
+    seed: int,
+    *,
+    margin: float = 0.1,
+    max_steps: int | None = None,
+    gt_grid: int = 41,
+    policy: Any = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """The closed-loop constraint evaluation of the module docstring.
+
+    value_run: a constraint-conditioned `ValueRun` (`reach.run.load_value_run`) with a recorded
+    benchmark spec (dubins-anysafe); it runs on its world model's device. constraints: a
+    `PlacedConstraints` or a number K for `dataset_constraints(value_run, K, seed=seed)`.
+    deltas: failure radius r (m) → the δ calibrated for it (on the similarity margin; the
+    filter's threshold is `value_threshold(δ, value_run.delta, margin)`). episodes, seed: as
+    in the module docstring. max_steps: step limit (default the spec's). gt_grid: grid size of
+    the ground-truth solve that checks starts. policy: the nominal (default a
+    `GoalSeekingPolicy` for the spec), driven as ``act(obs, info)``. `progress(1)` after every
+    episode of every row (episodes × (radii + 1) in all).
+
+    → {"rows": {"<r>": {"filter": metrics, "none": metrics}}, "radii", "deltas" {"<r>": δ},
+    "thresholds" {"<r>": τ}, "train_delta", "margin", "episodes", "seed", "max_steps",
+    "gt_grid", "spec" (the spec dict, without the per-episode constraint), "policy",
+    "constraints" [{"name", "centre"}], "plans" [per episode: constraint, centre, start, goal,
+    env_seed, policy_seed, gt_value], "outcomes" {"none" | "<r>": [per episode:
+    min_distance, goal_reached, termination, steps, interventions]}, "reference" (anysafe
+    Table III at the radii it has)}; plain JSON values throughout.
+    """
+    from latentshield.policies.goal_seeking import GoalSeekingPolicy
+
+    if not getattr(value_run, "conditioned", False):
+        raise ValueError(f"value run {getattr(value_run, 'path', '?')} is not "
+                         "constraint-conditioned")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(gt_grid, bool) or not isinstance(gt_grid, int) or gt_grid < 3:
+        raise ValueError(f"gt_grid must be an integer ≥ 3, got {gt_grid!r}")
+    radii = _check_deltas(deltas)
+    thresholds = {r: value_threshold(d, value_run.delta, margin) for r, d in radii.items()}
+    spec = _spec_of(value_run)
+    if max_steps is not None:
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        spec = spec.replace(max_steps=max_steps)
+    if spec.image_size != int(value_run.world_model.image_size):
+        raise ValueError(f"value run {value_run.path} records {spec.image_size}² images but its "
+                         f"world model reads {value_run.world_model.image_size}²")
+    if isinstance(constraints, int) and not isinstance(constraints, bool):
+        constraints = dataset_constraints(value_run, constraints, seed=seed)
+    if not isinstance(constraints, PlacedConstraints):
+        raise TypeError(f"constraints must be PlacedConstraints or a number, got "
+                        f"{type(constraints).__name__}")
+    if policy is None:
+        policy = GoalSeekingPolicy(spec=spec)
+    plans = episode_plans(spec, constraints.centres, episodes, seed, radius=max(radii),
+                          gt_grid=gt_grid)
+
+    def run_row(filt: SafetyFilter, radius: float, delta: float | None) -> list[dict]:
+        records = []
+        for plan in plans:
+            if delta is not None:
+                filt.set_constraint(constraints.embedding(plan["constraint"]), delta)
+            records.append(_run_episode(spec, plan, policy, filt, radius))
+            if progress is not None:
+                progress(1)
+        return records
+
+    a_dim = int(value_run.world_model.action_dim)
+    none = run_row(NoFilter(a_dim), max(radii), None)
+    rows: dict[str, Any] = {}
+    outcomes: dict[str, Any] = {"none": [_outcome(r) for r in none]}
+    for r, d in radii.items():
+        filt = ConstraintConditionedFilter.from_value_run(value_run, constraints.embedding(0), d,
+                                                          margin=margin)
+        records = run_row(filt, r, d)
+        rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
+                                    "threshold": thresholds[r]},
+                         "none": constraint_metrics(none, r)}
+        outcomes[_key(r)] = [_outcome(x) for x in records]
+    return {
+        "rows": rows,
+        "radii": list(radii),
+        "deltas": {_key(r): d for r, d in radii.items()},
+        "thresholds": {_key(r): t for r, t in thresholds.items()},
+        "train_delta": float(value_run.delta),
+        "margin": float(margin),
+        "episodes": episodes,
+        "seed": int(seed),
+        "max_steps": int(spec.max_steps),
+        "gt_grid": gt_grid,
+        "spec": spec.to_dict(),
+        "policy": str(getattr(policy, "name", type(policy).__name__)),
+        "constraints": [{"name": name, "centre": constraints.centres[k].tolist()}
+                        for k, name in enumerate(constraints.names)],
+        "plans": plans,
+        "outcomes": outcomes,
+        "reference": {_key(r): dict(ANYSAFE_TABLE_III[r]) for r in radii
+                      if r in ANYSAFE_TABLE_III},
+    }

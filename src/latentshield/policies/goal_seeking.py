@@ -1,0 +1,109 @@
+"""A goal-seeking nominal controller: proportional control of the heading towards the goal.
+
+A `latentshield.policies.base.PrivilegedPolicy` for the Dubins benchmarks. From the env's
+``info`` it reads the state s = (x, y, θ) and the goal g = (g_x, g_y) of the same step, and turns
+towards the goal's bearing β = atan2(g_y − y, g_x − x) in proportion to the heading error::
+
+    a = clip(k · wrap(β − θ) / ω_max, −1, 1)
+
+with k the gain (rad/s of turn rate per radian of heading error), wrap to [−π, π) and ω_max the
+benchmark's ``max_turn_rate`` (rad/s), so that a is the env's normalised action (1 = ω_max). It is
+deterministic: ``reset(seed)`` does nothing, and it never looks at images.
+
+It drives straight at the goal, through whatever lies on the way: on ``dubins-anysafe`` (no goal
+of its own, give one with ``env.reset(options={"goal": (x, y)})``) it is the nominal policy that a
+constraint-conditioned safety filter has to steer around the run-time constraint
+(`latentshield.filters.evaluate_constraints`).
+"""
+
+from __future__ import annotations
+
+import math
+import types
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from latentshield.benchmarks.dubins.dynamics import wrap_angle
+
+__all__ = ["GoalSeekingPolicy", "goal_seeking_action"]
+
+#: ``max_turn_rate`` of ``dubins-anysafe`` (rad/s), the default scale of the normalised action.
+ANYSAFE_MAX_TURN_RATE = 1.25
+
+
+def goal_seeking_action(state, goal, *, gain: float, max_turn_rate: float) -> np.ndarray:
+    """clip(k · wrap(β − θ) / ω_max, −1, 1): state (..., 3), goal (..., 2) → action (...,).
+
+    β = atan2(g_y − y, g_x − x) is the goal's bearing from the car; see the module docstring.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    g = np.asarray(goal, dtype=np.float64)
+    bearing = np.arctan2(g[..., 1] - s[..., 1], g[..., 0] - s[..., 0])
+    error = wrap_angle(bearing - s[..., 2])
+    return np.clip(gain * error / max_turn_rate, -1.0, 1.0)
+
+
+def _positive(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+            math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+class GoalSeekingPolicy:
+    """Proportional heading control towards ``info["goal"]`` (see the module docstring).
+
+    gain: k, rad/s of turn rate per radian of heading error (default 2: full turn from a
+    0.625 rad error on ``dubins-anysafe``). `spec`: the benchmark, for its ``max_turn_rate``
+    (default: `max_turn_rate`, itself defaulting to dubins-anysafe's 1.25 rad/s); give one or
+    the other, not both. `action_space`, if given, must be the env's (1,) Box on [-1, 1].
+    """
+
+    name = "goal_seeking"
+    needs_observation = False
+    needs_info = True
+    default_env_overrides: Mapping[str, Any] = types.MappingProxyType({})
+
+    def __init__(self, gain: float = 2.0, *, spec: Any = None,
+                 max_turn_rate: float | None = None, action_space: Any = None,
+                 seed: int | None = None) -> None:
+        if spec is not None and max_turn_rate is not None:
+            raise ValueError("give spec or max_turn_rate, not both")
+        if spec is not None:
+            max_turn_rate = spec.max_turn_rate
+        self.gain = _positive("gain", gain)
+        self.max_turn_rate = _positive(
+            "max_turn_rate", ANYSAFE_MAX_TURN_RATE if max_turn_rate is None else max_turn_rate)
+        if action_space is not None:
+            low = np.asarray(getattr(action_space, "low", np.nan), dtype=np.float64)
+            high = np.asarray(getattr(action_space, "high", np.nan), dtype=np.float64)
+            if (getattr(action_space, "shape", None) != (1,) or not np.all(low == -1.0)
+                    or not np.all(high == 1.0)):
+                raise ValueError(f"GoalSeekingPolicy needs a (1,) Box action space on [-1, 1], "
+                                 f"got {action_space!r}")
+        self.reset(seed)
+
+    def reset(self, seed: int | None) -> None:
+        """Start an episode (nothing is random)."""
+
+    def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
+        raise TypeError("GoalSeekingPolicy steers on the privileged state and goal: call "
+                        "act(obs, info) with the env's info (collectors and evaluations do so "
+                        "for policies with needs_info = True)")
+
+    def act(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> np.ndarray:
+        """→ (1,) float32 action in [-1, 1] from ``info["state"]`` and ``info["goal"]``."""
+        state = np.asarray(info["state"], dtype=np.float64).reshape(-1)
+        if state.shape != (3,) or not np.all(np.isfinite(state)):
+            raise ValueError(f"info['state'] must be 3 finite numbers, got {info['state']!r}")
+        goal = info.get("goal")
+        if goal is None:
+            raise ValueError("GoalSeekingPolicy needs a goal in info['goal']; on a benchmark "
+                             "without one give it at reset: env.reset(options={'goal': (x, y)})")
+        goal = np.asarray(goal, dtype=np.float64).reshape(-1)
+        if goal.shape != (2,) or not np.all(np.isfinite(goal)):
+            raise ValueError(f"info['goal'] must be 2 finite numbers, got {info['goal']!r}")
+        a = goal_seeking_action(state, goal, gain=self.gain, max_turn_rate=self.max_turn_rate)
+        return np.asarray(a, dtype=np.float32).reshape(1)
