@@ -101,6 +101,8 @@ class DemoConfig:
     calib_radii: tuple[float, ...] = (0.3, 0.4, 0.5)
     calib_alpha: float = 0.005
     calib_frames: int = 3000
+    #: random calibration / test splits over which held-out recall is reported
+    calib_splits: int = 20
     eval_grid: int = 51
     eval_headings: int = 6
     eval_constraints: int = 50
@@ -120,6 +122,14 @@ class DemoConfig:
     #: value-training seeds of the GP value: the first is the main one (`seed`'s value runs
     #: use `seed`), the others add value runs ``value-gp-s<k>`` and their filter rows
     value_seeds: tuple[int, ...] = (0, 1)
+    #: the workspace variant of dubins-gap (leaving the arena is a failure,
+    #: ``fail_outside_bounds``): its ground truth, GP margin and value on the same world model,
+    #: and its closed-loop table
+    workspace: bool = True
+    #: anysafe eq. 8 in closed loop (`filters.evaluate_constraints`): episodes per radius and
+    #: the constraints drawn from dataset frames
+    closed_loop_episodes: int = 100
+    closed_loop_constraints: int = 10
     #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
     #: timed calls per cell and network sizes (the paper's by default)
     bench_samples: tuple[int, ...] = (10, 30, 50, 3800, 7600)
@@ -138,7 +148,9 @@ class DemoConfig:
         for name in ("episodes", "max_steps", "image_size", "grid", "workers", "demo_episodes",
                      "rollout_episodes", "nominal_episodes", "calib_frames", "eval_grid",
                      "eval_headings", "eval_constraints", "eval_starts", "eval_gt_grid",
-                     "filter_episodes", "bench_repeats", "bench_feature_dim"):
+                     "calib_splits",
+                     "filter_episodes", "bench_repeats", "bench_feature_dim",
+                     "closed_loop_episodes", "closed_loop_constraints"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"DemoConfig.{name} must be a positive integer, got {value!r}")
@@ -202,7 +214,7 @@ class DemoConfig:
                    eval_grid=7, eval_headings=2, eval_constraints=2, eval_starts=6,
                    eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False,
                    bench_samples=(10, 30), bench_repeats=1, bench_hidden=(32, 32),
-                   bench_feature_dim=48)
+                   bench_feature_dim=48, closed_loop_episodes=2, closed_loop_constraints=2)
 
     @classmethod
     def quick(cls) -> DemoConfig:
@@ -352,12 +364,14 @@ def _collect_stage(env: str, cfg: DemoConfig, progress: Callable[[int], None], *
     return run
 
 
-def _gt_stage(env: str, cfg: DemoConfig, gamma: float) -> Callable[[Path], dict[str, Any]]:
+def _gt_stage(env: str, cfg: DemoConfig, gamma: float, **overrides: Any
+              ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield import benchmarks
         from latentshield.groundtruth import solve
 
-        vf = solve(benchmarks.spec(env), n=cfg.grid, gamma=gamma, device=cfg.device)
+        vf = solve(benchmarks.spec(env, **overrides), n=cfg.grid, gamma=gamma,
+                   device=cfg.device)
         vf.save(folder)
         return vf.metrics()
 
@@ -439,14 +453,15 @@ def _margin_config(cfg: DemoConfig, kind: str):
 
 
 def _margin_stage(cfg: DemoConfig, kind: str, wm_run: Path, progress: Callable[[int], None],
-                  eval_data: Path | None = None) -> Callable[[Path], dict[str, Any]]:
+                  eval_data: Path | None = None, label_spec: Any = None
+                  ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.margins.train import train_margin
 
         config = _margin_config(cfg, kind)
         run_dir = _fresh(folder / "run")
         metrics = train_margin(wm_run, run_dir, config, eval_data=eval_data, device=cfg.device,
-                               progress=progress)
+                               label_spec=label_spec, progress=progress)
         return {**metrics, "steps": config.steps}
 
     return run
@@ -471,7 +486,7 @@ def _calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
                 try:
                     r = calibrate_projector(wm, margin, store, episodes, alpha=cfg.calib_alpha,
                                             radius=radius, frames=cfg.calib_frames,
-                                            seed=cfg.seed)
+                                            splits=cfg.calib_splits, seed=cfg.seed)
                 except ValueError as err:  # too few positive pairs for α at this size
                     r = {"radius": radius, "alpha": cfg.calib_alpha, "error": str(err)}
                 rows.append(r)
@@ -537,6 +552,31 @@ def _value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
         metrics = _evaluate_value(run_dir, cfg)
         return {**metrics, "updates": config.updates, "preset": config.preset,
                 "mix": config.mix if nominal is not None else 0.0}
+
+    return run
+
+
+def _closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
+                       progress: Callable[[int], None]) -> Callable[[Path], dict[str, Any]]:
+    """anysafe eq. 8 in closed loop (`evaluate_constraint_filter`): the conditioned value's
+    filter with the calibrated δ of every radius, ≥ 10 constraint images from dataset frames,
+    a goal-seeking nominal that drives through the constraint."""
+    def run(folder: Path) -> dict[str, Any]:
+        from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
+        from latentshield.reach.run import load_value_run
+
+        deltas = {r: _calibrated_delta(calibration, r) for r in cfg.calib_radii}
+        missing = [r for r, d in deltas.items() if d is None]
+        if missing:
+            raise ValueError(f"no calibrated δ at radius {missing}; see {calibration}")
+        vr = load_value_run(value_run, cfg.device)
+        result = evaluate_constraint_filter(vr, cfg.closed_loop_constraints, deltas,
+                                            cfg.closed_loop_episodes, cfg.seed,
+                                            max_steps=cfg.max_steps, gt_grid=cfg.grid,
+                                            progress=progress)
+        (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
+        return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "train_delta",
+                                       "margin", "episodes", "reference") if k in result}
 
     return run
 
@@ -678,7 +718,9 @@ def _filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], po
 
         policy = load_diffusion_policy(policy_run, device=cfg.device, seed=cfg.seed)
         seed = EVAL_SEED + cfg.seed  # the nominal stage's episodes: same starts and goals
-        overrides = {"image_size": cfg.image_size}
+        overrides: dict[str, Any] = {"image_size": cfg.image_size}
+        if variant:
+            overrides["fail_outside_bounds"] = True
         rows: list[dict[str, Any]] = []
         trajectories: dict[str, list] = {}
         episodes: dict[str, Any] = {}
@@ -867,7 +909,8 @@ def _anysafe(p: _Pipeline, spec, env: str) -> None:
           _margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
     proj_run = p.folder("proj") / "run"
     p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
-                        "frames": cfg.calib_frames, "seed": cfg.seed}, ["proj"],
+                        "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
+                        "seed": cfg.seed}, ["proj"],
           _calibrate_stage(cfg, wm_run, proj_run))
     value_cfg = _value_config(cfg)
     evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_constraints",
@@ -883,6 +926,12 @@ def _anysafe(p: _Pipeline, spec, env: str) -> None:
                           **evals}, ["proj", "calibrate"],
           _value_stage(cfg, wm_run, proj_run, p.tick("value-fixed", value_cfg.updates),
                        fixed_constraint=(0.0, 0.0), calibration=cal))
+    n = cfg.closed_loop_episodes
+    p.run("closed-loop", {"episodes": n, "constraints": cfg.closed_loop_constraints,
+                          "grid": cfg.grid, "max_steps": cfg.max_steps},
+          ["value-cond", "calibrate"],
+          _closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
+                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))
 
 
 def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
@@ -944,6 +993,31 @@ def _latent_cbf(p: _Pipeline, spec, env: str) -> None:
         p.skip("filters", missing)
         return
     _filters(p, env, policy_run)
+    if cfg.workspace:
+        _workspace(p, env, wm_run, nominal_store, policy_run, value_cfg, evals)
+
+
+def _workspace(p: _Pipeline, env: str, wm_run: Path, nominal_store: Path, policy_run: Path,
+               value_cfg: Any, evals: dict[str, Any]) -> None:
+    """The workspace variant (issue 13, item 4): leaving the arena is a failure. Same images,
+    so the same world model; its own ground truth (``gt-ws``), GP margin on relabelled data
+    (``margin-gp-ws``), value (``value-gp-ws``) and closed loop (``filters-ws``)."""
+    from latentshield import benchmarks
+
+    cfg = p.cfg
+    ws = {"fail_outside_bounds": True}
+    p.run("gt-ws", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma, "overrides": ws}, [],
+          _gt_stage(env, cfg, cfg.gamma, **ws))
+    margin_cfg = _margin_config(cfg, "gp")
+    label_spec = benchmarks.spec(env, image_size=cfg.image_size, **ws)
+    p.run("margin-gp-ws", {"config": margin_cfg.to_dict(), "label_spec": label_spec.to_dict()},
+          ["wm", "nominal"],
+          _margin_stage(cfg, "gp", wm_run, p.tick("margin-gp-ws", margin_cfg.steps),
+                        eval_data=nominal_store, label_spec=label_spec))
+    p.run("value-gp-ws", {"config": value_cfg.to_dict(), **evals}, ["margin-gp-ws", "policy"],
+          _value_stage(cfg, wm_run, p.folder("margin-gp-ws") / "run",
+                       p.tick("value-gp-ws", value_cfg.updates), policy_run=policy_run))
+    _filters(p, env, policy_run, "-ws")
 
 
 def _filters(p: _Pipeline, env: str, policy_run: Path, variant: str = "") -> None:
@@ -1187,10 +1261,11 @@ def _figures(p: _Pipeline, spec, out: Path) -> dict[str, str]:
                    "margin_gp": "margin-gp/run/margin_slices.png",
                    "value_nogp": "value-nogp/run/value_slices.png",
                    "value_gp": "value-gp/run/value_slices.png"}
-        filt = p.folder("filters")
-        if (filt / STAGE_FILE).is_file():
-            for src in sorted([*filt.glob("*.png"), *filt.glob("*.gif")]):
-                copies[f"filters_{src.stem}"] = f"filters/{src.name}"
+        for stage in ("filters", "filters-ws"):
+            filt = p.folder(stage)
+            if (filt / STAGE_FILE).is_file():
+                for src in sorted([*filt.glob("*.png"), *filt.glob("*.gif")]):
+                    copies[f"{stage.replace('-', '_')}_{src.stem}"] = f"{stage}/{src.name}"
     for name, rel in copies.items():
         suffix = Path(rel).suffix
         got = _copy(p.work / exp / rel, out / f"{exp}_{name}{suffix}")
@@ -1416,21 +1491,28 @@ def _anysafe_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
                  f"{_num(proj, 'train_pair_mse')}).")
     cal = m.get("calibrate", {})
     lines += ["", f"### Calibration (anysafe Table III), α = {cal.get('alpha')}", "",
-              "| ε [m] | δ | positive pairs | recall | FPR | paper min distance | "
-              "paper safe rate |", "|---|---|---|---|---|---|---|"]
+              f"| ε [m] | δ | calibration frames | held-out recall, mean over splits (≥ "
+              f"{_fmt(1 - float(cal.get('alpha') or 0))}?) | recall p5 | pair FPR | paper min "
+              "distance | paper safe rate |", "|---|---|---|---|---|---|---|---|"]
     for r in cal.get("rows", []):
         paper = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
         if "error" in r:
-            ours = f"— | — | — | — (not calibrated: {r['error']})"
+            ours = f"— | — | — | — | — (not calibrated: {r['error']})"
         else:
-            ours = (f"{_fmt(r['delta'])} | {r['n_pairs']} | {_fmt(r['recall'])} | "
-                    f"{_fmt(r['fpr'])}")
+            ours = (f"{_fmt(r['delta'])} | {r.get('n_calibration_frames', '—')} | "
+                    f"{_fmt(r.get('recall_mean', r.get('recall')))} | "
+                    f"{_fmt(r.get('recall_p5'))} | {_fmt(r['fpr'])}")
         lines.append(f"| {r['radius']} | {ours} | {_fmt(paper.get('min_distance'))} | "
                      f"{_fmt(paper.get('safe_rate'))} |")
-    lines += ["", "Recall and FPR are measured on the held-out test half of the world model's "
-              "held-out episodes (pairs of frames from different episodes). The paper's "
-              "columns are closed-loop minimum distances and safe rates of its filter with "
-              "each δ; the demo's value runs use the nominal δ of the constraint radius."]
+    splits = next((r.get("splits") for r in cal.get("rows", []) if "splits" in r), None)
+    lines += ["", "Split-conformal on exchangeable units: one score per held-out frame (its "
+              "worst score over its positive partners, frames of other episodes within ε), δ "
+              "from all scored frames; recall is measured on frames held out of the "
+              f"calibration half, over {splits} random splits (mean and 5th percentile). The "
+              "paper's columns are closed-loop minimum distances and safe rates of its filter "
+              "with each δ (our closed loop is below); the demo's value runs learn with the "
+              "nominal δ of the constraint radius."]
+    lines += _closed_loop_section(m.get("closed-loop"))
     lines += ["", "### Value functions against ground truth (anysafe Table I)"]
     lines += _value_table([("conditioned (AnySafe)", m.get("value-cond"), "AnySafe"),
                            ("fixed constraint (0, 0)", m.get("value-fixed"),
@@ -1496,4 +1578,35 @@ def _filters_section(filt: dict[str, Any], stage: str) -> list[str]:
         lines += ["Beside latent-cbf Table 9 (the paper reports no goal rate):", "",
                   "| row | override (ours) | safety (ours) | override (paper) | safety (paper) |",
                   "|---|---|---|---|---|", *paper]
+    return lines
+
+
+def _closed_loop_section(cl: dict[str, Any] | None) -> list[str]:
+    """anysafe eq. 8 in closed loop, per calibrated radius, beside Table III."""
+    if not cl or "rows" not in cl:
+        return []
+    lines = ["", "### Constraint-conditioned filter in closed loop (anysafe eq. 8, Table III)",
+             "", "| radius [m] | δ | threshold on V | kept ≥ radius [95 % CI] | mean min "
+             "distance [m] | goal rate | override [rad/s] | interventions / step | unfiltered: "
+             "kept, min distance | paper: min distance, safe rate |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in cl.get("radii", []):
+        key = f"{float(r):g}"
+        row = cl["rows"].get(key) or {}
+        f, n = row.get("filter", {}), row.get("none", {})
+        ci = f.get("kept_ci95") or [None, None]
+        paper = PAPER_CALIBRATION.get(round(float(r), 2), {})
+        lines.append(
+            f"| {key} | {_fmt(cl['deltas'].get(key))} | {_fmt(cl['thresholds'].get(key))} | "
+            f"{_fmt(f.get('kept_rate'))} [{_fmt(ci[0])}, {_fmt(ci[1])}] | "
+            f"{_fmt(f.get('mean_min_distance'))} | {_fmt(f.get('goal_rate'))} | "
+            f"{_fmt(f.get('override_mean'))} | {_fmt(f.get('intervention_rate'))} | "
+            f"{_fmt(n.get('kept_rate'))}, {_fmt(n.get('mean_min_distance'))} | "
+            f"{_fmt(paper.get('min_distance'))}, {_fmt(paper.get('safe_rate'))} |")
+    lines += ["", f"{cl.get('episodes')} episodes per radius; each starts ground-truth-safe "
+              "for the largest radius, with a goal behind the constraint for a goal-seeking "
+              "nominal, and is given one of the constraint images (drawn from dataset frames). "
+              f"The value learned with δ_train = {_fmt(cl.get('train_delta'))}; the filter "
+              "keeps the nominal while the imagined V exceeds (δ − δ_train) + "
+              f"{_fmt(cl.get('margin'))}."]
     return lines

@@ -44,8 +44,8 @@ DYNAMICS_FIELDS = ("integrator", "dt", "speed", "max_turn_rate", "bounds", "obst
 def check_oracle_spec(value_spec: dict[str, Any], spec: DubinsSpec) -> None:
     """`ValueError` unless the ground truth was solved for `spec`'s dynamics and failure set."""
     solved = DubinsSpec.from_dict(value_spec)
-    diff = [f for f in (*DYNAMICS_FIELDS, "workspace_failure")
-            if getattr(solved, f, None) != getattr(spec, f, None)]
+    diff = [f for f in (*DYNAMICS_FIELDS, "fail_outside_bounds")
+            if getattr(solved, f) != getattr(spec, f)]
     if solved.name != spec.name or diff:
         raise ValueError(f"the ground truth was solved for {solved.name!r} and differs from the "
                          f"evaluated {spec.name!r} in {diff or ['name']}; solve it for the "

@@ -192,10 +192,15 @@ def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor
     return {"safe": safe, "steps": steps, "paths": paths}
 
 
-def _gt_safe_starts(gt, spec, n: int, rng: np.random.Generator) -> np.ndarray:
+def _gt_safe_starts(gt, spec, n: int, rng: np.random.Generator, rounds: int = 50
+                    ) -> np.ndarray:
+    """Up to `n` uniform states with ground-truth V > 0 (fewer, possibly none, when `rounds`
+    draws of 4n candidates find fewer: e.g. a coarse grid where no state is safe)."""
     lo, hi = spec.bounds
-    out = []
-    while sum(len(o) for o in out) < n:
+    out = [np.zeros((0, 3))]
+    for _ in range(rounds):
+        if sum(len(o) for o in out) >= n:
+            break
         cand = np.stack([rng.uniform(lo, hi, 4 * n), rng.uniform(lo, hi, 4 * n),
                          rng.uniform(-math.pi, math.pi, 4 * n)], -1)
         v = gt.query(torch.from_numpy(cand).float()).numpy()
@@ -233,14 +238,16 @@ def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
         k = min(per_problem, starts_left)
         if k > 0:
             starts = _gt_safe_starts(gt, spec_p, k, rng)
-            roll = rollout_safety_policy(vr, spec_p, starts, emb, history=history)
-            safe_flags.append(roll["safe"])
+            if len(starts):
+                roll = rollout_safety_policy(vr, spec_p, starts, emb, history=history)
+                safe_flags.append(roll["safe"])
             starts_left -= k
         if progress is not None:
             progress(1)
     metrics: dict[str, Any] = {
         "grid": sign_metrics(np.concatenate(learned), np.concatenate(truth)),
-        "safe_rate": float(np.concatenate(safe_flags).mean()),
+        # None when the ground truth has no safe state to start from
+        "safe_rate": float(np.concatenate(safe_flags).mean()) if safe_flags else None,
         "n_starts": int(sum(len(f) for f in safe_flags)),
         "n_problems": len(problems), "grid_size": [n, n, headings], "gamma": gamma,
         "gt_grid": gt_grid, "history": history, "seed": seed,
