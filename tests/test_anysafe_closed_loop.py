@@ -257,3 +257,33 @@ def test_evaluate_constraint_filter_refuses_bad_inputs(conditioned):
         evaluate_constraint_filter(conditioned, 1, {}, **kw)
     with pytest.raises(ValueError, match="episodes"):
         evaluate_constraint_filter(conditioned, 1, {0.5: 0.0}, episodes=0, seed=0)
+
+
+def test_cli_eval_filter_conditioned_value(conditioned, tmp_path):
+    """``eval-filter`` on a conditioned value runs the eq. 8 closed loop per radius."""
+    import json
+
+    from click.testing import CliRunner
+
+    from latentshield.commands.filters import eval_filter_command
+
+    cal = tmp_path / "cal"
+    cal.mkdir()
+    (cal / "metrics.json").write_text(json.dumps({"radius": 0.5, "delta": -0.8}))
+    out = tmp_path / "loop"
+    res = CliRunner().invoke(eval_filter_command, [
+        "--env", "dubins-anysafe", "--value", str(conditioned.path), "--calibration", str(cal),
+        "--deltas", "0.3:-0.9", "--constraints", "2", "--episodes", "2", "--max-steps", "10",
+        "--oracle-grid", "21", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["deltas"] == {"0.3": -0.9, "0.5": -0.8}
+    assert set(metrics["rows"]) == {"0.3", "0.5"}
+    assert 0.0 <= metrics["rows"]["0.5"]["filter"]["kept_rate"] <= 1.0
+    for bad, message in ((["--deltas", "0.3"], "radius:δ pairs"),
+                         ([], "needs the calibrated δ"),
+                         (["--deltas", "0.3:-0.9", "--oracle"], "fixed-constraint")):
+        res = CliRunner().invoke(eval_filter_command, [
+            "--env", "dubins-anysafe", "--value", str(conditioned.path), "--out",
+            str(tmp_path / "bad"), *bad])
+        assert res.exit_code != 0 and message in res.output, res.output

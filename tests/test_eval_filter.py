@@ -474,3 +474,32 @@ def test_cli_bench_filter(tmp_path):
         assert r["median_ms"] <= r["p95_ms"] and math.isfinite(r["median_ms"])
     bad = CliRunner().invoke(bench_filter_command, ["--samples", "0", "--out", str(out)])
     assert bad.exit_code != 0 and "positive integers" in bad.output
+
+
+def test_cli_eval_filter_oracle_rows_and_table(value_dir, tmp_path):
+    out = tmp_path / "eval"
+    res = CliRunner().invoke(eval_filter_command, [
+        "--value", str(value_dir), "--policy", "mppi", "--filters", "none,lr,cbf",
+        "--alphas", "0.8", "--eps", "0.1", "--episodes", "2", "--seed", "0", "--max-steps",
+        "8", "--oracle", "--oracle-grid", "21", "--no-gif", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["filters"]) == {"none", "lr", "cbf_a0.8", "oracle_lr_eps0.1",
+                                       "oracle_cbf_a0.8_eps0.1", "oracle_lr_eps0.05",
+                                       "oracle_cbf_a0.8_eps0.05"}
+    assert metrics["oracle"] == {"eps": [0.1, 0.05], "grid": 21, "gamma": 0.9999,
+                                 "eps_units": "metres"}
+    lr = metrics["filters"]["lr"]
+    assert lr["oracle_row"] == "oracle_lr_eps0.1"
+    sg = metrics["filters"]["oracle_lr_eps0.1"]["safe_goal_rate"]
+    assert lr["oracle_ratio"] == (lr["safe_goal_rate"] / sg if sg else None)
+    table = (out / "table.md").read_text().splitlines()
+    assert len(table) == 2 + 7 and table[2].startswith("| none | — |")
+    assert table[5].startswith("| oracle_lr_eps0.1 | 0.1 |")
+    for bad, message in ((["--oracle-eps", "0.1"], "needs --oracle"),
+                         (["--oracle", "--filters", "none"], "besides none"),
+                         (["--oracle", "--oracle-eps", "x"], "comma-separated numbers")):
+        res = CliRunner().invoke(eval_filter_command, ["--value", str(value_dir), "--out",
+                                                       str(tmp_path / "bad"), *bad])
+        assert res.exit_code != 0 and message in res.output, res.output
+        assert not (tmp_path / "bad").exists()

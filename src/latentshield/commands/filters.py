@@ -126,13 +126,31 @@ def _gif_row(names: list[str]) -> str:
 @click.option("--oracle-eps", "oracle_eps_list", default=None,
               help="Comma-separated ε (metres) of the oracle rows [default: --eps and 0.05].")
 @click.option("--oracle-grid", type=click.IntRange(min=5), default=61, show_default=True,
-              help="Grid points per axis of the oracle's ground-truth solve.")
+              help="Grid points per axis of the oracle's ground-truth solve (and, for a "
+                   "conditioned value, of the solve that checks the starts).")
+@click.option("--calibration", "calibrations", multiple=True,
+              type=click.Path(exists=True, path_type=Path),
+              help="Conditioned value (dubins-anysafe): a `calibrate` output folder (or its "
+                   "metrics.json, or the demo's calibrate folder); repeat for each radius.")
+@click.option("--deltas", "delta_list", default=None,
+              help="Conditioned value: radius:δ pairs, e.g. 0.3:-0.90,0.4:-0.85,0.5:-0.77.")
+@click.option("--constraints", "n_constraints", type=click.IntRange(min=1), default=10,
+              show_default=True,
+              help="Conditioned value: constraint images drawn from dataset frames.")
+@click.option("--margin", "cc_margin", type=float, default=0.1, show_default=True,
+              help="Conditioned value: the run-time addition to δ of anysafe eq. 8.")
 def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_list: str,
                         alpha_list: str, eps: float, episodes: int, seed: int,
                         max_steps: int | None, ood: bool, precision: str, device: str,
                         out: Path, gif: bool, oracle: bool, oracle_eps_list: str | None,
-                        oracle_grid: int) -> None:
+                        oracle_grid: int, calibrations: tuple[Path, ...],
+                        delta_list: str | None, n_constraints: int, cc_margin: float) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
+
+    A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
+    filter instead: per calibrated radius (--calibration / --deltas), episodes from
+    ground-truth-safe starts with a goal behind the constraint, a goal-seeking nominal and one
+    of --constraints dataset images per episode (`filters.evaluate_constraints`).
 
     Writes OUT/metrics.json (every row's metrics, task success first), OUT/table.md (the
     closed-loop table; each latent row's ratio to its oracle row with --oracle),
@@ -176,6 +194,16 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     if trained_on is not None and trained_on != env_name:
         raise click.BadParameter(f"the value run {str(value_path)!r} was trained on "
                                  f"{trained_on!r}, not {env_name!r}", param_hint="--env")
+    if record.get("conditioned"):
+        if oracle:
+            raise click.BadParameter("oracle rows exist for fixed-constraint values only",
+                                     param_hint="--oracle")
+        _eval_constraint_filter(value_path, _deltas(calibrations, delta_list), episodes, seed,
+                                max_steps, device, out, n_constraints, cc_margin, oracle_grid)
+        return
+    if calibrations or delta_list is not None:
+        raise click.BadParameter(f"the value run {str(value_path)!r} is not "
+                                 "constraint-conditioned", param_hint="--calibration/--deltas")
 
     from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
     from latentshield.filters.evaluate import evaluate_filters, standard_filters
@@ -241,6 +269,71 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
             "intervention_rate", "min_margin_mean", "oracle_ratio", "latency_ms")
     summary = {name: {k: m[k] for k in keys if k in m} for name, m in filters.items()}
     _echo_json({"out": str(out), "files": files, "filters": summary})
+
+
+def _deltas(calibrations: tuple[Path, ...], text: str | None) -> dict[float, float]:
+    """radius → δ from `calibrate` outputs and/or ``r:δ`` pairs (later ones win)."""
+    out: dict[float, float] = {}
+    for path in calibrations:
+        folder = path if path.is_dir() else path.parent
+        demo, single = folder / "calibration.json", folder / "metrics.json"
+        source = path if path.is_file() else (demo if demo.is_file() else single)
+        try:
+            data = json.loads(source.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise click.BadParameter(f"{source}: not a calibration ({err})",
+                                     param_hint="--calibration") from None
+        rows = data.get("rows", [data]) if isinstance(data, dict) else []
+        found = [(float(r["radius"]), float(r["delta"])) for r in rows
+                 if isinstance(r, dict) and "radius" in r and "delta" in r]
+        if not found:
+            raise click.BadParameter(f"{source} holds no calibrated radius and δ",
+                                     param_hint="--calibration")
+        out.update(found)
+    for part in _split(text or ""):
+        try:
+            r, d = (float(v) for v in part.split(":"))
+        except ValueError:
+            raise click.BadParameter(f"expected radius:δ pairs, got {part!r}",
+                                     param_hint="--deltas") from None
+        if not (math.isfinite(r) and r > 0 and math.isfinite(d)):
+            raise click.BadParameter(f"radius must be > 0 and δ finite, got {part!r}",
+                                     param_hint="--deltas")
+        out[r] = d
+    if not out:
+        raise click.BadParameter("a conditioned value run needs the calibrated δ of each "
+                                 "radius", param_hint="--calibration/--deltas")
+    return dict(sorted(out.items()))
+
+
+def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episodes: int,
+                            seed: int, max_steps: int | None, device: str, out: Path,
+                            n_constraints: int, margin: float, grid: int) -> None:
+    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
+    from latentshield.reach.run import load_value_run
+
+    if not math.isfinite(margin):
+        raise click.BadParameter(f"must be finite, got {margin}", param_hint="--margin")
+    try:
+        run = load_value_run(value_path, device)
+        with progress_bar(episodes * (len(deltas) + 1), "eval-filter", "episode") as bar:
+            result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
+                                                margin=margin, max_steps=max_steps,
+                                                gt_grid=grid, progress=bar)
+    except _errors() as err:
+        raise click.ClickException(_message(err)) from None
+    out.mkdir(parents=True, exist_ok=True)
+    result = {**result, "value_run": str(value_path)}
+    (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))
+    keys = ("kept_rate", "kept_ci95", "mean_min_distance", "goal_rate", "override_mean",
+            "intervention_rate")
+    summary = {r: {"filter": {k: row["filter"].get(k) for k in keys},
+                   "none": {k: row["none"].get(k) for k in keys}}
+               for r, row in result["rows"].items()}
+    _echo_json({"out": str(out), "files": {"metrics": str(out / "metrics.json")},
+                "deltas": result["deltas"], "thresholds": result["thresholds"],
+                "rows": summary})
 
 
 @click.command("bench-filter")
