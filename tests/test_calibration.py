@@ -105,3 +105,32 @@ def test_bad_input_raises_clear_errors():
         split_conformal(scores, 0.1, calibration_fraction=1.0)
     with pytest.raises(ValueError, match="finite"):
         split_conformal([1.0, float("nan"), 2.0], 0.1)
+
+
+def test_confidence_rank_by_hand():
+    # n = 100, α = 0.05: the plain rank is ⌈0.95 · 101⌉ = 96. With confidence 0.9 it is the
+    # smallest k with P(Bin(100, 0.95) ≥ k) ≤ 0.1: P(≥ 99) = 0.0371, P(≥ 98) = 0.1183.
+    from latentshield.margins.calibration import binomial_upper_tail, conformal_rank
+
+    assert conformal_rank(100, 0.05) == 96
+    assert binomial_upper_tail(100, 0.95, 99) == pytest.approx(0.03708, abs=1e-4)
+    assert binomial_upper_tail(100, 0.95, 98) == pytest.approx(0.11826, abs=1e-4)
+    assert conformal_rank(100, 0.05, confidence=0.9) == 99
+    assert binomial_upper_tail(10, 0.5, 0) == 1.0 and binomial_upper_tail(10, 0.5, 11) == 0.0
+    with pytest.raises(ValueError, match="confidence"):
+        conformal_rank(100, 0.05, confidence=1.0)
+    with pytest.raises(ValueError, match="too small"):
+        conformal_rank(100, 0.05, confidence=0.99999)
+
+
+def test_confidence_keeps_the_promise_per_split():
+    # i.i.d. scores: with confidence 0.9 about 90 % of the splits reach 1 − α or more, and the
+    # mean is above 1 − α by a margin (the plain rank's mean sits at 1 − α).
+    from latentshield.margins.calibration import split_conformal
+
+    scores = np.random.default_rng(3).normal(size=4000)
+    plain = split_conformal(scores, 0.05, splits=40, seed=1)
+    sure = split_conformal(scores, 0.05, splits=40, seed=1, confidence=0.9)
+    assert sure.rank > plain.rank and sure.delta >= plain.delta
+    assert sure.recall_mean > plain.recall_mean
+    assert (sure.recalls >= 0.95).mean() >= 0.75

@@ -103,6 +103,8 @@ class DemoConfig:
     calib_frames: int = 3000
     #: random calibration / test splits over which held-out recall is reported
     calib_splits: int = 20
+    #: probability that a calibrated δ's recall is ≥ 1 − α (`conformal_rank`)
+    calib_confidence: float = 0.9
     eval_grid: int = 51
     eval_headings: int = 6
     eval_constraints: int = 50
@@ -193,6 +195,9 @@ class DemoConfig:
                 self.filter_eps, int | float) or not math.isfinite(self.filter_eps)):
             raise ValueError(f"DemoConfig.filter_eps must be None (from data) or a finite "
                              f"number, got {self.filter_eps!r}")
+        if not 0 < self.calib_confidence < 1:
+            raise ValueError(f"DemoConfig.calib_confidence must be in (0, 1), got "
+                             f"{self.calib_confidence!r}")
         if not 0 <= self.filter_eps_quantile <= 1:
             raise ValueError(f"DemoConfig.filter_eps_quantile must be in [0, 1], got "
                              f"{self.filter_eps_quantile!r}")
@@ -486,7 +491,8 @@ def _calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
                 try:
                     r = calibrate_projector(wm, margin, store, episodes, alpha=cfg.calib_alpha,
                                             radius=radius, frames=cfg.calib_frames,
-                                            splits=cfg.calib_splits, seed=cfg.seed)
+                                            splits=cfg.calib_splits,
+                                            confidence=cfg.calib_confidence, seed=cfg.seed)
                 except ValueError as err:  # too few positive pairs for α at this size
                     r = {"radius": radius, "alpha": cfg.calib_alpha, "error": str(err)}
                 rows.append(r)
@@ -910,6 +916,7 @@ def _anysafe(p: _Pipeline, spec, env: str) -> None:
     proj_run = p.folder("proj") / "run"
     p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
                         "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
+                        "confidence": cfg.calib_confidence,
                         "seed": cfg.seed}, ["proj"],
           _calibrate_stage(cfg, wm_run, proj_run))
     value_cfg = _value_config(cfg)
@@ -918,12 +925,14 @@ def _anysafe(p: _Pipeline, spec, env: str) -> None:
     # The similarity margin's δ: the nominal one, or the calibrated one at the constraint radius.
     cal = p.folder("calibrate") if cfg.value_delta == "calibrated" else None
     evals["value_delta"] = cfg.value_delta
+    # the value stages read the calibration only with value_delta "calibrated"
+    value_up = ["proj", "calibrate"] if cal is not None else ["proj"]
     p.run("value-cond", {"config": value_cfg.to_dict(), "conditioned": True, **evals},
-          ["proj", "calibrate"],
+          value_up,
           _value_stage(cfg, wm_run, proj_run, p.tick("value-cond", value_cfg.updates),
                        conditioned=True, calibration=cal))
     p.run("value-fixed", {"config": value_cfg.to_dict(), "fixed_constraint": [0.0, 0.0],
-                          **evals}, ["proj", "calibrate"],
+                          **evals}, value_up,
           _value_stage(cfg, wm_run, proj_run, p.tick("value-fixed", value_cfg.updates),
                        fixed_constraint=(0.0, 0.0), calibration=cal))
     n = cfg.closed_loop_episodes

@@ -109,14 +109,19 @@ def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps:
 @click.option("--frames", type=click.IntRange(min=2), default=3000, show_default=True,
               help="Frames per half of a calibration/test split (a pool of 2 × FRAMES "
                    "held-out frames).")
+@click.option("--confidence", type=click.FloatRange(0, 1, min_open=True, max_open=True),
+              default=0.9, show_default=True,
+              help="Probability that the recall of the calibrated δ is ≥ 1 − α (training-"
+                   "conditional rank); 1 − α then holds for this calibration, not only on "
+                   "average.")
 @click.option("--splits", type=click.IntRange(min=1), default=20, show_default=True,
               help="Random calibration/test splits of the frames over which the held-out "
                    "recall (mean, 5th percentile) is measured.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
 def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: float, out: Path,
-                      data: Path | None, frames: int, splits: int, seed: int,
-                      device: str) -> None:
+                      data: Path | None, frames: int, confidence: float, splits: int,
+                      seed: int, device: str) -> None:
     """Conformally calibrate a projector's threshold δ on held-out frames.
 
     One score per frame (its least similar positive partner), so a held-out frame has all its
@@ -144,7 +149,7 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
         with progress_bar(int(episodes.size), "calibrate: encode", "episode") as bar:
             result = calibrate_projector(wm, margin, store, episodes, alpha=alpha, radius=radius,
                                          frames=frames, splits=splits, seed=seed,
-                                         progress=bar)
+                                         confidence=confidence, progress=bar)
     except _errors() as err:
         raise click.ClickException(_message(err)) from None
     result |= {"store": str(Path(path).resolve()), "episodes": which,

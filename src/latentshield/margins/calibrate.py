@@ -15,8 +15,12 @@ split of the scored frames makes them exchangeable, and
 
     δ = S₍ₖ₎,  k = ⌈(1 − α)(N + 1)⌉  over all N scored frames (`calibration.split_conformal`)
 
-is the δ returned for use. Its promise, P(S_test ≤ δ) ≥ 1 − α, is checked on `splits` random
-half/half splits of the scored frames: each split calibrates δ_s on one half and measures on the
+is the δ returned for use. With `confidence` c (default 0.9) k is raised to the smallest rank
+whose recall is ≥ 1 − α with probability ≥ c over the calibration draw (`conformal_rank`): the
+plain rank promises 1 − α only on average, and a mean over 20 splits then falls below it about
+half of the time (the demo's 0.5 m row: 0.9945 against 0.995 with c = None).
+
+Its promise, P(S_test ≤ δ) ≥ 1 − α, is checked on `splits` random half/half splits of the scored frames: each split calibrates δ_s on one half and measures on the
 other the frame recall (mean and 5th percentile over splits reported), and, over pairs of two
 test frames, the pair-level recall, false-positive rate and precision (means over splits).
 
@@ -86,13 +90,15 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> float:
 
 def calibrate_projector(wm, margin: SimilarityMargin, store, episodes, *, alpha: float,
                         radius: float, frames: int = 3000, splits: int = 20, seed: int = 0,
+                        confidence: float | None = 0.9,
                         progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """δ with a per-frame recall guarantee for `margin` from the labelled `episodes` of `store`.
 
     Draws a pool of up to 2 · `frames` frames (so `frames` per half of a split), scores each
     frame with a positive partner once (module docstring) and returns
 
-    * "delta": δ on all N scored frames (use this), "conformal_rank": its k among N;
+    * "delta": δ on all N scored frames (use this), "conformal_rank": its k among N,
+      "confidence": c (None: the plain rank);
     * "unit": "frame", "splits", "n_frames" (pool), "n_units" (= N), "n_calibration_frames" /
       "n_test_frames" (units per half of a split);
     * "recall" = "recall_mean", "recall_p5": mean and 5th percentile over the splits of the
@@ -137,12 +143,14 @@ def calibrate_projector(wm, margin: SimilarityMargin, store, episodes, *, alpha:
                          f"lie within radius {radius} among {rows.size} frames of "
                          f"{episodes.size} episodes; use more data or a larger radius")
     sc: SplitConformal = split_conformal(scores[units], alpha, splits=splits,
-                                         seed=int(split_seed.generate_state(1)[0]))
+                                         seed=int(split_seed.generate_state(1)[0]),
+                                         confidence=confidence)
     counts = np.stack([  # (S, 4) over the pairs of two test frames of each split
         _pair_counts(z[torch.from_numpy(test)], positions[test], episode[test], radius, d)
         for test, d in zip((units[~cal] for cal in sc.calibration), sc.deltas, strict=True)])
     tp, n_pos_test, fp, n_neg_test = counts.T
     return {
+        "confidence": confidence,
         "delta": sc.delta,
         "alpha": float(alpha),
         "radius": float(radius),

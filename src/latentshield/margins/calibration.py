@@ -44,19 +44,45 @@ def _as_1d(values: Any, what: str) -> np.ndarray:
     return arr
 
 
-def conformal_rank(n: int, alpha: float) -> int:
-    """k = ⌈(1 − α)(N + 1)⌉, the 1-based rank of the conformal quantile among N scores.
+def binomial_upper_tail(n: int, p: float, k: int) -> float:
+    """P(Binomial(n, p) ≥ k), summed in log space (exact for the sizes used here)."""
+    if k <= 0:
+        return 1.0
+    if k > n:
+        return 0.0
+    i = np.arange(k, n + 1, dtype=np.float64)
+    log_pmf = (math.lgamma(n + 1) - np.array([math.lgamma(v + 1) for v in i])
+               - np.array([math.lgamma(n - v + 1) for v in i])
+               + i * math.log(p) + (n - i) * math.log1p(-p))
+    top = log_pmf.max()
+    return float(min(1.0, math.exp(top) * np.exp(log_pmf - top).sum()))
 
-    Raises ValueError when k > N (N < (1 − α)/α): with so few scores no finite threshold has the
-    guarantee, and the error says how many are needed.
+
+def conformal_rank(n: int, alpha: float, confidence: float | None = None) -> int:
+    """The 1-based rank k of the conformal quantile among N scores.
+
+    ``confidence`` None: k = ⌈(1 − α)(N + 1)⌉, recall ≥ 1 − α *in expectation* over the
+    calibration draw. ``confidence`` c ∈ (0, 1): the smallest k whose recall is ≥ 1 − α with
+    probability ≥ c over the calibration draw (training-conditional, Vovk 2012): for distinct
+    exchangeable scores the recall of the k-th smallest is Beta(k, N + 1 − k), and
+    P(Beta(k, N + 1 − k) < 1 − α) = P(Binomial(N, 1 − α) ≥ k) ≤ 1 − c.
+
+    Raises ValueError when k > N (too few scores for α and the confidence): no finite threshold
+    has the guarantee, and the error says how many scores are needed for α alone.
     """
     if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
+    if confidence is not None and (isinstance(confidence, bool) or not isinstance(
+            confidence, int | float) or not 0 < confidence < 1):
+        raise ValueError(f"confidence must be None or in (0, 1), got {confidence!r}")
     if n < 1:
         raise ValueError("no calibration scores: conformal calibration needs at least one "
                          "(positive) calibration pair")
     # round() absorbs binary floating-point error, e.g. (1 − 0.1)·10 = 9.000000000000002.
     k = math.ceil(round((1.0 - alpha) * (n + 1), 9))
+    if confidence is not None and k <= n:
+        while k <= n and binomial_upper_tail(n, 1.0 - alpha, k) > 1.0 - confidence:
+            k += 1
     if k > n:
         need = math.ceil(round((1.0 - alpha) / alpha, 9))
         raise ValueError(f"alpha = {alpha} is too small for {n} calibration scores: the "
@@ -65,7 +91,7 @@ def conformal_rank(n: int, alpha: float) -> int:
     return k
 
 
-def conformal_threshold(scores: Any, alpha: float) -> float:
+def conformal_threshold(scores: Any, alpha: float, confidence: float | None = None) -> float:
     """Split-conformal threshold δ: the ⌈(1 − α)(N + 1)⌉-th smallest of N scores (N,).
 
     Guarantee: if the N calibration scores and a test score S are exchangeable, then
@@ -74,7 +100,7 @@ def conformal_threshold(scores: Any, alpha: float) -> float:
     (⌈(1 − α)(N + 1)⌉ > N) raises ValueError, as does an empty or non-finite score list.
     """
     arr = _as_1d(scores, "scores")
-    k = conformal_rank(arr.size, alpha)
+    k = conformal_rank(arr.size, alpha, confidence)
     return float(np.partition(arr, k - 1)[k - 1])
 
 
@@ -202,13 +228,15 @@ class SplitConformal:
 
 
 def split_conformal(scores: Any, alpha: float, *, splits: int = 20, seed: int = 0,
-                    calibration_fraction: float = 0.5) -> SplitConformal:
+                    calibration_fraction: float = 0.5,
+                    confidence: float | None = None) -> SplitConformal:
     """δ on all scores (N,) and the held-out recall of split conformal over `splits` splits.
 
     Each split draws a uniformly random ⌊N · calibration_fraction⌋ of the scores (one per unit,
     e.g. `frame_scores`) for calibration, takes δ_s = `conformal_threshold` of them and reports
     the fraction of the other scores ≤ δ_s. For exchangeable units the mean over splits is
-    ≥ 1 − α in expectation. The returned δ uses all N scores (the most data, the same
+    ≥ 1 − α in expectation; with `confidence` c (`conformal_rank`) each split's recall is
+    ≥ 1 − α with probability ≥ c. The returned δ uses all N scores (the most data, the same
     guarantee for a new exchangeable unit). Deterministic in `seed`. Raises ValueError for α
     outside (0, 1), splits < 1, fewer than two scores, an empty half, or α too small for the
     calibration size.
@@ -226,8 +254,9 @@ def split_conformal(scores: Any, alpha: float, *, splits: int = 20, seed: int = 
         raise ValueError(f"too few calibration units: {n} scores leave no calibration or no "
                          f"test unit at calibration_fraction {calibration_fraction}; split "
                          f"conformal needs at least 2 (one to calibrate on, one to test)")
-    conformal_rank(n_cal, alpha)  # α too small for one split's calibration half → ValueError
-    rank = conformal_rank(n, alpha)
+    # α too small for one split's calibration half → ValueError
+    conformal_rank(n_cal, alpha, confidence)
+    rank = conformal_rank(n, alpha, confidence)
     delta = float(np.partition(arr, rank - 1)[rank - 1])
     rng = np.random.default_rng(seed)
     masks = np.zeros((splits, n), dtype=bool)
@@ -236,7 +265,7 @@ def split_conformal(scores: Any, alpha: float, *, splits: int = 20, seed: int = 
     for s in range(splits):
         cal = rng.permutation(n)[:n_cal]
         masks[s, cal] = True
-        deltas[s] = conformal_threshold(arr[cal], alpha)
+        deltas[s] = conformal_threshold(arr[cal], alpha, confidence)
         recalls[s] = float((arr[~masks[s]] <= deltas[s]).mean())
     return SplitConformal(alpha=float(alpha), delta=delta, rank=rank, deltas=deltas,
                           recalls=recalls, calibration=masks, n_calibration=n_cal)
