@@ -20,9 +20,10 @@ whose recall is ≥ 1 − α with probability ≥ c over the calibration draw (`
 plain rank promises 1 − α only on average, and a mean over 20 splits then falls below it about
 half of the time (the demo's 0.5 m row: 0.9945 against 0.995 with c = None).
 
-Its promise, P(S_test ≤ δ) ≥ 1 − α, is checked on `splits` random half/half splits of the
-scored frames: each split calibrates δ_s on one half and measures on the other the frame recall (mean and 5th percentile over splits reported), and, over pairs of two
-test frames, the pair-level recall, false-positive rate and precision (means over splits).
+Its promise, P(S_test ≤ δ) ≥ 1 − α, is checked on `splits` random half/half splits of the scored
+frames: each split calibrates δ_s on one half and measures on the other the frame recall (mean
+and 5th percentile over splits reported), and, over pairs of two test frames, the pair-level
+recall, false-positive rate and precision (means over splits).
 
 The guarantee is conditional on the pool: frames of one episode are correlated, so carrying it
 to new episodes assumes the held-out episodes are representative. anysafe's §V-C writes the
