@@ -503,3 +503,53 @@ def test_cli_eval_filter_oracle_rows_and_table(value_dir, tmp_path):
                                                        str(tmp_path / "bad"), *bad])
         assert res.exit_code != 0 and message in res.output, res.output
         assert not (tmp_path / "bad").exists()
+
+
+# ---------------------------------------------------------------- ε from data
+def test_eps_from_clearances_by_hand():
+    from latentshield.filters.epsilon import eps_from_clearances
+
+    c = [0.4, 0.1, 0.3, 0.2]  # sorted 0.1 0.2 0.3 0.4: the 0.25 quantile is 0.175 (linear)
+    assert eps_from_clearances(c) == pytest.approx(0.175)
+    assert eps_from_clearances(c, quantile=0.5, scale=0.5) == pytest.approx(0.125)
+    assert eps_from_clearances([-0.3, -0.1], floor=0.0) == 0.0  # never an inverted buffer
+    assert eps_from_clearances([-0.3, -0.1], quantile=1.0, floor=None) == pytest.approx(-0.1)
+    for bad, kw in (([], {}), ([0.1, math.nan], {}), ([0.1], {"quantile": 1.5}),
+                    ([0.1], {"scale": 0}), ([0.1], {"floor": math.inf})):
+        with pytest.raises(ValueError):
+            eps_from_clearances(bad, **kw)
+
+
+class _ActionCritic:
+    """Q(f, a) = a: a demonstration's clearance is then its smallest action taken."""
+
+    constraint_dim = 0
+
+    def q(self, features, actions, constraint=None):
+        return actions[:, 0].clone()
+
+
+def test_clearances_use_the_action_taken_at_each_frame(value_run, tmp_path):
+    import dataclasses
+
+    from latentshield.filters.epsilon import clearances, data_eps
+
+    demos = tmp_path / "demos"
+    collect("dubins-gap", "mppi", episodes=6, out=demos, max_steps=40, seed=0,
+            env_overrides={"image_size": 16})  # 4 safe, 2 unsafe, all at the goal
+    run = dataclasses.replace(value_run, critic=_ActionCritic())
+    with EpisodeStore.open(demos) as store:
+        keep = []
+        for i in range(len(store)):
+            ep = store.episode(i, ["action", "failure"])
+            if not ep["failure"].any() and store.metadata(i)["termination"] == "goal_reached":
+                # o_t comes with a_{t-1}: the actions taken are rows 1..T of the episode
+                keep.append((i, float(ep["action"][1:, 0].min())))
+    assert 0 < len(keep) < 6
+    got = clearances(run, demos)
+    assert got["episodes"].tolist() == [i for i, _ in keep]
+    assert got["clearance"] == pytest.approx([c for _, c in keep], abs=1e-6)
+    assert got["n_episodes"] == 6 and got["n_unsafe"] + got["n_no_goal"] + len(keep) == 6
+    found = data_eps(run, demos, quantile=0.0, floor=-1.0)
+    assert found["eps"] == pytest.approx(min(c for _, c in keep), abs=1e-6)
+    assert found["clipped"] is False and found["n_used"] == len(keep)

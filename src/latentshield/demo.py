@@ -676,9 +676,10 @@ def _filter_plan(cfg: DemoConfig, variant: str = "") -> list[dict[str, Any]]:
     Each group: ``tag`` (its label), ``value`` (the value stage), ``names`` and ``alphas`` (the
     `standard_filters` rows) and ``eps`` ("data": `filters.epsilon.data_eps` on the
     demonstrations; or a number). The GP value gets the unfiltered row, least restrictive and
-    the CBF at every α (at the data ε, and at the paper's fixed ε for comparison); the NoGP value
-    and the other GP value seeds least restrictive and the CBF at every α at the data ε. The
-    workspace variant (`variant` "-ws") has the GP value only.
+    the CBF at every α at the data ε, and least restrictive and the CBF at the smallest α at the
+    paper's fixed ε for comparison; the NoGP value and the other GP value seeds least
+    restrictive and the CBF at every α at the data ε. The workspace variant (`variant` "-ws")
+    has the GP value only.
     """
     alphas = list(cfg.filter_alphas)
     eps = "data" if cfg.filter_eps is None else float(cfg.filter_eps)
@@ -689,7 +690,7 @@ def _filter_plan(cfg: DemoConfig, variant: str = "") -> list[dict[str, Any]]:
     for e in cfg.filter_reference_eps:
         if e != eps:
             groups.append({"tag": f"gp@{e:g}", "value": "value-gp", "names": ["lr", "cbf"],
-                           "alphas": alphas, "eps": float(e)})
+                           "alphas": [min(alphas)], "eps": float(e)})
     groups.append({"tag": "nogp", "value": "value-nogp", "names": ["lr", "cbf"],
                    "alphas": alphas, "eps": eps})
     for seed in cfg.value_seeds[1:]:
@@ -698,10 +699,19 @@ def _filter_plan(cfg: DemoConfig, variant: str = "") -> list[dict[str, Any]]:
     return groups
 
 
-def _oracle_eps(latent_eps: Sequence[float], cfg: DemoConfig) -> list[float]:
-    """ε (metres) of the oracle rows: the GP rows' ε (rounded to 0.01 m) and `oracle_eps`."""
-    out = [round(float(e), 2) for e in latent_eps] + [float(e) for e in cfg.oracle_eps]
-    return sorted(dict.fromkeys(e for e in out if e > 0), reverse=True)
+def _oracle_plan(main_eps: float | None, cfg: DemoConfig, variant: str = ""
+                 ) -> list[tuple[float, list[float]]]:
+    """(ε in metres, α) of the oracle rows: every α at the main GP rows' ε (rounded to 0.01 m)
+    and at `oracle_eps`; the smallest α at the reference ε (not for the workspace variant)."""
+    alphas = list(cfg.filter_alphas)
+    plan: dict[float, list[float]] = {}
+    if main_eps is not None and round(main_eps, 2) > 0:
+        plan[round(main_eps, 2)] = alphas
+    for e in cfg.oracle_eps:
+        plan[float(e)] = alphas
+    for e in () if variant else cfg.filter_reference_eps:
+        plan.setdefault(float(e), [min(alphas)])
+    return sorted(plan.items(), reverse=True)
 
 
 def _nearest(eps: float, options: Sequence[float]) -> float:
@@ -732,7 +742,7 @@ def _filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], po
         episodes: dict[str, Any] = {}
         eps_found: dict[str, Any] = {}
         spec = None
-        gp_eps: list[float] = []
+        main_eps: float | None = None
         for group in _filter_plan(cfg, variant):
             tag = group["tag"]
             vr = load_value_run(value_folders[group["value"]] / "run", cfg.device)
@@ -741,8 +751,8 @@ def _filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], po
                 found = data_eps(vr, demos, quantile=cfg.filter_eps_quantile)
                 eps_found[tag] = found
                 eps = found["eps"]
-            if tag.startswith("gp"):
-                gp_eps.append(eps)
+            if tag == "gp":
+                main_eps = float(eps)
             factories = standard_filters(vr, group["names"], alphas=group["alphas"], eps=eps)
             result = evaluate_filters(env, vr, policy, factories, cfg.filter_episodes, seed,
                                       max_steps=cfg.max_steps, progress=progress,
@@ -758,10 +768,13 @@ def _filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], po
         from latentshield.benchmarks.dubins.spec import DubinsSpec
 
         truth = load_gt(gt)
-        oracle_eps = _oracle_eps(gp_eps, cfg)
+        plan = _oracle_plan(main_eps, cfg, variant)
+        oracle_eps = [e for e, _ in plan]
         eval_spec = DubinsSpec.from_dict(spec)
-        factories = oracle_rows(truth, eval_spec, ["lr", "cbf"], alphas=cfg.filter_alphas,
-                                eps_values=oracle_eps)
+        factories: dict[str, Any] = {}
+        for e, alphas in plan:
+            factories.update(oracle_rows(truth, eval_spec, ["lr", "cbf"], alphas=alphas,
+                                         eps_values=(e,)))
         result = evaluate_filters(env, None, policy, factories, cfg.filter_episodes, seed,
                                   max_steps=cfg.max_steps, progress=progress,
                                   env_overrides=_spec_overrides(env, eval_spec))
@@ -777,8 +790,9 @@ def _filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], po
         for r in rows:
             if r["value"] in ("oracle",) or r["name"] == "none":
                 continue
-            twin = by_name.get(("oracle", oracle_row(r["name"], _nearest(r["eps"],
-                                                                         oracle_eps))))
+            has = [e for e in oracle_eps if ("oracle", oracle_row(r["name"], e)) in by_name]
+            twin = by_name.get(("oracle", oracle_row(r["name"], _nearest(r["eps"], has)))) \
+                if has else None
             r["oracle_row"] = None if twin is None else twin["row"]
             r["oracle_ratio"] = (r["safe_goal_rate"] / twin["safe_goal_rate"]
                                  if twin is not None and twin["safe_goal_rate"] else None)
@@ -1037,7 +1051,7 @@ def _filters(p: _Pipeline, env: str, policy_run: Path, variant: str = "") -> Non
     values = sorted({g["value"] for g in plan})
     folders = {v: p.folder(v) for v in values}
     n_latent = sum(len(g["alphas"]) + len(g["names"]) - 1 for g in plan)
-    n_oracle = (1 + len(cfg.filter_alphas)) * (len(cfg.oracle_eps) + 1)
+    n_oracle = sum(1 + len(a) for _, a in _oracle_plan(1.0, cfg, variant))
     params = {"plan": plan, "episodes": cfg.filter_episodes, "max_steps": cfg.max_steps,
               "eps_quantile": cfg.filter_eps_quantile, "oracle_eps": cfg.oracle_eps,
               "alphas": cfg.filter_alphas}
@@ -1561,7 +1575,10 @@ def _filters_section(filt: dict[str, Any], stage: str) -> list[str]:
     lines = [closed_loop_table(filt["rows"]).rstrip("\n"), ""]
     for tag, e in (filt.get("data_eps") or {}).items():
         q = e.get("clearance_quantiles", {})
-        lines.append(f"- `{tag}`: ε = {e['eps']:.3f} from data, the {e['quantile']:g} quantile "
+        clip = (f", clipped at the floor {e['floor']:g} from {e['raw']:.3f}: the value judges "
+                "that many safe demonstrations unsafe") if e.get("clipped") else ""
+        lines.append(f"- `{tag}`: ε = {e['eps']:.3f} from data{clip}, the {e['quantile']:g} "
+                     "quantile "
                      f"of the value's clearance min_t Q(z_t, a_t) over {e['n_used']} safe, "
                      f"goal-reaching MPPI demonstrations (p5 / p50 / p95: "
                      f"{_fmt(q.get('p5'))} / {_fmt(q.get('p50'))} / {_fmt(q.get('p95'))}; "

@@ -15,11 +15,13 @@ would give its own actions::
 A least-restrictive filter with ε ≤ c_e lets demonstration e through unchanged. The filters'
 ε is then a low quantile of the clearances, times a factor::
 
-    ε = scale · quantile_q({c_e}),   q = 0.25, scale = 1 by default
+    ε = max(floor, scale · quantile_q({c_e})),   q = 0.25, scale = 1, floor = 0 by default
 
 so at least 1 − q of the safe demonstrations would pass the least-restrictive test untouched,
 and the buffer has the value's own scale (`data_eps`). Unsafe demonstrations are not used: their
-clearance is what the filter must refuse.
+clearance is what the filter must refuse. A quantile at or below 0 means the value judges that
+many *safe* demonstrations unsafe; ε then stays at the floor (0: no buffer, never an inverted
+one) and the result says it was clipped.
 """
 
 from __future__ import annotations
@@ -35,8 +37,9 @@ __all__ = ["clearances", "data_eps", "eps_from_clearances"]
 
 
 def eps_from_clearances(clearance: Sequence[float] | np.ndarray, *, quantile: float = 0.25,
-                        scale: float = 1.0) -> float:
-    """ε = scale · quantile_q(clearance) (linear interpolation between order statistics)."""
+                        scale: float = 1.0, floor: float | None = 0.0) -> float:
+    """ε = max(floor, scale · quantile_q(clearance)) (linear interpolation between order
+    statistics); `floor` None: no floor."""
     c = np.asarray(clearance, dtype=np.float64).reshape(-1)
     if c.size == 0:
         raise ValueError("no clearances: need at least one safe, goal-reaching demonstration")
@@ -48,7 +51,12 @@ def eps_from_clearances(clearance: Sequence[float] | np.ndarray, *, quantile: fl
     if isinstance(scale, bool) or not isinstance(scale, int | float) or not scale > 0 \
             or not np.isfinite(scale):
         raise ValueError(f"scale must be a positive number, got {scale!r}")
-    return float(scale * np.quantile(c, quantile))
+    raw = float(scale * np.quantile(c, quantile))
+    if floor is None:
+        return raw
+    if isinstance(floor, bool) or not isinstance(floor, int | float) or not np.isfinite(floor):
+        raise ValueError(f"floor must be None or a finite number, got {floor!r}")
+    return max(float(floor), raw)
 
 
 @torch.no_grad()
@@ -109,16 +117,18 @@ def clearances(value_run: Any, store: Any, episodes: Sequence[int] | None = None
 
 
 def data_eps(value_run: Any, store: Any, *, quantile: float = 0.25, scale: float = 1.0,
-             episodes: Sequence[int] | None = None) -> dict[str, Any]:
+             floor: float = 0.0, episodes: Sequence[int] | None = None) -> dict[str, Any]:
     """`clearances` of `store` under `value_run`, then `eps_from_clearances`.
 
-    → {"eps", "quantile", "scale", "clearance_quantiles" (5/25/50/75/95 %), "n_used",
-    "n_unsafe", "n_no_goal"}.
+    → {"eps", "raw" (before the floor), "clipped", "quantile", "scale", "floor",
+    "clearance_quantiles" (5/25/50/75/95 %), "n_used", "n_unsafe", "n_no_goal"}.
     """
     c = clearances(value_run, store, episodes)
-    eps = eps_from_clearances(c["clearance"], quantile=quantile, scale=scale)
+    raw = eps_from_clearances(c["clearance"], quantile=quantile, scale=scale, floor=None)
+    eps = eps_from_clearances(c["clearance"], quantile=quantile, scale=scale, floor=floor)
     qs = np.quantile(c["clearance"], [0.05, 0.25, 0.5, 0.75, 0.95])
-    return {"eps": eps, "quantile": float(quantile), "scale": float(scale),
+    return {"eps": eps, "raw": raw, "clipped": bool(raw < floor), "floor": float(floor),
+            "quantile": float(quantile), "scale": float(scale),
             "clearance_quantiles": {f"p{int(p * 100)}": float(v)
                                     for p, v in zip((0.05, 0.25, 0.5, 0.75, 0.95), qs,
                                                     strict=True)},
