@@ -10,10 +10,11 @@ from latentshield.demo import STAGE_FILE, DemoConfig, cached_stage, resume_attem
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
-ANYSAFE_STAGES = ["collect", "gt", "wm", "proj", "calibrate", "value-cond", "value-fixed"]
+ANYSAFE_STAGES = ["collect", "gt", "wm", "proj", "calibrate", "value-cond", "value-fixed",
+                  "closed-loop"]
 LATENT_CBF_STAGES = ["collect", "gt", "demos", "policy", "rollouts", "merge", "wm", "nominal",
-                     "margin-classifier", "value-nogp", "margin-gp", "value-gp", "bench",
-                     "filters"]
+                     "margin-classifier", "value-nogp", "margin-gp", "value-gp", "value-gp-s1",
+                     "bench", "filters", "gt-ws", "margin-gp-ws", "value-gp-ws", "filters-ws"]
 
 
 def _stages(metrics, exp):
@@ -89,6 +90,12 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
     for r in rows:
         if "delta" in r:
             assert r["n_pairs"] > 0 and 0 <= r["recall"] <= 1 and 0 <= r["fpr"] <= 1
+            assert r["unit"] == "frame" and r["splits"] == tiny.calib_splits
+            assert r["recall_p5"] <= r["recall_mean"] and r["confidence"] == 0.9
+    loop = a["closed-loop"]
+    assert loop["episodes"] == tiny.closed_loop_episodes
+    assert set(loop["rows"]) == {f"{r:g}" for r in tiny.calib_radii if
+                                 any(c.get("radius") == r and "delta" in c for c in rows)}
     _check_value(a["value-cond"])
     assert a["value-cond"]["conditioned"] and a["value-cond"]["n_problems"] == 2
     _check_value(a["value-fixed"])
@@ -110,10 +117,22 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
         _check_value(c[f"value-{tag}"])
         assert c[f"value-{tag}"]["nominal"] != "none"
     names = [row["row"] for row in c["filters"]["rows"]]
-    assert names == ["none", "gp/lr", "gp/cbf_a0.7", "gp/cbf_a0.85", "gp/cbf_a0.95", "nogp/lr",
-                     "nogp/cbf_a0.95"]
+    cbf = ["cbf_a0.7", "cbf_a0.85", "cbf_a0.95"]
+    assert names == ["none", "gp/lr", *(f"gp/{n}" for n in cbf), "gp@0.2/lr",
+                     "gp@0.2/cbf_a0.7", "nogp/lr", *(f"nogp/{n}" for n in cbf), "gp-s1/lr",
+                     *(f"gp-s1/{n}" for n in cbf), *[n for n in names if n.startswith("oracle/")]]
+    oracle = [n for n in names if n.startswith("oracle/")]
+    assert {"oracle/lr@0.2", "oracle/cbf_a0.7@0.2", "oracle/lr@0.05",
+            *(f"oracle/{n}@0.05" for n in cbf)} <= set(oracle)
     for row in c["filters"]["rows"]:
         assert row["episodes"] == tiny.filter_episodes and 0 <= row["safety_rate"] <= 1
+        assert row["safe_goal_ci"][0] <= row["safe_goal_rate"] <= row["safe_goal_ci"][1]
+    by_row = {row["row"]: row for row in c["filters"]["rows"]}
+    assert by_row["gp@0.2/cbf_a0.7"]["oracle_row"] == "oracle/cbf_a0.7@0.2"
+    assert by_row["gp/lr"]["eps"] == c["filters"]["data_eps"]["gp"]["eps"] >= 0.0
+    ws = [row["row"] for row in c["filters-ws"]["rows"]]
+    assert ws[:5] == ["none", "gp/lr", *(f"gp/{n}" for n in cbf)]
+    assert c["value-gp-ws"]["label_spec"]["fail_outside_bounds"] is True
     _check_work(work)
 
     figures = [f for figs in metrics["figures"].values() for f in figs.values()]
@@ -121,6 +140,7 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
                 "latent-cbf_margin_classifier.png", "latent-cbf_margin_gp.png",
                 "latent-cbf_value_gp.png", "latent-cbf_value_nogp.png",
                 "latent-cbf_filters_trajectories.png", "latent-cbf_filters_episode.gif",
+                "latent-cbf_filters_ws_trajectories.png", "latent-cbf_filters_ws_episode.gif",
                 "anysafe_frames.png", "anysafe_gt_value.png", "anysafe_wm_open_loop.png",
                 "anysafe_projector_margin.png", "anysafe_calibration.png",
                 "anysafe_value_cond.png", "anysafe_value_fixed.png"}
@@ -148,15 +168,15 @@ def test_changed_stage_reruns_it_and_everything_downstream_only(tmp_path):
     run_demo(out, work, cfg, ("anysafe",))
     assert not (out / "filter_latency.png").exists()
     # a downstream parameter: the stage that uses it and the stages that read its output (the
-    # value stages use the calibrated δ); a bench JSON adds its figure
+    # closed loop uses the calibrated δ; the values learn with the nominal δ, so they stay
+    # cached); a bench JSON adds its figure
     bench = {"device": "cpu", "threads": 2, "rows": [
         {"kind": "model_free", "critic": "split", "precision": "float32", "samples": n,
          "median_ms": ms, "p95_ms": ms} for n, ms in ((10, 1.0), (3800, 40.0))]}
     (tmp_path / "bench.json").write_text(json.dumps(bench))
     m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1), ("anysafe",),
                  bench=tmp_path / "bench.json")
-    assert {r["stage"] for r in m["stages"] if not r["cached"]} == {
-        "calibrate", "value-cond", "value-fixed"}
+    assert {r["stage"] for r in m["stages"] if not r["cached"]} == {"calibrate", "closed-loop"}
     assert m["anysafe"]["calibrate"]["alpha"] == 0.1
     assert (out / "filter_latency.png").read_bytes()[:8] == PNG
     assert "filter_latency.png" in (out / "report.md").read_text()
@@ -169,7 +189,7 @@ def test_changed_stage_reruns_it_and_everything_downstream_only(tmp_path):
     m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin_steps=30),
                  ("anysafe",))
     assert {r["stage"] for r in m["stages"] if not r["cached"]} == {
-        "proj", "calibrate", "value-cond", "value-fixed"}
+        "proj", "calibrate", "value-cond", "value-fixed", "closed-loop"}
     # a killed stage (no record) re-runs; the stages after it are still valid
     (work / "anysafe" / "value-cond" / STAGE_FILE).unlink()
     m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin_steps=30),
@@ -233,7 +253,13 @@ def test_demo_presets():
         128, 4000, 200, "cuda")
     assert {paper.wm_preset, paper.margin_preset, paper.value_preset, paper.policy_preset} == {
         "paper"}
-    assert DemoConfig.quick().policy_steps == 2000
+    # the quick diffusion policy's own 6,000 steps: 2,000 reached the goal in 48 % of episodes
+    quick = DemoConfig.quick()
+    assert quick.policy_steps is None
+    from latentshield.policies.diffusion import DiffusionPolicyConfig
+
+    assert DiffusionPolicyConfig.quick().steps == 6000
+    assert quick.filter_eps is None and quick.value_seeds == (0, 1) and quick.workspace
     assert DemoConfig.preset_named("paper", device="cpu").device == "cpu"
 
 
@@ -245,6 +271,16 @@ def test_bad_demo_config():
     with pytest.raises(ValueError, match="calib_alpha"):
         DemoConfig("x", episodes=1, max_steps=1, image_size=16, grid=5, gamma=0.9,
                    calib_alpha=0.0)
+    # refused before any training, not in the last stage
+    for bad, match in (({"filter_alphas": (0.7, 1.5)}, r"\(0, 1\]"),
+                       ({"filter_eps": float("nan")}, "filter_eps"),
+                       ({"filter_eps_quantile": 2.0}, "filter_eps_quantile"),
+                       ({"value_seeds": (0, 0)}, "value_seeds"),
+                       ({"oracle_eps": (0.0,)}, "oracle_eps"),
+                       ({"calib_confidence": 1.0}, "calib_confidence"),
+                       ({"closed_loop_episodes": 0}, "closed_loop_episodes")):
+        with pytest.raises(ValueError, match=match):
+            DemoConfig.preset_named("tiny", **bad)
 
 
 def test_concurrent_experiment_failure_raises_with_the_child_traceback(tmp_path):
