@@ -252,7 +252,7 @@ def test_bootstrap_option_chooses_the_next_action():
                                                            abs=1e-6)
     assert target_mean("paper", lo, False) == pytest.approx(target_mean("paper", hi, False),
                                                             abs=1e-6)
-    assert DDPGConfig().bootstrap == "paper" and ValueConfig().bootstrap == "paper"
+    assert DDPGConfig().bootstrap == "actor" and ValueConfig().bootstrap == "actor"
     with pytest.raises(ValueError, match=r"bootstrap must be one of \['paper', 'stored', "
                                          r"'actor'\], got 'mean'"):
         DDPGConfig(bootstrap="mean")
@@ -286,7 +286,8 @@ def test_target_uses_the_stored_action_for_nominal_rows_and_the_target_actor_oth
     from latentshield.reach.targets import avoid_target
 
     torch.manual_seed(0)
-    agent = DDPG(3, 1, constraint_dim, DDPGConfig(hidden=(16,), critic_lr=1e-2, tau=0.5))
+    agent = DDPG(3, 1, constraint_dim, DDPGConfig(hidden=(16,), critic_lr=1e-2, tau=0.5,
+                                                  bootstrap="paper"))
     batch = _batch(12, c=constraint_dim, seed=1)
     batch["margin"] = torch.full((12,), 5.0)  # min{ℓ, Q̄} = Q̄: y shows the a′ chosen
     batch["next_action"] = torch.linspace(-1, 1, 12)[:, None]  # distinct stored a′

@@ -150,8 +150,7 @@ def test_mixing_stores_the_nominal_chunk_and_its_next_action(world, tmp_path):
 
 def test_replay_flags_the_nominal_driven_transitions(world, tmp_path):
     cfg = ValueConfig.tiny(mix=0.5, updates=16, updates_per_iter=8, warmup_transitions=16,
-                           checkpoint_every=16)
-    assert cfg.bootstrap == "paper"
+                           checkpoint_every=16, bootstrap="paper")
     train_value(world / "wm", world / "cls", tmp_path / "v", cfg, nominal=ConstantNominal(0.5),
                 nominal_name="constant")
     ckpt = sorted((tmp_path / "v" / "checkpoints").glob("step_*"))[-1]
@@ -168,8 +167,9 @@ def test_replay_flags_the_nominal_driven_transitions(world, tmp_path):
 
 
 def test_resume_continues_exactly(world, tmp_path):
-    cfg = ValueConfig.tiny(updates=32, updates_per_iter=8, checkpoint_every=8, mix=0.5)
-    assert cfg.bootstrap == "paper"  # the per-row nominal flag must survive the checkpoint
+    # "paper": the per-row nominal flag must survive the checkpoint
+    cfg = ValueConfig.tiny(updates=32, updates_per_iter=8, checkpoint_every=8, mix=0.5,
+                           bootstrap="paper")
     kw = {"conditioned": True, "nominal": ConstantNominal(0.5), "nominal_name": "constant"}
     train_value(world / "wm", world / "proj", tmp_path / "full", cfg, **kw)
     train_value(world / "wm", world / "proj", tmp_path / "part", cfg, stop_after=16, **kw)
@@ -269,3 +269,16 @@ def test_cli_train_and_eval_value(world, tmp_path):
                                str(world / "cls"), "--nominal", "/no/such/policy", "--preset",
                                "tiny", "--out", str(tmp_path / "y")])
     assert res.exit_code != 0 and "unknown nominal policy" in res.output
+
+
+def test_without_a_nominal_paper_and_actor_bootstraps_are_the_same_run(world, tmp_path):
+    """With no nominal every transition is a safety transition, so "paper" bootstraps with the
+    target actor exactly like "actor" (the anysafe values do not depend on the choice)."""
+    cfg = ValueConfig.tiny(updates=16, updates_per_iter=8, checkpoint_every=16)
+    train_value(world / "wm", world / "cls", tmp_path / "a", cfg.replace(bootstrap="actor"))
+    train_value(world / "wm", world / "cls", tmp_path / "p", cfg.replace(bootstrap="paper"))
+    a = load_file(str(tmp_path / "a" / "model.safetensors"))
+    p = load_file(str(tmp_path / "p" / "model.safetensors"))
+    assert a.keys() == p.keys()
+    for k in a:
+        assert torch.equal(a[k], p[k]), k

@@ -77,12 +77,13 @@ def _eval_options(f):
 @click.option("--delta", type=float, default=None,
               help="Similarity-margin threshold δ (default: the nominal δ of the benchmark's "
                    "constraint radius; or the delta `latentshield calibrate` wrote).")
-@click.option("--bootstrap", type=click.Choice(["paper", "stored", "actor"]), default="paper",
+@click.option("--bootstrap", type=click.Choice(["actor", "paper", "stored"]), default="actor",
               show_default=True,
-              help="Bootstrap action a′ of the critic's target: paper (latent-cbf eq. 7: the "
-                   "target actor's π̄(z′) for safety-policy transitions, the stored next "
-                   "nominal action for nominal ones), stored (the stored next action for every "
-                   "transition) or actor (π̄(z′) for every transition).")
+              help="Bootstrap action a′ of the critic's target: actor (π̄(z′) for every "
+                   "transition: Q(z, a) = 'a, then π_safe', what the filters read), paper "
+                   "(latent-cbf eq. 7: π̄(z′) for safety-policy transitions, the stored next "
+                   "nominal action for nominal ones) or stored (the stored next action for "
+                   "every transition).")
 @click.option("--preset", type=click.Choice(["tiny", "quick", "paper"]), default="quick",
               show_default=True)
 @click.option("--updates", type=click.IntRange(min=1), default=None,

@@ -22,7 +22,7 @@ class ValueConfig:
     Each iteration resets `num_envs` imagined episodes of `horizon` steps from real data windows
     of `context` frames, drives each with the nominal policy (probability `mix`) or the exploring
     actor, stores the transitions, then does `updates_per_iter` DDPG updates whose bootstrap
-    action a′ follows `bootstrap` (default ``"paper"``, see `latentshield.reach.ddpg`). γ follows
+    action a′ follows `bootstrap` (default ``"actor"``, see `latentshield.reach.ddpg`). γ follows
     `GammaSchedule(final=gamma, warmup=gamma_warmup, start=gamma_start, anneal=gamma_anneal)`.
     """
 

@@ -7,14 +7,21 @@ actor maximises Q(f, π(f)).
 
 Bootstrap action a′ (`bootstrap_actions`, by the replay rows' ``nominal`` flag):
 
-* ``"paper"`` (default): latent-cbf-paper eq. 7 and §5. Safety-policy (exploring-actor)
+* ``"actor"`` (default): the target actor's π̄(f′[, c]) for every transition (standard DDPG),
+  nominal-driven ones included. The critic then learns Q(z, a) = "take a, then π_safe", the
+  quantity the filters read (latent-cbf eq. 5 takes Q(z, a) ≈ V(f_z(z, a))); nominal mixing
+  still puts the nominal's states and actions into the replay. Measured on the quick demo's
+  dubins-gap (docs/safe-and-successful.md): GP value grid F1 0.974, π_safe safe rate 0.996, and
+  the CBF at α 0.7 keeps the task (safe ∧ goal 0.68 against the oracle's 0.70); with
+  ``"paper"`` 0.967 / 0.712 and 0.25, because Q of the nominal's actions becomes the value of
+  *continuing with the nominal*, which the CBF then compares with π_safe's value.
+* ``"paper"``: latent-cbf-paper eq. 7 and §5. Safety-policy (exploring-actor)
   transitions bootstrap with the target actor's a′ = π̄(f′[, c]), not the noisy action the
   exploring actor stored; nominal-driven transitions bootstrap with the stored next nominal
   action, so the critic also evaluates the nominal policy's actions (§5: a and a′ from the same
   policy).
 * ``"stored"``: the stored next action for every transition (for safety transitions that is the
   exploring actor's noisy action at f′).
-* ``"actor"``: the target actor's π̄(f′[, c]) for every transition (standard DDPG).
 
 The `Critic.q` and `Actor.action` methods match the protocols of `latentshield.filters`.
 """
@@ -135,7 +142,7 @@ class DDPGConfig:
     replay_size: int = 100_000
     exploration_std: float = 0.1
     # a′ of the avoid target (see the module docstring): "paper" (eq. 7), "stored" or "actor"
-    bootstrap: Bootstrap = "paper"
+    bootstrap: Bootstrap = "actor"
 
     def __post_init__(self) -> None:
         if self.bootstrap not in BOOTSTRAP_MODES:

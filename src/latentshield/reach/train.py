@@ -16,7 +16,10 @@ Every iteration (`ValueConfig` names the sizes):
 
 The bootstrap action a′ of the target (``ValueConfig.bootstrap``, `latentshield.reach.ddpg`):
 
-* ``"paper"`` (default, latent-cbf-paper eq. 7 and §5): safety-policy transitions use the target
+* ``"actor"`` (default): the target actor's a′ = π̄(z′[, c]) for every transition, so Q(z, a)
+  is "take a, then π_safe" for the nominal's actions too (what the filters read; the reason and
+  the measurement are in `latentshield.reach.ddpg`);
+* ``"paper"`` (latent-cbf-paper eq. 7 and §5): safety-policy transitions use the target
   actor's a′ = π̄(z′[, c]) (not the exploring actor's noisy stored action); nominal-driven
   transitions use the stored next nominal action, so the critic evaluates the nominal policy's
   actions too;
