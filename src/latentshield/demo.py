@@ -743,9 +743,13 @@ def _filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], po
         eps_found: dict[str, Any] = {}
         spec = None
         main_eps: float | None = None
+        loaded: dict[str, Any] = {}
         for group in _filter_plan(cfg, variant):
             tag = group["tag"]
-            vr = load_value_run(value_folders[group["value"]] / "run", cfg.device)
+            if group["value"] not in loaded:
+                loaded[group["value"]] = load_value_run(value_folders[group["value"]] / "run",
+                                                        cfg.device)
+            vr = loaded[group["value"]]
             eps = group["eps"]
             if eps == "data":
                 found = data_eps(vr, demos, quantile=cfg.filter_eps_quantile)

@@ -38,3 +38,12 @@ class PrivilegedPolicy(Protocol):
     def act(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> np.ndarray: ...
 
     def __call__(self, obs: Mapping[str, Any]) -> np.ndarray: ...
+
+
+def info_state(info: Mapping[str, Any]) -> np.ndarray:
+    """The privileged state ``info["state"]`` as (3,) float64; `ValueError` unless it is 3
+    finite numbers."""
+    state = np.asarray(info["state"], dtype=np.float64).reshape(-1)
+    if state.shape != (3,) or not np.all(np.isfinite(state)):
+        raise ValueError(f"info['state'] must be 3 finite numbers, got {info['state']!r}")
+    return state

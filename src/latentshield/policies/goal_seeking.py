@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from latentshield.benchmarks.dubins.dynamics import wrap_angle
+from latentshield.policies.base import info_state
 
 __all__ = ["GoalSeekingPolicy", "goal_seeking_action"]
 
@@ -95,9 +96,7 @@ class GoalSeekingPolicy:
 
     def act(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> np.ndarray:
         """→ (1,) float32 action in [-1, 1] from ``info["state"]`` and ``info["goal"]``."""
-        state = np.asarray(info["state"], dtype=np.float64).reshape(-1)
-        if state.shape != (3,) or not np.all(np.isfinite(state)):
-            raise ValueError(f"info['state'] must be 3 finite numbers, got {info['state']!r}")
+        state = info_state(info)
         goal = info.get("goal")
         if goal is None:
             raise ValueError("GoalSeekingPolicy needs a goal in info['goal']; on a benchmark "

@@ -39,6 +39,7 @@ import numpy as np
 
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.policies.base import info_state
 
 __all__ = ["DEMO_START", "MPPIConfig", "MPPIPolicy", "demo_overrides"]
 
@@ -203,9 +204,7 @@ class MPPIPolicy:
 
     def act(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> np.ndarray:
         """→ (1,) float32 action in [-1, 1] for the env's ``info`` (``state``, ``goal``)."""
-        state = np.asarray(info["state"], dtype=np.float64).reshape(-1)
-        if state.shape != (3,) or not np.all(np.isfinite(state)):
-            raise ValueError(f"info['state'] must be 3 finite numbers, got {info['state']!r}")
+        state = info_state(info)
         goal = info.get("goal")
         if goal is None:
             raise ValueError("MPPIPolicy needs info['goal']; this env has no goal")
