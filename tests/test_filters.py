@@ -558,6 +558,7 @@ class HeadingWorldModel(FakeWorldModel):
 
     def __init__(self):
         super().__init__(dim=2, action_dim=1)
+        self.image_size = 16  # the env's frames
 
 
 class HeadingCritic:

@@ -7,21 +7,28 @@ A checkpoint folder holds::
                             the torch RNG state (``rng.torch``)
     state.json              format, version, library version, step, the optimizer's
                             param_groups, the names of its state entries, and the caller's
-                            JSON-serialisable ``extra`` (e.g. a sampler's RNG state)
+                            JSON-serialisable ``extra`` (e.g. a sampler's RNG state) and the
+                            names of the caller's extra ``files``
+    <name>.safetensors      each of the caller's extra tensor files (e.g. a replay buffer)
 
-It is written to a temporary folder and renamed into place, so a kill never leaves a
-half-written checkpoint under its final name.
+Everything is written to ``<folder>.tmp`` and the folder is then renamed into place in one
+``os.replace``, so a kill never leaves a half-written checkpoint under its final name. A
+leftover ``step_N.tmp`` is debris: `list_checkpoints` ignores it and `remove_partial_checkpoints`
+deletes it.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -47,12 +54,27 @@ def save_module(module: nn.Module, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
+def read_tensors(path: str | Path, device: str | torch.device = "cpu",
+                 what: str = "tensor file") -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file; `CheckpointError` naming the file when it is missing,
+    empty, truncated or otherwise unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: {what} missing")
+    try:
+        return load_file(str(path), device=str(device))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+        size = path.stat().st_size
+        raise CheckpointError(f"{path}: {what} is corrupted or truncated ({size} bytes; {err})"
+                              ) from None
+
+
 def load_module(module: nn.Module, path: str | Path, device: str | torch.device = "cpu") -> None:
     """Load safetensors weights into `module` strictly, with an error naming mismatches."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: weights file missing")
-    tensors = load_file(str(path), device=str(device))
+    tensors = read_tensors(path, device, "weights file")
     try:
         module.load_state_dict(tensors, strict=True)
     except RuntimeError as err:
@@ -60,9 +82,22 @@ def load_module(module: nn.Module, path: str | Path, device: str | torch.device 
 
 
 def save_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.optim.Optimizer,
-                    step: int, extra: dict[str, Any] | None = None) -> Path:
-    """Write a training checkpoint to `folder` (replacing any previous one there)."""
+                    step: int, extra: dict[str, Any] | None = None,
+                    files: Mapping[str, Mapping[str, torch.Tensor]] | None = None) -> Path:
+    """Write a training checkpoint to `folder` (replacing any previous one there).
+
+    `files` maps extra file names (``<name>.safetensors``) to the tensors they hold, e.g. a
+    replay buffer; they are written with the rest before the single rename, so a checkpoint
+    folder under its final name always holds everything a resume needs.
+    """
     folder = Path(folder)
+    files = dict(files or {})
+    reserved = {"model.safetensors", "optimizer.safetensors", "state.json"}
+    for name in files:
+        if (not name.endswith(".safetensors") or Path(name).name != name
+                or name in reserved):
+            raise ValueError(f"checkpoint file name {name!r} must be a plain "
+                             f"'<name>.safetensors' other than {sorted(reserved)}")
     tmp = folder.with_name(folder.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -81,6 +116,8 @@ def save_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.op
             else:
                 scalars.setdefault(str(pid), {})[name] = value
     save_file(_contiguous(tensors), str(tmp / "optimizer.safetensors"))
+    for name, extra_tensors in files.items():
+        save_file(_contiguous(dict(extra_tensors)), str(tmp / name))
     state = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -90,12 +127,51 @@ def save_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.op
         "state_entries": entries,
         "state_scalars": scalars,
         "extra": extra or {},
+        "files": sorted(files),
     }
     (tmp / "state.json").write_text(json.dumps(state, indent=1))
     if folder.exists():
         shutil.rmtree(folder)
     os.replace(tmp, folder)
     return folder
+
+
+_STEP_FOLDER = re.compile(r"step_(\d+)")
+
+
+def list_checkpoints(parent: str | Path) -> list[Path]:
+    """The complete checkpoint folders ``parent/step_N`` (with a ``state.json``), by step.
+
+    A ``step_N.tmp`` folder (a checkpoint being written when its process was killed) and any
+    other name are ignored; a missing `parent` has none.
+    """
+    parent = Path(parent)
+    if not parent.is_dir():
+        return []
+    found = []
+    for p in parent.iterdir():
+        m = _STEP_FOLDER.fullmatch(p.name)
+        if m and p.is_dir() and (p / "state.json").is_file():
+            found.append((int(m.group(1)), p))
+    return [p for _, p in sorted(found)]
+
+
+def remove_partial_checkpoints(parent: str | Path) -> list[Path]:
+    """Delete the ``parent/step_N.tmp`` folders a killed writer left; returns them."""
+    parent = Path(parent)
+    if not parent.is_dir():
+        return []
+    removed = [p for p in parent.iterdir()
+               if p.is_dir() and p.name.endswith(".tmp")
+               and _STEP_FOLDER.fullmatch(p.name[:-len(".tmp")])]
+    for p in removed:
+        shutil.rmtree(p, ignore_errors=True)
+    return removed
+
+
+def read_checkpoint_file(folder: str | Path, name: str) -> dict[str, torch.Tensor]:
+    """One of the caller's extra ``files`` of a checkpoint (see `save_checkpoint`)."""
+    return read_tensors(Path(folder) / name, "cpu", "checkpoint file")
 
 
 def read_record(path: str | Path, *, fmt: str, max_version: int, what: str) -> dict[str, Any]:
@@ -135,7 +211,7 @@ def load_checkpoint(folder: str | Path, *, model: nn.Module, optimizer: torch.op
     folder = Path(folder)
     state = read_checkpoint_state(folder)
     load_module(model, folder / "model.safetensors", device)
-    tensors = load_file(str(folder / "optimizer.safetensors"), device="cpu")
+    tensors = read_tensors(folder / "optimizer.safetensors", "cpu", "optimizer state")
     opt_state: dict[int, dict[str, Any]] = {}
     for pid, names in state["state_entries"].items():
         entry: dict[str, Any] = {}

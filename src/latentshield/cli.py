@@ -7,6 +7,7 @@ callbacks into tqdm bars and prints short JSON summaries of what it wrote.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import sys
@@ -66,12 +67,106 @@ def _echo_json(obj: dict) -> None:
     click.echo(json.dumps(obj, indent=2, sort_keys=True))
 
 
+def check_device(device: str, param_hint: str = "--device") -> str:
+    """`device` unchanged, or a usage error when torch cannot use it here (a malformed name, or
+    CUDA / MPS on a torch that has none)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise click.BadParameter(f"{device!r} is not a torch device (e.g. cpu, cuda, cuda:1)",
+                                 param_hint=param_hint) from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise click.BadParameter(
+                f"{device}: CUDA is not available here (this torch {torch.__version__} has no "
+                "CUDA or sees no GPU); use --device cpu", param_hint=param_hint)
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise click.BadParameter(f"{device}: this machine has "
+                                     f"{torch.cuda.device_count()} CUDA device(s)",
+                                     param_hint=param_hint)
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise click.BadParameter(f"{device}: MPS is not available here; use --device cpu",
+                                 param_hint=param_hint)
+    return device
+
+
+def check_out(path: Path, kind: str, *, claim: bool = False) -> Path:
+    """`outputs.check_output` (or, with `claim`, `outputs.claim_output`: create the folder and
+    mark a result folder) with its refusal as a click error."""
+    from latentshield.outputs import OutputError, check_output, claim_output
+
+    try:
+        return (claim_output if claim else check_output)(path, kind)
+    except OutputError as err:
+        raise click.ClickException(str(err)) from None
+
+
+def check_file_out(path: Path) -> Path:
+    """`outputs.check_file_output` with its refusal as a click error."""
+    from latentshield.outputs import OutputError, check_file_output
+
+    try:
+        return check_file_output(path)
+    except OutputError as err:
+        raise click.ClickException(str(err)) from None
+
+
+def check_image_path(path: Path, param_hint: str = "--out") -> Path:
+    """`path` unchanged if its extension names an image format matplotlib writes."""
+    from matplotlib.figure import Figure
+
+    formats = sorted(Figure().canvas.get_supported_filetypes())
+    ext = path.suffix[1:].lower()
+    if ext not in formats:
+        got = f"'.{ext}'" if ext else "no extension"
+        raise click.BadParameter(f"{path}: {got}; the image format is read from the extension, "
+                                 f"one of {', '.join('.' + f for f in formats)}",
+                                 param_hint=param_hint)
+    return path
+
+
+def _check_constraint(env: str, constraint: str | None) -> None:
+    """Refuse --constraint for a benchmark without a run-time constraint (dubins-gap)."""
+    if constraint is None:
+        return
+    from latentshield import benchmarks
+
+    try:
+        default = benchmarks.spec(env)
+    except KeyError as err:
+        raise click.BadParameter(str(err.args[0]), param_hint="--env") from None
+    if default.constraint is None:
+        raise click.BadParameter(f"{env} has no run-time constraint (only dubins-anysafe "
+                                 "has); leave --constraint out", param_hint="--constraint")
+
+
+_READ_ONLY_ERRNOS = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+class _Main(click.Group):
+    """The command group; a permission error anywhere becomes a message naming the path."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except OSError as err:
+            if err.errno not in _READ_ONLY_ERRNOS:
+                raise
+            from latentshield.outputs import read_only_message
+
+            raise click.ClickException(read_only_message(err.filename or "--out", err)
+                                       ) from None
+
+
 ENV_HELP = "Benchmark name, e.g. dubins-gap or dubins-anysafe."
+GROUND_TRUTH = "latentshield.ground-truth"
 CONSTRAINT_HELP = "Failure-disc centre 'x,y' for benchmarks with a constraint (dubins-anysafe)."
 
 
 # ---------------------------------------------------------------- the group
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_Main, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="latentshield")
 def main() -> None:
     """latentshield: safety filters for image-based robot policies, learned in latent space.
@@ -97,8 +192,11 @@ def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float
 
     from latentshield.benchmarks.dubins.render import render as render_frame
 
+    check_image_path(out)
+    _check_constraint(env_name, constraint)
     spec = _spec(env_name, _env_overrides(size, constraint))
     s = np.array(_floats(state, 3, "--state"))
+    check_file_out(out)
     goal = None
     if spec.has_goal:
         gy = float(np.mean(spec.goal_y_range)) if goal_y is None else goal_y
@@ -138,7 +236,10 @@ def collect(env_name: str, policy: str, episodes: int, max_steps: int | None, ou
 
     from latentshield.data import EpisodeStore, StoreError
     from latentshield.data import collect as collect_episodes
+    from latentshield.outputs import STORE
 
+    _check_constraint(env_name, constraint)
+    check_out(out, STORE)
     overrides = _env_overrides(size, constraint)
     workers = workers or os.cpu_count() or 1
     done = 0
@@ -177,7 +278,9 @@ def merge_data(sources: tuple[Path, ...], out: Path, seed: int, no_shuffle: bool
                overwrite: bool) -> None:
     """Merge episode stores of one benchmark (e.g. random + nominal + checkpoint rollouts)."""
     from latentshield.data import EpisodeStore, StoreError, merge_stores
+    from latentshield.outputs import STORE
 
+    check_out(out, STORE)
     try:
         total = 0
         for path in sources:
@@ -189,6 +292,35 @@ def merge_data(sources: tuple[Path, ...], out: Path, seed: int, no_shuffle: bool
     except (StoreError, ValueError) as err:
         raise click.ClickException(str(err)) from None
     _echo_json(summary)
+
+
+@main.command("check-store")
+@click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path))
+def check_store(store: Path) -> None:
+    """Read every chunk of an episode store and report the damaged episodes (exit 1 if any)."""
+    from latentshield.data import EpisodeStore, StoreError
+
+    try:
+        with EpisodeStore.open(store, check_chunks=False) as s:
+            n_chunks = sum(-(-s.total_steps // s.chunk_steps(k)) for k in s.keys)
+            with progress_bar(n_chunks, "check-store", "chunk") as update:
+                damage = s.verify(progress=update)
+            summary = {
+                "store": str(store), "format_version": s.format_version,
+                "checksums": s.has_checksums, "episodes": len(s), "steps": s.total_steps,
+                "chunks_checked": n_chunks,
+                "damaged_episodes": sorted({e for d in damage for e in d.episodes}),
+                "damaged_chunks": [d.to_dict() for d in damage], "ok": not damage,
+            }
+            if not s.has_checksums:
+                summary["note"] = (f"format version {s.format_version}: this store carries no "
+                                   "checksums, so only missing or undecodable chunks are "
+                                   "detected (merge-data rewrites it with checksums)")
+    except StoreError as err:
+        raise click.ClickException(str(err)) from None
+    _echo_json(summary)
+    if damage:
+        raise SystemExit(1)
 
 
 @main.command()
@@ -216,6 +348,9 @@ def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma
     from latentshield.eval.plots import plot_value_slices
     from latentshield.groundtruth import solve
 
+    check_device(device)
+    _check_constraint(env_name, constraint)
+    check_out(out, GROUND_TRUTH)
     spec = _spec(env_name, _env_overrides(None, constraint))
     try:
         with progress_bar(None, "value iteration", "sweep") as progress:
@@ -223,7 +358,7 @@ def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma
                        max_iters=max_iters, device=device, progress=progress)
     except ValueError as err:
         raise click.UsageError(str(err)) from None
-    out.mkdir(parents=True, exist_ok=True)
+    check_out(out, GROUND_TRUTH, claim=True)
     vf.save(out)
     metrics = vf.metrics()
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
@@ -287,6 +422,10 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
 
     cfg = DemoConfig.preset_named(preset)
     experiments = tuple(EXPERIMENTS) if experiment in ("all", "both") else (experiment,)
+    check_out(out, "latentshield.demo-report")
+    check_out(work, "latentshield.demo-work")
+    check_out(out, "latentshield.demo-report", claim=True)
+    check_out(work, "latentshield.demo-work", claim=True)
     progress = _stage_bars()
 
     report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench, jobs=jobs)
@@ -326,6 +465,8 @@ def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int
     """
     from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
 
+    check_device(device)
+    check_out(out, "latentshield.reproduce")
     overrides: dict = {"device": device, "seed": seed}
     if workers is not None:
         overrides["workers"] = workers
@@ -340,6 +481,7 @@ def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int
     except (TypeError, ValueError) as err:
         raise click.UsageError(str(err)) from None
     experiments = tuple(EXPERIMENTS) if experiment == "both" else (experiment,)
+    check_out(out, "latentshield.reproduce", claim=True)
     progress = _stage_bars()
 
     report = run_demo(out / "report", out / "work", cfg, experiments, progress=progress,
@@ -380,9 +522,12 @@ def train_wm(data: Path, out: Path, preset: str, steps: int | None, batch_size: 
     """
     from latentshield.checkpoint import CheckpointError
     from latentshield.data import EpisodeStore, StoreError
+    from latentshield.worldmodels.registry import RUN_FORMAT
     from latentshield.worldmodels.rssm import RSSMConfig
     from latentshield.worldmodels.train import train_world_model
 
+    check_device(device)
+    check_out(out, RUN_FORMAT)
     try:
         store = EpisodeStore.open(data)
     except StoreError as err:

@@ -479,9 +479,10 @@ def _calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
         from latentshield.margins.calibrate import calibrate_projector
         from latentshield.margins.run import load_margin
         from latentshield.margins.train import eval_episodes, world_model_store
+        from latentshield.provenance import run_digest
         from latentshield.worldmodels.registry import load_world_model
 
-        margin = load_margin(proj_run, cfg.device)
+        margin = load_margin(proj_run, cfg.device, world_model_run=wm_run)
         wm = load_world_model(wm_run, cfg.device)
         path, holdout = world_model_store(wm_run)
         rows = []
@@ -497,7 +498,8 @@ def _calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
                     r = {"radius": radius, "alpha": cfg.calib_alpha, "error": str(err)}
                 rows.append(r)
         result = {"alpha": cfg.calib_alpha, "episodes": which, "n_episodes": int(episodes.size),
-                  "rows": rows}
+                  "rows": rows, "projector_digest": run_digest(proj_run),
+                  "world_model_digest": run_digest(wm_run)}
         (folder / "calibration.json").write_text(json.dumps(_jsonable(result), indent=2))
         _calibration_figure(rows, folder / "calibration.png", cfg.calib_alpha)
         return result

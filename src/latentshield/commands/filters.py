@@ -20,6 +20,7 @@ import click
 __all__ = ["COMMANDS", "bench_filter_command", "eval_filter_command"]
 
 OUT_DIR = click.Path(file_okay=False, path_type=Path)
+FILTER_EVAL = "latentshield.filter-eval"
 
 
 def _errors():
@@ -155,7 +156,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     Writes OUT/metrics.json (every row's metrics, task success first), OUT/table.md (the
     closed-loop table; each latent row's ratio to its oracle row with --oracle),
     OUT/trajectories.png and OUT/episode.gif."""
-    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
 
     names = _filter_names(filter_list)
     alphas = _alphas(alpha_list) if any(n.startswith("cbf") for n in names) else ()
@@ -194,12 +195,15 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     if trained_on is not None and trained_on != env_name:
         raise click.BadParameter(f"the value run {str(value_path)!r} was trained on "
                                  f"{trained_on!r}, not {env_name!r}", param_hint="--env")
+    check_device(device)
+    check_out(out, FILTER_EVAL)
     if record.get("conditioned"):
         if oracle:
             raise click.BadParameter("oracle rows exist for fixed-constraint values only",
                                      param_hint="--oracle")
-        _eval_constraint_filter(value_path, _deltas(calibrations, delta_list), episodes, seed,
-                                max_steps, device, out, n_constraints, cc_margin, oracle_grid)
+        _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
+                                episodes, seed, max_steps, device, out, n_constraints,
+                                cc_margin, oracle_grid)
         return
     if calibrations or delta_list is not None:
         raise click.BadParameter(f"the value run {str(value_path)!r} is not "
@@ -235,7 +239,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
 
     from latentshield.filters.table import add_oracle_ratios, closed_loop_table
 
-    out.mkdir(parents=True, exist_ok=True)
+    check_out(out, FILTER_EVAL, claim=True)
     filters = add_oracle_ratios(results["filters"], eps) if oracle else results["filters"]
     table_rows = [{"row": name, "eps": None if name == "none" else
                    (float(name.rsplit("_eps", 1)[1]) if name.startswith("oracle_") else eps),
@@ -271,8 +275,38 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     _echo_json({"out": str(out), "files": files, "filters": summary})
 
 
-def _deltas(calibrations: tuple[Path, ...], text: str | None) -> dict[float, float]:
-    """radius → δ from `calibrate` outputs and/or ``r:δ`` pairs (later ones win)."""
+def _check_calibration(data: dict, source: Path, record: dict | None) -> None:
+    """Refuse a calibration of another projector or world model than the value run's.
+
+    A calibration records the digests of the projector and world-model runs it calibrated
+    (``projector_digest``, ``world_model_digest``); they must be those the value run `record`
+    was trained with. A calibration without digests (written before they were recorded) warns.
+    """
+    import warnings
+
+    from latentshield.provenance import ProvenanceWarning, recorded_digest
+
+    if record is None:
+        return
+    for key, entry, what in (("projector_digest", record.get("margin"), "projector"),
+                             ("world_model_digest", record.get("world_model"), "world-model")):
+        theirs, ours = data.get(key), recorded_digest(entry)
+        if theirs is None or ours is None:
+            warnings.warn(f"calibration {source} or its value run records no {what} digest, so "
+                          f"it cannot be checked that δ was calibrated for this {what}",
+                          ProvenanceWarning, stacklevel=2)
+        elif theirs != ours:
+            raise click.BadParameter(
+                f"{source} calibrated the {what} run with digest {theirs[:12]}…, but the value "
+                f"run was trained with the {what} run {entry.get('run')} (digest "
+                f"{ours[:12]}…): its δ belongs to another {what}",
+                param_hint="--calibration")
+
+
+def _deltas(calibrations: tuple[Path, ...], text: str | None,
+            record: dict | None = None) -> dict[float, float]:
+    """radius → δ from `calibrate` outputs and/or ``r:δ`` pairs (later ones win); each
+    calibration is checked against the value run's `record` (`_check_calibration`)."""
     out: dict[float, float] = {}
     for path in calibrations:
         folder = path if path.is_dir() else path.parent
@@ -289,6 +323,7 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None) -> dict[float, flo
         if not found:
             raise click.BadParameter(f"{source} holds no calibrated radius and δ",
                                      param_hint="--calibration")
+        _check_calibration(data, source, record)
         out.update(found)
     for part in _split(text or ""):
         try:
@@ -309,7 +344,7 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None) -> dict[float, flo
 def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episodes: int,
                             seed: int, max_steps: int | None, device: str, out: Path,
                             n_constraints: int, margin: float, grid: int) -> None:
-    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.cli import _echo_json, check_out, progress_bar
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
@@ -323,7 +358,7 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
                                                 gt_grid=grid, progress=bar)
     except _errors() as err:
         raise click.ClickException(_message(err)) from None
-    out.mkdir(parents=True, exist_ok=True)
+    check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))
     keys = ("kept_rate", "kept_ci95", "mean_min_distance", "goal_rate", "override_mean",
@@ -367,8 +402,9 @@ def bench_filter_command(sample_list: str, action_dim: int, device: str, precisi
                          hidden_list: str,
                          out: Path) -> None:
     """Time sampled-CBF filter calls against the number of action samples."""
-    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.cli import _echo_json, check_file_out, progress_bar
 
+    check_file_out(out)
     samples = _ints(sample_list, "--samples")
     hidden = _ints(hidden_list, "--hidden")
     kinds = _split(kind_list)

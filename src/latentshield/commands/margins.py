@@ -13,6 +13,7 @@ import click
 
 RUN_DIR = click.Path(file_okay=False, exists=True, path_type=Path)
 OUT_DIR = click.Path(file_okay=False, path_type=Path)
+CALIBRATION = "latentshield.calibration"
 
 
 def _errors():
@@ -60,11 +61,14 @@ def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps:
                          history: int, figure: bool, device: str, tensorboard: bool,
                          fail_outside_bounds: bool) -> None:
     """Train a margin function on frozen world-model features; write OUT/metrics.json."""
-    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
     from latentshield.data import EpisodeStore
     from latentshield.margins.config import config_for
+    from latentshield.margins.run import RUN_FORMAT
     from latentshield.margins.train import store_spec, train_margin, world_model_store
 
+    check_device(device)
+    check_out(out, RUN_FORMAT)
     overrides: dict = {"seed": seed}
     if steps is not None:
         overrides["steps"] = steps
@@ -128,16 +132,19 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
     positive pairs flagged with probability ≥ 1 − alpha; δ uses all scored frames, the recall
     is checked on SPLITS random half/half splits.
     """
-    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
     from latentshield.data import EpisodeStore
     from latentshield.margins.calibrate import calibrate_projector
     from latentshield.margins.projector import SimilarityMargin
     from latentshield.margins.run import load_margin
     from latentshield.margins.train import eval_episodes, world_model_store
+    from latentshield.provenance import run_digest
     from latentshield.worldmodels.registry import load_world_model
 
+    check_device(device)
+    check_out(out, CALIBRATION)
     try:
-        margin = load_margin(projector_run, device)
+        margin = load_margin(projector_run, device, world_model_run=wm_run)
         if not isinstance(margin, SimilarityMargin):
             raise click.ClickException(f"{projector_run} is a {margin.kind} margin; calibrate "
                                        "needs a run of kind projector")
@@ -153,8 +160,10 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
     except _errors() as err:
         raise click.ClickException(_message(err)) from None
     result |= {"store": str(Path(path).resolve()), "episodes": which,
-               "projector": str(projector_run.resolve()), "world_model": str(wm_run.resolve())}
-    out.mkdir(parents=True, exist_ok=True)
+               "projector": str(projector_run.resolve()), "world_model": str(wm_run.resolve()),
+               "projector_digest": run_digest(projector_run),
+               "world_model_digest": run_digest(wm_run)}
+    check_out(out, CALIBRATION, claim=True)
     (out / "metrics.json").write_text(json.dumps(_finite(result), indent=2, sort_keys=True))
     keys = ("delta", "unit", "n_units", "n_pairs", "recall", "recall_p5", "fpr")
     _echo_json({"out": str(out), **{k: result[k] for k in keys}})
@@ -203,18 +212,29 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
     """Margins over the (x, y) plane side by side (latent-cbf Fig. 2, anysafe Fig. 3)."""
     import numpy as np
 
-    from latentshield.cli import _echo_json
+    from latentshield.cli import _echo_json, check_device, check_file_out, check_image_path
     from latentshield.data import EpisodeStore
     from latentshield.eval.plots import plot_margin_slices
     from latentshield.margins.encode import encode_states
     from latentshield.margins.evaluate import margin_slice
     from latentshield.margins.projector import SimilarityMargin, nominal_delta
-    from latentshield.margins.run import load_margin
+    from latentshield.margins.run import load_margin, read_margin_config
     from latentshield.margins.train import store_spec, world_model_store
     from latentshield.worldmodels.registry import load_world_model
 
+    check_device(device)
+    check_image_path(out)
+    check_file_out(out)
     points = [_point(c) for c in constraints]
     try:
+        kinds = {run: read_margin_config(run)["kind"] for run in margin_runs}
+        if "projector" not in kinds.values():
+            for option, given in (("--delta", delta is not None), ("--constraint", points)):
+                if given:
+                    raise click.BadParameter(
+                        f"{option} applies to projector (similarity) margins; "
+                        f"{', '.join(f'{r} is a {k} margin' for r, k in kinds.items())}",
+                        param_hint=option)
         wm = load_world_model(wm_run, device)
         store_path, _ = world_model_store(wm_run)
         spec = store_spec(EpisodeStore.open(store_path))
@@ -224,7 +244,7 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
         panels = []
         x = y = None
         for run in margin_runs:
-            margin = load_margin(run, device)
+            margin = load_margin(run, device, world_model_run=wm_run)
             if isinstance(margin, SimilarityMargin):
                 d = nominal_delta(spec.constraint_radius) if delta is None else delta
                 for cx, cy in points or [spec.constraint or (0.0, 0.0), (0.75, -0.6)]:

@@ -19,6 +19,7 @@ import click
 __all__ = ["eval_policy", "rollout_checkpoints_cmd", "train_policy"]
 
 ENV_HELP = "Benchmark name, e.g. dubins-gap."
+POLICY_EVAL = "latentshield.policy-eval"
 POLICY_HELP = ("A trained diffusion policy: its run folder, or one of its checkpoints "
                "RUN/checkpoints/step_N.")
 
@@ -69,10 +70,18 @@ def train_policy(data: Path, out: Path, preset: str, steps: int | None, batch_si
                  lr: float | None, denoiser: str | None, checkpoint_every: int | None,
                  seed: int, device: str, resume: bool, tensorboard: bool) -> None:
     """Train the diffusion nominal policy on demonstrations in an episode store."""
+    from latentshield.cli import check_device, check_out
     from latentshield.data import EpisodeStore
     from latentshield.policies.diffusion import DiffusionPolicyConfig, train_diffusion_policy
-    from latentshield.policies.diffusion.run import checkpoint_step, checkpoints, run_summary
+    from latentshield.policies.diffusion.run import (
+        RUN_FORMAT,
+        checkpoint_step,
+        checkpoints,
+        run_summary,
+    )
 
+    check_device(device)
+    check_out(out, RUN_FORMAT)
     try:
         store = EpisodeStore.open(data)
     except _errors() as err:
@@ -125,10 +134,14 @@ def eval_policy(policy_path: str, env_name: str, episodes: int, out: Path, seed:
                 workers: int, max_steps: int | None, ood: bool, device: str,
                 overwrite: bool) -> None:
     """Roll a trained policy out unfiltered; report its safe and goal rates."""
+    from latentshield.cli import check_device, check_out
     from latentshield.policies.diffusion import evaluate_policy, load_diffusion_policy, ood_start
 
+    check_device(device)
+    check_out(out, POLICY_EVAL)
     try:
         policy = load_diffusion_policy(policy_path, device=device)
+        check_out(out, POLICY_EVAL, claim=True)
         overrides = ood_start(env_name) if ood else None
         with _bar(episodes, "eval-policy", "episode") as bar:
             metrics = evaluate_policy(policy, env_name, episodes=episodes, out=out / "rollouts",
@@ -163,9 +176,12 @@ def rollout_checkpoints_cmd(run: Path, env_name: str, episodes: int, out: Path,
                             step_list: str | None, seed: int, workers: int,
                             max_steps: int | None, overwrite: bool) -> None:
     """Roll out a run's intermediate checkpoints from out-of-distribution starts (§9.2)."""
+    from latentshield.cli import check_out
+    from latentshield.outputs import STORE
     from latentshield.policies.diffusion import rollout_checkpoints
     from latentshield.policies.diffusion.run import checkpoints
 
+    check_out(out, STORE)
     steps = None
     if step_list is not None:
         try:

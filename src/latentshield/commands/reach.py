@@ -102,11 +102,27 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
                         out: Path, device: str, resume: bool, tensorboard: bool, do_eval: bool,
                         grid_n: int, headings: int, constraints: int, starts: int) -> None:
     """Learn a safety value (critic + safety actor) by DDPG in the world model's imagination."""
-    from latentshield.cli import _echo_json, progress_bar
+    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
+    from latentshield.margins.run import read_margin_config
     from latentshield.reach.config import ValueConfig
     from latentshield.reach.nominal import load_nominal
+    from latentshield.reach.run import RUN_FORMAT
     from latentshield.reach.train import train_value
 
+    check_device(device)
+    check_out(out, RUN_FORMAT)
+    try:
+        kind = read_margin_config(margin_run)["kind"]
+    except _errors() as err:
+        raise click.ClickException(str(err)) from None
+    if kind != "projector":
+        for option, given in (("--delta", delta is not None),
+                              ("--constraint", constraint is not None),
+                              ("--conditioned", conditioned)):
+            if given:
+                raise click.BadParameter(
+                    f"applies to a projector (similarity) margin; {margin_run} is a {kind} "
+                    "margin", param_hint=option)
     overrides: dict = {"mix": mix, "seed": seed, "bootstrap": bootstrap}
     if updates is not None:
         overrides["updates"] = updates
@@ -133,8 +149,9 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
 def eval_value_command(value_run: Path, device: str, seed: int, grid_n: int, headings: int,
                        constraints: int, starts: int) -> None:
     """Evaluate a value run against ground truth; write RUN/metrics.json, value_slices.png."""
-    from latentshield.cli import _echo_json
+    from latentshield.cli import _echo_json, check_device
 
+    check_device(device)
     try:
         metrics = _evaluate(value_run, device, grid_n, headings, constraints, starts, seed)
     except _errors() as err:

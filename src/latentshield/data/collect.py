@@ -329,7 +329,8 @@ def collect(
     collection = json.loads(json.dumps({"env": env_name, "policy": policy_name, "seed": int(seed),
                                         "env_overrides": overrides}))
     out = Path(out)
-    store = _open_output(out, resume=resume, overwrite=overwrite, spec_dict=spec_dict,
+    store = _open_output(out, resume=resume, overwrite=overwrite, episodes=int(episodes),
+                         spec_dict=spec_dict,
                          collection=collection, image_size=image_shape[0],
                          proprio_dim=obs_space["proprio"].shape[0],
                          action_dim=int(np.prod(probe.action_space.shape)),
@@ -393,9 +394,9 @@ def collect(
     return summary
 
 
-def _open_output(out: Path, *, resume: bool, overwrite: bool, spec_dict, collection: dict,
-                 image_size: int, proprio_dim: int, action_dim: int, state_dim: int
-                 ) -> EpisodeStore:
+def _open_output(out: Path, *, resume: bool, overwrite: bool, episodes: int, spec_dict,
+                 collection: dict, image_size: int, proprio_dim: int, action_dim: int,
+                 state_dim: int) -> EpisodeStore:
     if resume and overwrite:
         raise ValueError("resume and overwrite are mutually exclusive")
     if resume and out.is_dir() and any(out.iterdir()):
@@ -414,6 +415,10 @@ def _open_output(out: Path, *, resume: bool, overwrite: bool, spec_dict, collect
             if n and store.metadata(n - 1).get("episode_index") != n - 1:
                 raise StoreError(f"cannot resume collection into {out}: its episodes are not "
                                  "episodes 0..n-1 of one collection")
+            if n > episodes:
+                raise StoreError(f"cannot resume collection into {out}: it already holds {n} "
+                                 f"episodes, more than the {episodes} asked for (resume only "
+                                 f"extends a collection; ask for at least {n})")
         except BaseException:
             store.close()
             raise

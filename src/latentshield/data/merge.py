@@ -34,10 +34,20 @@ def merge_stores(sources: Sequence[str | os.PathLike], out: str | os.PathLike, *
     """Write the episodes of all `sources` into a new store at `out`; return a summary dict.
 
     `progress(n)` (optional) is called with the number of episodes written after each batch.
-    Raises `StoreError` when the sources hold different benchmarks or array layouts.
+    Raises `StoreError` when the sources hold different benchmarks or array layouts, and
+    ValueError when a source is given twice (by any path) or `out` is a source.
     """
     if len(sources) < 1:
         raise ValueError("merge_stores needs at least one source store")
+    seen: dict[Path, str | os.PathLike] = {}
+    for p in sources:
+        key = Path(p).resolve()
+        if key in seen:
+            raise ValueError(f"duplicate source: {p} is the same store as {seen[key]}; each "
+                             "source may be merged once (its episodes would be counted twice)")
+        seen[key] = p
+    if Path(out).resolve() in seen:
+        raise ValueError(f"the output {out} is one of the sources; write the merge elsewhere")
     stores = [EpisodeStore.open(p) for p in sources]
     try:
         first = stores[0]

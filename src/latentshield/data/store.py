@@ -14,8 +14,9 @@ On-disk layout of a store directory::
     <array>/         one zarr array per key below, (capacity, ...) chunked along steps only,
                      zstd-compressed; capacity ≥ the committed number of steps N
     episodes.jsonl   one JSON object per episode: {"start", "length", "meta": {...}}
-    index.json       the commit record: episodes, steps, and the byte length and CRC-32 of the
-                     committed prefix of episodes.jsonl; replaced atomically
+    index.json       the commit record: episodes, steps, the byte length and CRC-32 of the
+                     committed prefix of episodes.jsonl and (format version ≥ 2) the CRC-32 of
+                     every chunk's committed rows; replaced atomically
     .lock            held (flock) by the single writer
 
 Arrays (N = total steps, concatenated over episodes in order):
@@ -31,6 +32,15 @@ and only then commits by atomically replacing ``index.json``. Readers see only c
 rows and metadata left beyond the commit by a killed writer are ignored and are overwritten or
 truncated by the next append.
 
+Integrity (format version ≥ 2): index.json records, for every array and every chunk j, the
+CRC-32 of the raw bytes (stored dtype, C order) of the committed rows the chunk holds, extended
+at each commit. A read verifies each chunk the first time this `EpisodeStore` object decodes it
+(later reads of the same chunk cost nothing extra), so flipped bits, a truncated chunk or a chunk
+copied from another store raise `StoreError` naming the array, the chunk and the episodes it
+holds, and so does a chunk that cannot be decompressed at all. `EpisodeStore.verify` checks every
+chunk (the ``check-store`` command). Stores of format version 1 carry no checksums: they open
+and read as before, and appending to them records none; only undecodable chunks are detected.
+
 Every problem with a store on disk raises `StoreError` (a ``ValueError``) naming the path and
 what is wrong; a bad argument to `EpisodeStore.append` raises ``ValueError`` naming the key.
 """
@@ -42,16 +52,19 @@ import fcntl
 import json
 import math
 import os
+import re
 import shutil
 import zlib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 FORMAT = "latentshield.episodes"
-FORMAT_VERSION = 1
+#: 2: index.json carries per-chunk CRC-32 checksums (version 1 stores still open and read)
+FORMAT_VERSION = 2
 INDEX_FORMAT = "latentshield.episodes.index"
 MANIFEST_ATTR = "latentshield"
 INDEX_FILE = "index.json"
@@ -83,6 +96,23 @@ _DIM_NAMES = {"image": ("step", "height", "width", "channel")}
 
 class StoreError(ValueError):
     """A store on disk is missing, foreign, corrupted, newer than this code, or busy."""
+
+
+@dataclass(frozen=True)
+class ChunkDamage:
+    """One damaged chunk found by `EpisodeStore.verify`: array, chunk index, the committed
+    global rows [start, stop) it holds, the episodes among them and what is wrong."""
+
+    array: str
+    chunk: int
+    start: int
+    stop: int
+    episodes: tuple[int, ...]
+    problem: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"array": self.array, "chunk": self.chunk, "rows": [self.start, self.stop],
+                "episodes": list(self.episodes), "problem": self.problem}
 
 
 # ---------------------------------------------------------------------- schema
@@ -166,6 +196,8 @@ class EpisodeStore:
         self._lock_fd: int | None = None
         self._meta_file = None
         self._closed = False
+        self._crc: dict[str, list[int]] | None = None  # per-chunk CRC-32; None: version 1
+        self._verified: dict[str, set[int]] = {}  # chunks this object has checked
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -189,10 +221,11 @@ class EpisodeStore:
         `spec` is the benchmark spec (a dict, or an object with ``to_dict()`` such as
         `DubinsSpec`) and `attrs` free-form
         JSON attributes, both kept in the manifest. An existing non-empty directory is an error
-        unless `overwrite`, which only ever deletes a directory that holds an episode store (or
-        the debris of a half-created one). `image_chunk` (steps per image chunk, default
-        `default_image_chunk`) and `step_chunk` (steps per chunk of the other arrays) trade
-        random-access cost against file count.
+        unless `overwrite`, which deletes it only when every entry under it is an episode
+        store's own file per its manifest (`store_files`); a folder without a manifest, or with
+        any other file in it, is refused and nothing is deleted. `image_chunk` (steps per image
+        chunk, default `default_image_chunk`) and `step_chunk` (steps per chunk of the other
+        arrays) trade random-access cost against file count.
         """
         import zarr
         from zarr.codecs import ZstdCodec
@@ -261,7 +294,8 @@ class EpisodeStore:
             )
         (path / METADATA_FILE).write_bytes(b"")
         # The commit record comes last: a half-created store has none and is reported as such.
-        _write_atomic(path / INDEX_FILE, _json_dumps(_index_record(0, 0, 0, 0)))
+        _write_atomic(path / INDEX_FILE, _json_dumps(_index_record(
+            0, 0, 0, 0, FORMAT_VERSION, {k: [] for k in schema})))
         return cls.open(path, mode="a")
 
     @classmethod
@@ -335,6 +369,7 @@ class EpisodeStore:
         except (KeyError, TypeError, ValueError) as err:
             raise self._err(f"corrupted manifest ({err!r})") from None
         self._manifest = manifest
+        self._version = version
         schema = _schema(*dims)
         missing = [k for k in schema if k not in declared]
         if missing:
@@ -419,6 +454,15 @@ class EpisodeStore:
             if arr.shape[0] < n_steps:
                 raise self._err(f"array {k!r} holds {arr.shape[0]} steps but {INDEX_FILE} "
                                 f"commits {n_steps} (truncated store?)")
+        crcs = self._read_checksums(index, n_steps)
+        if self._crc is not None and crcs is not None:  # refresh: forget chunks that changed
+            for k, seen in self._verified.items():
+                old, new = self._crc[k], crcs[k]
+                self._verified[k] = {j for j in seen
+                                     if j < len(old) and j < len(new) and old[j] == new[j]}
+        else:
+            self._verified = {k: set() for k in self._arrays}
+        self._crc = crcs
         self._episodes = n_episodes
         self._steps = n_steps
         self._meta_bytes = n_bytes
@@ -428,6 +472,143 @@ class EpisodeStore:
         self._metas = metas
         starts.setflags(write=False)
         lengths.setflags(write=False)
+
+    def _read_checksums(self, index: dict[str, Any], n_steps: int
+                        ) -> dict[str, list[int]] | None:
+        """The per-chunk CRC-32 table of the commit record (None for a version-1 store)."""
+        if self._version < 2:
+            return None
+        table = index.get("chunk_crc32")
+        if not isinstance(table, dict) or set(table) != set(self._arrays):
+            raise self._err(f"corrupted {INDEX_FILE}: 'chunk_crc32' must map every array "
+                            f"{list(self._arrays)} to its chunks' checksums")
+        out: dict[str, list[int]] = {}
+        for k, arr in self._arrays.items():
+            values = table[k]
+            n_chunks = -(-n_steps // arr.chunks[0])
+            if (not isinstance(values, list) or len(values) != n_chunks
+                    or not all(isinstance(v, int) and not isinstance(v, bool)
+                               and 0 <= v < 2 ** 32 for v in values)):
+                raise self._err(f"corrupted {INDEX_FILE}: 'chunk_crc32'[{k!r}] must list "
+                                f"{n_chunks} CRC-32 values (one per chunk of {n_steps} steps)")
+            out[k] = values
+        return out
+
+    @property
+    def has_checksums(self) -> bool:
+        """Whether the store records per-chunk checksums (format version ≥ 2)."""
+        return self._crc is not None
+
+    @property
+    def format_version(self) -> int:
+        return int(self._version)
+
+    def _episodes_in(self, start: int, stop: int) -> tuple[int, ...]:
+        """The episodes holding any of the global rows [start, stop)."""
+        if stop <= start or not self._episodes:
+            return ()
+        first = int(np.searchsorted(self._starts, start, side="right")) - 1
+        last = int(np.searchsorted(self._starts, stop - 1, side="right")) - 1
+        return tuple(range(max(first, 0), last + 1))
+
+    def _chunk_rows(self, key: str, j: int) -> tuple[int, int]:
+        c = self._arrays[key].chunks[0]
+        return j * c, min((j + 1) * c, self._steps)
+
+    def _damage(self, key: str, j: int, problem: str) -> ChunkDamage:
+        start, stop = self._chunk_rows(key, j)
+        return ChunkDamage(key, j, start, stop, self._episodes_in(start, stop), problem)
+
+    def _damage_error(self, damage: ChunkDamage) -> StoreError:
+        eps = list(damage.episodes)
+        shown = f"{eps[:10]}{' …' if len(eps) > 10 else ''}"
+        suffix = "/0" * (self._arrays[damage.array].ndim - 1)
+        return self._err(
+            f"array {damage.array!r} of episode(s) {shown} is damaged: chunk "
+            f"{damage.array}/c/{damage.chunk}{suffix} (steps [{damage.start}, {damage.stop})) "
+            f"{damage.problem}; `latentshield check-store {self.path}` lists every damaged "
+            "episode")
+
+    def _decode(self, key: str, start: int, stop: int) -> np.ndarray:
+        """Rows [start, stop) of `key` as zarr decodes them; an undecodable chunk raises a
+        `StoreError` naming it and its episodes."""
+        arr = self._arrays[key]
+        try:
+            return np.asarray(arr[start:stop])
+        except Exception as err:  # zstd / zarr raise many kinds for a damaged chunk
+            first_err = err
+        c = arr.chunks[0]
+        for j in range(start // c, -(-stop // c)):
+            a, b = self._chunk_rows(key, j)
+            try:
+                arr[a:b]
+            except Exception as err:
+                raise self._damage_error(self._damage(
+                    key, j, f"cannot be decoded ({type(err).__name__}: {err})")) from None
+        raise self._err(f"array {key!r}: steps [{start}, {stop}) cannot be read "
+                        f"({type(first_err).__name__}: {first_err})") from None
+
+    def _check_crc(self, key: str, j: int, rows: np.ndarray) -> ChunkDamage | None:
+        """Compare the committed rows of chunk j with the recorded CRC-32 (if any)."""
+        if self._crc is None:
+            return None
+        got = zlib.crc32(np.ascontiguousarray(rows).view(np.uint8).reshape(-1))
+        if got != self._crc[key][j]:
+            return self._damage(key, j, "does not match the checksum recorded when it was "
+                                        "committed (corrupted, or a chunk from another store)")
+        return None
+
+    def _read_verified(self, key: str, start: int, stop: int) -> np.ndarray:
+        """Rows [start, stop) of `key`, checking each chunk the first time it is decoded."""
+        c = self._arrays[key].chunks[0]
+        j0, j1 = start // c, -(-stop // c)
+        seen = self._verified[key]
+        if self._crc is None or all(j in seen for j in range(j0, j1)):
+            return self._decode(key, start, stop)
+        lo, hi = j0 * c, min(j1 * c, self._steps)
+        data = self._decode(key, lo, hi)
+        for j in range(j0, j1):
+            if j in seen:
+                continue
+            a, b = self._chunk_rows(key, j)
+            damage = self._check_crc(key, j, data[a - lo:b - lo])
+            if damage is not None:
+                raise self._damage_error(damage)
+            seen.add(j)
+        if lo == start and hi == stop:
+            return data
+        return data[start - lo:stop - lo].copy()
+
+    def verify(self, progress: Callable[[int], None] | None = None) -> list[ChunkDamage]:
+        """Check every committed chunk of every array; the damaged ones (empty: intact).
+
+        A chunk is damaged when its file is missing, it cannot be decoded, or (format ≥ 2) its
+        committed rows do not match the CRC-32 recorded at commit. Costs one read of the whole
+        store. `progress(n)` is called with the number of chunks just checked.
+        """
+        found: list[ChunkDamage] = []
+        for k, arr in self._arrays.items():
+            c = arr.chunks[0]
+            suffix = "/0" * (arr.ndim - 1)
+            for j in range(-(-self._steps // c)):
+                a, b = self._chunk_rows(k, j)
+                if not (self.path / k / "c" / f"{j}{suffix}").is_file():
+                    found.append(self._damage(k, j, "is missing"))
+                else:
+                    try:
+                        rows = np.asarray(arr[a:b])
+                    except Exception as err:
+                        found.append(self._damage(
+                            k, j, f"cannot be decoded ({type(err).__name__}: {err})"))
+                    else:
+                        damage = self._check_crc(k, j, rows)
+                        if damage is None:
+                            self._verified[k].add(j)
+                        else:
+                            found.append(damage)
+                if progress is not None:
+                    progress(1)
+        return found
 
     def _check_chunk_files(self, start: int, stop: int) -> None:
         """Every chunk covering steps [start, stop) must exist on disk."""
@@ -548,7 +729,8 @@ class EpisodeStore:
         if start == stop:
             shape, dtype = self._schema[key]
             return np.zeros((0, *shape), dtype=dtype)
-        return np.asarray(arr[start:stop])
+        del arr
+        return self._read_verified(key, start, stop)
 
     def take(self, key: str, rows) -> np.ndarray:
         """Arbitrary global rows of array `key`: int array of any shape (...) → (..., *shape)."""
@@ -562,7 +744,17 @@ class EpisodeStore:
         if rows.size == 0:
             return np.zeros((*rows.shape, *shape), dtype=dtype)
         uniq, inverse = np.unique(rows.ravel(), return_inverse=True)
-        data = np.asarray(arr.oindex[uniq])
+        c = arr.chunks[0]
+        seen = self._verified[key]
+        for j in np.unique(uniq // c).tolist():
+            if self._crc is not None and j not in seen:
+                self._read_verified(key, *self._chunk_rows(key, j))
+        try:
+            data = np.asarray(arr.oindex[uniq])
+        except Exception:
+            for j in np.unique(uniq // c).tolist():
+                self._decode(key, *self._chunk_rows(key, j))  # names the damaged chunk
+            raise
         return data[inverse].reshape(*rows.shape, *shape)
 
     def episode(self, i: int, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -627,10 +819,14 @@ class EpisodeStore:
             lines.append(_json_dumps({"start": start, "length": n, "meta": meta}) + "\n")
             start += n
         stop = start
+        new_crc: dict[str, list[int]] | None = None if self._crc is None else {}
         # 1. rows (beyond the commit; a kill here leaves the store as it was)
         for k, arr in self._arrays.items():
             rows = (checked[0][k] if len(checked) == 1
                     else np.concatenate([ep[k] for ep in checked], axis=0))
+            if new_crc is not None:
+                new_crc[k] = _extend_checksums(self._crc[k], rows, self._steps,
+                                               arr.chunks[0])
             if arr.shape[0] < stop:
                 c = arr.chunks[0]
                 grow = max(stop, arr.shape[0] + max(arr.shape[0] // 2, 64 * c))
@@ -646,7 +842,13 @@ class EpisodeStore:
         crc = zlib.crc32(blob, self._meta_crc)
         n_eps = self._episodes + len(checked)
         _write_atomic(self.path / INDEX_FILE,
-                      _json_dumps(_index_record(n_eps, stop, self._meta_bytes + len(blob), crc)))
+                      _json_dumps(_index_record(n_eps, stop, self._meta_bytes + len(blob), crc,
+                                                self._version, new_crc)))
+        if new_crc is not None:  # chunks whose committed rows grew are checked again
+            for k, arr in self._arrays.items():
+                boundary = self._steps // arr.chunks[0]
+                self._verified[k] = {j for j in self._verified[k] if j < boundary}
+            self._crc = new_crc
         first = self._episodes
         lengths = np.array([len(ep["image"]) for ep in checked], dtype=np.int64)
         self._starts = np.concatenate([self._starts, self._steps + np.cumsum(lengths) - lengths])
@@ -758,28 +960,91 @@ class EpisodeStore:
 _TOKEN = object()
 
 
-def _index_record(episodes: int, steps: int, n_bytes: int, crc: int) -> dict[str, Any]:
-    return {"format": INDEX_FORMAT, "version": FORMAT_VERSION, "episodes": episodes,
-            "steps": steps, "metadata_bytes": n_bytes, "metadata_crc32": crc}
+def _index_record(episodes: int, steps: int, n_bytes: int, crc: int, version: int,
+                  chunk_crc: dict[str, list[int]] | None) -> dict[str, Any]:
+    record = {"format": INDEX_FORMAT, "version": version, "episodes": episodes,
+              "steps": steps, "metadata_bytes": n_bytes, "metadata_crc32": crc}
+    if chunk_crc is not None:
+        record["chunk_crc32"] = chunk_crc
+    return record
 
 
-def _remove_store_dir(path: Path) -> None:
-    """Delete `path` only if it holds an episode store or the debris of creating one."""
-    allowed = {"zarr.json", INDEX_FILE, METADATA_FILE, LOCK_FILE, *KEYS}
-    names = {p.name for p in path.iterdir()}
-    foreign = sorted(n for n in names if n not in allowed and not n.endswith(".tmp"))
-    if foreign:
-        raise StoreError(f"refusing to overwrite {path}: it is not an episode store (it holds "
-                         f"{foreign[:5]}{' …' if len(foreign) > 5 else ''})")
+def _extend_checksums(crcs: list[int], rows: np.ndarray, start: int, chunk: int) -> list[int]:
+    """The per-chunk CRC-32 list after appending `rows` (global rows start, start + 1, …) to an
+    array chunked by `chunk` steps whose committed rows' checksums are `crcs`."""
+    out = list(crcs)
+    rows = np.ascontiguousarray(rows)
+    pos, stop = start, start + len(rows)
+    while pos < stop:
+        j = pos // chunk
+        end = min((j + 1) * chunk, stop)
+        piece = rows[pos - start:end - start].view(np.uint8).reshape(-1)
+        if j < len(out):
+            out[j] = zlib.crc32(piece, out[j])
+        else:
+            out.append(zlib.crc32(piece))
+        pos = end
+    return out
+
+
+_CHUNK_FILE = re.compile(r"\d+(/\d+)*(\.[0-9A-Za-z_-]+\.partial)?")
+_INDEX_TMP = re.compile(r"\.index\.json\.\d+\.tmp")
+
+
+def store_files(path: Path) -> tuple[list[Path], list[str]]:
+    """(the files of the episode store at `path` its manifest accounts for, every other entry).
+
+    A store's own files are ``zarr.json`` (holding the manifest), index.json, episodes.jsonl,
+    .lock, the temporary files of their atomic writes, and, for each array the manifest lists,
+    ``<array>/zarr.json`` and its chunk files ``<array>/c/<j>/…`` (and zarr's ``.partial``
+    writes). Without a manifest nothing is the store's own.
+    """
     root = path / "zarr.json"
+    manifest = None
     if root.is_file():
         try:
             attrs = json.loads(root.read_text(encoding="utf-8")).get("attributes") or {}
-            fmt = (attrs.get(MANIFEST_ATTR) or {}).get("format")
+            manifest = attrs.get(MANIFEST_ATTR)
         except (OSError, ValueError, AttributeError):
-            fmt = None
-        if fmt != FORMAT:
-            raise StoreError(f"refusing to overwrite {path}: it holds a store of format {fmt!r}")
+            manifest = None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        return [], sorted(str(p.relative_to(path)) for p in path.rglob("*"))
+    arrays = manifest.get("arrays")
+    arrays = set(arrays) & set(KEYS) if isinstance(arrays, dict) else set()
+    own: list[Path] = []
+    foreign: list[str] = []
+    for entry in sorted(path.rglob("*")):
+        rel = entry.relative_to(path)
+        parts = rel.parts
+        if entry.is_dir() and not entry.is_symlink():
+            ok = (len(parts) == 1 and parts[0] in arrays) or (
+                len(parts) >= 2 and parts[0] in arrays and parts[1] == "c"
+                and all(x.isdigit() for x in parts[2:]))
+            if not ok:
+                foreign.append(str(rel))
+            continue
+        if len(parts) == 1:
+            ok = (parts[0] in ("zarr.json", INDEX_FILE, METADATA_FILE, LOCK_FILE)
+                  or bool(_INDEX_TMP.fullmatch(parts[0])))
+        else:
+            ok = entry.is_file() and not entry.is_symlink() and parts[0] in arrays and (
+                parts[1:] == ("zarr.json",)
+                or (parts[1] == "c" and bool(_CHUNK_FILE.fullmatch("/".join(parts[2:])))))
+        (own.append(entry) if ok else foreign.append(str(rel)))
+    return own, foreign
+
+
+def _remove_store_dir(path: Path) -> None:
+    """Delete the episode store at `path`, only if every entry under it is the store's own
+    (see `store_files`); otherwise refuse and delete nothing."""
+    own, foreign = store_files(path)
+    if foreign:
+        listed = f"{foreign[:5]}{' …' if len(foreign) > 5 else ''}"
+        what = ("it holds files that are not the store's own" if own else
+                "it is not an episode store (no latentshield manifest in zarr.json)")
+        raise StoreError(f"refusing to overwrite {path}: {what}: {listed}; --overwrite deletes "
+                         "only an episode store's own files, so move these away or choose "
+                         "another folder")
     lock = path / LOCK_FILE
     if lock.exists():
         fd = os.open(lock, os.O_RDWR)

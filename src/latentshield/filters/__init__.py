@@ -1,7 +1,9 @@
 """Run-time safety filters: the `SafetyFilter` interface, filters, samplers and a gym wrapper.
 
 ``action, info = filt(obs, nominal)`` with `nominal` (A,) or a chunk (H, A); see
-`latentshield.filters.base` for the contract and the critic / actor / sampler protocols.
+`latentshield.filters.base` for the contract and the critic / actor / sampler protocols, and
+`latentshield.filters.observation` for what an observation must be (uint8 images, finite
+proprio; `FilterInputError` otherwise).
 """
 
 from latentshield.filters.admissibility import cbf_feasible, nearest_feasible
@@ -20,6 +22,11 @@ from latentshield.filters.constraint_conditioned import (
 )
 from latentshield.filters.latent import LatentFilter
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
+from latentshield.filters.observation import (
+    FilterInputError,
+    FilterInputTypeError,
+    check_observation,
+)
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.registry import make, names
 from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilter
@@ -34,6 +41,8 @@ __all__ = [
     "ConstraintConditionedFilter",
     "Critic",
     "FilterInfo",
+    "FilterInputError",
+    "FilterInputTypeError",
     "GridSampler",
     "ImaginedValueScorer",
     "InterpolationRow",
@@ -47,6 +56,7 @@ __all__ = [
     "SafetyFilterWrapper",
     "SampledCBFFilter",
     "cbf_feasible",
+    "check_observation",
     "make",
     "names",
     "nearest_feasible",

@@ -11,8 +11,15 @@ A `SafetyFilter` sits between a nominal policy and the robot::
 `__call__` always returns a finite float32 numpy action of shape (A,) inside [-1, 1] and a
 `FilterInfo`. Its contract, shared by every filter:
 
-* The nominal is validated first: it must have shape (A,) or (H, A) with H ≥ 1, be finite and
-  lie inside [-1, 1]; otherwise `ValueError` naming ``nominal``. Nothing is clipped silently.
+* The nominal is validated first: it must be real-valued (not bool or text), have shape (A,)
+  or (H, A) with H ≥ 1, be finite and lie inside [-1, 1]; otherwise `FilterInputError` (a
+  `ValueError`; also a `TypeError` for a wrong type) naming ``nominal``. Nothing is clipped
+  silently.
+* Then the observation, here and at `reset` (`SafetyFilter.check_obs`, the contract of
+  `latentshield.filters.observation`): ``obs['image']`` uint8 (S, S, 3) (other integer dtypes
+  only with every value in [0, 255]; float and bool images are refused), ``obs['proprio']``
+  finite (P,); otherwise `FilterInputError` naming the key. No decision is made, and no state
+  changes, on an invalid input.
 * For an action chunk (H, A) the filter judges and returns only its *first* action (the one
   executed now); the caller re-plans or re-queries for the next step, and ``info.chunk_length``
   records H. Filtering the whole chunk would need the chunk's future observations.
@@ -45,6 +52,11 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from latentshield.filters.observation import (
+    FilterInputError,
+    FilterInputTypeError,
+    check_observation,
+)
 from latentshield.worldmodels.base import LatentState
 
 
@@ -179,8 +191,9 @@ class Decision:
 class SafetyFilter(ABC):
     """Base class of every filter: validation, chunk handling, timing and the final guard.
 
-    Subclasses implement `reset` and `_decide(obs, nominal (A,)) -> Decision`; `_commit` is told
-    the action actually executed (after the guard).
+    Subclasses implement `_reset(obs)` and `_decide(obs, nominal (A,)) -> Decision`, both given
+    the observation validated by `check_obs`; `_commit` is told the action actually executed
+    (after the guard). A subclass that overrides `reset` itself should call `check_obs` first.
     """
 
     #: kind name reported in `FilterInfo.filter`.
@@ -197,13 +210,34 @@ class SafetyFilter(ABC):
     def device(self) -> torch.device:
         return torch.device("cpu")
 
-    @abstractmethod
+    @property
+    def image_size(self) -> int | None:
+        """Image side S the observations must have (None: any (·, ·, 3) image)."""
+        return None
+
+    @property
+    def proprio_dim(self) -> int | None:
+        """Proprio size P the observations must have (None: any vector)."""
+        return None
+
+    def check_obs(self, obs: Any) -> dict[str, np.ndarray]:
+        """The observation validated against this filter's image size and proprio size
+        (`latentshield.filters.observation.check_observation`): numpy, image uint8 (S, S, 3),
+        proprio float32 (P,); `FilterInputError` naming the key otherwise."""
+        return check_observation(obs, image_size=self.image_size, proprio_dim=self.proprio_dim)
+
     def reset(self, obs: Mapping[str, Any]) -> None:
-        """Start an episode at observation `obs` (``{"image": (H, W, 3), "proprio": (P,)}``)."""
+        """Start an episode at observation `obs` (``{"image": (S, S, 3) uint8, "proprio":
+        (P,)}``), validated first."""
+        self._reset(self.check_obs(obs))
+
+    def _reset(self, obs: dict[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
+        """Start an episode at the validated observation."""
 
     @abstractmethod
-    def _decide(self, obs: Mapping[str, Any], nominal: torch.Tensor) -> Decision:
-        """Choose the action for `obs` given the validated nominal (A,) on `self.device`."""
+    def _decide(self, obs: dict[str, np.ndarray], nominal: torch.Tensor) -> Decision:
+        """Choose the action for the validated `obs` given the validated nominal (A,) on
+        `self.device`."""
 
     def _commit(self, action: torch.Tensor) -> None:  # noqa: B027 - optional hook
         """Called with the executed action (A,) once the call has succeeded."""
@@ -213,9 +247,10 @@ class SafetyFilter(ABC):
         (executed action (A,) float32 in [-1, 1], FilterInfo)."""
         start = time.perf_counter()
         first, chunk_length = validate_nominal(nominal, self.action_dim)
+        checked = self.check_obs(obs)
         with torch.inference_mode():
             nominal_t = torch.as_tensor(first, dtype=torch.float32, device=self.device)
-            decision = self._decide(obs, nominal_t)
+            decision = self._decide(checked, nominal_t)
             action = decision.action.detach().reshape(-1).float()
             if action.shape != (self.action_dim,) or not bool(torch.isfinite(action).all()):
                 raise RuntimeError(
@@ -247,25 +282,35 @@ class SafetyFilter(ABC):
 
 def validate_nominal(nominal: Any, action_dim: int) -> tuple[np.ndarray, int | None]:
     """Check a nominal action (A,) or chunk (H, A); return (its first action (A,) float64, H or
-    None). Raises `ValueError` naming the nominal when its shape, finiteness or range is wrong."""
+    None). Raises `FilterInputError` (a `ValueError`) naming the nominal when its shape,
+    finiteness or range is wrong, `FilterInputTypeError` (also a `TypeError`) when it is not
+    real-valued numbers (bool, text, objects)."""
     if isinstance(nominal, torch.Tensor):
-        nominal = nominal.detach().cpu().numpy()
+        nominal = nominal.detach().cpu()
+        nominal = (nominal.float() if nominal.dtype == torch.bfloat16 else nominal).numpy()
+    if isinstance(nominal, str | bytes):
+        raise FilterInputTypeError(f"nominal action must be numeric, got {nominal!r}")
     try:
-        a = np.asarray(nominal, dtype=np.float64)
+        raw = np.asarray(nominal)
     except (TypeError, ValueError):
-        raise ValueError(f"nominal action must be numeric, got {type(nominal).__name__}") from None
+        raise FilterInputTypeError(
+            f"nominal action must be numeric, got {type(nominal).__name__}") from None
+    if raw.dtype.kind not in "iuf":  # bool, complex, text and objects are refused
+        raise FilterInputTypeError(
+            f"nominal action must be real-valued numbers, got dtype {raw.dtype}")
+    a = raw.astype(np.float64)
     if a.ndim == 1 and a.shape == (action_dim,):
         first, chunk_length = a, None
     elif a.ndim == 2 and a.shape[0] >= 1 and a.shape[1] == action_dim:
         first, chunk_length = a[0], int(a.shape[0])
     else:
-        raise ValueError(
+        raise FilterInputError(
             f"nominal action must have shape ({action_dim},) or a chunk (H, {action_dim}), "
             f"got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"nominal action must be finite, got {a.tolist()}")
+        raise FilterInputError(f"nominal action must be finite, got {a.tolist()}")
     if np.any(np.abs(a) > 1.0):
-        raise ValueError(
+        raise FilterInputError(
             f"nominal action {a.tolist()} lies outside [-1, 1]; actions are normalised and "
             "are not clipped")
     return first.copy(), chunk_length

@@ -30,7 +30,11 @@ unshifted ℓ̃, and then τ = δ + margin as eq. (8) is written; `from_value_ru
 the run. The comparison is strict, as in eq. (8); a non-finite value counts as unsafe.
 
 The constraint embedding z_c (C,) and its δ are inputs: encode the constraint observation and
-calibrate δ elsewhere, then pass both here (or to `set_constraint` for a new constraint).
+calibrate δ elsewhere, then pass both here (or to `set_constraint` for a new constraint). Where
+it enters, z_c is checked against the ``constraint_dim`` its critic and actor declare: a size
+mismatch is a `FilterInputError` naming both sizes (not a matmul error on the first call), and
+a constraint *image* is refused with a pointer to `margins.ConstraintLibrary.register`, which
+encodes uint8 (S, S, 3) images.
 """
 
 from __future__ import annotations

@@ -14,14 +14,20 @@ Each decision then reads f = features(z) (1, F), computes the safety action π_s
 
 The filter runs on the world model's device; critic and actor must live there too and should be
 in eval mode. Every call runs under `torch.inference_mode`. An optional constraint embedding
-c (C,) conditions critic and actor (anysafe); it is passed to them as (B, C).
+c (C,) conditions critic and actor (anysafe); it is passed to them as (B, C). Its size is checked
+where it enters (construction, `set_constraint`) against the ``constraint_dim`` the critic and
+actor declare (0: they take none; a conditioned pair needs one); a mismatch is a
+`FilterInputError` naming both sizes.
+
+Observations are checked by `SafetyFilter.check_obs` (images uint8 (S, S, 3) in [0, 255], S
+the world model's ``image_size``; proprio finite (P,) with the world model's ``proprio_dim``;
+`latentshield.filters.observation`) at `reset` and at every call, before the posterior moves.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from abc import abstractmethod
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -34,6 +40,11 @@ from latentshield.filters.base import (
     Decision,
     SafetyFilter,
     checked_action,
+)
+from latentshield.filters.observation import (
+    FilterInputError,
+    FilterInputTypeError,
+    check_real_array,
 )
 from latentshield.worldmodels.base import LatentState, WorldModel
 
@@ -70,6 +81,18 @@ class LatentFilter(SafetyFilter):
         return torch.device(self.world_model.device)
 
     @property
+    def image_size(self) -> int | None:
+        """The world model's image side S (None when it declares none)."""
+        size = getattr(self.world_model, "image_size", None)
+        return None if size is None else int(size)
+
+    @property
+    def proprio_dim(self) -> int | None:
+        """The world model's proprio size P."""
+        dim = getattr(self.world_model, "proprio_dim", None)
+        return None if dim is None else int(dim)
+
+    @property
     def needs_state(self) -> bool:
         """Whether observations must carry the simulator's state under ``"state"`` (only for
         a world model over the true state, e.g. `filters.oracle.TrueStateModel`)."""
@@ -90,7 +113,7 @@ class LatentFilter(SafetyFilter):
         self._constraint = self._as_constraint(constraint)
 
     # ------------------------------------------------------------------ episode
-    def reset(self, obs: Mapping[str, Any]) -> None:
+    def _reset(self, obs: dict[str, np.ndarray]) -> None:
         batch = self._batch_obs(obs)
         wm = self.world_model
         with torch.inference_mode():
@@ -100,7 +123,7 @@ class LatentFilter(SafetyFilter):
         self._reset_obs = batch
         self._prev_action = None
 
-    def _advance(self, obs: Mapping[str, Any]) -> LatentState:
+    def _advance(self, obs: dict[str, np.ndarray]) -> LatentState:
         if self._state is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(obs) before filtering")
         batch = self._batch_obs(obs)
@@ -127,7 +150,7 @@ class LatentFilter(SafetyFilter):
         self._reset_obs = None
 
     # ------------------------------------------------------------------ deciding
-    def _decide(self, obs: Mapping[str, Any], nominal: torch.Tensor) -> Decision:
+    def _decide(self, obs: dict[str, np.ndarray], nominal: torch.Tensor) -> Decision:
         state = self._advance(obs)
         features = self.world_model.features(state)
         if features.ndim != 2 or features.shape[0] != 1:
@@ -153,30 +176,48 @@ class LatentFilter(SafetyFilter):
         return scores.float(), v.float()
 
     # ------------------------------------------------------------------ helpers
-    def _batch_obs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """One observation → tensors with a leading batch dim of 1 on the device; floating
-        arrays become float32, others keep their dtype (images stay uint8)."""
-        if not isinstance(obs, Mapping):
-            raise ValueError(f"obs must be a mapping like {{'image': ..., 'proprio': ...}}, "
-                             f"got {type(obs).__name__}")
-        out = {}
-        for key, value in obs.items():
-            if isinstance(value, torch.Tensor):
-                t = value.detach()
-            else:
-                t = torch.from_numpy(np.array(value))
-            if t.is_floating_point():
-                t = t.float()
-            out[key] = t.to(self.device).unsqueeze(0)
-        return out
+    def _batch_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """One observation validated by `check_obs` (image uint8, proprio float32) → tensors
+        with a leading batch dim of 1 on the device (copies: the caller may reuse its arrays)."""
+        return {key: torch.from_numpy(np.array(value, order="C")).to(self.device).unsqueeze(0)
+                for key, value in obs.items()}
+
+    def _expected_constraint_dim(self) -> tuple[int | None, str]:
+        """The constraint size C the critic and actor declare (``constraint_dim``; 0: they
+        take none) and who declares it, for messages; (None, "") when neither says."""
+        dims = {}
+        for name, net in (("critic", self.critic), ("actor", self.actor)):
+            dim = getattr(net, "constraint_dim", None)
+            if isinstance(dim, int) and not isinstance(dim, bool) and dim >= 0:
+                dims[name] = dim
+        if len(set(dims.values())) > 1:
+            raise ValueError(f"the critic and the actor expect different constraint sizes: "
+                             f"critic C={dims['critic']}, actor C={dims['actor']}")
+        if not dims:
+            return None, ""
+        return next(iter(dims.values())), \
+            "critic and actor expect" if len(dims) == 2 else f"{next(iter(dims))} expects"
 
     def _as_constraint(self, constraint: Any) -> torch.Tensor | None:
+        """The constraint embedding z_c (C,) as (1, C) on the device, checked against the size
+        the critic and actor declare (``constraint_dim``), or None."""
+        expected, who = self._expected_constraint_dim()
         if constraint is None:
+            if expected:
+                raise FilterInputError(f"the {who} a constraint embedding of size "
+                                       f"C={expected}, got none")
             return None
-        if isinstance(constraint, torch.Tensor):
-            constraint = constraint.detach().cpu().numpy()
-        c = np.asarray(constraint, dtype=np.float32)
-        if c.ndim != 1 or c.size == 0 or not np.all(np.isfinite(c)):
-            raise ValueError(f"constraint must be a finite embedding of shape (C,), got "
-                             f"shape {c.shape}")
-        return torch.from_numpy(c).to(self.device).unsqueeze(0)
+        c = check_real_array(constraint, "constraint")
+        if c.ndim == 3 and c.shape[-1] == 3:
+            raise FilterInputTypeError(
+                f"constraint has the shape of an image {c.shape}; a filter takes the constraint "
+                "embedding z_c (C,): encode the image (uint8 (S, S, 3)) first, e.g. with "
+                "latentshield.margins.ConstraintLibrary.register")
+        if c.ndim != 1 or c.size == 0:
+            raise FilterInputError(f"constraint must be a finite embedding of shape (C,), got "
+                                   f"shape {c.shape}")
+        if expected is not None and c.shape[0] != expected:
+            raise FilterInputError(
+                f"the constraint embedding has C={c.shape[0]} values but the {who} "
+                f"C={expected}" + (" (no constraint)" if expected == 0 else ""))
+        return torch.from_numpy(np.array(c, np.float32)).to(self.device).unsqueeze(0)

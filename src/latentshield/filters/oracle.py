@@ -63,7 +63,7 @@ class TrueStateModel:
     def __init__(self, spec: DubinsSpec, device: str | torch.device = "cpu") -> None:
         self.spec = spec
         self.action_dim = 1
-        self.image_size = int(spec.image_size)
+        self.image_size = None  # it reads the state, not the image: any image size will do
         self._device = torch.device(device)
 
     @property

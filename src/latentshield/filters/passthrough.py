@@ -1,15 +1,15 @@
 """`NoFilter`: executes the nominal action unchanged (the unfiltered baseline).
 
 The nominal is still validated like every filter's (shape, finite, inside [-1, 1]) and a chunk
-(H, A) still yields its first action. It keeps no world-model state and reports no values; for
-an unfiltered run that records values, use ``LeastRestrictiveFilter(..., eps=-math.inf)``.
+(H, A) still yields its first action. Observations too (`SafetyFilter.check_obs`): a uint8
+(S, S, 3) image and a finite (P,) proprio, S and P as given (None: any size), so the unfiltered
+row refuses what every other row refuses. It keeps no world-model state and reports no values;
+for an unfiltered run that records values, use ``LeastRestrictiveFilter(..., eps=-math.inf)``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any
-
+import numpy as np
 import torch
 
 from latentshield.filters.base import Decision, SafetyFilter
@@ -20,18 +20,28 @@ class NoFilter(SafetyFilter):
 
     kind = "none"
 
-    def __init__(self, action_dim: int) -> None:
-        if not isinstance(action_dim, int) or action_dim < 1:
-            raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}")
+    def __init__(self, action_dim: int, *, image_size: int | None = None,
+                 proprio_dim: int | None = None) -> None:
+        for name, value, low in (("action_dim", action_dim, 1), ("image_size", image_size, 1),
+                                 ("proprio_dim", proprio_dim, 0)):
+            if (value is not None or name == "action_dim") and (
+                    isinstance(value, bool) or not isinstance(value, int) or value < low):
+                raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
         self._action_dim = action_dim
+        self._image_size = image_size
+        self._proprio_dim = proprio_dim
 
     @property
     def action_dim(self) -> int:
         return self._action_dim
 
-    def reset(self, obs: Mapping[str, Any]) -> None:
-        if not isinstance(obs, Mapping):
-            raise ValueError(f"obs must be a mapping, got {type(obs).__name__}")
+    @property
+    def image_size(self) -> int | None:
+        return self._image_size
 
-    def _decide(self, obs: Mapping[str, Any], nominal: torch.Tensor) -> Decision:
+    @property
+    def proprio_dim(self) -> int | None:
+        return self._proprio_dim
+
+    def _decide(self, obs: dict[str, np.ndarray], nominal: torch.Tensor) -> Decision:
         return Decision(action=nominal)

@@ -5,6 +5,11 @@ calls ``filter(last_obs, action)`` — `action` is the nominal action (A,) or ch
 from the last observation — steps the inner env with the executed action and adds
 ``info["filter"] = FilterInfo.as_dict()`` (a JSON-ready dict; ``info["filter"]["action"]`` is
 what the env received). Observations, rewards and flags pass through unchanged.
+
+Observations are checked by the filter at ``reset`` and before every ``step``
+(`SafetyFilter.check_obs`): an env whose images are not uint8 (S, S, 3) in [0, 255], or whose
+proprio is not finite, raises `FilterInputError` naming the key before any action is chosen or
+the inner env is stepped.
 """
 
 from __future__ import annotations

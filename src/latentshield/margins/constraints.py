@@ -8,7 +8,8 @@ of constraint-conditioned critics — together with its calibrated threshold δ.
 On disk (no pickle)::
 
     DIR/constraints.json          format, version, feature_dim, image_size, the world-model
-                                  run (if known), and per constraint: name, δ, has image
+                                  run and its `provenance.run_digest` (if known), and per
+                                  constraint: name, δ, has image
     DIR/constraints.safetensors   embedding.<i> (F,) float32 and image.<i> (S, S, 3) uint8
 """
 
@@ -64,6 +65,8 @@ class ConstraintLibrary:
         self.image_size = int(image_size)
         self.world_model = world_model
         self.world_model_run = world_model_run
+        #: `provenance.run_digest` of `world_model_run` when the library was made (or None)
+        self.world_model_digest: str | None = None
         self._items: dict[str, Constraint] = {}
         if world_model is not None:
             self._check_world_model(world_model)
@@ -71,8 +74,13 @@ class ConstraintLibrary:
     @classmethod
     def for_world_model(cls, world_model, run: str | Path | None = None) -> ConstraintLibrary:
         """An empty library that encodes images with `world_model` (trained in run `run`)."""
-        return cls(world_model.feature_dim, world_model.image_size, world_model=world_model,
-                   world_model_run=None if run is None else str(Path(run).resolve()))
+        lib = cls(world_model.feature_dim, world_model.image_size, world_model=world_model,
+                  world_model_run=None if run is None else str(Path(run).resolve()))
+        if run is not None:
+            from latentshield.provenance import run_digest
+
+            lib.world_model_digest = run_digest(run)
+        return lib
 
     def _check_world_model(self, wm) -> None:
         if wm.feature_dim != self.feature_dim or wm.image_size != self.image_size:
@@ -182,7 +190,8 @@ class ConstraintLibrary:
             entries.append({"name": c.name, "delta": c.delta, "image": c.image is not None})
         meta = {"format": FORMAT, "version": VERSION, "library_version": __version__,
                 "feature_dim": self.feature_dim, "image_size": self.image_size,
-                "world_model_run": self.world_model_run, "constraints": entries}
+                "world_model_run": self.world_model_run,
+                "world_model_digest": self.world_model_digest, "constraints": entries}
         tmp = folder / "constraints.safetensors.tmp"
         save_file(tensors, str(tmp))
         os.replace(tmp, folder / "constraints.safetensors")
@@ -191,12 +200,23 @@ class ConstraintLibrary:
 
     @classmethod
     def load(cls, folder: str | Path, *, world_model=None) -> ConstraintLibrary:
-        """Read a library written by `save`; `world_model` (optional) lets it register more."""
+        """Read a library written by `save`; `world_model` (optional) lets it register more.
+
+        When the world-model run it names still exists, it must be the one the embeddings were
+        made with (`provenance.check_upstream`: `UpstreamMismatchError` otherwise; a library
+        written before digests were recorded warns)."""
         folder = Path(folder)
         meta = read_record(folder / "constraints.json", fmt=FORMAT, max_version=VERSION,
                            what="constraint library")
         lib = cls(meta["feature_dim"], meta["image_size"], world_model=world_model,
                   world_model_run=meta.get("world_model_run"))
+        lib.world_model_digest = meta.get("world_model_digest")
+        run = lib.world_model_run
+        if run is not None and (Path(run) / "config.json").is_file():
+            from latentshield.provenance import check_upstream
+
+            check_upstream(lib.world_model_digest, run, what="world-model",
+                           downstream=f"constraint library {folder}")
         weights = folder / "constraints.safetensors"
         if not weights.is_file():
             raise ValueError(f"{folder}: constraints.safetensors missing")

@@ -4,7 +4,8 @@ Layout of a run folder RUN::
 
     RUN/config.json         format "latentshield.margin", version, kind, library version, the
                             kind's config, feature_dim, the world-model run it was trained on
-                            and the data (store path, episodes, steps)
+                            (``world_model``: path and `provenance.run_digest`) and the data
+                            (store path, episodes, steps)
     RUN/model.safetensors   the margin's weights (the projector's for kind "projector")
     RUN/metrics.json        held-out metrics (written by `margins.train.train_margin`)
     RUN/log.jsonl           training scalars ``margin/...``
@@ -69,14 +70,44 @@ def read_margin_config(run: str | Path) -> dict[str, Any]:
     return cfg
 
 
+def check_margin_world_model(run: str | Path, cfg: dict[str, Any] | None = None,
+                             world_model_run: str | Path | None = None) -> None:
+    """Refuse a margin run whose world model is not the one it was trained on.
+
+    `world_model_run` is the world-model run the caller will use the margin with (default:
+    the one its ``config.json`` names; when that folder is gone the margin cannot be checked
+    and a `ProvenanceWarning` says so). Raises `provenance.UpstreamMismatchError` naming both
+    runs; a margin run written before digests were recorded warns.
+    """
+    import warnings
+
+    from latentshield.provenance import ProvenanceWarning, check_upstream, recorded_digest
+
+    cfg = read_margin_config(run) if cfg is None else cfg
+    entry = cfg.get("world_model") or {}
+    path = world_model_run if world_model_run is not None else entry.get("run")
+    if path is None:
+        warnings.warn(f"margin run {run} names no world-model run", ProvenanceWarning,
+                      stacklevel=2)
+        return
+    if world_model_run is None and not (Path(path) / "config.json").is_file():
+        warnings.warn(f"margin run {run}: its world-model run {path} is gone, so the margin "
+                      "cannot be checked against it", ProvenanceWarning, stacklevel=2)
+        return
+    check_upstream(recorded_digest(entry), path, what="world-model",
+                   downstream=f"margin run {run}")
+
+
 def load_margin(run: str | Path, device: str | torch.device = "cpu", *,
-                delta: float = 0.0) -> Margin:
+                delta: float = 0.0, world_model_run: str | Path | None = None) -> Margin:
     """The trained margin of a run folder, in eval mode on `device`.
 
     `delta` is the threshold of a similarity margin (kind "projector"; e.g. the ``delta`` that
-    ``latentshield calibrate`` wrote); other kinds ignore it.
+    ``latentshield calibrate`` wrote); other kinds ignore it. The margin is checked against
+    `world_model_run` (default: the world-model run it names), see `check_margin_world_model`.
     """
     cfg = read_margin_config(run)
+    check_margin_world_model(run, cfg, world_model_run)
     try:
         config = CONFIGS[cfg["kind"]].from_dict(cfg["config"])
     except (TypeError, ValueError) as err:

@@ -239,6 +239,7 @@ def train_margin(
     from latentshield.data import EpisodeStore
     from latentshield.margins.evaluate import evaluate_margin, pair_mse
     from latentshield.margins.run import save_margin_run
+    from latentshield.provenance import upstream
     from latentshield.worldmodels.registry import load_world_model
     from latentshield.worldmodels.train import DataSplit
 
@@ -289,7 +290,7 @@ def train_margin(
     if label_spec is not None:
         data_info |= {"label_spec": label_spec.to_dict(),
                       "stored_failure_fraction": stored_fraction}
-    wm_info = {"run": str(wm_run.resolve()), "feature_dim": int(wm.feature_dim)}
+    wm_info = {**upstream(wm_run), "feature_dim": int(wm.feature_dim)}
     save_margin_run(out, margin, config, world_model=wm_info, data=data_info)
 
     eval_store = store if _same_store(eval_path, train_path) else EpisodeStore.open(eval_path)

@@ -4,16 +4,20 @@ Layout of a run folder RUN::
 
     RUN/config.json          format "latentshield.value", version, library version, the
                              `ValueConfig`, feature/action/constraint sizes, the world-model and
-                             margin runs it was trained with (paths), the margin's kind and δ,
-                             the nominal policy, whether it is constraint-conditioned, the fixed
-                             constraint (position and embedding) if any, and the benchmark spec
+                             margin runs it was trained with (``world_model``, ``margin``: path
+                             and `provenance.run_digest`), the margin's kind and δ, the nominal
+                             policy (``nominal``; ``nominal_run``: path and digest of a
+                             diffusion-policy run, or null), whether it is
+                             constraint-conditioned, the fixed constraint (position and
+                             embedding) if any, and the benchmark spec
     RUN/model.safetensors    the final actor and critic (``actor.*``, ``critic.*``)
     RUN/checkpoints/step_*/  training checkpoints (networks, targets, optimizers, replay, RNGs)
     RUN/log.jsonl            training scalars ``value/...``
     RUN/metrics.json         the evaluation against ground truth (`reach.evaluate`)
 
 `load_value_run(RUN)` returns a `ValueRun` holding everything a filter needs — the world model,
-the margin, the critic and the safety actor — loading no pickle.
+the margin, the critic and the safety actor — loading no pickle. It refuses upstream runs whose
+digest is not the recorded one (`check_value_upstreams`).
 """
 
 from __future__ import annotations
@@ -27,7 +31,13 @@ import torch
 from torch import nn
 
 from latentshield import __version__
-from latentshield.checkpoint import CheckpointError, load_module, read_record, save_module
+from latentshield.checkpoint import (
+    CheckpointError,
+    list_checkpoints,
+    load_module,
+    read_record,
+    save_module,
+)
 from latentshield.reach.config import ValueConfig
 from latentshield.reach.ddpg import Actor, Critic
 
@@ -108,14 +118,85 @@ def read_value_config(run: str | Path) -> dict[str, Any]:
                        what="value run")
 
 
+def check_value_upstreams(run: str | Path, record: dict[str, Any], *,
+                          world_model: bool = True, margin: bool = True) -> None:
+    """Refuse a value run whose world-model, margin or nominal-policy run is not the one it was
+    trained with (`provenance.check_upstream`, naming both runs).
+
+    (`load_value_run` also checks the margin against the value's world model, through
+    `margins.run.load_margin`.) A run written before digests were recorded warns
+    (`provenance.ProvenanceWarning`), as does a nominal-policy run that is gone (it is not
+    needed to filter).
+    """
+    import warnings
+
+    from latentshield.provenance import ProvenanceWarning, check_upstream, recorded_digest
+
+    downstream = f"value run {run}"
+    wm_entry, margin_entry = record["world_model"], record["margin"]
+    if world_model:
+        check_upstream(recorded_digest(wm_entry), wm_entry["run"], what="world-model",
+                       downstream=downstream)
+    if margin:
+        check_upstream(recorded_digest(margin_entry), margin_entry["run"], what="margin",
+                       downstream=downstream)
+    nominal = record.get("nominal_run")
+    if nominal is None:
+        name = record.get("nominal", "none")
+        if "nominal_run" not in record and name != "none":
+            check_upstream(None, name, what="nominal-policy", downstream=downstream)
+        return
+    if not Path(nominal["run"]).exists():
+        warnings.warn(f"{downstream}: its nominal-policy run {nominal['run']} is gone, so it "
+                      "cannot be checked", ProvenanceWarning, stacklevel=2)
+        return
+    check_upstream(recorded_digest(nominal), nominal["run"], what="nominal-policy",
+                   downstream=downstream)
+
+
+def check_resume_upstreams(out: str | Path, record: dict[str, Any]) -> None:
+    """Refuse to resume the value run `out` with other upstream runs than it started with.
+
+    `record` is the new run's record (its ``world_model``, ``margin`` and ``nominal_run``
+    entries, with digests); the ``config.json`` already in `out` holds the old one.
+    """
+    from latentshield.provenance import UpstreamMismatchError, recorded_digest
+
+    path = Path(out) / "config.json"
+    if not path.is_file():
+        return
+    old = read_value_config(out)
+    for key, what in (("world_model", "world-model"), ("margin", "margin"),
+                      ("nominal_run", "nominal-policy")):
+        before, now = old.get(key), record.get(key)
+        if key not in old and key == "nominal_run":
+            continue  # written before nominal runs were recorded
+        was, new = recorded_digest(before), recorded_digest(now)
+        if before is not None and was is None:
+            continue  # written before digests were recorded: nothing to compare
+        if was != new:
+            old_run = (before or {}).get("run", "none")
+            new_run = (now or {}).get("run", "none")
+            raise UpstreamMismatchError(
+                f"cannot resume value run {out}: it was started with the {what} run {old_run} "
+                f"(digest {str(was)[:12]}…), not {new_run} (digest {str(new)[:12]}…); start a "
+                "new run or resume with the original one")
+
+
 def load_value_run(run: str | Path, device: str | torch.device = "cpu", *,
                    world_model: Any = None, margin: Any = None) -> ValueRun:
-    """Load a value run; its world model and margin come from the runs it names unless given."""
+    """Load a value run; its world model and margin come from the runs it names unless given.
+
+    Upstream runs it loads are checked against the recorded digests (`check_value_upstreams`;
+    a given `world_model` / `margin` object is the caller's responsibility).
+    """
     from latentshield.margins.run import load_margin
     from latentshield.worldmodels.registry import load_world_model
 
     run = Path(run)
     record = read_value_config(run)
+    check_value_upstreams(run, record, world_model=world_model is None,
+                          margin=margin is None)
     try:
         config = ValueConfig.from_dict(record["config"])
     except (KeyError, TypeError, ValueError) as err:
@@ -124,10 +205,10 @@ def load_value_run(run: str | Path, device: str | torch.device = "cpu", *,
                     int(record["constraint_dim"]), config.hidden)
     weights = run / "model.safetensors"
     if not weights.is_file():
-        ckpts = sorted((run / "checkpoints").glob("step_*/model.safetensors"))
+        ckpts = list_checkpoints(run / "checkpoints")  # complete ones, by step (no .tmp)
         if not ckpts:
             raise CheckpointError(f"{run}: no model.safetensors and no checkpoint")
-        weights = ckpts[-1]
+        weights = ckpts[-1] / "model.safetensors"
         load_module(_OnlineView(nets), weights, device)
     else:
         load_module(nets, weights, device)
@@ -136,7 +217,8 @@ def load_value_run(run: str | Path, device: str | torch.device = "cpu", *,
         world_model = load_world_model(record["world_model"]["run"], device)
     if margin is None:
         margin = load_margin(record["margin"]["run"], device,
-                             delta=float(record.get("margin_delta", 0.0)))
+                             delta=float(record.get("margin_delta", 0.0)),
+                             world_model_run=record["world_model"]["run"])
     fixed = record.get("fixed_constraint")
     margin_constraint = None
     if fixed is not None:

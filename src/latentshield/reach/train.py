@@ -54,16 +54,28 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
-from latentshield.checkpoint import OptimizerGroup, load_checkpoint, save_checkpoint
+from latentshield.checkpoint import (
+    OptimizerGroup,
+    list_checkpoints,
+    load_checkpoint,
+    read_checkpoint_file,
+    remove_partial_checkpoints,
+    save_checkpoint,
+)
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.reach.buffer import ReplayBuffer
 from latentshield.reach.config import ValueConfig
 from latentshield.reach.ddpg import DDPG
 from latentshield.reach.imagination import ImaginationEnv
 from latentshield.reach.nominal import ChunkNominal, extend_chunk
-from latentshield.reach.run import RUN_FORMAT, RUN_VERSION, networks, save_value_run
+from latentshield.reach.run import (
+    RUN_FORMAT,
+    RUN_VERSION,
+    check_resume_upstreams,
+    networks,
+    save_value_run,
+)
 
 Progress = Callable[[int], None] | None
 
@@ -141,6 +153,7 @@ def train_value(
     from latentshield.margins.projector import SimilarityMargin, nominal_delta
     from latentshield.margins.run import load_margin, read_margin_config
     from latentshield.margins.train import store_spec, world_model_store
+    from latentshield.provenance import upstream
     from latentshield.worldmodels.registry import load_world_model
     from latentshield.worldmodels.train import DataSplit
 
@@ -167,8 +180,12 @@ def train_value(
         if conditioned or fixed_constraint is not None:
             raise ValueError(f"the {margin_cfg['kind']} margin takes no constraint; "
                              "conditioning needs a projector margin")
+        if margin_delta is not None:
+            raise ValueError(f"margin_delta (--delta) is the threshold of a similarity "
+                             f"(projector) margin; the {margin_cfg['kind']} margin {margin_run} "
+                             "has none")
         margin_delta = 0.0
-    ell = load_margin(margin_run, device, delta=float(margin_delta))
+    ell = load_margin(margin_run, device, delta=float(margin_delta), world_model_run=wm_run)
     if int(margin_cfg["feature_dim"]) != wm.feature_dim:
         raise ValueError(f"the margin reads {margin_cfg['feature_dim']}-d features, the world "
                          f"model makes {wm.feature_dim}-d ones")
@@ -209,25 +226,29 @@ def train_value(
     record = {
         "config": config.to_dict(), "feature_dim": F, "action_dim": A, "constraint_dim": C,
         "conditioned": bool(conditioned),
-        "world_model": {"run": str(wm_run.resolve())},
-        "margin": {"run": str(margin_run.resolve()), "kind": margin_cfg["kind"]},
+        "world_model": upstream(wm_run),
+        "margin": {**upstream(margin_run), "kind": margin_cfg["kind"]},
         "margin_delta": float(margin_delta), "fixed_constraint": fixed_record,
         "nominal": nominal_name if config.mix > 0 else "none",
+        "nominal_run": (upstream(nominal_name) if config.mix > 0 and nominal_name != "none"
+                        and Path(nominal_name).is_dir() else None),
         "data": {"path": str(Path(store.path).resolve()), "episodes": int(split.train.size)},
         "spec": store.spec,
     }
+    if resume:
+        check_resume_upstreams(out, record)
     step, transitions, start_seconds = 0, 0, 0.0
     out.mkdir(parents=True, exist_ok=True)
     ckpt_dir = out / "checkpoints"
     if resume:
-        ckpts = sorted(ckpt_dir.glob("step_*")) if ckpt_dir.is_dir() else []
-        ckpts = [c for c in ckpts if (c / "state.json").is_file()]
+        ckpts = list_checkpoints(ckpt_dir)  # complete ones; a killed write left step_N.tmp
+        remove_partial_checkpoints(ckpt_dir)
         if ckpts:
             state = load_checkpoint(ckpts[-1], model=ddpg, optimizer=optim, device=device)
             extra = state["extra"]
             step, transitions = int(state["step"]), int(extra["transitions"])
             start_seconds = float(extra.get("seconds", 0.0))
-            replay = load_file(str(ckpts[-1] / "replay.safetensors"))
+            replay = read_checkpoint_file(ckpts[-1], "replay.safetensors")
             if "nominal" not in replay and config.bootstrap == "paper" and config.mix > 0:
                 raise ValueError(
                     f"{ckpts[-1]} was written before replay rows carried the 'nominal' flag, so "
@@ -250,11 +271,11 @@ def train_value(
                  "constraint_sampler": constraints.get_state() if constraints else None,
                  "explore_generator": explore_gen.get_state().tolist(),
                  "mix_rng": mix_rng.bit_generator.state}
-        save_checkpoint(folder, model=ddpg, optimizer=optim, step=step, extra=extra)
-        save_file({k: v.contiguous().cpu() for k, v in buffer.tensors().items()},
-                  str(folder / "replay.safetensors"))
-        for old in sorted(ckpt_dir.glob("step_*")):
-            if old != folder and old.is_dir():
+        # the replay buffer goes into the same atomic write as the networks
+        save_checkpoint(folder, model=ddpg, optimizer=optim, step=step, extra=extra,
+                        files={"replay.safetensors": buffer.tensors()})
+        for old in list_checkpoints(ckpt_dir):
+            if old != folder:
                 shutil.rmtree(old)
 
     loggers: list[ScalarLogger] = [JsonlLogger(out / "log.jsonl")]

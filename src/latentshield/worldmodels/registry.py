@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from latentshield import __version__
-from latentshield.checkpoint import CheckpointError, load_module, read_record
+from latentshield.checkpoint import CheckpointError, list_checkpoints, load_module, read_record
 from latentshield.worldmodels.rssm import RSSMConfig, RSSMWorldModel
 
 RUN_FORMAT = "latentshield.world-model"
@@ -51,11 +51,8 @@ def read_run_config(run: str | Path, expect_backend: str | None = None) -> dict[
 
 
 def latest_checkpoint(run: str | Path) -> Path | None:
-    folder = Path(run) / "checkpoints"
-    if not folder.is_dir():
-        return None
-    steps = sorted(p for p in folder.iterdir() if p.is_dir() and p.name.startswith("step_")
-                   and (p / "state.json").is_file())
+    """The run's newest complete checkpoint ``checkpoints/step_N`` (``.tmp`` debris ignored)."""
+    steps = list_checkpoints(Path(run) / "checkpoints")
     return steps[-1] if steps else None
 
 

@@ -35,7 +35,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from latentshield.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, save_module
+from latentshield.checkpoint import (
+    CheckpointError,
+    list_checkpoints,
+    load_checkpoint,
+    remove_partial_checkpoints,
+    save_checkpoint,
+    save_module,
+)
 from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.data.compat import DataMismatchError, check_store_matches
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
@@ -141,6 +148,8 @@ def train_world_model(
                              if prev["config"].get(k) != config.to_dict()[k])
             raise ValueError(f"{out}: cannot resume with a different config (fields {changed})")
         ckpt = latest_checkpoint(out)
+        if rank == 0:  # what a kill during a checkpoint write left
+            remove_partial_checkpoints(out / "checkpoints")
     elif cfg_path.exists():
         raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) to "
                               "continue it or choose another output folder")
@@ -270,8 +279,7 @@ def _checkpoint(out: Path, model, optimizer, step: int, sampler, rank: int, worl
     folder = out / "checkpoints" / f"step_{step:08d}"
     save_checkpoint(folder, model=model, optimizer=optimizer, step=step,
                     extra={"sampler": states})
-    ckpts = sorted(p for p in (out / "checkpoints").iterdir() if p.name.startswith("step_")
-                   and not p.name.endswith(".tmp"))
+    ckpts = list_checkpoints(out / "checkpoints")
     for old in ckpts[: -config.keep_checkpoints]:
         shutil.rmtree(old, ignore_errors=True)
 

@@ -2,7 +2,8 @@
 
 Observation: ``{"image": (S, S, 3) uint8, "proprio": (2,) float32 = [cos θ, sin θ]}``.
 Action: (1,) in [-1, 1], scaled by ``spec.max_turn_rate`` to rad/s. An action that is not finite
-or lies outside [-1, 1] raises ``ValueError``; nothing is clipped silently.
+or lies outside [-1, 1] raises ``ValueError``, one that is not real numbers (text, bool, complex,
+objects) ``TypeError``; nothing is clipped silently.
 
 ``info`` holds the privileged ``state`` (x, y, θ), ``failure`` (inside the failure set),
 ``margin`` (signed distance to the failure set, negative inside), ``goal_reached``,
@@ -157,7 +158,15 @@ class DubinsEnv(gym.Env):
         return None if self._goal is None else self._goal.copy()
 
     def _validate_action(self, action) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64)
+        if isinstance(action, str | bytes):
+            raise TypeError(f"action must be numbers, got the text {action!r}")
+        try:
+            raw = np.asarray(action)
+        except (TypeError, ValueError):
+            raise TypeError(f"action must be numbers, got {type(action).__name__}") from None
+        if raw.dtype.kind not in "iuf":  # bool, complex, text, objects
+            raise TypeError(f"action must be real numbers, got {action!r} (dtype {raw.dtype})")
+        a = raw.astype(np.float64)
         if a.size != 1 or a.ndim > 1:
             raise ValueError(f"action must have shape (1,), got shape {a.shape}")
         a = a.reshape(1)

@@ -27,6 +27,7 @@ from latentshield.data.collect import collect
 from latentshield.data.store import EpisodeStore
 from latentshield.policies.diffusion.policy import DiffusionPolicy, load_diffusion_policy
 from latentshield.policies.diffusion.run import checkpoint_step, checkpoints, read_run_config
+from latentshield.provenance import run_digest
 
 __all__ = ["evaluate_policy", "ood_start", "rollout_checkpoints", "rollout_metrics"]
 
@@ -164,7 +165,7 @@ def rollout_checkpoints(
                                               "policy": f"diffusion-checkpoints:{run}",
                                               "seed": int(seed)},
                                "rollout_checkpoints": {
-                                   "run": str(run.resolve()),
+                                   "run": str(run.resolve()), "digest": run_digest(run),
                                    "checkpoints": [checkpoint_step(p) for p in chosen],
                                    "episodes_per_checkpoint": episodes_per_checkpoint}})
                 _copy_episodes(src, store, checkpoint_step(ckpt))
