@@ -5,9 +5,10 @@
 
 Prints JSON: ``{"identical": bool, "compared": n leaves, "differences": [{path, base, new}]}``
 (at most 50 differences listed) and exits 1 when they differ. Ignored: every key that is a
-timing (``*seconds*``, ``*_ms``, ``latency*``), the ``filter_speed`` section (a latency
-benchmark) and the top-level ``version``. With ``--roots``, paths under BASE_WORK (as
-written, or absolute) in the base file are read as the same paths under NEW_WORK. Floats must
+timing (``*seconds*``, ``*_ms``, ``latency*``, ``*_per_s*``), the ``filter_speed`` section (a
+latency benchmark) and the top-level ``version``. With ``--roots``, paths under BASE_WORK (as
+written, or absolute) in the base file are read as the same paths under NEW_WORK, and run
+digests (``*digest``, which hash configs that record those paths) are not compared. Floats must
 be equal exactly: a refactor that keeps behaviour keeps every bit.
 """
 
@@ -23,7 +24,7 @@ IGNORED_SECTIONS = {"filter_speed"}
 
 def ignored(key: str) -> bool:
     k = key.lower()
-    return "seconds" in k or k.endswith("_ms") or k.startswith("latency")
+    return "seconds" in k or k.endswith("_ms") or k.startswith("latency") or "_per_s" in k
 
 
 ROOTS: list[tuple[str, str]] = []
@@ -41,7 +42,8 @@ def compare(base: Any, new: Any, path: str, out: list[dict[str, Any]]) -> int:
     if isinstance(base, dict) and isinstance(new, dict):
         n = 0
         for key in sorted(set(base) | set(new)):
-            if ignored(key) or (path == "" and key in IGNORED_SECTIONS | {"version"}):
+            if ignored(key) or (path == "" and key in IGNORED_SECTIONS | {"version"}) or (
+                    ROOTS and key.endswith("digest")):
                 continue
             if key not in base or key not in new:
                 out.append({"path": f"{path}/{key}", "base": base.get(key, "<missing>"),

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from latentshield import benchmarks
-from latentshield.data import EpisodeStore, collect
+from latentshield.data import EpisodeStore
 from latentshield.data.policies import make_policy, policy_names
 from latentshield.filters import ConstraintConditionedFilter, value_threshold
 from latentshield.filters.evaluate_constraints import (
@@ -17,27 +17,20 @@ from latentshield.filters.evaluate_constraints import (
     episode_plans,
     evaluate_constraint_filter,
 )
-from latentshield.margins import ProjectorConfig
 from latentshield.margins.projector import nominal_delta
-from latentshield.margins.train import train_margin
 from latentshield.policies.goal_seeking import GoalSeekingPolicy, goal_seeking_action
 from latentshield.reach.config import ValueConfig
 from latentshield.reach.run import load_value_run
 from latentshield.reach.train import train_value
-from latentshield.worldmodels.rssm import RSSMConfig
-from latentshield.worldmodels.train import train_world_model
 
 
 @pytest.fixture(scope="module")
-def conditioned(tmp_path_factory):
-    """A tiny anysafe world model, projector margin and conditioned value run (16² images)."""
+def conditioned(tmp_path_factory, anysafe40_wm, anysafe40_projector):
+    """A tiny anysafe world model, projector margin (the session's, conftest) and conditioned
+    value run (16² images)."""
     root = tmp_path_factory.mktemp("anysafe_loop")
-    collect("dubins-anysafe", "random", episodes=40, out=root / "store", max_steps=30, seed=0,
-            env_overrides={"image_size": 16})
-    train_world_model(root / "store", root / "wm",
-                      RSSMConfig.tiny(proprio_dim=2, action_dim=1, holdout_fraction=0.25))
-    train_margin(root / "wm", root / "proj", ProjectorConfig.tiny(), figure=False)
-    train_value(root / "wm", root / "proj", root / "v", ValueConfig.tiny(), conditioned=True)
+    train_value(anysafe40_wm, anysafe40_projector, root / "v", ValueConfig.tiny(),
+                conditioned=True)
     return load_value_run(root / "v")
 
 
@@ -266,10 +259,15 @@ def test_cli_eval_filter_conditioned_value(conditioned, tmp_path):
     from click.testing import CliRunner
 
     from latentshield.commands.filters import eval_filter_command
+    from latentshield.provenance import run_digest
 
     cal = tmp_path / "cal"
     cal.mkdir()
-    (cal / "metrics.json").write_text(json.dumps({"radius": 0.5, "delta": -0.8}))
+    record = conditioned.record  # a calibration of the value run's own projector and world model
+    (cal / "metrics.json").write_text(json.dumps({
+        "radius": 0.5, "delta": -0.8,
+        "projector_digest": run_digest(record["margin"]["run"]),
+        "world_model_digest": run_digest(record["world_model"]["run"])}))
     out = tmp_path / "loop"
     res = CliRunner().invoke(eval_filter_command, [
         "--env", "dubins-anysafe", "--value", str(conditioned.path), "--calibration", str(cal),

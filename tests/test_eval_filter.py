@@ -38,6 +38,7 @@ from latentshield.filters.evaluate import (
 from latentshield.filters.split import ScreenedCBFFilter, SplitCritic, fast_cbf_filter
 from latentshield.margins import SmoothConfig
 from latentshield.margins.train import train_margin
+from latentshield.provenance import upstream
 from latentshield.reach.config import ValueConfig
 from latentshield.reach.ddpg import Critic
 from latentshield.reach.run import load_value_run, networks, save_value_run
@@ -68,8 +69,8 @@ def value_dir(tmp_path_factory):
     nets = networks(wm.feature_dim, 1, 0, config.hidden)
     record = {"config": config.to_dict(), "feature_dim": wm.feature_dim, "action_dim": 1,
               "constraint_dim": 0, "conditioned": False,
-              "world_model": {"run": str(root / "wm")},
-              "margin": {"run": str(root / "margin"), "kind": "gp"},
+              "world_model": upstream(root / "wm"),
+              "margin": {**upstream(root / "margin"), "kind": "gp"},
               "margin_delta": 0.0, "fixed_constraint": None, "spec": spec}
     return save_value_run(root / "value", nets, record)
 

@@ -10,7 +10,6 @@ import pytest
 from click.testing import CliRunner
 
 from latentshield.cli import main
-from latentshield.data import collect
 from latentshield.margins import ClassifierConfig, ProjectorConfig
 from latentshield.margins.run import load_margin
 from latentshield.margins.train import train_margin
@@ -22,15 +21,14 @@ from latentshield.worldmodels.train import train_world_model
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """dubins-gap, 16² images: world models A and B (same sizes, other seed), a classifier
-    margin and a projector on A, a short value run on A with the classifier."""
+def world(tmp_path_factory, tiny_worlds, gap16_store, gap16_wm):
+    """dubins-gap, 16² images: world models A (a copy of the session's, conftest, since tests
+    replace it) and B (same sizes, other seed), a classifier margin and a projector on A, a
+    short value run on A with the classifier."""
     root = tmp_path_factory.mktemp("integrity")
-    collect("dubins-gap", "random", episodes=16, out=root / "store", max_steps=20, seed=0,
-            env_overrides={"image_size": 16})
     cfg = RSSMConfig.tiny(proprio_dim=2, action_dim=1, holdout_fraction=0.25)
-    train_world_model(root / "store", root / "wmA", cfg)
-    train_world_model(root / "store", root / "wmB", cfg.replace(seed=1))
+    tiny_worlds.copy(gap16_wm, root / "wmA")
+    train_world_model(gap16_store, root / "wmB", cfg.replace(seed=1))
     train_margin(root / "wmA", root / "cls", ClassifierConfig.tiny(steps=10), figure=False)
     train_margin(root / "wmA", root / "proj", ProjectorConfig.tiny(steps=10), figure=False)
     train_value(root / "wmA", root / "cls", root / "value", ValueConfig.tiny(updates=8))

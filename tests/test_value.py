@@ -10,28 +10,21 @@ from safetensors.torch import load_file
 
 from latentshield.checkpoint import CheckpointError, OptimizerGroup
 from latentshield.cli import main
-from latentshield.data import collect
-from latentshield.margins import ClassifierConfig, ProjectorConfig
-from latentshield.margins.train import train_margin
 from latentshield.reach.config import ValueConfig
 from latentshield.reach.evaluate import auroc, evaluate_value, grid_states, sign_metrics
 from latentshield.reach.nominal import extend_chunk
 from latentshield.reach.run import load_value_run
 from latentshield.reach.train import train_value
-from latentshield.worldmodels.rssm import RSSMConfig
-from latentshield.worldmodels.train import train_world_model
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """Tiny anysafe world model with a projector margin and a classifier margin."""
+def world(tmp_path_factory, tiny_worlds, anysafe40_wm, anysafe40_projector, anysafe40_classifier):
+    """Tiny anysafe world model with a projector margin and a classifier margin: copies of the
+    session's (conftest), since tests write value runs beside them."""
     root = tmp_path_factory.mktemp("value")
-    collect("dubins-anysafe", "random", episodes=40, out=root / "store", max_steps=30, seed=0,
-            env_overrides={"image_size": 16})
-    train_world_model(root / "store", root / "wm",
-                      RSSMConfig.tiny(proprio_dim=2, action_dim=1, holdout_fraction=0.25))
-    train_margin(root / "wm", root / "proj", ProjectorConfig.tiny(), figure=False)
-    train_margin(root / "wm", root / "cls", ClassifierConfig.tiny(), figure=False)
+    tiny_worlds.copy(anysafe40_wm, root / "wm")
+    tiny_worlds.copy(anysafe40_projector, root / "proj")
+    tiny_worlds.copy(anysafe40_classifier, root / "cls")
     return root
 
 

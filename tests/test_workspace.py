@@ -14,7 +14,7 @@ from latentshield import benchmarks
 from latentshield.benchmarks.dubins import DubinsSpec, dynamics
 from latentshield.benchmarks.dubins.labels import state_labels, store_labels
 from latentshield.commands.margins import train_margin_command
-from latentshield.data import EpisodeStore, collect
+from latentshield.data import EpisodeStore
 from latentshield.groundtruth import dubins_exits, fixed_point, solve
 from latentshield.groundtruth.grid import Grid
 from latentshield.margins import ClassifierConfig, ProjectorConfig
@@ -171,12 +171,10 @@ def test_ground_truth_fails_states_that_must_leave_the_arena():
 
 # ---------------------------------------------------------------- relabelling stored data
 @pytest.fixture(scope="module")
-def store_path(tmp_path_factory):
-    """A tiny default dubins-gap store (16² images) collected with random actions."""
-    root = tmp_path_factory.mktemp("workspace")
-    collect("dubins-gap", "random", episodes=16, out=root / "store", max_steps=20, seed=0,
-            env_overrides={"image_size": 16})
-    return root / "store"
+def store_path(gap16_store):
+    """A tiny default dubins-gap store (16² images) collected with random actions: the
+    session's (conftest), read only."""
+    return gap16_store
 
 
 def test_relabelling_a_store(store_path):
@@ -203,14 +201,9 @@ def test_relabelling_a_store(store_path):
 
 
 @pytest.fixture(scope="module")
-def wm_run(store_path):
-    from latentshield.worldmodels.rssm import RSSMConfig
-    from latentshield.worldmodels.train import train_world_model
-
-    out = store_path.parent / "wm"
-    train_world_model(store_path, out, RSSMConfig.tiny(proprio_dim=2, action_dim=1,
-                                                       holdout_fraction=0.25))
-    return out
+def wm_run(gap16_wm):
+    """The tiny world model on `store_path`: the session's (conftest), read only."""
+    return gap16_wm
 
 
 def test_train_margin_with_workspace_labels(store_path, wm_run, tmp_path):

@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 
 from latentshield.checkpoint import CheckpointError
 from latentshield.cli import main
-from latentshield.data import EpisodeStore, WindowSampler, collect
+from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.worldmodels import WorldModel, index_state
 from latentshield.worldmodels.evaluate import evaluate_world_model, r2_score
 from latentshield.worldmodels.registry import BACKENDS, load_world_model, read_run_config
@@ -32,11 +32,9 @@ HERE = Path(__file__).parent
 
 
 @pytest.fixture(scope="module")
-def store_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("wm") / "store"
-    collect("dubins-anysafe", "random", episodes=40, out=path, max_steps=30, seed=0,
-            env_overrides={"image_size": 16})
-    return path
+def store_path(anysafe40_store):
+    """The session's dubins-anysafe store (conftest), read only."""
+    return anysafe40_store
 
 
 def _batch(store_path, b=3, t=6, seed=0):

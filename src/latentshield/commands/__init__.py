@@ -1,2 +1,2 @@
-"""Click sub-commands of the ``latentshield`` CLI, grouped by stage; `latentshield.cli`
-registers them."""
+"""Click sub-commands of the ``latentshield`` CLI, one module per stage, each with a
+``COMMANDS`` tuple that `latentshield.cli` registers; `commands.common` holds what they share."""

@@ -1,6 +1,6 @@
 """CLI commands of the filters stage: ``eval-filter`` and ``bench-filter``.
 
-Registered on the ``latentshield`` group by ``main.add_command`` in ``latentshield.cli``.
+Registered on the ``latentshield`` group in ``latentshield.cli``.
 
 * ``eval-filter``: closed-loop episodes of the true simulator with a nominal policy filtered by
   each requested filter (`latentshield.filters.evaluate`); writes OUT/metrics.json,
@@ -17,30 +17,17 @@ from pathlib import Path
 
 import click
 
+from latentshield.commands import common
+
 __all__ = ["COMMANDS", "bench_filter_command", "eval_filter_command"]
 
-OUT_DIR = click.Path(file_okay=False, path_type=Path)
 FILTER_EVAL = "latentshield.filter-eval"
-
-
-def _errors():
-    from latentshield.checkpoint import CheckpointError
-
-    return (CheckpointError, FileExistsError, TypeError, ValueError, KeyError)
-
-
-def _message(err: Exception) -> str:
-    return str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
-
-
-def _split(text: str) -> list[str]:
-    return [part.strip() for part in text.split(",") if part.strip()]
 
 
 def _filter_names(text: str) -> list[str]:
     from latentshield.filters.evaluate import FILTER_NAMES
 
-    names = _split(text)
+    names = common.split_list(text)
     if not names:
         raise click.BadParameter("give at least one filter", param_hint="--filters")
     for name in names:
@@ -57,7 +44,7 @@ def _alphas(text: str) -> tuple[float, ...]:
     from latentshield.filters.evaluate import parse_alphas
 
     try:
-        values = [float(v) for v in _split(text)]
+        values = [float(v) for v in common.split_list(text)]
     except ValueError:
         raise click.BadParameter(f"must be comma-separated numbers, got {text!r}",
                                  param_hint="--alphas") from None
@@ -73,7 +60,7 @@ def _alphas(text: str) -> tuple[float, ...]:
 
 def _ints(text: str, hint: str) -> list[int]:
     try:
-        values = [int(v) for v in _split(text)]
+        values = [int(v) for v in common.split_list(text)]
     except ValueError:
         raise click.BadParameter(f"must be comma-separated integers, got {text!r}",
                                  param_hint=hint) from None
@@ -106,19 +93,17 @@ def _gif_row(names: list[str]) -> str:
               help="ε of the least-restrictive test Q ≥ ε and of the CBF test.")
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True,
               help="Episodes per filter row (the same starts for every row).")
-@click.option("--seed", type=click.IntRange(min=0), default=1000, show_default=True,
-              help="Episode seeds as in collect / eval-policy (default as eval-policy's, not "
-                   "the demonstrations' 0).")
-@click.option("--max-steps", type=click.IntRange(min=1), default=None,
-              help="Steps after which an episode is truncated (default: the spec's).")
+@common.seed_option(1000, help="Episode seeds as in collect / eval-policy (default as "
+                                "eval-policy's, not the demonstrations' 0).")
+@common.max_steps_option
 @click.option("--ood", is_flag=True,
               help="Start anywhere in the state space instead of the policy's start box.")
 @click.option("--precision", type=click.Choice(["float32", "bfloat16"]), default="float32",
               show_default=True,
               help="bfloat16: model-free CBF through a bf16 split critic confirmed in float32 "
                    "near the threshold; model-based under bf16 autocast.")
-@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
-@click.option("--out", type=OUT_DIR, required=True,
+@common.device_option
+@click.option("--out", type=common.OUT_DIR, required=True,
               help="Folder for metrics.json, trajectories.png and episode.gif.")
 @click.option("--gif/--no-gif", default=True, show_default=True, help="Write OUT/episode.gif.")
 @click.option("--oracle", is_flag=True,
@@ -140,6 +125,7 @@ def _gif_row(names: list[str]) -> str:
               help="Conditioned value: constraint images drawn from dataset frames.")
 @click.option("--margin", "cc_margin", type=float, default=0.1, show_default=True,
               help="Conditioned value: the run-time addition to δ of anysafe eq. 8.")
+@common.maps_errors(TypeError, KeyError)
 def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_list: str,
                         alpha_list: str, eps: float, episodes: int, seed: int,
                         max_steps: int | None, ood: bool, precision: str, device: str,
@@ -156,8 +142,6 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     Writes OUT/metrics.json (every row's metrics, task success first), OUT/table.md (the
     closed-loop table; each latent row's ratio to its oracle row with --oracle),
     OUT/trajectories.png and OUT/episode.gif."""
-    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
-
     names = _filter_names(filter_list)
     alphas = _alphas(alpha_list) if any(n.startswith("cbf") for n in names) else ()
     if not math.isfinite(eps):
@@ -170,7 +154,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
             raise click.BadParameter("--oracle needs a filter row besides none",
                                      param_hint="--filters")
         try:
-            oracle_eps = ([float(v) for v in _split(oracle_eps_list)]
+            oracle_eps = ([float(v) for v in common.split_list(oracle_eps_list)]
                           if oracle_eps_list is not None else [eps, 0.05])
         except ValueError:
             raise click.BadParameter(f"must be comma-separated numbers, got "
@@ -189,14 +173,14 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                                  f"{registry.names()}", param_hint="--env")
     try:
         record = read_value_config(value_path)
-    except _errors() as err:
-        raise click.ClickException(f"--value: {_message(err)}") from None
+    except (FileExistsError, TypeError, ValueError, KeyError) as err:
+        raise click.ClickException(f"--value: {common.error_message(err)}") from None
     trained_on = (record.get("spec") or {}).get("name")
     if trained_on is not None and trained_on != env_name:
         raise click.BadParameter(f"the value run {str(value_path)!r} was trained on "
                                  f"{trained_on!r}, not {env_name!r}", param_hint="--env")
-    check_device(device)
-    check_out(out, FILTER_EVAL)
+    common.check_device(device)
+    common.check_out(out, FILTER_EVAL)
     if record.get("conditioned"):
         if oracle:
             raise click.BadParameter("oracle rows exist for fixed-constraint values only",
@@ -213,33 +197,29 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     from latentshield.filters.evaluate import evaluate_filters, standard_filters
     from latentshield.policies.diffusion import ood_start
 
-    try:
-        run = load_value_run(value_path, device)
-        rows = standard_filters(run, names, alphas=alphas, eps=eps,
-                                precision=precision)
-        oracle_info = None
-        if oracle:
-            from latentshield.filters.evaluate import evaluation_spec
-            from latentshield.filters.oracle import oracle_rows, solve_oracle
+    run = load_value_run(value_path, device)
+    rows = standard_filters(run, names, alphas=alphas, eps=eps, precision=precision)
+    oracle_info = None
+    if oracle:
+        from latentshield.filters.evaluate import evaluation_spec
+        from latentshield.filters.oracle import oracle_rows, solve_oracle
 
-            spec, _ = evaluation_spec(env_name, run)
-            truth = solve_oracle(spec, gamma=float(run.config.gamma), grid=oracle_grid,
-                                 device=device)
-            rows.update(oracle_rows(truth, spec, [n for n in names if n != "none"],
-                                    alphas=alphas, eps_values=oracle_eps))
-            oracle_info = {"eps": oracle_eps, "grid": oracle_grid,
-                           "gamma": float(run.config.gamma), "eps_units": "metres"}
-        overrides = ood_start(env_name) if ood else None
-        with progress_bar(episodes * len(rows), "eval-filter", "episode") as bar:
-            results = evaluate_filters(env_name, run, policy, rows, episodes, seed,
-                                       max_steps=max_steps, progress=bar,
-                                       env_overrides=overrides, device=device)
-    except _errors() as err:
-        raise click.ClickException(_message(err)) from None
+        spec, _ = evaluation_spec(env_name, run)
+        truth = solve_oracle(spec, gamma=float(run.config.gamma), grid=oracle_grid,
+                             device=device)
+        rows.update(oracle_rows(truth, spec, [n for n in names if n != "none"],
+                                alphas=alphas, eps_values=oracle_eps))
+        oracle_info = {"eps": oracle_eps, "grid": oracle_grid,
+                       "gamma": float(run.config.gamma), "eps_units": "metres"}
+    overrides = ood_start(env_name) if ood else None
+    with common.progress_bar(episodes * len(rows), "eval-filter", "episode") as bar:
+        results = evaluate_filters(env_name, run, policy, rows, episodes, seed,
+                                   max_steps=max_steps, progress=bar,
+                                   env_overrides=overrides, device=device)
 
     from latentshield.filters.table import add_oracle_ratios, closed_loop_table
 
-    check_out(out, FILTER_EVAL, claim=True)
+    common.check_out(out, FILTER_EVAL, claim=True)
     filters = add_oracle_ratios(results["filters"], eps) if oracle else results["filters"]
     table_rows = [{"row": name, "eps": None if name == "none" else
                    (float(name.rsplit("_eps", 1)[1]) if name.startswith("oracle_") else eps),
@@ -272,7 +252,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     keys = ("safe_goal_rate", "safe_goal_ci", "safety_rate", "goal_rate", "override_mean",
             "intervention_rate", "min_margin_mean", "oracle_ratio", "latency_ms")
     summary = {name: {k: m[k] for k in keys if k in m} for name, m in filters.items()}
-    _echo_json({"out": str(out), "files": files, "filters": summary})
+    common.echo_json({"out": str(out), "files": files, "filters": summary})
 
 
 def _check_calibration(data: dict, source: Path, record: dict | None) -> None:
@@ -325,7 +305,7 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None,
                                      param_hint="--calibration")
         _check_calibration(data, source, record)
         out.update(found)
-    for part in _split(text or ""):
+    for part in common.split_list(text or ""):
         try:
             r, d = (float(v) for v in part.split(":"))
         except ValueError:
@@ -344,21 +324,17 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None,
 def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episodes: int,
                             seed: int, max_steps: int | None, device: str, out: Path,
                             n_constraints: int, margin: float, grid: int) -> None:
-    from latentshield.cli import _echo_json, check_out, progress_bar
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
     if not math.isfinite(margin):
         raise click.BadParameter(f"must be finite, got {margin}", param_hint="--margin")
-    try:
-        run = load_value_run(value_path, device)
-        with progress_bar(episodes * (len(deltas) + 1), "eval-filter", "episode") as bar:
-            result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
-                                                margin=margin, max_steps=max_steps,
-                                                gt_grid=grid, progress=bar)
-    except _errors() as err:
-        raise click.ClickException(_message(err)) from None
-    check_out(out, FILTER_EVAL, claim=True)
+    run = load_value_run(value_path, device)
+    with common.progress_bar(episodes * (len(deltas) + 1), "eval-filter", "episode") as bar:
+        result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
+                                            margin=margin, max_steps=max_steps,
+                                            gt_grid=grid, progress=bar)
+    common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))
     keys = ("kept_rate", "kept_ci95", "mean_min_distance", "goal_rate", "override_mean",
@@ -366,9 +342,9 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
     summary = {r: {"filter": {k: row["filter"].get(k) for k in keys},
                    "none": {k: row["none"].get(k) for k in keys}}
                for r, row in result["rows"].items()}
-    _echo_json({"out": str(out), "files": {"metrics": str(out / "metrics.json")},
-                "deltas": result["deltas"], "thresholds": result["thresholds"],
-                "rows": summary})
+    common.echo_json({"out": str(out), "files": {"metrics": str(out / "metrics.json")},
+                      "deltas": result["deltas"], "thresholds": result["thresholds"],
+                      "rows": summary})
 
 
 @click.command("bench-filter")
@@ -391,23 +367,21 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
               help="torch.compile the bf16 split critic (compiles in the warm-up calls).")
 @click.option("--threads", type=click.IntRange(min=1), default=None,
               help="torch CPU threads (default: torch's).")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@common.seed_option()
 @click.option("--feature-dim", type=click.IntRange(min=2), default=544, hidden=True)
 @click.option("--hidden", "hidden_list", default="512,512,512", hidden=True)
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="JSON file to write.")
+@click.option("--out", type=common.OUT_FILE, required=True, help="JSON file to write.")
+@common.maps_errors(RuntimeError)
 def bench_filter_command(sample_list: str, action_dim: int, device: str, precision: str,
                          repeats: int, warmup: int, kind_list: str, chunk: int, band: float,
                          compile_: bool, threads: int | None, seed: int, feature_dim: int,
                          hidden_list: str,
                          out: Path) -> None:
     """Time sampled-CBF filter calls against the number of action samples."""
-    from latentshield.cli import _echo_json, check_file_out, progress_bar
-
-    check_file_out(out)
+    common.check_file_out(out)
     samples = _ints(sample_list, "--samples")
     hidden = _ints(hidden_list, "--hidden")
-    kinds = _split(kind_list)
+    kinds = common.split_list(kind_list)
     import torch
 
     from latentshield.filters.bench import KINDS, bench_filter, n_cells
@@ -420,20 +394,17 @@ def bench_filter_command(sample_list: str, action_dim: int, device: str, precisi
         raise click.BadParameter("CUDA is not available here", param_hint="--device")
     if threads is not None:
         torch.set_num_threads(threads)
-    try:
-        with progress_bar(n_cells(len(samples), precision, kinds), "bench-filter",
-                          "cell") as bar:
-            result = bench_filter(samples, action_dim, device, precision, repeats,
-                                  warmup=warmup, chunk_size=chunk, kinds=kinds,
-                                  feature_dim=feature_dim, hidden=hidden, seed=seed,
-                                  band=band, compile=compile_, progress=bar)
-    except (RuntimeError, ValueError) as err:
-        raise click.ClickException(str(err)) from None
+    cells = n_cells(len(samples), precision, kinds)
+    with common.progress_bar(cells, "bench-filter", "cell") as bar:
+        result = bench_filter(samples, action_dim, device, precision, repeats,
+                              warmup=warmup, chunk_size=chunk, kinds=kinds,
+                              feature_dim=feature_dim, hidden=hidden, seed=seed,
+                              band=band, compile=compile_, progress=bar)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
-    _echo_json({"out": str(out), "device": result["device"], "threads": result["threads"],
-                "rows": [{k: r[k] for k in ("kind", "critic", "samples", "precision",
-                                            "median_ms", "p95_ms")} for r in result["rows"]]})
+    keys = ("kind", "critic", "samples", "precision", "median_ms", "p95_ms")
+    common.echo_json({"out": str(out), "device": result["device"], "threads": result["threads"],
+                      "rows": [{k: r[k] for k in keys} for r in result["rows"]]})
 
 
 COMMANDS = (eval_filter_command, bench_filter_command)

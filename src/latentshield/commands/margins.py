@@ -1,6 +1,6 @@
 """CLI commands of the margins stage: ``train-margin``, ``calibrate`` and ``plot-margins``.
 
-Registered on the ``latentshield`` group by ``main.add_command`` in ``latentshield.cli``.
+Registered on the ``latentshield`` group in ``latentshield.cli``.
 """
 
 from __future__ import annotations
@@ -11,38 +11,28 @@ from pathlib import Path
 
 import click
 
-RUN_DIR = click.Path(file_okay=False, exists=True, path_type=Path)
-OUT_DIR = click.Path(file_okay=False, path_type=Path)
+from latentshield.commands import common
+
+__all__ = ["COMMANDS", "calibrate_command", "plot_margins_command", "train_margin_command"]
+
 CALIBRATION = "latentshield.calibration"
 
 
-def _errors():
-    from latentshield.checkpoint import CheckpointError
-    from latentshield.data import StoreError
-
-    return (CheckpointError, StoreError, FileExistsError, ValueError, KeyError)
-
-
-def _message(err: Exception) -> str:
-    return str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
-
-
 @click.command("train-margin")
-@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
+@common.wm_option
 @click.option("--kind", type=click.Choice(["classifier", "gp", "projector"]), required=True,
               help="classifier: hinge sign loss (NoGP); gp: smooth WGAN-GP margin; projector: "
                    "anysafe failure projector (similarity margin).")
-@click.option("--out", type=OUT_DIR, required=True, help="Margin run folder to create.")
+@click.option("--out", type=common.OUT_DIR, required=True, help="Margin run folder to create.")
 @click.option("--preset", type=click.Choice(["tiny", "quick", "paper"]), default="quick",
               show_default=True, help="Network and schedule sizes.")
-@click.option("--steps", type=click.IntRange(min=1), default=None,
-              help="Override the preset's number of training steps.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--data", "eval_data", type=RUN_DIR, default=None,
+@common.steps_option
+@common.seed_option()
+@click.option("--data", "eval_data", type=common.RUN_DIR, default=None,
               help="Episode store whose trajectories the metrics use (e.g. nominal-policy "
                    "rollouts; all its episodes). Default: the held-out episodes of the "
                    "world model's training store.")
-@click.option("--train-data", type=RUN_DIR, default=None,
+@click.option("--train-data", type=common.RUN_DIR, default=None,
               help="Episode store to train on (its training split). Default: the world "
                    "model's training store.")
 @click.option("--history", type=click.IntRange(min=1), default=4, show_default=True,
@@ -50,64 +40,60 @@ def _message(err: Exception) -> str:
                    "constraint images).")
 @click.option("--figure/--no-figure", default=True, show_default=True,
               help="Write OUT/margin_slices.png.")
-@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
+@common.device_option
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars ([tb] extra).")
 @click.option("--fail-outside-bounds", is_flag=True,
               help="Relabel failure from the stored states with leaving the arena as failure "
                    "too (the training store's spec with fail_outside_bounds; classifier and "
                    "gp only).")
+@common.maps_errors(KeyError)
 def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps: int | None,
                          seed: int, eval_data: Path | None, train_data: Path | None,
                          history: int, figure: bool, device: str, tensorboard: bool,
                          fail_outside_bounds: bool) -> None:
     """Train a margin function on frozen world-model features; write OUT/metrics.json."""
-    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
     from latentshield.data import EpisodeStore
     from latentshield.margins.config import config_for
     from latentshield.margins.run import RUN_FORMAT
     from latentshield.margins.train import store_spec, train_margin, world_model_store
 
-    check_device(device)
-    check_out(out, RUN_FORMAT)
+    common.check_device(device)
+    common.check_out(out, RUN_FORMAT)
     overrides: dict = {"seed": seed}
     if steps is not None:
         overrides["steps"] = steps
-    try:
+    with common.usage_errors():
         config = config_for(kind, preset, **overrides)
-    except (TypeError, ValueError) as err:
-        raise click.UsageError(str(err)) from None
-    try:
-        label_spec = None
-        if fail_outside_bounds:
-            path = train_data if train_data is not None else world_model_store(wm_run)[0]
-            base = store_spec(EpisodeStore.open(path))
-            if base is None:
-                raise click.ClickException(f"{path} records no benchmark spec to relabel with")
-            label_spec = base.replace(fail_outside_bounds=True)
-        with progress_bar(None, "encode", "episode") as enc, \
-                progress_bar(config.steps, f"train-margin {kind}", "step") as bar:
-            metrics = train_margin(wm_run, out, config, data=train_data, eval_data=eval_data,
-                                   label_spec=label_spec, device=device, history=history,
-                                   figure=figure, tensorboard=tensorboard, progress=bar,
-                                   encode_progress=enc)
-    except _errors() as err:
-        raise click.ClickException(_message(err)) from None
+    label_spec = None
+    if fail_outside_bounds:
+        path = train_data if train_data is not None else world_model_store(wm_run)[0]
+        base = store_spec(EpisodeStore.open(path))
+        if base is None:
+            raise click.ClickException(f"{path} records no benchmark spec to relabel with")
+        label_spec = base.replace(fail_outside_bounds=True)
+    with common.progress_bar(None, "encode", "episode") as enc, \
+            common.progress_bar(config.steps, f"train-margin {kind}", "step") as bar:
+        metrics = train_margin(wm_run, out, config, data=train_data, eval_data=eval_data,
+                               label_spec=label_spec, device=device, history=history,
+                               figure=figure, tensorboard=tensorboard, progress=bar,
+                               encode_progress=enc)
     keys = ("f1", "confusion", "smoothness_mean", "smoothness_std", "abs_margin_mean",
             "pair_mse")
-    _echo_json({"out": str(out), "kind": kind, **{k: metrics[k] for k in keys if k in metrics}})
+    common.echo_json({"out": str(out), "kind": kind,
+                      **{k: metrics[k] for k in keys if k in metrics}})
 
 
 @click.command("calibrate")
-@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
-@click.option("--projector", "projector_run", type=RUN_DIR, required=True,
+@common.wm_option
+@click.option("--projector", "projector_run", type=common.RUN_DIR, required=True,
               help="Margin run of kind projector.")
 @click.option("--alpha", type=click.FloatRange(0, 1, min_open=True, max_open=True),
               default=0.005, show_default=True, help="Miss rate: recall ≥ 1 − alpha.")
 @click.option("--radius", type=click.FloatRange(0, min_open=True), default=0.5,
               show_default=True,
               help="Pairs whose positions lie within this distance [m] are positive.")
-@click.option("--out", type=OUT_DIR, required=True, help="Folder for metrics.json.")
-@click.option("--data", type=RUN_DIR, default=None,
+@click.option("--out", type=common.OUT_DIR, required=True, help="Folder for metrics.json.")
+@click.option("--data", type=common.RUN_DIR, default=None,
               help="Labelled episode store. Default: the world model's training store, "
                    "held-out episodes (another store: all its episodes).")
 @click.option("--frames", type=click.IntRange(min=2), default=3000, show_default=True,
@@ -121,8 +107,9 @@ def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps:
 @click.option("--splits", type=click.IntRange(min=1), default=20, show_default=True,
               help="Random calibration/test splits of the frames over which the held-out "
                    "recall (mean, 5th percentile) is measured.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cpu, cuda.")
+@common.seed_option()
+@common.device_option
+@common.maps_errors(KeyError)
 def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: float, out: Path,
                       data: Path | None, frames: int, confidence: float, splits: int,
                       seed: int, device: str) -> None:
@@ -132,7 +119,6 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
     positive pairs flagged with probability ≥ 1 − alpha; δ uses all scored frames, the recall
     is checked on SPLITS random half/half splits.
     """
-    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
     from latentshield.data import EpisodeStore
     from latentshield.margins.calibrate import calibrate_projector
     from latentshield.margins.projector import SimilarityMargin
@@ -141,32 +127,29 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
     from latentshield.provenance import run_digest
     from latentshield.worldmodels.registry import load_world_model
 
-    check_device(device)
-    check_out(out, CALIBRATION)
-    try:
-        margin = load_margin(projector_run, device, world_model_run=wm_run)
-        if not isinstance(margin, SimilarityMargin):
-            raise click.ClickException(f"{projector_run} is a {margin.kind} margin; calibrate "
-                                       "needs a run of kind projector")
-        wm = load_world_model(wm_run, device)
-        default_store, holdout = world_model_store(wm_run)
-        path = data if data is not None else default_store
-        store = EpisodeStore.open(path)
-        episodes, which = eval_episodes(path, default_store, len(store), holdout)
-        with progress_bar(int(episodes.size), "calibrate: encode", "episode") as bar:
-            result = calibrate_projector(wm, margin, store, episodes, alpha=alpha, radius=radius,
-                                         frames=frames, splits=splits, seed=seed,
-                                         confidence=confidence, progress=bar)
-    except _errors() as err:
-        raise click.ClickException(_message(err)) from None
+    common.check_device(device)
+    common.check_out(out, CALIBRATION)
+    margin = load_margin(projector_run, device, world_model_run=wm_run)
+    if not isinstance(margin, SimilarityMargin):
+        raise click.ClickException(f"{projector_run} is a {margin.kind} margin; calibrate "
+                                   "needs a run of kind projector")
+    wm = load_world_model(wm_run, device)
+    default_store, holdout = world_model_store(wm_run)
+    path = data if data is not None else default_store
+    store = EpisodeStore.open(path)
+    episodes, which = eval_episodes(path, default_store, len(store), holdout)
+    with common.progress_bar(int(episodes.size), "calibrate: encode", "episode") as bar:
+        result = calibrate_projector(wm, margin, store, episodes, alpha=alpha, radius=radius,
+                                     frames=frames, splits=splits, seed=seed,
+                                     confidence=confidence, progress=bar)
     result |= {"store": str(Path(path).resolve()), "episodes": which,
                "projector": str(projector_run.resolve()), "world_model": str(wm_run.resolve()),
                "projector_digest": run_digest(projector_run),
                "world_model_digest": run_digest(wm_run)}
-    check_out(out, CALIBRATION, claim=True)
+    common.check_out(out, CALIBRATION, claim=True)
     (out / "metrics.json").write_text(json.dumps(_finite(result), indent=2, sort_keys=True))
     keys = ("delta", "unit", "n_units", "n_pairs", "recall", "recall_p5", "fpr")
-    _echo_json({"out": str(out), **{k: result[k] for k in keys}})
+    common.echo_json({"out": str(out), **{k: result[k] for k in keys}})
 
 
 def _finite(obj):
@@ -190,11 +173,10 @@ def _point(text: str) -> tuple[float, float]:
 
 
 @click.command("plot-margins")
-@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
-@click.option("--margin", "margin_runs", type=RUN_DIR, multiple=True, required=True,
+@common.wm_option
+@click.option("--margin", "margin_runs", type=common.RUN_DIR, multiple=True, required=True,
               help="Margin run folder; repeat to compare (e.g. classifier and gp).")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="PNG file to write.")
+@click.option("--out", type=common.OUT_FILE, required=True, help="PNG file to write.")
 @click.option("--theta", type=float, default=0.0, show_default=True, help="Heading [rad].")
 @click.option("--grid", "n", type=click.IntRange(min=3), default=41, show_default=True,
               help="Grid points per axis.")
@@ -206,13 +188,13 @@ def _point(text: str) -> tuple[float, float]:
                    "constraint radius).")
 @click.option("--history", type=click.IntRange(min=1), default=4, show_default=True)
 @click.option("--device", default="cpu", show_default=True)
+@common.maps_errors(KeyError)
 def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path, theta: float,
                          n: int, constraints: tuple[str, ...], delta: float | None,
                          history: int, device: str) -> None:
     """Margins over the (x, y) plane side by side (latent-cbf Fig. 2, anysafe Fig. 3)."""
     import numpy as np
 
-    from latentshield.cli import _echo_json, check_device, check_file_out, check_image_path
     from latentshield.data import EpisodeStore
     from latentshield.eval.plots import plot_margin_slices
     from latentshield.margins.encode import encode_states
@@ -222,44 +204,41 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
     from latentshield.margins.train import store_spec, world_model_store
     from latentshield.worldmodels.registry import load_world_model
 
-    check_device(device)
-    check_image_path(out)
-    check_file_out(out)
+    common.check_device(device)
+    common.check_image_path(out)
+    common.check_file_out(out)
     points = [_point(c) for c in constraints]
-    try:
-        kinds = {run: read_margin_config(run)["kind"] for run in margin_runs}
-        if "projector" not in kinds.values():
-            for option, given in (("--delta", delta is not None), ("--constraint", points)):
-                if given:
-                    raise click.BadParameter(
-                        f"{option} applies to projector (similarity) margins; "
-                        f"{', '.join(f'{r} is a {k} margin' for r, k in kinds.items())}",
-                        param_hint=option)
-        wm = load_world_model(wm_run, device)
-        store_path, _ = world_model_store(wm_run)
-        spec = store_spec(EpisodeStore.open(store_path))
-        if spec is None:
-            raise click.ClickException(f"{store_path}: the store names no Dubins benchmark spec")
-        circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
-        panels = []
-        x = y = None
-        for run in margin_runs:
-            margin = load_margin(run, device, world_model_run=wm_run)
-            if isinstance(margin, SimilarityMargin):
-                d = nominal_delta(spec.constraint_radius) if delta is None else delta
-                for cx, cy in points or [spec.constraint or (0.0, 0.0), (0.75, -0.6)]:
-                    zc = encode_states(wm, spec, np.array([[cx, cy, 0.0]]), history=history)[0]
-                    x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, constraint=zc,
-                                           delta=d, history=history)
-                    panels.append((f"{run.name}: constraint ({cx:.2f}, {cy:.2f}), δ = {d:.3f}",
-                                   v, [(cx, cy, spec.constraint_radius)]))
-            else:
-                x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, history=history)
-                panels.append((f"{run.name} ({margin.kind})", v, circles))
-        path = plot_margin_slices(x, y, panels, out, title=f"margins at θ = {theta:.2f} rad")
-    except _errors() as err:
-        raise click.ClickException(_message(err)) from None
-    _echo_json({"out": str(path), "panels": [p[0] for p in panels]})
+    kinds = {run: read_margin_config(run)["kind"] for run in margin_runs}
+    if "projector" not in kinds.values():
+        for option, given in (("--delta", delta is not None), ("--constraint", points)):
+            if given:
+                raise click.BadParameter(
+                    f"{option} applies to projector (similarity) margins; "
+                    f"{', '.join(f'{r} is a {k} margin' for r, k in kinds.items())}",
+                    param_hint=option)
+    wm = load_world_model(wm_run, device)
+    store_path, _ = world_model_store(wm_run)
+    spec = store_spec(EpisodeStore.open(store_path))
+    if spec is None:
+        raise click.ClickException(f"{store_path}: the store names no Dubins benchmark spec")
+    circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
+    panels = []
+    x = y = None
+    for run in margin_runs:
+        margin = load_margin(run, device, world_model_run=wm_run)
+        if isinstance(margin, SimilarityMargin):
+            d = nominal_delta(spec.constraint_radius) if delta is None else delta
+            for cx, cy in points or [spec.constraint or (0.0, 0.0), (0.75, -0.6)]:
+                zc = encode_states(wm, spec, np.array([[cx, cy, 0.0]]), history=history)[0]
+                x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, constraint=zc,
+                                       delta=d, history=history)
+                panels.append((f"{run.name}: constraint ({cx:.2f}, {cy:.2f}), δ = {d:.3f}",
+                               v, [(cx, cy, spec.constraint_radius)]))
+        else:
+            x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, history=history)
+            panels.append((f"{run.name} ({margin.kind})", v, circles))
+    path = plot_margin_slices(x, y, panels, out, title=f"margins at θ = {theta:.2f} rad")
+    common.echo_json({"out": str(path), "panels": [p[0] for p in panels]})
 
 
 COMMANDS = (train_margin_command, calibrate_command, plot_margins_command)

@@ -9,15 +9,9 @@ from pathlib import Path
 
 import click
 
-RUN_DIR = click.Path(file_okay=False, exists=True, path_type=Path)
-OUT_DIR = click.Path(file_okay=False, path_type=Path)
+from latentshield.commands import common
 
-
-def _errors():
-    from latentshield.checkpoint import CheckpointError
-    from latentshield.data import StoreError
-
-    return (CheckpointError, StoreError, FileExistsError, ValueError, KeyError)
+__all__ = ["COMMANDS", "eval_value_command", "train_value_command"]
 
 
 def _position(text: str | None) -> tuple[float, float] | None:
@@ -33,18 +27,17 @@ def _position(text: str | None) -> tuple[float, float] | None:
 
 def _evaluate(run: Path, device: str, n: int, headings: int, constraints: int, starts: int,
               seed: int) -> dict:
-    from latentshield.cli import progress_bar
     from latentshield.reach.evaluate import evaluate_run
     from latentshield.reach.run import read_value_config
 
     total = constraints if read_value_config(run)["conditioned"] else 1
-    with progress_bar(total, "eval-value", "problem") as update:
+    with common.progress_bar(total, "eval-value", "problem") as update:
         return evaluate_run(run, device=device, n=n, headings=headings,
                             n_constraints=constraints, n_starts=starts, seed=seed,
                             progress=update)
 
 
-_EVAL_OPTIONS = [
+_eval_options = common.option_set(
     click.option("--grid", "grid_n", type=click.IntRange(min=2), default=51, show_default=True,
                  help="Positions per axis of the evaluation grid."),
     click.option("--headings", type=click.IntRange(min=1), default=6, show_default=True,
@@ -53,18 +46,13 @@ _EVAL_OPTIONS = [
                  help="Constraint positions a conditioned run is averaged over."),
     click.option("--starts", type=click.IntRange(min=1), default=250, show_default=True,
                  help="Ground-truth-safe initial states for safe_rate."),
-]
-
-
-def _eval_options(f):
-    for option in reversed(_EVAL_OPTIONS):
-        f = option(f)
-    return f
+)
 
 
 @click.command("train-value")
-@click.option("--wm", "wm_run", type=RUN_DIR, required=True, help="World-model run folder.")
-@click.option("--margin", "margin_run", type=RUN_DIR, required=True, help="Margin run folder.")
+@common.wm_option
+@click.option("--margin", "margin_run", type=common.RUN_DIR, required=True,
+              help="Margin run folder.")
 @click.option("--nominal", default="none", show_default=True,
               help="Nominal policy mixed into imagination: none, or a diffusion-policy run.")
 @click.option("--mix", type=click.FloatRange(0, 1), default=0.5, show_default=True,
@@ -88,33 +76,30 @@ def _eval_options(f):
               show_default=True)
 @click.option("--updates", type=click.IntRange(min=1), default=None,
               help="Override the preset's number of DDPG updates.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--out", type=OUT_DIR, required=True, help="Value run folder to create.")
+@common.seed_option()
+@click.option("--out", type=common.OUT_DIR, required=True, help="Value run folder to create.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars ([tb] extra).")
 @click.option("--eval/--no-eval", "do_eval", default=True, show_default=True,
               help="Evaluate against ground truth afterwards (OUT/metrics.json).")
 @_eval_options
+@common.maps_errors(KeyError)
 def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float,
                         conditioned: bool, constraint: str | None, delta: float | None,
                         bootstrap: str, preset: str, updates: int | None, seed: int,
                         out: Path, device: str, resume: bool, tensorboard: bool, do_eval: bool,
                         grid_n: int, headings: int, constraints: int, starts: int) -> None:
     """Learn a safety value (critic + safety actor) by DDPG in the world model's imagination."""
-    from latentshield.cli import _echo_json, check_device, check_out, progress_bar
     from latentshield.margins.run import read_margin_config
     from latentshield.reach.config import ValueConfig
     from latentshield.reach.nominal import load_nominal
     from latentshield.reach.run import RUN_FORMAT
     from latentshield.reach.train import train_value
 
-    check_device(device)
-    check_out(out, RUN_FORMAT)
-    try:
-        kind = read_margin_config(margin_run)["kind"]
-    except _errors() as err:
-        raise click.ClickException(str(err)) from None
+    common.check_device(device)
+    common.check_out(out, RUN_FORMAT)
+    kind = read_margin_config(margin_run)["kind"]
     if kind != "projector":
         for option, given in (("--delta", delta is not None),
                               ("--constraint", constraint is not None),
@@ -126,37 +111,30 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
     overrides: dict = {"mix": mix, "seed": seed, "bootstrap": bootstrap}
     if updates is not None:
         overrides["updates"] = updates
-    try:
-        config = ValueConfig.preset_named(preset, **overrides)
-        policy = load_nominal(nominal, device=device, seed=seed)
-        with progress_bar(config.updates, "train-value", "update") as update:
-            train_value(wm_run, margin_run, out, config, nominal=policy, nominal_name=nominal,
-                        conditioned=conditioned, fixed_constraint=_position(constraint),
-                        margin_delta=delta, device=device, resume=resume,
-                        tensorboard=tensorboard, progress=update)
-        if do_eval:
-            metrics = _evaluate(out, device, grid_n, headings, constraints, starts, seed)
-            _echo_json({"grid": metrics["grid"], "safe_rate": metrics["safe_rate"]})
-    except _errors() as err:
-        raise click.ClickException(str(err)) from None
+    config = ValueConfig.preset_named(preset, **overrides)
+    policy = load_nominal(nominal, device=device, seed=seed)
+    with common.progress_bar(config.updates, "train-value", "update") as update:
+        train_value(wm_run, margin_run, out, config, nominal=policy, nominal_name=nominal,
+                    conditioned=conditioned, fixed_constraint=_position(constraint),
+                    margin_delta=delta, device=device, resume=resume,
+                    tensorboard=tensorboard, progress=update)
+    if do_eval:
+        metrics = _evaluate(out, device, grid_n, headings, constraints, starts, seed)
+        common.echo_json({"grid": metrics["grid"], "safe_rate": metrics["safe_rate"]})
 
 
 @click.command("eval-value")
-@click.option("--value", "value_run", type=RUN_DIR, required=True, help="Value run folder.")
+@click.option("--value", "value_run", type=common.RUN_DIR, required=True, help="Value run folder.")
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@common.seed_option()
 @_eval_options
+@common.maps_errors(KeyError)
 def eval_value_command(value_run: Path, device: str, seed: int, grid_n: int, headings: int,
                        constraints: int, starts: int) -> None:
     """Evaluate a value run against ground truth; write RUN/metrics.json, value_slices.png."""
-    from latentshield.cli import _echo_json, check_device
-
-    check_device(device)
-    try:
-        metrics = _evaluate(value_run, device, grid_n, headings, constraints, starts, seed)
-    except _errors() as err:
-        raise click.ClickException(str(err)) from None
-    _echo_json({"grid": metrics["grid"], "safe_rate": metrics["safe_rate"]})
+    common.check_device(device)
+    metrics = _evaluate(value_run, device, grid_n, headings, constraints, starts, seed)
+    common.echo_json({"grid": metrics["grid"], "safe_rate": metrics["safe_rate"]})
 
 
 COMMANDS = (train_value_command, eval_value_command)

@@ -3,183 +3,51 @@
 Step convention: row t of an episode holds the observation o_t together with a_{t−1}, the action
 that produced it (zeros at t = 0, where ``is_first`` is True), the reward received on that
 transition (0 at t = 0) and the privileged labels of the state s_t. An episode of L rows therefore
-holds L observations and L − 1 actions.
+holds L observations and L − 1 actions. The arrays and the checks of everything read or appended
+are in `latentshield.data.schema`; the files, checksums and commit protocol in `.format`.
 
-On-disk layout of a store directory::
-
-    zarr.json        root zarr group; attributes["latentshield"] is the manifest: format tag
-                     "latentshield.episodes", format version, every array's shape/dtype/chunking,
-                     image_size / proprio_dim / action_dim / state_dim, the benchmark spec dict
-                     and free-form attrs
-    <array>/         one zarr array per key below, (capacity, ...) chunked along steps only,
-                     zstd-compressed; capacity ≥ the committed number of steps N
-    episodes.jsonl   one JSON object per episode: {"start", "length", "meta": {...}}
-    index.json       the commit record: episodes, steps, the byte length and CRC-32 of the
-                     committed prefix of episodes.jsonl and (format version ≥ 2) the CRC-32 of
-                     every chunk's committed rows; replaced atomically
-    .lock            held (flock) by the single writer
-
-Arrays (N = total steps, concatenated over episodes in order):
-
-    image (N, H, W, 3) uint8     proprio (N, P) float32      action (N, A) float32
-    state (N, S) float64         failure (N,) bool           margin (N,) float32
-    reward (N,) float32          is_first (N,) bool          is_last (N,) bool
-    is_terminal (N,) bool        (is_last and the episode ended in a terminal state)
-
-Crash safety (against the writing process being killed, not against power loss): an append
-writes the array rows first (zarr writes every chunk file atomically), then the metadata line,
-and only then commits by atomically replacing ``index.json``. Readers see only committed episodes;
-rows and metadata left beyond the commit by a killed writer are ignored and are overwritten or
-truncated by the next append.
-
-Integrity (format version ≥ 2): index.json records, for every array and every chunk j, the
-CRC-32 of the raw bytes (stored dtype, C order) of the committed rows the chunk holds, extended
-at each commit. A read verifies each chunk the first time this `EpisodeStore` object decodes it
-(later reads of the same chunk cost nothing extra), so flipped bits, a truncated chunk or a chunk
-copied from another store raise `StoreError` naming the array, the chunk and the episodes it
-holds, and so does a chunk that cannot be decompressed at all. `EpisodeStore.verify` checks every
-chunk (the ``check-store`` command). Stores of format version 1 carry no checksums: they open
-and read as before, and appending to them records none; only undecodable chunks are detected.
-
-Every problem with a store on disk raises `StoreError` (a ``ValueError``) naming the path and
-what is wrong; a bad argument to `EpisodeStore.append` raises ``ValueError`` naming the key.
+Readers see only committed episodes: an append commits by atomically replacing ``index.json``
+after writing the rows and metadata (`format.commit_append`). A read checks each chunk against
+the CRC-32 recorded at commit (format version ≥ 2) the first time this `EpisodeStore` object
+decodes it, and `EpisodeStore.verify` checks them all (the ``check-store`` command). Stores of
+format version 1 carry no checksums: they open, read and append as before; only undecodable
+chunks are detected. Every problem with a store on disk raises `StoreError` (a ``ValueError``)
+naming the path and what is wrong; a bad argument to `append`, ``ValueError`` naming the key.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
-import math
 import os
-import re
-import shutil
-import zlib
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-FORMAT = "latentshield.episodes"
-#: 2: index.json carries per-chunk CRC-32 checksums (version 1 stores still open and read)
-FORMAT_VERSION = 2
-INDEX_FORMAT = "latentshield.episodes.index"
-MANIFEST_ATTR = "latentshield"
-INDEX_FILE = "index.json"
-METADATA_FILE = "episodes.jsonl"
-LOCK_FILE = ".lock"
-
-#: Key order of the stored arrays.
-KEYS: tuple[str, ...] = (
-    "image", "proprio", "action", "state", "failure", "margin", "reward",
-    "is_first", "is_last", "is_terminal",
+import latentshield.data.format as fmt
+import latentshield.data.schema as schema
+from latentshield.data.format import INDEX_FILE, LOCK_FILE, METADATA_FILE, ChunkDamage, store_files
+from latentshield.data.schema import (
+    FORMAT,
+    FORMAT_VERSION,
+    INDEX_FORMAT,
+    KEYS,
+    MANIFEST_ATTR,
+    REQUIRED_KEYS,
+    Commit,
+    StoreError,
+    default_image_chunk,
 )
-#: Keys an appended episode must provide; the others have defaults (see `EpisodeStore.append`).
-REQUIRED_KEYS: tuple[str, ...] = ("image", "proprio", "action", "state", "failure", "margin")
 
-_DOCS = {
-    "image": "o_t image, (H, W, 3) uint8",
-    "proprio": "o_t proprioception",
-    "action": "a_{t-1}, the action that produced o_t; zeros at t = 0",
-    "state": "privileged state s_t",
-    "failure": "s_t lies in the failure set",
-    "margin": "signed distance of s_t to the failure set, negative inside",
-    "reward": "reward of the transition into o_t; 0 at t = 0",
-    "is_first": "t = 0",
-    "is_last": "t = L - 1",
-    "is_terminal": "t = L - 1 and the episode ended in a terminal state (not truncated)",
-}
-_DIM_NAMES = {"image": ("step", "height", "width", "channel")}
+__all__ = [
+    "FORMAT", "FORMAT_VERSION", "INDEX_FILE", "INDEX_FORMAT", "KEYS", "LOCK_FILE",
+    "MANIFEST_ATTR", "METADATA_FILE", "REQUIRED_KEYS", "ChunkDamage", "EpisodeStore",
+    "StoreError", "default_image_chunk", "store_files",
+]
 
 
-class StoreError(ValueError):
-    """A store on disk is missing, foreign, corrupted, newer than this code, or busy."""
-
-
-@dataclass(frozen=True)
-class ChunkDamage:
-    """One damaged chunk found by `EpisodeStore.verify`: array, chunk index, the committed
-    global rows [start, stop) it holds, the episodes among them and what is wrong."""
-
-    array: str
-    chunk: int
-    start: int
-    stop: int
-    episodes: tuple[int, ...]
-    problem: str
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"array": self.array, "chunk": self.chunk, "rows": [self.start, self.stop],
-                "episodes": list(self.episodes), "problem": self.problem}
-
-
-# ---------------------------------------------------------------------- schema
-def _schema(image_size: int, proprio_dim: int, action_dim: int, state_dim: int):
-    """key → (per-step shape, numpy dtype)."""
-    return {
-        "image": ((image_size, image_size, 3), np.dtype(np.uint8)),
-        "proprio": ((proprio_dim,), np.dtype(np.float32)),
-        "action": ((action_dim,), np.dtype(np.float32)),
-        "state": ((state_dim,), np.dtype(np.float64)),
-        "failure": ((), np.dtype(bool)),
-        "margin": ((), np.dtype(np.float32)),
-        "reward": ((), np.dtype(np.float32)),
-        "is_first": ((), np.dtype(bool)),
-        "is_last": ((), np.dtype(bool)),
-        "is_terminal": ((), np.dtype(bool)),
-    }
-
-
-def default_image_chunk(image_size: int) -> int:
-    """Steps per image chunk: the power of two giving ~1 MiB raw chunks, within [16, 1024]."""
-    frame = image_size * image_size * 3
-    return int(min(1024, max(16, 2 ** math.floor(math.log2(max(1, (1 << 20) // frame))))))
-
-
-def _positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _json_dumps(obj: Any) -> str:
-    return json.dumps(obj, allow_nan=False, sort_keys=True, separators=(",", ":"))
-
-
-def _check_json(what: str, obj: Any) -> None:
-    """Raise ValueError naming the first entry of `obj` that is not strict JSON."""
-    if isinstance(obj, Mapping):
-        for k, v in obj.items():
-            if not isinstance(k, str):
-                raise ValueError(f"{what} keys must be strings, got {k!r}")
-            _check_json(f"{what}[{k!r}]", v)
-        return
-    if isinstance(obj, list | tuple):
-        for i, v in enumerate(obj):
-            _check_json(f"{what}[{i}]", v)
-        return
-    if obj is None or isinstance(obj, bool | int | str):
-        return
-    if isinstance(obj, float):
-        if not math.isfinite(obj):
-            raise ValueError(f"{what} must be finite to be stored as JSON, got {obj!r}")
-        return
-    raise ValueError(
-        f"{what} is not JSON-serialisable (got {type(obj).__name__}); use numbers, strings, "
-        "bools, None, lists and dicts (convert numpy values with .tolist() / float())"
-    )
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-# ---------------------------------------------------------------------- the store
 class EpisodeStore:
     """Episodes of (image, proprio, action, labels) rows on disk; see the module docstring.
 
@@ -196,7 +64,7 @@ class EpisodeStore:
         self._lock_fd: int | None = None
         self._meta_file = None
         self._closed = False
-        self._crc: dict[str, list[int]] | None = None  # per-chunk CRC-32; None: version 1
+        self._commit: Commit | None = None  # what index.json commits, as last read or written
         self._verified: dict[str, set[int]] = {}  # chunks this object has checked
 
     # ------------------------------------------------------------------ construction
@@ -227,25 +95,22 @@ class EpisodeStore:
         chunk, default `default_image_chunk`) and `step_chunk` (steps per chunk of the other
         arrays) trade random-access cost against file count.
         """
-        import zarr
-        from zarr.codecs import ZstdCodec
-
         from latentshield import __version__
 
         path = Path(path)
-        image_size = _positive_int("image_size", image_size)
-        proprio_dim = _positive_int("proprio_dim", proprio_dim)
-        action_dim = _positive_int("action_dim", action_dim)
-        state_dim = _positive_int("state_dim", state_dim)
+        image_size = schema.positive_int("image_size", image_size)
+        proprio_dim = schema.positive_int("proprio_dim", proprio_dim)
+        action_dim = schema.positive_int("action_dim", action_dim)
+        state_dim = schema.positive_int("state_dim", state_dim)
         image_chunk = default_image_chunk(image_size) if image_chunk is None else image_chunk
-        image_chunk = _positive_int("image_chunk", image_chunk)
-        step_chunk = _positive_int("step_chunk", step_chunk)
+        image_chunk = schema.positive_int("image_chunk", image_chunk)
+        step_chunk = schema.positive_int("step_chunk", step_chunk)
         if spec is not None and hasattr(spec, "to_dict"):
             spec = spec.to_dict()
         spec = None if spec is None else dict(spec)
         attrs = {} if attrs is None else dict(attrs)
-        _check_json("spec", spec)
-        _check_json("attrs", attrs)
+        schema.check_json("spec", spec)
+        schema.check_json("attrs", attrs)
 
         if path.exists():
             if not path.is_dir():
@@ -256,46 +121,15 @@ class EpisodeStore:
                         f"cannot create an episode store at {path}: the directory is not empty "
                         "(pass overwrite=True to replace an existing store)"
                     )
-                _remove_store_dir(path)
+                fmt.remove_store_dir(path)
         path.mkdir(parents=True, exist_ok=True)
 
-        schema = _schema(image_size, proprio_dim, action_dim, state_dim)
-        chunks = {k: (image_chunk if k == "image" else step_chunk) for k in schema}
-        manifest = {
-            "format": FORMAT,
-            "version": FORMAT_VERSION,
-            "created_by": f"latentshield {__version__}",
-            "image_size": image_size,
-            "proprio_dim": proprio_dim,
-            "action_dim": action_dim,
-            "state_dim": state_dim,
-            "arrays": {
-                k: {"shape": list(shape), "dtype": dtype.name, "chunk_steps": chunks[k],
-                    "doc": _DOCS[k]}
-                for k, (shape, dtype) in schema.items()
-            },
-            "spec": spec,
-            "attrs": attrs,
-        }
-        zstore = zarr.storage.LocalStore(path)
-        group = zarr.create_group(zstore, attributes={MANIFEST_ATTR: manifest})
-        for k, (shape, dtype) in schema.items():
-            dims = _DIM_NAMES.get(k, ("step",) + tuple(f"{k}_{i}" for i in range(len(shape))))
-            group.create_array(
-                name=k,
-                shape=(0, *shape),
-                dtype=dtype,
-                chunks=(chunks[k], *shape),
-                compressors=ZstdCodec(level=compression_level),
-                fill_value=0,
-                chunk_key_encoding={"name": "default", "separator": "/"},
-                dimension_names=dims,
-                config={"write_empty_chunks": True},
-            )
-        (path / METADATA_FILE).write_bytes(b"")
-        # The commit record comes last: a half-created store has none and is reported as such.
-        _write_atomic(path / INDEX_FILE, _json_dumps(_index_record(
-            0, 0, 0, 0, FORMAT_VERSION, {k: [] for k in schema})))
+        dims = (image_size, proprio_dim, action_dim, state_dim)
+        arrays = schema.array_schema(*dims)
+        chunks = {k: (image_chunk if k == "image" else step_chunk) for k in arrays}
+        manifest = schema.manifest_record(f"latentshield {__version__}", dims, chunks, spec,
+                                          attrs)
+        fmt.create_layout(path, manifest, arrays, chunks, compression_level)
         return cls.open(path, mode="a")
 
     @classmethod
@@ -322,177 +156,44 @@ class EpisodeStore:
 
     # ------------------------------------------------------------------ loading and checks
     def _err(self, what: str) -> StoreError:
-        return StoreError(f"episode store {self.path}: {what}")
+        return schema.store_error(self.path, what)
 
     def _load(self, *, check_chunks: bool) -> None:
-        import zarr
-
-        path = self.path
-        if not path.exists():
-            raise StoreError(f"episode store {path}: no such directory")
-        if not path.is_dir():
-            raise StoreError(f"episode store {path}: not a directory")
-        root_meta = path / "zarr.json"
-        if not root_meta.is_file():
-            raise self._err("not an episode store (no zarr.json: not a zarr store at all)")
-        try:
-            root = json.loads(root_meta.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise self._err(f"corrupted zarr.json ({err})") from None
-        if not isinstance(root, dict) or root.get("zarr_format") != 3:
-            fmt = root.get("zarr_format") if isinstance(root, dict) else None
-            raise self._err(f"not an episode store: a foreign zarr store (zarr_format {fmt!r}, "
-                            "expected a zarr v3 group)")
-        if root.get("node_type") != "group":
-            raise self._err(f"not an episode store: a foreign zarr store (its root is a "
-                            f"{root.get('node_type')!r}, expected a group)")
-        manifest = (root.get("attributes") or {}).get(MANIFEST_ATTR)
-        if not isinstance(manifest, dict):
-            raise self._err(f"not an episode store: a foreign zarr group (no {MANIFEST_ATTR!r} "
-                            f"manifest in its attributes; expected format {FORMAT!r})")
-        fmt = manifest.get("format")
-        if fmt != FORMAT:
-            raise self._err(f"not an episode store: foreign format {fmt!r}, expected {FORMAT!r}")
-        version = manifest.get("version")
-        if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-            raise self._err(f"corrupted manifest: format version {version!r} is not a positive "
-                            "integer")
-        if version > FORMAT_VERSION:
-            raise self._err(f"format version {version} is newer than this latentshield "
-                            f"supports ({FORMAT_VERSION}); upgrade latentshield to read it")
-        try:
-            dims = [int(manifest[k]) for k in
-                    ("image_size", "proprio_dim", "action_dim", "state_dim")]
-            declared = manifest["arrays"]
-            if not isinstance(declared, dict):
-                raise TypeError("arrays is not a dict")
-        except (KeyError, TypeError, ValueError) as err:
-            raise self._err(f"corrupted manifest ({err!r})") from None
-        self._manifest = manifest
-        self._version = version
-        schema = _schema(*dims)
-        missing = [k for k in schema if k not in declared]
-        if missing:
-            raise self._err(f"corrupted manifest: it lists no array(s) {missing}")
-        self._schema = schema
-
-        zstore = zarr.storage.LocalStore(path, read_only=self.mode == "r")
-        absent = [k for k in schema if not (path / k / "zarr.json").is_file()]
-        if absent:
-            raise self._err(f"missing array(s) {absent}")
-        for k, (shape, dtype) in schema.items():
-            try:
-                arr = zarr.open_array(zstore, path=k, mode="r" if self.mode == "r" else "r+")
-            except Exception as err:  # zarr raises many kinds here
-                raise self._err(f"array {k!r} cannot be opened ({err})") from None
-            if tuple(arr.shape[1:]) != shape or np.dtype(arr.dtype) != dtype:
-                raise self._err(f"array {k!r} has per-step shape {tuple(arr.shape[1:])} and dtype "
-                                f"{arr.dtype}, expected {shape} and {dtype}")
-            if arr.chunks[1:] != shape:
-                raise self._err(f"array {k!r} is chunked {arr.chunks}; only the step axis may "
-                                "be chunked")
-            if self.mode == "a":
-                arr = arr.with_config({"write_empty_chunks": True})
-            self._arrays[k] = arr
+        root = fmt.read_root(self.path)
+        self._manifest, self._version, self._schema = schema.check_manifest(self.path, root)
+        self._arrays = fmt.open_arrays(self.path, self._schema, self.mode)
         self._read_index()
         if check_chunks:
-            self._check_chunk_files(0, self._steps)
+            fmt.check_chunk_files(self.path, self._arrays, 0, self._steps)
 
     def _read_index(self) -> None:
-        index_path = self.path / INDEX_FILE
-        if not index_path.is_file():
-            raise self._err(f"missing {INDEX_FILE} (the commit record)")
-        try:
-            index = json.loads(index_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise self._err(f"corrupted {INDEX_FILE} ({err})") from None
-        if not isinstance(index, dict) or index.get("format") != INDEX_FORMAT:
-            fmt = index.get("format") if isinstance(index, dict) else None
-            raise self._err(f"corrupted {INDEX_FILE}: format {fmt!r}, expected {INDEX_FORMAT!r}")
-        fields = ("episodes", "steps", "metadata_bytes", "metadata_crc32")
-        values = [index.get(f) for f in fields]
-        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values):
-            raise self._err(f"corrupted {INDEX_FILE}: {dict(zip(fields, values, strict=True))} "
-                            "must be non-negative integers")
-        n_episodes, n_steps, n_bytes, crc = values
-        meta_path = self.path / METADATA_FILE
-        if not meta_path.is_file():
-            raise self._err(f"missing {METADATA_FILE}")
-        with open(meta_path, "rb") as f:
-            blob = f.read(n_bytes)
-        if len(blob) < n_bytes:
-            raise self._err(f"{METADATA_FILE} is truncated: it holds {len(blob)} bytes but "
-                            f"{INDEX_FILE} commits {n_bytes}")
-        if zlib.crc32(blob) != crc:
-            raise self._err(f"{METADATA_FILE} is corrupted: its committed bytes do not match the "
-                            f"CRC-32 in {INDEX_FILE}")
-        lines = blob.decode("utf-8").splitlines() if blob else []
-        if len(lines) != n_episodes:
-            raise self._err(f"{INDEX_FILE} commits {n_episodes} episodes but {METADATA_FILE} "
-                            f"holds {len(lines)}")
-        starts = np.zeros(n_episodes, dtype=np.int64)
-        lengths = np.zeros(n_episodes, dtype=np.int64)
-        metas: list[dict[str, Any]] = []
-        expected_start = 0
-        for i, line in enumerate(lines):
-            try:
-                rec = json.loads(line)
-                start, length, meta = int(rec["start"]), int(rec["length"]), rec["meta"]
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-                raise self._err(f"{METADATA_FILE} line {i + 1} is corrupted ({err!r})") from None
-            if start != expected_start or length < 1 or not isinstance(meta, dict):
-                raise self._err(f"{METADATA_FILE} line {i + 1} is inconsistent: episode {i} has "
-                                f"start {start} and length {length}, expected start "
-                                f"{expected_start} and length ≥ 1")
-            starts[i], lengths[i] = start, length
-            metas.append(meta)
-            expected_start += length
-        if expected_start != n_steps:
-            raise self._err(f"{INDEX_FILE} commits {n_steps} steps but the episodes in "
-                            f"{METADATA_FILE} sum to {expected_start}")
-        for k, arr in self._arrays.items():
-            if arr.shape[0] < n_steps:
-                raise self._err(f"array {k!r} holds {arr.shape[0]} steps but {INDEX_FILE} "
-                                f"commits {n_steps} (truncated store?)")
-        crcs = self._read_checksums(index, n_steps)
-        if self._crc is not None and crcs is not None:  # refresh: forget chunks that changed
+        commit, starts, lengths, metas = fmt.read_commit(self.path, self._arrays, self._version)
+        old = None if self._commit is None else self._commit.chunk_crc32
+        new = commit.chunk_crc32
+        if old is not None and new is not None:  # refresh: forget chunks that changed
             for k, seen in self._verified.items():
-                old, new = self._crc[k], crcs[k]
                 self._verified[k] = {j for j in seen
-                                     if j < len(old) and j < len(new) and old[j] == new[j]}
+                                     if j < len(old[k]) and j < len(new[k])
+                                     and old[k][j] == new[k][j]}
         else:
             self._verified = {k: set() for k in self._arrays}
-        self._crc = crcs
-        self._episodes = n_episodes
-        self._steps = n_steps
-        self._meta_bytes = n_bytes
-        self._meta_crc = crc
-        self._starts = starts
-        self._lengths = lengths
-        self._metas = metas
+        self._set_commit(commit, starts, lengths, metas)
+
+    def _set_commit(self, commit: Commit, starts: np.ndarray, lengths: np.ndarray,
+                    metas: list[dict[str, Any]]) -> None:
+        self._commit = commit
+        self._starts, self._lengths, self._metas = starts, lengths, metas
         starts.setflags(write=False)
         lengths.setflags(write=False)
 
-    def _read_checksums(self, index: dict[str, Any], n_steps: int
-                        ) -> dict[str, list[int]] | None:
-        """The per-chunk CRC-32 table of the commit record (None for a version-1 store)."""
-        if self._version < 2:
-            return None
-        table = index.get("chunk_crc32")
-        if not isinstance(table, dict) or set(table) != set(self._arrays):
-            raise self._err(f"corrupted {INDEX_FILE}: 'chunk_crc32' must map every array "
-                            f"{list(self._arrays)} to its chunks' checksums")
-        out: dict[str, list[int]] = {}
-        for k, arr in self._arrays.items():
-            values = table[k]
-            n_chunks = -(-n_steps // arr.chunks[0])
-            if (not isinstance(values, list) or len(values) != n_chunks
-                    or not all(isinstance(v, int) and not isinstance(v, bool)
-                               and 0 <= v < 2 ** 32 for v in values)):
-                raise self._err(f"corrupted {INDEX_FILE}: 'chunk_crc32'[{k!r}] must list "
-                                f"{n_chunks} CRC-32 values (one per chunk of {n_steps} steps)")
-            out[k] = values
-        return out
+    @property
+    def _steps(self) -> int:
+        return self._commit.steps
+
+    @property
+    def _crc(self) -> dict[str, list[int]] | None:
+        """Per-chunk CRC-32 of the committed rows; None for a version-1 store."""
+        return self._commit.chunk_crc32
 
     @property
     def has_checksums(self) -> bool:
@@ -503,60 +204,33 @@ class EpisodeStore:
     def format_version(self) -> int:
         return int(self._version)
 
-    def _episodes_in(self, start: int, stop: int) -> tuple[int, ...]:
-        """The episodes holding any of the global rows [start, stop)."""
-        if stop <= start or not self._episodes:
-            return ()
-        first = int(np.searchsorted(self._starts, start, side="right")) - 1
-        last = int(np.searchsorted(self._starts, stop - 1, side="right")) - 1
-        return tuple(range(max(first, 0), last + 1))
+    def _damage(self, key: str, j: int, problem: str) -> ChunkDamage:
+        start, stop = self._chunk_rows(key, j)
+        return ChunkDamage(key, j, start, stop, fmt.episodes_in(self._starts, start, stop),
+                           problem)
 
     def _chunk_rows(self, key: str, j: int) -> tuple[int, int]:
         c = self._arrays[key].chunks[0]
         return j * c, min((j + 1) * c, self._steps)
 
-    def _damage(self, key: str, j: int, problem: str) -> ChunkDamage:
-        start, stop = self._chunk_rows(key, j)
-        return ChunkDamage(key, j, start, stop, self._episodes_in(start, stop), problem)
-
     def _damage_error(self, damage: ChunkDamage) -> StoreError:
-        eps = list(damage.episodes)
-        shown = f"{eps[:10]}{' …' if len(eps) > 10 else ''}"
-        suffix = "/0" * (self._arrays[damage.array].ndim - 1)
-        return self._err(
-            f"array {damage.array!r} of episode(s) {shown} is damaged: chunk "
-            f"{damage.array}/c/{damage.chunk}{suffix} (steps [{damage.start}, {damage.stop})) "
-            f"{damage.problem}; `latentshield check-store {self.path}` lists every damaged "
-            "episode")
+        return fmt.damage_error(self.path, damage, self._arrays[damage.array].ndim)
 
     def _decode(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows [start, stop) of `key` as zarr decodes them; an undecodable chunk raises a
         `StoreError` naming it and its episodes."""
-        arr = self._arrays[key]
         try:
-            return np.asarray(arr[start:stop])
-        except Exception as err:  # zstd / zarr raise many kinds for a damaged chunk
-            first_err = err
-        c = arr.chunks[0]
-        for j in range(start // c, -(-stop // c)):
-            a, b = self._chunk_rows(key, j)
-            try:
-                arr[a:b]
-            except Exception as err:
-                raise self._damage_error(self._damage(
-                    key, j, f"cannot be decoded ({type(err).__name__}: {err})")) from None
-        raise self._err(f"array {key!r}: steps [{start}, {stop}) cannot be read "
-                        f"({type(first_err).__name__}: {first_err})") from None
+            return fmt.decode_rows(self._arrays[key], start, stop, self._steps)
+        except fmt.UndecodableChunk as e:
+            if e.chunk is None:
+                raise self._err(f"array {key!r}: steps [{start}, {stop}) cannot be read "
+                                f"({e.problem})") from None
+            raise self._damage_error(self._damage(key, e.chunk, e.problem)) from None
 
     def _check_crc(self, key: str, j: int, rows: np.ndarray) -> ChunkDamage | None:
         """Compare the committed rows of chunk j with the recorded CRC-32 (if any)."""
-        if self._crc is None:
-            return None
-        got = zlib.crc32(np.ascontiguousarray(rows).view(np.uint8).reshape(-1))
-        if got != self._crc[key][j]:
-            return self._damage(key, j, "does not match the checksum recorded when it was "
-                                        "committed (corrupted, or a chunk from another store)")
-        return None
+        problem = fmt.chunk_problem(rows, None if self._crc is None else self._crc[key][j])
+        return None if problem is None else self._damage(key, j, problem)
 
     def _read_verified(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows [start, stop) of `key`, checking each chunk the first time it is decoded."""
@@ -588,63 +262,29 @@ class EpisodeStore:
         """
         found: list[ChunkDamage] = []
         for k, arr in self._arrays.items():
-            c = arr.chunks[0]
-            suffix = "/0" * (arr.ndim - 1)
-            for j in range(-(-self._steps // c)):
-                a, b = self._chunk_rows(k, j)
-                if not (self.path / k / "c" / f"{j}{suffix}").is_file():
-                    found.append(self._damage(k, j, "is missing"))
+            for j in range(-(-self._steps // arr.chunks[0])):
+                crc = None if self._crc is None else self._crc[k][j]
+                problem = fmt.check_chunk(self.path, k, arr, j, self._steps, crc)
+                if problem is None:
+                    self._verified[k].add(j)
                 else:
-                    try:
-                        rows = np.asarray(arr[a:b])
-                    except Exception as err:
-                        found.append(self._damage(
-                            k, j, f"cannot be decoded ({type(err).__name__}: {err})"))
-                    else:
-                        damage = self._check_crc(k, j, rows)
-                        if damage is None:
-                            self._verified[k].add(j)
-                        else:
-                            found.append(damage)
+                    found.append(self._damage(k, j, problem))
                 if progress is not None:
                     progress(1)
         return found
 
-    def _check_chunk_files(self, start: int, stop: int) -> None:
-        """Every chunk covering steps [start, stop) must exist on disk."""
-        for k, arr in self._arrays.items():
-            c = arr.chunks[0]
-            suffix = "/0" * (arr.ndim - 1)
-            for j in range(start // c, -(-stop // c)):
-                if not (self.path / k / "c" / f"{j}{suffix}").is_file():
-                    raise self._err(f"array {k!r} is missing the chunk file for steps "
-                                    f"[{j * c}, {min((j + 1) * c, stop)}) "
-                                    f"({k}/c/{j}{suffix}); the store is damaged")
-
     def _start_writing(self) -> None:
-        fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise self._err("it is open for writing by another process") from None
-        self._lock_fd = fd
-        # Re-read the commit under the lock, then drop whatever lies beyond it, including the
-        # temporary files of atomic writes a killed writer did not finish.
+        self._lock_fd = fmt.lock_writer(self.path)
+        # Re-read the commit under the lock, then drop whatever lies beyond it (step 4 of the
+        # commit protocol, `format.commit_append`).
         self._read_index()
-        for debris in [*self.path.glob(f".{INDEX_FILE}.*.tmp"),
-                       *(p for k in self._arrays for p in (self.path / k).rglob("*.partial"))]:
-            with contextlib.suppress(OSError):
-                debris.unlink()
-        meta = open(self.path / METADATA_FILE, "r+b")  # kept open while writing
-        meta.truncate(self._meta_bytes)
-        meta.seek(self._meta_bytes)
-        self._meta_file = meta
+        self._meta_file = fmt.discard_uncommitted(self.path, self._arrays,
+                                              self._commit.metadata_bytes)
 
     # ------------------------------------------------------------------ properties
     def __len__(self) -> int:
         """The number of committed episodes."""
-        return self._episodes
+        return self._commit.episodes
 
     def __repr__(self) -> str:
         return (f"EpisodeStore({str(self.path)!r}, mode={self.mode!r}, episodes={len(self)}, "
@@ -715,21 +355,20 @@ class EpisodeStore:
     def _check_episode(self, i: int) -> int:
         if isinstance(i, bool) or not isinstance(i, int | np.integer):
             raise TypeError(f"episode index must be an integer, got {i!r}")
-        n = self._episodes
+        n = len(self)
         if not -n <= i < n:
             raise IndexError(f"episode {i} out of range for a store of {n} episodes")
         return int(i) % n
 
     def read(self, key: str, start: int = 0, stop: int | None = None) -> np.ndarray:
         """Global rows [start, stop) of `key` → (stop − start, ...); reads only their chunks."""
-        arr = self._arrays[self._check_key(key)]
+        self._check_key(key)
         stop = self._steps if stop is None else stop
         if not 0 <= start <= stop <= self._steps:
             raise IndexError(f"rows [{start}, {stop}) out of range for {self._steps} steps")
         if start == stop:
             shape, dtype = self._schema[key]
             return np.zeros((0, *shape), dtype=dtype)
-        del arr
         return self._read_verified(key, start, stop)
 
     def take(self, key: str, rows) -> np.ndarray:
@@ -805,124 +444,25 @@ class EpisodeStore:
             raise ValueError(f"got {len(episodes)} episodes but {len(metadata)} metadata dicts")
         if not episodes:
             return []
-        checked = [self._validate(ep, f"episode {j}" if len(episodes) > 1 else "episode")
+        many = len(episodes) > 1
+        checked = [schema.validate_episode(self._schema, ep, f"episode {j}" if many else "episode")
                    for j, ep in enumerate(episodes)]
-        lines = []
-        start = self._steps
-        for j, (ep, meta) in enumerate(zip(checked, metadata, strict=True)):
-            meta = {} if meta is None else meta
-            if not isinstance(meta, Mapping):
-                raise ValueError(f"metadata {j} must be a dict, got {type(meta).__name__}")
-            meta = dict(meta)
-            _check_json(f"metadata {j}" if len(episodes) > 1 else "metadata", meta)
-            n = len(ep["image"])
-            lines.append(_json_dumps({"start": start, "length": n, "meta": meta}) + "\n")
-            start += n
-        stop = start
-        new_crc: dict[str, list[int]] | None = None if self._crc is None else {}
-        # 1. rows (beyond the commit; a kill here leaves the store as it was)
-        for k, arr in self._arrays.items():
-            rows = (checked[0][k] if len(checked) == 1
-                    else np.concatenate([ep[k] for ep in checked], axis=0))
-            if new_crc is not None:
-                new_crc[k] = _extend_checksums(self._crc[k], rows, self._steps,
-                                               arr.chunks[0])
-            if arr.shape[0] < stop:
-                c = arr.chunks[0]
-                grow = max(stop, arr.shape[0] + max(arr.shape[0] // 2, 64 * c))
-                arr.resize((-(-grow // c) * c, *arr.shape[1:]))
-            arr[self._steps:stop] = rows
-        # 2. metadata lines (beyond the committed byte length)
-        blob = "".join(lines).encode("utf-8")
-        self._meta_file.seek(self._meta_bytes)
-        self._meta_file.write(blob)
-        self._meta_file.truncate()
-        self._meta_file.flush()
-        # 3. the commit
-        crc = zlib.crc32(blob, self._meta_crc)
-        n_eps = self._episodes + len(checked)
-        _write_atomic(self.path / INDEX_FILE,
-                      _json_dumps(_index_record(n_eps, stop, self._meta_bytes + len(blob), crc,
-                                                self._version, new_crc)))
-        if new_crc is not None:  # chunks whose committed rows grew are checked again
+        lines = schema.metadata_lines(checked, metadata, self._steps)
+        before = self._commit
+        commit = fmt.commit_append(self.path, self._arrays, self._meta_file, before, checked,
+                                   lines)
+        if commit.chunk_crc32 is not None:  # chunks whose committed rows grew are checked again
             for k, arr in self._arrays.items():
-                boundary = self._steps // arr.chunks[0]
+                boundary = before.steps // arr.chunks[0]
                 self._verified[k] = {j for j in self._verified[k] if j < boundary}
-            self._crc = new_crc
-        first = self._episodes
         lengths = np.array([len(ep["image"]) for ep in checked], dtype=np.int64)
-        self._starts = np.concatenate([self._starts, self._steps + np.cumsum(lengths) - lengths])
-        self._lengths = np.concatenate([self._lengths, lengths])
-        self._starts.setflags(write=False)
-        self._lengths.setflags(write=False)
         self._metas.extend(json.loads(line)["meta"] for line in lines)
-        self._episodes, self._steps = n_eps, stop
-        self._meta_bytes += len(blob)
-        self._meta_crc = crc
-        return list(range(first, n_eps))
-
-    def _validate(self, episode: Mapping[str, Any], what: str) -> dict[str, np.ndarray]:
-        if not isinstance(episode, Mapping):
-            raise ValueError(f"{what} must be a dict of arrays, got {type(episode).__name__}")
-        unknown = sorted(set(episode) - set(self._schema))
-        if unknown:
-            raise ValueError(f"{what} has unknown key(s) {unknown}; valid keys are {list(KEYS)}")
-        missing = [k for k in REQUIRED_KEYS if k not in episode]
-        if missing:
-            raise ValueError(f"{what} is missing key(s) {missing}")
-        out: dict[str, np.ndarray] = {}
-        n = None
-        for k, (shape, dtype) in self._schema.items():
-            if k not in episode:
-                continue
-            a = np.asarray(episode[k])
-            label = f"{what}[{k!r}]"
-            if a.ndim != 1 + len(shape) or tuple(a.shape[1:]) != shape:
-                want = ", ".join(["L", *map(str, shape)])
-                raise ValueError(f"{label} must have shape ({want}), got {a.shape}")
-            if n is None:
-                n = a.shape[0]
-                first_key = k
-                if n < 1:
-                    raise ValueError(f"{label} has no steps; an episode needs at least one")
-            elif a.shape[0] != n:
-                raise ValueError(f"{label} has {a.shape[0]} steps but {what}[{first_key!r}] "
-                                 f"has {n}")
-            if dtype.kind == "u":
-                if a.dtype != dtype:
-                    raise ValueError(f"{label} must have dtype uint8, got {a.dtype}")
-            elif dtype.kind == "b":
-                if a.dtype.kind != "b":
-                    raise ValueError(f"{label} must have dtype bool, got {a.dtype}")
-            else:
-                if a.dtype.kind not in "fiu":
-                    raise ValueError(f"{label} must be numeric, got dtype {a.dtype}")
-                a = a.astype(dtype, copy=False)
-                bad = np.isnan(a) if k == "margin" else ~np.isfinite(a)
-                if bad.any():
-                    row = int(np.argwhere(bad)[0][0])
-                    raise ValueError(f"{label} has a non-finite value at step {row}")
-            out[k] = np.ascontiguousarray(a)
-        assert n is not None
-        if np.any(out["action"][0] != 0):
-            raise ValueError(f"{what}['action'] row 0 must be zeros: row t holds a_(t-1), the "
-                             "action that produced o_t, and nothing precedes o_0")
-        first = np.zeros(n, dtype=bool)
-        first[0] = True
-        last = first[::-1].copy()
-        for k, want in (("is_first", first), ("is_last", last)):
-            if k in out and not np.array_equal(out[k], want):
-                raise ValueError(f"{what}[{k!r}] must be True only at step "
-                                 f"{0 if k == 'is_first' else n - 1}")
-            out[k] = want
-        if "is_terminal" in out:
-            if out["is_terminal"][:-1].any():
-                raise ValueError(f"{what}['is_terminal'] may be True only at the last step")
-        else:
-            out["is_terminal"] = np.zeros(n, dtype=bool)
-        if "reward" not in out:
-            out["reward"] = np.zeros(n, dtype=np.float32)
-        return out
+        self._set_commit(
+            commit,
+            np.concatenate([self._starts, before.steps + np.cumsum(lengths) - lengths]),
+            np.concatenate([self._lengths, lengths]),
+            self._metas)
+        return list(range(before.episodes, commit.episodes))
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:
@@ -940,9 +480,7 @@ class EpisodeStore:
                 self._meta_file.close()
                 self._meta_file = None
             if self._lock_fd is not None:
-                with contextlib.suppress(OSError):
-                    fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-                os.close(self._lock_fd)
+                fmt.unlock_writer(self._lock_fd)
                 self._lock_fd = None
 
     def __enter__(self) -> EpisodeStore:
@@ -959,100 +497,3 @@ class EpisodeStore:
 
 _TOKEN = object()
 
-
-def _index_record(episodes: int, steps: int, n_bytes: int, crc: int, version: int,
-                  chunk_crc: dict[str, list[int]] | None) -> dict[str, Any]:
-    record = {"format": INDEX_FORMAT, "version": version, "episodes": episodes,
-              "steps": steps, "metadata_bytes": n_bytes, "metadata_crc32": crc}
-    if chunk_crc is not None:
-        record["chunk_crc32"] = chunk_crc
-    return record
-
-
-def _extend_checksums(crcs: list[int], rows: np.ndarray, start: int, chunk: int) -> list[int]:
-    """The per-chunk CRC-32 list after appending `rows` (global rows start, start + 1, …) to an
-    array chunked by `chunk` steps whose committed rows' checksums are `crcs`."""
-    out = list(crcs)
-    rows = np.ascontiguousarray(rows)
-    pos, stop = start, start + len(rows)
-    while pos < stop:
-        j = pos // chunk
-        end = min((j + 1) * chunk, stop)
-        piece = rows[pos - start:end - start].view(np.uint8).reshape(-1)
-        if j < len(out):
-            out[j] = zlib.crc32(piece, out[j])
-        else:
-            out.append(zlib.crc32(piece))
-        pos = end
-    return out
-
-
-_CHUNK_FILE = re.compile(r"\d+(/\d+)*(\.[0-9A-Za-z_-]+\.partial)?")
-_INDEX_TMP = re.compile(r"\.index\.json\.\d+\.tmp")
-
-
-def store_files(path: Path) -> tuple[list[Path], list[str]]:
-    """(the files of the episode store at `path` its manifest accounts for, every other entry).
-
-    A store's own files are ``zarr.json`` (holding the manifest), index.json, episodes.jsonl,
-    .lock, the temporary files of their atomic writes, and, for each array the manifest lists,
-    ``<array>/zarr.json`` and its chunk files ``<array>/c/<j>/…`` (and zarr's ``.partial``
-    writes). Without a manifest nothing is the store's own.
-    """
-    root = path / "zarr.json"
-    manifest = None
-    if root.is_file():
-        try:
-            attrs = json.loads(root.read_text(encoding="utf-8")).get("attributes") or {}
-            manifest = attrs.get(MANIFEST_ATTR)
-        except (OSError, ValueError, AttributeError):
-            manifest = None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        return [], sorted(str(p.relative_to(path)) for p in path.rglob("*"))
-    arrays = manifest.get("arrays")
-    arrays = set(arrays) & set(KEYS) if isinstance(arrays, dict) else set()
-    own: list[Path] = []
-    foreign: list[str] = []
-    for entry in sorted(path.rglob("*")):
-        rel = entry.relative_to(path)
-        parts = rel.parts
-        if entry.is_dir() and not entry.is_symlink():
-            ok = (len(parts) == 1 and parts[0] in arrays) or (
-                len(parts) >= 2 and parts[0] in arrays and parts[1] == "c"
-                and all(x.isdigit() for x in parts[2:]))
-            if not ok:
-                foreign.append(str(rel))
-            continue
-        if len(parts) == 1:
-            ok = (parts[0] in ("zarr.json", INDEX_FILE, METADATA_FILE, LOCK_FILE)
-                  or bool(_INDEX_TMP.fullmatch(parts[0])))
-        else:
-            ok = entry.is_file() and not entry.is_symlink() and parts[0] in arrays and (
-                parts[1:] == ("zarr.json",)
-                or (parts[1] == "c" and bool(_CHUNK_FILE.fullmatch("/".join(parts[2:])))))
-        (own.append(entry) if ok else foreign.append(str(rel)))
-    return own, foreign
-
-
-def _remove_store_dir(path: Path) -> None:
-    """Delete the episode store at `path`, only if every entry under it is the store's own
-    (see `store_files`); otherwise refuse and delete nothing."""
-    own, foreign = store_files(path)
-    if foreign:
-        listed = f"{foreign[:5]}{' …' if len(foreign) > 5 else ''}"
-        what = ("it holds files that are not the store's own" if own else
-                "it is not an episode store (no latentshield manifest in zarr.json)")
-        raise StoreError(f"refusing to overwrite {path}: {what}: {listed}; --overwrite deletes "
-                         "only an episode store's own files, so move these away or choose "
-                         "another folder")
-    lock = path / LOCK_FILE
-    if lock.exists():
-        fd = os.open(lock, os.O_RDWR)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise StoreError(f"refusing to overwrite {path}: it is open for writing by another "
-                             "process") from None
-        finally:
-            os.close(fd)
-    shutil.rmtree(path)

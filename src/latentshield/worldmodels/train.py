@@ -24,11 +24,9 @@ size in the config is per rank.
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +43,7 @@ from latentshield.checkpoint import (
 )
 from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.data.compat import DataMismatchError, check_store_matches
+from latentshield.data.split import DataSplit
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.worldmodels.registry import (
     build_world_model,
@@ -57,30 +56,6 @@ BATCH_KEYS = ("image", "proprio", "action", "is_first")
 #: memory for the frames of the autoencoder pre-training (`RSSMConfig.ae_pretrain_steps`):
 #: about 20k frames at 64², 5k at 128²
 PRETRAIN_FRAME_BYTES = 256 << 20
-
-
-@dataclass(frozen=True)
-class DataSplit:
-    """Train / held-out episodes of a store: the last `holdout` episodes are held out."""
-
-    n_episodes: int
-    holdout: int
-
-    @classmethod
-    def of(cls, n_episodes: int, fraction: float) -> DataSplit:
-        holdout = max(1, math.ceil(fraction * n_episodes))
-        if holdout >= n_episodes:
-            raise ValueError(f"a store of {n_episodes} episodes is too small to hold out "
-                             f"{holdout} for evaluation")
-        return cls(n_episodes, holdout)
-
-    @property
-    def train(self) -> np.ndarray:
-        return np.arange(self.n_episodes - self.holdout)
-
-    @property
-    def heldout(self) -> np.ndarray:
-        return np.arange(self.n_episodes - self.holdout, self.n_episodes)
 
 
 def to_batch(arrays: dict[str, np.ndarray], device: torch.device,

@@ -1,0 +1,154 @@
+"""CLI commands of the data stage: ``render``, ``collect``, ``merge-data`` and ``check-store``.
+
+* ``render``: one frame of a benchmark at a given state, as a PNG.
+* ``collect``: episodes of a benchmark into an episode store (`latentshield.data.collect`).
+* ``merge-data``: episode stores of one benchmark into one (`latentshield.data.merge_stores`).
+* ``check-store``: every chunk of a store read and checked; exit 1 when any is damaged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from latentshield.commands import common
+
+__all__ = ["COMMANDS", "check_store", "collect", "merge_data", "render"]
+
+STORE_OUT_HELP = "Store directory to create."
+
+
+@click.command()
+@common.env_option
+@click.option("--state", required=True, help="Car state 'x,y,theta' (metres, radians).")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="PNG file to write.")
+@click.option("--size", type=int, default=None, help="Image side in pixels (default: the spec's).")
+@click.option("--goal-y", type=float, default=None,
+              help="Goal y for benchmarks with a goal (default: the middle of its range).")
+@common.constraint_option
+def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float | None,
+           constraint: str | None) -> None:
+    """Render one frame of a benchmark at a given state to a PNG."""
+    import matplotlib.image
+    import numpy as np
+
+    from latentshield.benchmarks.dubins.render import render as render_frame
+
+    common.check_image_path(out)
+    common.check_constraint(env_name, constraint)
+    spec = common.benchmark_spec(env_name, common.env_overrides(size, constraint))
+    s = np.array(common.parse_floats(state, 3, "--state"))
+    common.check_file_out(out)
+    goal = None
+    if spec.has_goal:
+        gy = float(np.mean(spec.goal_y_range)) if goal_y is None else goal_y
+        goal = np.array([spec.goal_x, gy])
+    image = render_frame(spec, s, goal)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    matplotlib.image.imsave(out, image)
+    common.echo_json({"out": str(out), "shape": list(image.shape), "env": spec.name})
+
+
+@click.command()
+@common.env_option
+@click.option("--policy", default="random", show_default=True,
+              help="Data-collection policy: random, mppi, or the path of a trained "
+                   "diffusion-policy run or one of its checkpoints.")
+@click.option("--episodes", type=click.IntRange(min=1), required=True,
+              help="Number of episodes in the finished store.")
+@common.max_steps_option
+@click.option("--out", type=common.OUT_DIR, required=True, help=STORE_OUT_HELP)
+@common.seed_option(help="Collection seed; episode i depends only on (seed, i).")
+@click.option("--workers", type=click.IntRange(min=0), default=1, show_default=True,
+              help="Simulation processes (0: one per CPU core); the store is the same for any.")
+@click.option("--size", type=click.IntRange(min=8), default=None,
+              help="Image side in pixels (default: the spec's).")
+@common.constraint_option
+@common.overwrite_option
+@click.option("--resume", is_flag=True,
+              help="Extend an interrupted collection at --out (same env, policy and seed).")
+@common.maps_errors(TypeError, key_hint="--env/--policy")
+def collect(env_name: str, policy: str, episodes: int, max_steps: int | None, out: Path,
+            seed: int, workers: int, size: int | None, constraint: str | None,
+            overwrite: bool, resume: bool) -> None:
+    """Collect episodes of a benchmark into a chunked, compressed episode store."""
+    import os
+
+    from latentshield.data import EpisodeStore
+    from latentshield.data import collect as collect_episodes
+    from latentshield.outputs import STORE
+
+    common.check_constraint(env_name, constraint)
+    common.check_out(out, STORE)
+    overrides = common.env_overrides(size, constraint)
+    workers = workers or os.cpu_count() or 1
+    done = 0
+    if resume and out.is_dir() and any(out.iterdir()):
+        with EpisodeStore.open(out) as existing:
+            done = min(len(existing), episodes)
+    with common.progress_bar(episodes, "collect", "episode") as update:
+        if done:
+            update(done)
+        summary = collect_episodes(
+            env_name, policy, episodes=episodes, out=out, max_steps=max_steps, seed=seed,
+            workers=workers, env_overrides=overrides, progress=update, overwrite=overwrite,
+            resume=resume,
+        )
+    common.echo_json(summary)
+
+
+@click.command("merge-data")
+@click.argument("sources", nargs=-1, required=True,
+                type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=common.OUT_DIR, required=True, help=STORE_OUT_HELP)
+@common.seed_option(help="Seed of the episode shuffle.")
+@click.option("--no-shuffle", is_flag=True, help="Keep the sources' order (no shuffle).")
+@common.overwrite_option
+@common.maps_errors()
+def merge_data(sources: tuple[Path, ...], out: Path, seed: int, no_shuffle: bool,
+               overwrite: bool) -> None:
+    """Merge episode stores of one benchmark (e.g. random + nominal + checkpoint rollouts)."""
+    from latentshield.data import EpisodeStore, merge_stores
+    from latentshield.outputs import STORE
+
+    common.check_out(out, STORE)
+    total = 0
+    for path in sources:
+        with EpisodeStore.open(path) as store:
+            total += len(store)
+    with common.progress_bar(total, "merge", "episode") as update:
+        summary = merge_stores(list(sources), out, shuffle=not no_shuffle, seed=seed,
+                               overwrite=overwrite, progress=update)
+    common.echo_json(summary)
+
+
+@click.command("check-store")
+@click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@common.maps_errors()
+def check_store(store: Path) -> None:
+    """Read every chunk of an episode store and report the damaged episodes (exit 1 if any)."""
+    from latentshield.data import EpisodeStore
+
+    with EpisodeStore.open(store, check_chunks=False) as s:
+        n_chunks = sum(-(-s.total_steps // s.chunk_steps(k)) for k in s.keys)
+        with common.progress_bar(n_chunks, "check-store", "chunk") as update:
+            damage = s.verify(progress=update)
+        summary = {
+            "store": str(store), "format_version": s.format_version,
+            "checksums": s.has_checksums, "episodes": len(s), "steps": s.total_steps,
+            "chunks_checked": n_chunks,
+            "damaged_episodes": sorted({e for d in damage for e in d.episodes}),
+            "damaged_chunks": [d.to_dict() for d in damage], "ok": not damage,
+        }
+        if not s.has_checksums:
+            summary["note"] = (f"format version {s.format_version}: this store carries no "
+                               "checksums, so only missing or undecodable chunks are "
+                               "detected (merge-data rewrites it with checksums)")
+    common.echo_json(summary)
+    if damage:
+        raise SystemExit(1)
+
+
+COMMANDS = (render, collect, merge_data, check_store)

@@ -1,0 +1,135 @@
+"""CLI commands of the whole pipeline: ``demo`` (both papers' experiments at CPU sizes) and
+``reproduce`` (one paper's experiment at the paper's sizes); both run `latentshield.demo`'s
+pipeline and write a report."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import click
+
+from latentshield.commands import common
+
+__all__ = ["COMMANDS", "demo", "reproduce"]
+
+BENCH_FILE = click.Path(dir_okay=False, exists=True, path_type=Path)
+
+
+def _stage_bars() -> Callable[[str, int, int], None]:
+    """`progress(label, done, total)` for `run_demo`: one tqdm bar per stage label."""
+    bars: dict[str, object] = {}
+
+    def progress(label: str, done: int, total: int) -> None:
+        from tqdm.auto import tqdm
+
+        bar = bars.get(label)
+        if bar is None:
+            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr,
+                                     dynamic_ncols=True)
+        if not bar.disable and bar.n < total:
+            bar.update(done - bar.n)
+            if done >= total:
+                bar.close()
+
+    return progress
+
+
+@click.command()
+@click.option("--out", type=common.OUT_DIR, default=Path("report"),
+              show_default=True, help="Report folder (report.md, metrics.json, figures).")
+@click.option("--work", type=common.OUT_DIR,
+              default=Path("runs/demo"), show_default=True,
+              help="Folder for stage outputs; finished stages found here are reused.")
+@click.option("--preset", type=click.Choice(["tiny", "quick"]), default="quick",
+              show_default=True, help="tiny: a few minutes, for tests; quick: the CPU demo.")
+@click.option("--experiment", type=click.Choice(["both", "all", "latent-cbf", "anysafe"]),
+              default="both", show_default=True,
+              help="Run one paper's experiment or both ('all' is an alias of 'both').")
+@click.option("--bench", type=BENCH_FILE,
+              default=None, help="Filter-latency JSON (bench-filter / benchmarks/"
+                                 "filter_speed.py) to report instead of the bench stage's "
+                                 "(e.g. one measured on a GPU).")
+@click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Experiments run at the same time, each in its own process with an equal "
+                   "share of the torch threads (1: one after the other).")
+def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None,
+         jobs: int) -> None:
+    """Run the whole pipeline of both papers' experiments and write a report.
+
+    anysafe: collect → gt → hj → wm → proj → calibrate → value-cond, value-fixed.
+    latent-cbf: collect → gt → demos → policy → rollouts → merge → wm → nominal →
+    margin-classifier / margin-gp → value-nogp / value-gp → filters. Finished stages in WORK
+    are reused; a change upstream re-runs the stages below it (docs/pipeline.md).
+    """
+    from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
+
+    cfg = DemoConfig.preset_named(preset)
+    experiments = tuple(EXPERIMENTS) if experiment in ("all", "both") else (experiment,)
+    common.check_out(out, "latentshield.demo-report")
+    common.check_out(work, "latentshield.demo-work")
+    common.check_out(out, "latentshield.demo-report", claim=True)
+    common.check_out(work, "latentshield.demo-work", claim=True)
+    progress = _stage_bars()
+
+    report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench, jobs=jobs)
+    common.echo_json({"out": str(out), "wall_seconds": report["wall_seconds"],
+                      "stages": report["stages"]})
+
+
+@click.command()
+@click.argument("experiment", type=click.Choice(["latent-cbf", "anysafe", "both"]))
+@click.option("--preset", type=click.Choice(["paper", "quick", "tiny"]), default="paper",
+              show_default=True, help="paper: the papers' sizes (GPU); quick / tiny: as demo.")
+@click.option("--device", default="cuda", show_default=True,
+              help="torch device every training and evaluation stage runs on.")
+@click.option("--out", type=common.OUT_DIR, required=True,
+              help="Folder for the report (OUT/report) and the stages (OUT/work).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Simulation processes of the collection stages (default: the preset's).")
+@common.seed_option()
+@click.option("--bench", type=BENCH_FILE,
+              default=None, help="Filter-latency JSON to plot in the report.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="With 'both': experiments run at the same time, one process each.")
+def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int | None,
+              seed: int, bench: Path | None, jobs: int) -> None:
+    """Reproduce one paper's experiment at the paper's sizes (the demo's pipeline).
+
+    The paper preset: 128² images, 4000 random episodes, 200 MPPI demonstrations, 20 policy
+    checkpoints × 190 OOD rollouts, and the paper preset of every stage (world model 40k steps,
+    diffusion policy 500k steps, value 200k updates, margins and projector). Stages are cached
+    in OUT/work, so an interrupted run continues where it stopped.
+
+    Expected GPU time: not measured yet (no GPU in this project's sessions so far). Estimate
+    for one A100/H100-class GPU: latent-cbf about 12-25 h (diffusion policy 500k steps 5-10 h;
+    checkpoint rollouts, whose policy runs on the CPU, several hours; two value runs 1-2 h
+    each; filters 1-3 h; world model 0.5-1 h); anysafe about 1.5-3 h (world model, projector,
+    two value runs). The reasoning is in docs/pipeline.md.
+    """
+    from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
+
+    common.check_device(device)
+    common.check_out(out, "latentshield.reproduce")
+    overrides: dict = {"device": device, "seed": seed}
+    if workers is not None:
+        overrides["workers"] = workers
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise click.UsageError(f"--device {device}: CUDA is not available here; pass "
+                                   "--device cpu (slow at the paper preset)")
+    with common.usage_errors():
+        cfg = DemoConfig.preset_named(preset, **overrides)
+    experiments = tuple(EXPERIMENTS) if experiment == "both" else (experiment,)
+    common.check_out(out, "latentshield.reproduce", claim=True)
+    progress = _stage_bars()
+
+    report = run_demo(out / "report", out / "work", cfg, experiments, progress=progress,
+                      bench=bench, jobs=jobs)
+    common.echo_json({"out": str(out / "report"), "stages": report["stages"]})
+
+
+COMMANDS = (demo, reproduce)

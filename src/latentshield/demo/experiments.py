@@ -1,0 +1,209 @@
+"""The two papers' experiments as stage chains: anysafe and latent-cbf (with its workspace
+variant)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from latentshield.demo.config import EXPERIMENTS
+from latentshield.demo.pipeline import Pipeline
+from latentshield.demo.stages.data import (
+    collect_stage,
+    gt_stage,
+    hj_stage,
+    merge_stage,
+    nominal_stage,
+    rollouts_stage,
+)
+from latentshield.demo.stages.filters import (
+    bench_stage,
+    closed_loop_stage,
+    filter_plan,
+    filters_available,
+    filters_stage,
+    oracle_plan,
+)
+from latentshield.demo.stages.training import (
+    calibrate_stage,
+    margin_config,
+    margin_stage,
+    policy_config,
+    policy_stage,
+    value_config,
+    value_stage,
+    wm_config,
+    wm_stage,
+)
+
+
+def _collect_and_gt(p: Pipeline, spec, env: str) -> dict[str, Any]:
+    """The stages both experiments begin with: random-action episodes (``collect``) and the
+    ground truth (``gt``). Returns the parameters every collection of `env` shares."""
+    cfg = p.cfg
+    base = {"env": env, "spec": spec.to_dict(), "max_steps": cfg.max_steps, "seed": cfg.seed}
+    p.run("collect", {**base, "episodes": cfg.episodes}, [],
+          collect_stage(env, cfg, p.tick("collect", cfg.episodes)))
+    p.run("gt", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma}, [],
+          gt_stage(env, cfg, cfg.gamma))
+    return base
+
+
+def run_anysafe(p: Pipeline, spec, env: str) -> None:
+    cfg = p.cfg
+    _collect_and_gt(p, spec, env)
+    if cfg.hj_check:
+        try:
+            import hj_reachability  # noqa: F401
+        except ImportError:
+            p.skip("hj", "hj_reachability not installed")
+        else:
+            p.run("hj", {"grid": cfg.grid}, [], hj_stage(cfg))
+    store = p.folder("collect") / "store"
+    wm_cfg = wm_config(cfg, store)
+    p.run("wm", {"config": wm_cfg.to_dict()}, ["collect"],
+          wm_stage(cfg, store, p.tick("wm", wm_cfg.total_steps)))
+    wm_run = p.folder("wm") / "run"
+    proj_cfg = margin_config(cfg, "projector")
+    p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
+          margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
+    proj_run = p.folder("proj") / "run"
+    p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
+                        "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
+                        "confidence": cfg.calib_confidence,
+                        "seed": cfg.seed}, ["proj"],
+          calibrate_stage(cfg, wm_run, proj_run))
+    value_cfg = value_config(cfg)
+    evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_constraints",
+                                          "eval_starts", "eval_gt_grid")}
+    # The similarity margin's δ: the nominal one, or the calibrated one at the constraint radius.
+    cal = p.folder("calibrate") if cfg.value_delta == "calibrated" else None
+    evals["value_delta"] = cfg.value_delta
+    # the value stages read the calibration only with value_delta "calibrated"
+    value_up = ["proj", "calibrate"] if cal is not None else ["proj"]
+    p.run("value-cond", {"config": value_cfg.to_dict(), "conditioned": True, **evals},
+          value_up,
+          value_stage(cfg, wm_run, proj_run, p.tick("value-cond", value_cfg.updates),
+                      conditioned=True, calibration=cal))
+    p.run("value-fixed", {"config": value_cfg.to_dict(), "fixed_constraint": [0.0, 0.0],
+                          **evals}, value_up,
+          value_stage(cfg, wm_run, proj_run, p.tick("value-fixed", value_cfg.updates),
+                      fixed_constraint=(0.0, 0.0), calibration=cal))
+    n = cfg.closed_loop_episodes
+    p.run("closed-loop", {"episodes": n, "constraints": cfg.closed_loop_constraints,
+                          "grid": cfg.grid, "max_steps": cfg.max_steps},
+          ["value-cond", "calibrate"],
+          closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
+                            p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))
+
+
+def run_latent_cbf(p: Pipeline, spec, env: str) -> None:
+    cfg = p.cfg
+    base = _collect_and_gt(p, spec, env)
+    p.run("demos", {**base, "policy": "mppi", "episodes": cfg.demo_episodes}, [],
+          collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy="mppi",
+                        episodes=cfg.demo_episodes))
+    demos = p.folder("demos") / "store"
+    policy_cfg = policy_config(cfg, demos)
+    p.run("policy", {"config": policy_cfg.to_dict()}, ["demos"],
+          policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
+    policy_run = p.folder("policy") / "run"
+    n_ckpt = len(p.metrics["policy"].get("checkpoints") or []) or 1
+    p.run("rollouts", {**base, "episodes_per_checkpoint": cfg.rollout_episodes}, ["policy"],
+          rollouts_stage(cfg, env, policy_run,
+                         p.tick("rollouts", n_ckpt * cfg.rollout_episodes)))
+    sources = [p.folder(s) / "store" for s in ("collect", "demos", "rollouts")]
+    p.run("merge", {"seed": cfg.seed}, ["collect", "demos", "rollouts"],
+          merge_stage(sources, cfg))
+    merged = p.folder("merge") / "store"
+    wm_cfg = wm_config(cfg, merged)
+    p.run("wm", {"config": wm_cfg.to_dict()}, ["merge"],
+          wm_stage(cfg, merged, p.tick("wm", wm_cfg.total_steps)))
+    wm_run = p.folder("wm") / "run"
+    p.run("nominal", {**base, "episodes": cfg.nominal_episodes}, ["policy"],
+          nominal_stage(cfg, env, policy_run, p.tick("nominal", cfg.nominal_episodes)))
+    nominal_store = p.folder("nominal") / "store"
+    value_cfg = value_config(cfg)
+    evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_gt_grid",
+                                          "eval_starts")}
+    for kind, tag in (("classifier", "nogp"), ("gp", "gp")):
+        margin_cfg = margin_config(cfg, kind)
+        p.run(f"margin-{kind}", {"config": margin_cfg.to_dict()}, ["wm", "nominal"],
+              margin_stage(cfg, kind, wm_run, p.tick(f"margin-{kind}", margin_cfg.steps),
+                           eval_data=nominal_store))
+        p.run(f"value-{tag}", {"config": value_cfg.to_dict(), **evals},
+              [f"margin-{kind}", "policy"],
+              value_stage(cfg, wm_run, p.folder(f"margin-{kind}") / "run",
+                          p.tick(f"value-{tag}", value_cfg.updates), policy_run=policy_run))
+    for seed in cfg.value_seeds[1:]:  # the GP value again, another value-training seed
+        seed_cfg = value_config(cfg, seed)
+        p.run(f"value-gp-s{seed}", {"config": seed_cfg.to_dict(), **evals},
+              ["margin-gp", "policy"],
+              value_stage(cfg, wm_run, p.folder("margin-gp") / "run",
+                          p.tick(f"value-gp-s{seed}", seed_cfg.updates),
+                          policy_run=policy_run, seed=seed))
+    from latentshield.filters.bench import n_cells
+
+    p.run("bench", {k: getattr(cfg, k) for k in ("bench_samples", "bench_repeats",
+                                                 "bench_hidden", "bench_feature_dim")}, [],
+          bench_stage(cfg, p.tick("bench", n_cells(len(cfg.bench_samples)))))
+    missing = filters_available()
+    if missing is not None:
+        p.skip("filters", missing)
+        return
+    _filters(p, env, policy_run)
+    if cfg.workspace:
+        _workspace(p, env, wm_run, nominal_store, policy_run, value_cfg, evals)
+
+
+def _workspace(p: Pipeline, env: str, wm_run: Path, nominal_store: Path, policy_run: Path,
+               value_cfg: Any, evals: dict[str, Any]) -> None:
+    """The workspace variant (issue 13, item 4): leaving the arena is a failure. Same images,
+    so the same world model; its own ground truth (``gt-ws``), GP margin on relabelled data
+    (``margin-gp-ws``), value (``value-gp-ws``) and closed loop (``filters-ws``)."""
+    from latentshield import benchmarks
+
+    cfg = p.cfg
+    ws = {"fail_outside_bounds": True}
+    p.run("gt-ws", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma, "overrides": ws}, [],
+          gt_stage(env, cfg, cfg.gamma, **ws))
+    margin_cfg = margin_config(cfg, "gp")
+    label_spec = benchmarks.spec(env, image_size=cfg.image_size, **ws)
+    p.run("margin-gp-ws", {"config": margin_cfg.to_dict(), "label_spec": label_spec.to_dict()},
+          ["wm", "nominal"],
+          margin_stage(cfg, "gp", wm_run, p.tick("margin-gp-ws", margin_cfg.steps),
+                       eval_data=nominal_store, label_spec=label_spec))
+    p.run("value-gp-ws", {"config": value_cfg.to_dict(), **evals}, ["margin-gp-ws", "policy"],
+          value_stage(cfg, wm_run, p.folder("margin-gp-ws") / "run",
+                      p.tick("value-gp-ws", value_cfg.updates), policy_run=policy_run))
+    _filters(p, env, policy_run, "-ws")
+
+
+def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "") -> None:
+    """The closed-loop filters stage (``filters`` or, for the workspace variant,
+    ``filters-ws``): every row group of `filter_plan` and the oracle rows."""
+    cfg = p.cfg
+    plan = filter_plan(cfg, variant)
+    values = sorted({g["value"] for g in plan})
+    folders = {v: p.folder(v) for v in values}
+    n_latent = sum(len(g["alphas"]) + len(g["names"]) - 1 for g in plan)
+    n_oracle = sum(1 + len(a) for _, a in oracle_plan(1.0, cfg, variant))
+    params = {"plan": plan, "episodes": cfg.filter_episodes, "max_steps": cfg.max_steps,
+              "eps_quantile": cfg.filter_eps_quantile, "oracle_eps": cfg.oracle_eps,
+              "alphas": cfg.filter_alphas}
+    gt = f"gt{variant}"
+    p.run(f"filters{variant}", params, [*values, gt, "demos"],
+          filters_stage(cfg, env, folders, policy_run, p.folder(gt),
+                        p.folder("demos") / "store",
+                        p.tick(f"filters{variant}", (n_latent + n_oracle) *
+                               cfg.filter_episodes), variant))
+
+
+def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:
+    """Run the stages of `p`'s experiment; → (p, the benchmark spec they used)."""
+    from latentshield import benchmarks
+
+    env = EXPERIMENTS[p.exp]
+    spec = benchmarks.spec(env, image_size=p.cfg.image_size)
+    (run_anysafe if p.exp == "anysafe" else run_latent_cbf)(p, spec, env)
+    return p, spec

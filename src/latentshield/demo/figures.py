@@ -1,0 +1,110 @@
+"""The report's figures: copied stage figures, random frames, ground truth, the calibration
+table and the filter latency."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from latentshield.demo.cache import STAGE_FILE
+from latentshield.demo.pipeline import Pipeline
+from latentshield.demo.reference import PAPER_CALIBRATION
+from latentshield.demo.report import bench_series, fmt
+
+
+def _copy(src: Path, dst: Path) -> str | None:
+    if src.is_file():
+        shutil.copyfile(src, dst)
+        return dst.name
+    return None
+
+
+def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
+    from latentshield.data import EpisodeStore
+    from latentshield.eval.plots import plot_frames, plot_value_slices
+    from latentshield.groundtruth import load
+
+    exp, cfg = p.exp, p.cfg
+    figs: dict[str, str] = {}
+    with EpisodeStore.open(p.folder("collect") / "store") as store:
+        longest = int(np.argmax(store.lengths))
+        frames = store.episode(longest, keys=["image"])["image"]
+    step = max(1, len(frames) // 16)
+    figs["frames"] = plot_frames(frames[::step][:16], out / f"{exp}_frames.png",
+                                 title=f"{spec.name}: a random-action episode "
+                                       f"({len(frames)} frames)").name
+    vf = load(p.folder("gt"))
+    figs["gt_value"] = plot_value_slices(
+        vf.grid.x.numpy(), vf.grid.y.numpy(), vf.grid.theta.numpy(), vf.V.cpu().numpy(),
+        out / f"{exp}_gt_value.png", circles=[(c.cx, c.cy, c.r) for c in spec.failure_circles],
+        title=f"ground-truth V, {spec.name}, γ = {cfg.gamma}").name
+    copies = {"wm_open_loop": "wm/open_loop.png"}
+    if exp == "anysafe":
+        copies |= {"projector_margin": "proj/run/margin_slices.png",
+                   "calibration": "calibrate/calibration.png",
+                   "value_cond": "value-cond/run/value_slices.png",
+                   "value_fixed": "value-fixed/run/value_slices.png"}
+    else:
+        copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
+                   "margin_gp": "margin-gp/run/margin_slices.png",
+                   "value_nogp": "value-nogp/run/value_slices.png",
+                   "value_gp": "value-gp/run/value_slices.png"}
+        for stage in ("filters", "filters-ws"):
+            filt = p.folder(stage)
+            if (filt / STAGE_FILE).is_file():
+                for src in sorted([*filt.glob("*.png"), *filt.glob("*.gif")]):
+                    copies[f"{stage.replace('-', '_')}_{src.stem}"] = f"{stage}/{src.name}"
+    for name, rel in copies.items():
+        suffix = Path(rel).suffix
+        got = _copy(p.work / exp / rel, out / f"{exp}_{name}{suffix}")
+        if got is not None:
+            figs[name] = got
+    return figs
+
+
+def calibration_figure(rows: list[dict[str, Any]], path: Path, alpha: float) -> Path:
+    """anysafe Table III as a figure: ours (δ, pairs, recall, FPR) beside the paper's."""
+    from latentshield.eval.plots import _pyplot, _save
+
+    plt = _pyplot()
+    header = ["ε [m]", "δ", "pos. pairs", "recall", "FPR", "paper\nmin dist.",
+              "paper\nsafe rate"]
+    cells = []
+    for r in rows:
+        paper = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
+        if "error" in r:
+            ours = ["—", "—", "—", "—"]
+        else:
+            ours = [f"{r['delta']:.4f}", str(r["n_pairs"]), f"{r['recall']:.3f}",
+                    f"{r['fpr']:.3f}"]
+        cells.append([f"{r['radius']:.2f}", *ours, fmt(paper.get("min_distance", "—")),
+                      fmt(paper.get("safe_rate", "—"))])
+    fig, ax = plt.subplots(figsize=(9, 0.8 + 0.45 * (len(cells) + 1)))
+    ax.axis("off")
+    table = ax.table(cellText=cells, colLabels=header, loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(9)
+    table.scale(1, 1.6)
+    ax.set_title(f"calibration, α = {alpha} (anysafe Table III)", fontsize=10)
+    return _save(plt, fig, path)
+
+
+def bench_figure(bench: dict[str, Any], path: Path) -> Path:
+    from latentshield.eval.plots import _pyplot, _save
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, cells in sorted(bench_series(bench).items()):
+        ns = sorted(cells)
+        ax.plot(ns, [cells[n] for n in ns], marker="o", label=name)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("action samples")
+    ax.set_ylabel("ms per filter call (median)")
+    ax.set_title(f"sampled-CBF filter latency ({bench.get('device_name', bench.get('device'))}, "
+                 f"{bench.get('threads', '?')} threads)")
+    ax.legend(fontsize=7)
+    return _save(plt, fig, path)

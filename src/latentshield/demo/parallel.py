@@ -1,0 +1,129 @@
+"""The process pool: experiments side by side, each in a spawned process sharing the torch
+threads, reporting progress and results to the parent."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from latentshield.demo.config import DemoConfig
+from latentshield.demo.experiments import run_experiment
+from latentshield.demo.pipeline import Pipeline, Progress
+
+#: stages a concurrent experiment process leaves to the parent (timings need the whole machine)
+_ALONE_STAGES = ("bench",)
+
+
+def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
+                     progress: Progress, jobs: int) -> dict[tuple[str, str], tuple[float, bool]]:
+    """Run each experiment's stages (but `_ALONE_STAGES`) in a spawned process, `jobs` at a
+    time; forward their progress; return {(experiment, stage): (seconds, cached)}."""
+    import multiprocessing as mp
+    import os
+    import queue as queue_mod
+
+    import torch
+
+    threads = torch.get_num_threads()
+    ctx = mp.get_context("spawn")
+    messages = ctx.Queue()
+    active = ctx.Value("i", 0)  # experiment processes running: each takes threads // active
+    waiting = list(experiments)
+    running: dict[str, Any] = {}
+    found: dict[tuple[str, str], tuple[float, bool]] = {}
+    failures: dict[str, str] = {}
+
+    def retire(exp: str) -> None:
+        running.pop(exp).join()
+        with active.get_lock():
+            active.value -= 1
+
+    try:
+        while waiting or running:
+            while waiting and len(running) < jobs:
+                exp = waiting.pop(0)
+                proc = ctx.Process(target=_experiment_process, name=f"latentshield-{exp}",
+                                   args=(str(work), exp, cfg.to_dict(), threads, active,
+                                         messages, os.getpid()))
+                with active.get_lock():
+                    active.value += 1
+                proc.start()
+                running[exp] = proc
+            try:
+                kind, exp, *rest = messages.get(timeout=1.0)
+            except queue_mod.Empty:
+                for exp, proc in list(running.items()):
+                    if not proc.is_alive():  # died without a word (killed, out of memory)
+                        failures[exp] = f"the process exited with code {proc.exitcode}"
+                        retire(exp)
+                continue
+            if kind == "progress":
+                if progress is not None:
+                    progress(*rest)
+                continue
+            retire(exp)
+            if kind == "done":
+                found.update({(e, s): (sec, c) for e, s, sec, c in rest[0]})
+            else:
+                failures[exp] = rest[0]
+                for other in running.values():  # fail fast: the report needs every experiment
+                    other.terminate()
+    finally:
+        for proc in running.values():
+            proc.terminate()
+            proc.join()
+    if failures:
+        detail = "\n".join(f"--- {exp} ---\n{text}" for exp, text in failures.items())
+        raise RuntimeError(f"demo experiment(s) {sorted(failures)} failed:\n{detail}")
+    return found
+
+
+def _exit_with_parent(parent: int, period: float = 2.0) -> None:
+    """End this process (and so its stage) soon after the process `parent` is gone, even when
+    that one was killed without a chance to terminate it (SIGKILL, SIGTERM)."""
+    import os
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(period)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _experiment_process(work: str, exp: str, cfg_dict: dict[str, Any], threads: int,
+                        active: Any, messages: Any, parent: int) -> None:
+    """Body of one `run_concurrently` process: the experiment's stages, reported on `messages`
+    as ("progress", exp, label, done, total), then ("done", exp, rows) or ("error", exp, text).
+    Before each stage it takes ``threads // active`` torch threads (`active`: the experiment
+    processes running), so the last one left gets the whole machine."""
+    import os
+    import traceback
+
+    _exit_with_parent(parent)
+
+    def share() -> int:
+        return max(1, threads // max(1, active.value))
+
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(share())
+    try:
+        import torch
+
+        def before_stage() -> None:
+            torch.set_num_threads(share())
+
+        cfg = DemoConfig(**cfg_dict)
+        rows: list[tuple[str, str, float, bool]] = []
+
+        def progress(label: str, done: int, total: int) -> None:
+            messages.put(("progress", exp, label, done, total))
+
+        run_experiment(Pipeline(Path(work), exp, cfg, rows, progress,
+                                skip_stages=_ALONE_STAGES, before_stage=before_stage))
+        messages.put(("done", exp, rows))
+    except BaseException:  # noqa: BLE001 — reported to the parent, which raises
+        messages.put(("error", exp, traceback.format_exc()))

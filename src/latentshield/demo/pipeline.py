@@ -1,0 +1,62 @@
+"""One experiment's stage chain: each stage's key includes its upstream stages' keys."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from latentshield import __version__
+from latentshield.demo.cache import cached_stage, key_digest
+from latentshield.demo.config import DemoConfig
+from latentshield.serialize import jsonable as _jsonable
+
+Progress = Callable[[str, int, int], None] | None
+
+
+def ticker(progress: Progress, label: str, total: int | None) -> Callable[[int], None]:
+    done = [0]
+
+    def tick(n: int = 1) -> None:
+        done[0] += int(n)
+        if progress is not None and total:
+            progress(label, min(done[0], total), total)
+
+    return tick
+
+
+class Pipeline:
+    """Runs one experiment's stages, chaining each stage's key to its upstream stages' keys."""
+
+    def __init__(self, work: Path, exp: str, cfg: DemoConfig, rows: list, progress: Progress,
+                 skip_stages: Sequence[str] = (),
+                 before_stage: Callable[[], None] | None = None) -> None:
+        self.work, self.exp, self.cfg, self.rows, self.progress = work, exp, cfg, rows, progress
+        self.skip_stages = tuple(skip_stages)
+        self.before_stage = before_stage
+        self.keys: dict[str, str] = {}
+        self.metrics: dict[str, Any] = {}
+
+    def folder(self, stage: str) -> Path:
+        return self.work / self.exp / stage
+
+    def tick(self, stage: str, total: int | None) -> Callable[[int], None]:
+        return ticker(self.progress, f"{self.exp}: {stage}", total)
+
+    def run(self, stage: str, params: dict[str, Any], upstream: Sequence[str],
+            fn: Callable[[Path], dict[str, Any]]) -> dict[str, Any]:
+        key = {"stage": stage, "experiment": self.exp, "version": __version__,
+               "params": _jsonable(params), "upstream": {u: self.keys[u] for u in upstream}}
+        self.keys[stage] = key_digest(key)
+        if stage in self.skip_stages:  # left to another process; nothing downstream needs it
+            self.metrics[stage] = {}
+            return {}
+        if self.before_stage is not None:
+            self.before_stage()
+        m, skipped = cached_stage(self.folder(stage), key, fn)
+        self.metrics[stage] = m
+        self.rows.append((self.exp, stage, float(m["stage_seconds"]), skipped))
+        return m
+
+    def skip(self, stage: str, reason: str) -> None:
+        self.metrics[stage] = {"skipped": reason}
