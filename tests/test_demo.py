@@ -272,7 +272,7 @@ def test_bad_demo_config():
         DemoConfig("x", episodes=1, max_steps=1, image_size=16, grid=5, gamma=0.9,
                    calib_alpha=0.0)
     # refused before any training, not in the last stage
-    for bad, match in (({"filter_alphas": (0.7, 1.5)}, r"\(0, 1\]"),
+    for bad, match in (({"filter_alphas": (0.7, 1.5)}, r"\[0, 1\]"),
                        ({"filter_eps": float("nan")}, "filter_eps"),
                        ({"filter_eps_quantile": 2.0}, "filter_eps_quantile"),
                        ({"value_seeds": (0, 0)}, "value_seeds"),

@@ -204,7 +204,7 @@ def test_evaluation_spec_and_bad_inputs(value_run):
         evaluation_spec("dubins-gap", value_run, env_overrides={"image_size": 32})
     with pytest.raises(ValueError, match="unknown filter"):
         standard_filters(value_run, ["cbf", "mpc"])
-    for bad in ([0.0], [1.5], [0.5, 0.5], []):
+    for bad in ([-0.1], [1.5], [0.5, 0.5], []):
         with pytest.raises(ValueError, match="alpha"):
             parse_alphas(bad)
     with pytest.raises(ValueError, match="episodes"):
@@ -441,8 +441,8 @@ def test_cli_eval_filter(value_dir, tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--filters", "none,mpc"], "unknown filter 'mpc'"),
-    (["--alphas", "0"], "(0, 1]"),
-    (["--alphas", "1.5"], "(0, 1]"),
+    (["--alphas", "-0.1"], "[0, 1]"),
+    (["--alphas", "1.5"], "[0, 1]"),
     (["--alphas", "x"], "comma-separated numbers"),
     (["--env", "dubins-anysafe"], "trained on 'dubins-gap'"),
     (["--env", "nope"], "unknown benchmark"),

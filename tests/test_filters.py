@@ -686,3 +686,44 @@ def test_property_actions_are_finite_in_range_and_cbf_picks_nearest_feasible(
     best = min(d for d, o in zip(dists, ok, strict=True) if o)
     assert float(((torch.tensor(action) - torch.tensor(nom, dtype=torch.float32)) ** 2).sum()) \
         == pytest.approx(best, abs=1e-6)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, 1 + 1e-9, math.nan, math.inf, True])
+def test_the_cbf_alpha_has_one_range_everywhere(bad):
+    from latentshield.demo import DemoConfig
+    from latentshield.filters.admissibility import check_alpha, check_alpha_eps
+    from latentshield.filters.evaluate import parse_alphas
+
+    for call in (lambda: check_alpha(bad), lambda: check_alpha_eps(bad, 0.0),
+                 lambda: parse_alphas([0.5, bad]),
+                 lambda: DemoConfig.preset_named("tiny", filter_alphas=(bad,))):
+        with pytest.raises(ValueError, match=r"alpha must be a number in \[0, 1\]"):
+            call()
+    assert check_alpha(1) == 1.0 and check_alpha(0) == 0.0  # α = 0: the plain test Q ≥ ε
+    assert parse_alphas([0.0, 0.7, 1.0]) == (0.0, 0.7, 1.0)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, True, "0.1"])
+def test_the_filter_eps_is_checked_in_one_function(bad):
+    from latentshield.filters.admissibility import check_eps
+
+    with pytest.raises(ValueError, match="eps must be a finite number"):
+        check_eps(bad)
+    if bad == -math.inf:
+        assert check_eps(bad, monitor=True) == -math.inf  # the least-restrictive monitor
+    assert check_eps(0) == 0.0
+
+
+def test_alpha_and_eps_are_validated_in_exactly_one_place_in_the_source():
+    import pathlib
+
+    import latentshield
+
+    src = pathlib.Path(latentshield.__file__).parent
+    hits = {"alpha": [], "eps": []}
+    for path in sorted(src.rglob("*.py")):
+        text = path.read_text()
+        for key, needle in (("alpha", "alpha must be a number in"),
+                            ("eps", "eps must be a finite number")):
+            hits[key] += [path.name] * text.count(needle)
+    assert hits == {"alpha": ["admissibility.py"], "eps": ["admissibility.py"]}, hits

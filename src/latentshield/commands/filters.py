@@ -48,14 +48,19 @@ def _alphas(text: str) -> tuple[float, ...]:
     except ValueError:
         raise click.BadParameter(f"must be comma-separated numbers, got {text!r}",
                                  param_hint="--alphas") from None
-    for a in values:
-        if not math.isfinite(a) or not 0.0 < a <= 1.0:
-            raise click.BadParameter(f"each alpha must be in (0, 1], got {a:g}",
-                                     param_hint="--alphas")
     try:
         return parse_alphas(values)
     except ValueError as err:
         raise click.BadParameter(str(err), param_hint="--alphas") from None
+
+
+def _eps(value: float, hint: str) -> float:
+    from latentshield.filters.admissibility import check_eps
+
+    try:
+        return check_eps(value)
+    except ValueError as err:
+        raise click.BadParameter(str(err), param_hint=hint) from None
 
 
 def _ints(text: str, hint: str) -> list[int]:
@@ -88,7 +93,7 @@ def _gif_row(names: list[str]) -> str:
               help="Comma-separated rows: none, lr (least-restrictive), cbf (model-free sampled "
                    "CBF, one row per alpha), cbf_mb (model-based sampled CBF, per alpha).")
 @click.option("--alphas", "alpha_list", default="0.7,0.85,0.95", show_default=True,
-              help="Comma-separated CBF rates α in (0, 1].")
+              help="Comma-separated CBF rates α in [0, 1] (0: the plain test Q ≥ ε).")
 @click.option("--eps", type=float, default=0.1, show_default=True,
               help="ε of the least-restrictive test Q ≥ ε and of the CBF test.")
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True,
@@ -144,8 +149,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     OUT/trajectories.png and OUT/episode.gif."""
     names = _filter_names(filter_list)
     alphas = _alphas(alpha_list) if any(n.startswith("cbf") for n in names) else ()
-    if not math.isfinite(eps):
-        raise click.BadParameter(f"must be finite, got {eps}", param_hint="--eps")
+    _eps(eps, "--eps")
     oracle_eps: list[float] = []
     if oracle_eps_list is not None and not oracle:
         raise click.BadParameter("needs --oracle", param_hint="--oracle-eps")
@@ -159,8 +163,10 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
         except ValueError:
             raise click.BadParameter(f"must be comma-separated numbers, got "
                                      f"{oracle_eps_list!r}", param_hint="--oracle-eps") from None
-        if not oracle_eps or not all(math.isfinite(v) for v in oracle_eps):
+        if not oracle_eps:
             raise click.BadParameter("give finite numbers", param_hint="--oracle-eps")
+        for v in oracle_eps:
+            _eps(v, "--oracle-eps")
         oracle_eps = list(dict.fromkeys(oracle_eps))
     if not value_path.exists():
         raise click.BadParameter(f"value run {str(value_path)!r} does not exist",

@@ -127,14 +127,15 @@ class DemoConfig:
                              f"{self.calib_alpha!r}")
         if self.wm_holdout is not None and not 0 < self.wm_holdout < 1:
             raise ValueError(f"DemoConfig.wm_holdout must be in (0, 1), got {self.wm_holdout!r}")
-        for name in ("calib_radii", "filter_alphas", "oracle_eps"):
+        for name in ("calib_radii", "oracle_eps"):
             values = tuple(float(v) for v in getattr(self, name))
             if not values or not all(math.isfinite(v) and v > 0 for v in values):
                 raise ValueError(f"DemoConfig.{name} must be non-empty positive numbers")
             object.__setattr__(self, name, values)
         from latentshield.filters.evaluate import parse_alphas
 
-        parse_alphas(self.filter_alphas)  # (0, 1], distinct: fail here, not after training
+        # [0, 1], distinct: fail here, not after hours of training
+        object.__setattr__(self, "filter_alphas", parse_alphas(tuple(self.filter_alphas)))
         refs = tuple(float(v) for v in self.filter_reference_eps)
         if not all(math.isfinite(v) for v in refs):
             raise ValueError("DemoConfig.filter_reference_eps must be finite numbers")

@@ -18,6 +18,7 @@ V(z) to ε pass (and, for α < 1, π_safe itself fails, leaving the empty-set fa
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 
@@ -81,9 +82,29 @@ def nearest_feasible(samples: torch.Tensor, feasible: torch.Tensor,
     return int(index_value) if ok else None
 
 
-def check_alpha_eps(alpha: float, eps: float) -> None:
-    """`ValueError` unless 0 ≤ alpha ≤ 1 and eps is finite."""
-    if not isinstance(alpha, int | float) or not 0.0 <= alpha <= 1.0:
+def check_alpha(alpha: Any) -> float:
+    """The CBF rate α, checked here and nowhere else: a real number in [0, 1]. → float.
+
+    α = 1 admits only actions at least as good as π_safe's (Q ≥ V); α = 0 is the plain
+    threshold Q ≥ ε; in between, the decay rate of eq. (10)."""
+    if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be a number in [0, 1], got {alpha!r}")
-    if not isinstance(eps, int | float) or not math.isfinite(eps):
-        raise ValueError(f"eps must be a finite number, got {eps!r}")
+    return float(alpha)
+
+
+def check_eps(eps: Any, *, monitor: bool = False) -> float:
+    """The filter margin ε, checked here and nowhere else: a finite real number. → float.
+
+    monitor: also accept −inf, the least-restrictive filter's "never intervene" (a monitor)."""
+    ok = not isinstance(eps, bool) and isinstance(eps, int | float) and (
+        math.isfinite(eps) or (monitor and eps == -math.inf))
+    if not ok:
+        raise ValueError(f"eps must be a finite number{' or -inf' if monitor else ''}, "
+                         f"got {eps!r}")
+    return float(eps)
+
+
+def check_alpha_eps(alpha: Any, eps: Any) -> None:
+    """`check_alpha` and `check_eps` (`ValueError` unless 0 ≤ α ≤ 1 and ε is finite)."""
+    check_alpha(alpha)
+    check_eps(eps)

@@ -53,6 +53,7 @@ from latentshield.benchmarks import registry
 from latentshield.benchmarks.dubins.spec import DubinsSpec
 from latentshield.data.collect import _termination, episode_seeds
 from latentshield.eval.stats import wilson_interval
+from latentshield.filters.admissibility import check_alpha, check_eps
 from latentshield.filters.base import SafetyFilter
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.passthrough import NoFilter
@@ -72,12 +73,8 @@ PRECISIONS = ("float32", "bfloat16")
 
 # ---------------------------------------------------------------------- the standard rows
 def parse_alphas(alphas: Sequence[float]) -> tuple[float, ...]:
-    """Check CBF rates α: each a number in (0, 1], no repeats. → a tuple of floats."""
-    out = []
-    for a in alphas:
-        if isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 < a <= 1.0:
-            raise ValueError(f"alpha must be a number in (0, 1], got {a!r}")
-        out.append(float(a))
+    """Check CBF rates α: each in [0, 1] (`admissibility.check_alpha`), no repeats. → floats."""
+    out = [check_alpha(a) for a in alphas]
     if not out:
         raise ValueError("give at least one alpha")
     if len(set(out)) != len(out):
@@ -130,7 +127,7 @@ def standard_filters(value_run: Any, names: Sequence[str], *,
     value_run: a `latentshield.reach.run.ValueRun` (world model, critic, safety actor and its
     fixed constraint, which is passed to the latent filters when the critic is conditioned).
     eps: ε of the least-restrictive test Q(z, a_nom) ≥ ε and of the CBF test
-    Q(z, a) − ε ≥ α(V(z) − ε); alphas: the CBF rates, each in (0, 1], one row per α for
+    Q(z, a) − ε ≥ α(V(z) − ε); alphas: the CBF rates, each in [0, 1], one row per α for
     ``cbf`` and ``cbf_mb``; sampler: the CBF candidates (default `default_sampler`).
     precision "bfloat16": the model-free CBF scores through a bfloat16 `SplitCritic` screened
     in float32 within `band` of the threshold (`latentshield.filters.split.fast_cbf_filter`),
@@ -145,8 +142,7 @@ def standard_filters(value_run: Any, names: Sequence[str], *,
         raise ValueError(f"filter names must be distinct, got {names}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-    if not isinstance(eps, int | float) or not math.isfinite(eps):
-        raise ValueError(f"eps must be a finite number, got {eps!r}")
+    check_eps(eps)
     rates = parse_alphas(alphas) if any(n.startswith("cbf") for n in names) else ()
     wm, critic, actor = value_run.world_model, value_run.critic, value_run.actor
     action_dim = int(wm.action_dim)

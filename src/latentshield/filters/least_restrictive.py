@@ -9,11 +9,11 @@ model-free Q(z, a) by default; pass an `ImaginedValueScorer` to judge V(f_z(z, a
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
 
+from latentshield.filters.admissibility import check_eps
 from latentshield.filters.base import ActionScorer, Actor, Critic, Decision
 from latentshield.filters.latent import LatentFilter
 from latentshield.filters.scoring import QScorer
@@ -30,8 +30,7 @@ class LeastRestrictiveFilter(LatentFilter):
 
     def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
                  scorer: ActionScorer | None = None, constraint: Any = None) -> None:
-        if not isinstance(eps, int | float) or math.isnan(eps) or eps == math.inf:
-            raise ValueError(f"eps must be a number below +inf, got {eps!r}")
+        eps = check_eps(eps, monitor=True)
         if scorer is None:
             scorer = QScorer(critic)
         super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
