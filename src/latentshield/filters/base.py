@@ -56,6 +56,7 @@ from latentshield.filters.observation import (
     FilterInputError,
     FilterInputTypeError,
     check_observation,
+    tensor_to_numpy,
 )
 from latentshield.worldmodels.base import LatentState
 
@@ -285,9 +286,7 @@ def validate_nominal(nominal: Any, action_dim: int) -> tuple[np.ndarray, int | N
     None). Raises `FilterInputError` (a `ValueError`) naming the nominal when its shape,
     finiteness or range is wrong, `FilterInputTypeError` (also a `TypeError`) when it is not
     real-valued numbers (bool, text, objects)."""
-    if isinstance(nominal, torch.Tensor):
-        nominal = nominal.detach().cpu()
-        nominal = (nominal.float() if nominal.dtype == torch.bfloat16 else nominal).numpy()
+    nominal = tensor_to_numpy(nominal)
     if isinstance(nominal, str | bytes):
         raise FilterInputTypeError(f"nominal action must be numeric, got {nominal!r}")
     try:

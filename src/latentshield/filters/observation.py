@@ -20,8 +20,7 @@ benchmark environment returns it. `check_observation` returns the same observati
 Errors: `FilterInputError` (a `ValueError`) for a wrong shape, range or non-finite value and
 `FilterInputTypeError` (a `FilterInputError` and a `TypeError`) for a wrong type or dtype.
 A size given as None checks only the rank: (H, W, 3) images with H, W ≥ 1, and 1-D proprio.
-Latent filters check the proprio size P and leave the image side S to their world model (the
-RSSM refuses another size with a `ValueError` naming it).
+Latent filters check both against their world model (its ``image_size`` and ``proprio_dim``).
 """
 
 from __future__ import annotations
@@ -33,7 +32,7 @@ import numpy as np
 import torch
 
 __all__ = ["FilterInputError", "FilterInputTypeError", "check_image", "check_observation",
-           "check_proprio", "check_real_array"]
+           "check_proprio", "check_real_array", "tensor_to_numpy"]
 
 
 class FilterInputError(ValueError):
@@ -44,13 +43,20 @@ class FilterInputTypeError(FilterInputError, TypeError):
     """An input of the wrong type or dtype; the message names the input."""
 
 
-def _as_array(value: Any, key: str) -> np.ndarray:
-    """A numpy view of a tensor or array-like (tensors are moved to the CPU, bfloat16 widened)."""
+def tensor_to_numpy(value: Any) -> Any:
+    """A tensor as a CPU numpy array (bfloat16, which numpy lacks, widened); anything else as
+    it is."""
     if isinstance(value, torch.Tensor):
         t = value.detach().cpu()
-        if t.dtype == torch.bfloat16:
-            t = t.float()
-        return t.numpy()
+        return (t.float() if t.dtype == torch.bfloat16 else t).numpy()
+    return value
+
+
+def _as_array(value: Any, key: str) -> np.ndarray:
+    """A numpy view of a tensor or array-like (tensors are moved to the CPU, bfloat16 widened)."""
+    value = tensor_to_numpy(value)
+    if isinstance(value, np.ndarray):
+        return value
     if isinstance(value, str | bytes):
         raise FilterInputTypeError(f"{key} must be a numeric array, got {type(value).__name__}")
     try:
