@@ -1,5 +1,15 @@
-"""Benchmarks: versioned specs and gymnasium environments, by name."""
+"""Benchmarks: versioned specs, gymnasium environments and the `Benchmark` interface, by name."""
 
-from latentshield.benchmarks.registry import make, names, register, spec
+from latentshield.benchmarks.base import Benchmark, failed
+from latentshield.benchmarks.registry import (
+    as_spec,
+    get,
+    make,
+    names,
+    register,
+    spec,
+    spec_from_dict,
+)
 
-__all__ = ["make", "names", "register", "spec"]
+__all__ = ["Benchmark", "as_spec", "failed", "get", "make", "names", "register", "spec",
+           "spec_from_dict"]

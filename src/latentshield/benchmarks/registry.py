@@ -1,25 +1,77 @@
-"""Name → benchmark registry: ``make(name, **overrides)`` and ``spec(name)``."""
+"""Name → benchmark registry: ``make(name, **overrides)``, ``spec(name)``, ``get(name)``.
+
+Each name holds a spec factory, an env class and a `Benchmark` (`benchmarks.base`): the
+operations the pipeline needs on the name's specs. The three Dubins benchmarks share
+`benchmarks.dubins.benchmark.DUBINS`. A benchmark registered with only ``spec_fn`` and
+``env_cls`` gets `EnvOnlyBenchmark`: it collects, trains world models, margins and values, and
+every operation that needs the true dynamics raises `NotImplementedError` naming it.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 
+from latentshield.benchmarks.base import Benchmark, missing
+from latentshield.benchmarks.dubins.benchmark import DUBINS
 from latentshield.benchmarks.dubins.env import DubinsEnv
 from latentshield.benchmarks.dubins.spec import (
-    DubinsSpec,
+    SPEC_FORMAT,
     dubins_anysafe,
     dubins_gap,
     dubins_gap_workspace,
 )
 
-_REGISTRY: dict[str, tuple[Callable[[], DubinsSpec], Callable[..., gym.Env]]] = {
-    "dubins-gap": (dubins_gap, DubinsEnv),
-    "dubins-gap-workspace": (dubins_gap_workspace, DubinsEnv),
-    "dubins-anysafe": (dubins_anysafe, DubinsEnv),
+
+class _Entry(NamedTuple):
+    spec_fn: Callable[[], Any]
+    env_cls: Callable[..., gym.Env]
+    benchmark: Benchmark
+
+
+class EnvOnlyBenchmark:
+    """The `Benchmark` of a name registered without one: specs and envs, nothing else."""
+
+    state_names: tuple[str, ...] = ()
+    action_names: tuple[str, ...] = ()
+    action_units = "normalised"
+
+    def __init__(self, name: str, spec_fn: Callable[[], Any],
+                 env_cls: Callable[..., gym.Env]) -> None:
+        self.name, self._spec_fn, self._env_cls = name, spec_fn, env_cls
+
+    def spec_from_dict(self, data: Mapping[str, Any]) -> Any:
+        reader = getattr(type(self._spec_fn()), "from_dict", None)
+        if reader is None:
+            raise missing(self.name, "spec reader (its spec has no from_dict)")
+        return reader(dict(data))
+
+    def make_env(self, spec: Any, *, render_mode: str | None = None,
+                 frames: bool = True) -> gym.Env:
+        return self._env_cls(spec, render_mode=render_mode)
+
+    def __getattr__(self, attr: str) -> Any:
+        if attr.startswith("_"):
+            raise AttributeError(attr)
+
+        def unavailable(*args: Any, **kwargs: Any) -> Any:
+            raise missing(self.name, f"{attr!r} (it was registered with only spec_fn and "
+                                     "env_cls)")
+        return unavailable
+
+
+_REGISTRY: dict[str, _Entry] = {
+    "dubins-gap": _Entry(dubins_gap, DubinsEnv, DUBINS),
+    "dubins-gap-workspace": _Entry(dubins_gap_workspace, DubinsEnv, DUBINS),
+    "dubins-anysafe": _Entry(dubins_anysafe, DubinsEnv, DUBINS),
 }
+
+
+# Spec dict format tag -> the Benchmark that reads it, for recorded specs whose name is not
+# registered (e.g. a spec renamed with ``replace(name=...)``).
+_FORMATS: dict[str, Benchmark] = {SPEC_FORMAT: DUBINS}
 
 
 def names() -> list[str]:
@@ -27,28 +79,62 @@ def names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def register(name: str, spec_fn: Callable[[], Any], env_cls: Callable[..., gym.Env]) -> None:
-    """Add a benchmark: ``spec_fn()`` builds its spec and ``env_cls(spec)`` its environment."""
+def register(name: str, spec_fn: Callable[[], Any], env_cls: Callable[..., gym.Env],
+             benchmark: Benchmark | None = None) -> None:
+    """Add a benchmark: ``spec_fn()`` builds its spec, ``env_cls(spec, render_mode=None)`` its
+    environment and `benchmark` (a `Benchmark`, optional) the operations on its specs."""
     if name in _REGISTRY:
         raise ValueError(f"benchmark {name!r} is already registered")
-    _REGISTRY[name] = (spec_fn, env_cls)
+    if benchmark is None:
+        benchmark = EnvOnlyBenchmark(name, spec_fn, env_cls)
+    _REGISTRY[name] = _Entry(spec_fn, env_cls, benchmark)
 
 
-def _entry(name: str):
+def _entry(name: str) -> _Entry:
     try:
         return _REGISTRY[name]
     except KeyError:
         raise KeyError(f"unknown benchmark {name!r}; valid names are {names()}") from None
 
 
-def spec(name: str, **overrides: Any) -> DubinsSpec:
+def _name_of(name_or_spec: Any) -> str:
+    if isinstance(name_or_spec, str):
+        return name_or_spec
+    if isinstance(name_or_spec, Mapping):
+        name = name_or_spec.get("name")
+    else:
+        name = getattr(name_or_spec, "name", None)
+    if not isinstance(name, str):
+        raise TypeError(f"expected a benchmark name, spec or spec dict, got "
+                        f"{type(name_or_spec).__name__}")
+    return name
+
+
+def get(name_or_spec: Any) -> Benchmark:
+    """The `Benchmark` of a registered name, of a spec (by its ``name``) or of a spec dict."""
+    return _entry(_name_of(name_or_spec)).benchmark
+
+
+def spec(name: str, **overrides: Any) -> Any:
     """The frozen spec of benchmark `name`, with spec fields optionally overridden."""
-    spec_fn, _ = _entry(name)
-    out = spec_fn()
+    out = _entry(name).spec_fn()
     return out.replace(**overrides) if overrides else out
+
+
+def spec_from_dict(data: Mapping[str, Any]) -> Any:
+    """The spec recorded as `data` (``spec.to_dict()``), read by its benchmark's reader."""
+    if not isinstance(data, Mapping):
+        raise TypeError(f"a recorded spec must be a dict, got {type(data).__name__}")
+    if data.get("name") not in _REGISTRY and data.get("format") in _FORMATS:
+        return _FORMATS[data["format"]].spec_from_dict(data)
+    return get(data).spec_from_dict(data)
+
+
+def as_spec(spec_or_dict: Any) -> Any:
+    """A spec given as itself or as its dict."""
+    return spec_from_dict(spec_or_dict) if isinstance(spec_or_dict, Mapping) else spec_or_dict
 
 
 def make(name: str, *, render_mode: str | None = None, **overrides: Any) -> gym.Env:
     """A fresh gymnasium env of benchmark `name`; keyword overrides replace spec fields."""
-    _, env_cls = _entry(name)
-    return env_cls(spec(name, **overrides), render_mode=render_mode)
+    return _entry(name).env_cls(spec(name, **overrides), render_mode=render_mode)

@@ -201,3 +201,13 @@ class DubinsEnv(gym.Env):
             "out_of_bounds": not bool(dynamics.in_bounds(spec, self._state)),
             "goal": None if self._goal is None else self._goal.copy(),
         }
+
+
+class FrameFreeDubinsEnv(DubinsEnv):
+    """A `DubinsEnv` whose observations carry ``image=None``: it never renders (the fast path of
+    collection, which renders an episode's frames afterwards in one `render_batch`)."""
+
+    def _observation(self) -> dict[str, Any]:
+        theta = self._state[2]
+        proprio = np.array([np.cos(theta), np.sin(theta)], dtype=np.float32)
+        return {"image": None, "proprio": proprio}
