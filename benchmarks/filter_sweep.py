@@ -75,7 +75,7 @@ def main() -> None:
         start = time.perf_counter()
         res = evaluate_filters("dubins-gap", run, policy, rows, args.episodes, args.seed,
                                record_trajectories=False)
-        for name, m in res["filters"].items():
+        for name, m in res.metrics.items():
             out["rows"].append({"eps": eps, "row": name, **m})
         out.setdefault("seconds", []).append(time.perf_counter() - start)
     print(json.dumps(out, indent=2))

@@ -179,3 +179,121 @@ def test_bad_reset_options():
         env.reset(options={"stat": [0, 0, 0]})
     with pytest.raises(ValueError, match="3 finite numbers"):
         env.reset(options={"state": [0, 0]})
+
+
+# ---------------------------------------------------------------- the Benchmark interface
+@pytest.mark.parametrize("name", ["dubins-gap", "dubins-gap-workspace", "dubins-anysafe"])
+def test_dubins_is_a_benchmark_and_its_spec_dict_round_trips(name):
+    bench = benchmarks.get(name)
+    assert isinstance(bench, benchmarks.Benchmark)
+    assert bench is benchmarks.get(benchmarks.spec(name)) is benchmarks.get({"name": name})
+    spec = benchmarks.spec(name, image_size=16)
+    back = benchmarks.spec_from_dict(json.loads(json.dumps(spec.to_dict())))
+    assert back == spec and benchmarks.as_spec(spec.to_dict()) == spec
+    assert benchmarks.as_spec(spec) is spec
+    # a renamed spec is still read by its format
+    assert benchmarks.spec_from_dict(spec.replace(name="renamed").to_dict()).name == "renamed"
+
+
+def test_history_by_hand():
+    spec = benchmarks.spec("dubins-gap")  # speed 1 m/s, dt 0.1 s: 0.1 m a step
+    bench = benchmarks.get(spec)
+    hist = bench.history(spec, np.array([[0.2, -0.3, 0.0], [0.0, 0.0, math.pi / 2]]), 3)
+    want = np.array([[[0.0, -0.3, 0.0], [0.1, -0.3, 0.0], [0.2, -0.3, 0.0]],
+                     [[0.0, -0.2, math.pi / 2], [0.0, -0.1, math.pi / 2], [0.0, 0.0, math.pi / 2]]])
+    np.testing.assert_allclose(hist, want, atol=1e-15)
+    assert hist.dtype == np.float64
+    with pytest.raises(ValueError, match="positive integer"):
+        bench.history(spec, np.zeros((1, 3)), 0)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        bench.history(spec, np.zeros((1, 2)), 2)
+
+
+def test_geometry_of_the_dubins_benchmark():
+    gap, anysafe = benchmarks.spec("dubins-gap"), benchmarks.spec("dubins-anysafe")
+    bench = benchmarks.get(gap)
+    assert bench.failure_discs(gap) == ((0.25, 0.65, 0.5), (0.25, -0.65, 0.5))
+    assert bench.failure_discs(anysafe) == ((0.0, 0.0, 0.5),)
+    assert bench.constraint_centre(gap) is None and bench.constraint_centre(anysafe) == (0.0, 0.0)
+    moved = bench.with_constraint(anysafe, (0.5, -0.5), 0.3)
+    assert bench.constraint_centre(moved) == (0.5, -0.5) and bench.constraint_radius(moved) == 0.3
+    assert bench.failure_discs(moved) == ((0.5, -0.5, 0.3),)
+    xy = np.array([[0.1, 0.2], [0.3, 0.4]])
+    np.testing.assert_array_equal(bench.states_at(gap, xy, 0.5), [[0.1, 0.2, 0.5], [0.3, 0.4, 0.5]])
+    np.testing.assert_array_equal(bench.states_at(gap, xy, np.array([1.0, -1.0])),
+                                  [[0.1, 0.2, 1.0], [0.3, 0.4, -1.0]])
+    np.testing.assert_array_equal(bench.position(gap, bench.states_at(gap, xy)), xy)
+    assert bench.workspace(gap) == (-1.5, 1.5)
+    np.testing.assert_array_equal(bench.default_goal(gap), [1.3, 0.0])
+    assert bench.default_goal(anysafe) is None
+    states = np.array([[0.25, 0.65, 0.0], [1.0, 0.0, 0.0], [0.0, 0.1, 2.0]])
+    np.testing.assert_array_equal(benchmarks.failed(bench, gap, states), [True, False, False])
+    np.testing.assert_array_equal(benchmarks.failed(bench, anysafe, states), [False, False, True])
+    np.testing.assert_allclose(bench.proprio(gap, states)[2], [math.cos(2.0), math.sin(2.0)],
+                               atol=1e-7)
+
+
+@pytest.fixture
+def env_only(monkeypatch):
+    """A benchmark registered with only spec_fn and env_cls (the Dubins env under another
+    name), removed again after the test."""
+    from latentshield.benchmarks import registry
+    from latentshield.benchmarks.dubins.env import DubinsEnv
+
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    benchmarks.register("toy-env", lambda: benchmarks.spec("dubins-gap").replace(
+        name="toy-env", image_size=16, max_steps=6), DubinsEnv)
+    return "toy-env"
+
+
+def test_an_env_only_benchmark_names_what_it_lacks(env_only):
+    bench = benchmarks.get(env_only)
+    spec = benchmarks.spec(env_only)
+    assert benchmarks.spec_from_dict(spec.to_dict()) == spec
+    for op, args in (("render", (np.zeros((1, 3)),)), ("history", (np.zeros((1, 3)), 2)),
+                     ("margin", (np.zeros((1, 3)),)), ("solve", ()), ("demonstrator", ())):
+        with pytest.raises(NotImplementedError, match=f"toy-env.*'{op}'"):
+            getattr(bench, op)(spec, *args)
+
+
+def test_collect_on_an_env_only_benchmark_takes_the_normal_path(env_only, tmp_path):
+    from latentshield.data import EpisodeStore, collect
+
+    summary = collect(env_only, "random", episodes=2, out=tmp_path / "toy", seed=1)
+    assert summary["fast"] is False and summary["episodes"] == 2
+    with pytest.raises(ValueError, match="fast=True"):
+        collect(env_only, "random", episodes=1, out=tmp_path / "no", fast=True)
+    # the frames are the env's own, the same bytes the Dubins fast path renders
+    fast = collect("dubins-gap", "random", episodes=2, out=tmp_path / "gap", seed=1,
+                   env_overrides={"image_size": 16, "max_steps": 6})
+    assert fast["fast"] is True
+    with EpisodeStore.open(tmp_path / "toy") as a, EpisodeStore.open(tmp_path / "gap") as b:
+        for i in range(2):
+            ea, eb = a.episode(i, ["image", "state"]), b.episode(i, ["image", "state"])
+            np.testing.assert_array_equal(ea["image"], eb["image"])
+            np.testing.assert_array_equal(ea["state"], eb["state"])
+
+
+# ---------------------------------------------------------------- the pipeline through it
+def test_encode_states_checks_the_benchmarks_proprio_size():
+    from types import SimpleNamespace
+
+    from latentshield.margins.encode import encode_states
+
+    spec = benchmarks.spec("dubins-gap", image_size=16)
+    with pytest.raises(ValueError, match="proprio of size 2.*size 3"):
+        encode_states(SimpleNamespace(proprio_dim=3), spec, np.zeros((2, 3)))
+
+
+def test_relabelled_equals_the_dubins_labels():
+    from latentshield.benchmarks.dubins.labels import state_labels
+    from latentshield.margins.encode import FeatureSet
+    from latentshield.margins.train import relabelled
+
+    spec = benchmarks.spec("dubins-gap-workspace")
+    states = np.random.default_rng(0).uniform(-2, 2, (200, 3))
+    data = FeatureSet(torch.zeros(200, 2), np.zeros(200, bool), states,
+                      np.zeros(200, np.int64), np.array([200]))
+    got = relabelled(data, spec).failure
+    assert got.dtype == bool and 0 < got.sum() < 200
+    np.testing.assert_array_equal(got, state_labels(spec, states).failure)

@@ -4,6 +4,7 @@ commands. Everything runs at toy sizes: a tiny world model, margin and untrained
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Mapping
@@ -14,6 +15,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from latentshield import benchmarks
 from latentshield.benchmarks import spec as benchmark_spec
 from latentshield.commands.filters import bench_filter_command, eval_filter_command
 from latentshield.data import EpisodeStore, collect
@@ -35,6 +37,7 @@ from latentshield.filters.evaluate import (
     parse_alphas,
     standard_filters,
 )
+from latentshield.filters.results import FilterEvaluation, FilterRow
 from latentshield.filters.split import ScreenedCBFFilter, SplitCritic, fast_cbf_filter
 from latentshield.margins import SmoothConfig
 from latentshield.margins.train import train_margin
@@ -109,8 +112,11 @@ class Echo(SafetyFilter):
 
 # ---------------------------------------------------------------- evaluate_filters
 def test_metrics_keys_and_ranges(results):
-    assert list(results["filters"]) == ["none", "lr", "cbf_a0.7", "cbf_a0.95"]
-    for name, m in results["filters"].items():
+    assert list(results.metrics) == ["none", "lr", "cbf_a0.7", "cbf_a0.95"]
+    assert results.rows == (FilterRow("none"), FilterRow("least_restrictive"),
+                            FilterRow("sampled_cbf", alpha=0.7),
+                            FilterRow("sampled_cbf", alpha=0.95))
+    for name, m in results.metrics.items():
         assert m["episodes"] == EPISODES
         for key in ("safety_rate", "goal_rate", "safe_goal_rate", "stall_rate",
                     "out_of_bounds_rate", "intervention_rate", "fallback_rate"):
@@ -122,17 +128,17 @@ def test_metrics_keys_and_ranges(results):
         assert m["override_mean"] <= 2 * benchmark_spec("dubins-gap").max_turn_rate + 1e-6
         assert 0 <= m["latency_ms"] <= m["latency_p95_ms"]
         assert m["goal_rate"] + m["stall_rate"] <= 1.0
-    none = results["filters"]["none"]
+    none = results.metrics["none"]
     assert none["interventions"] == 0 and none["override_mean"] == 0.0
-    assert results["max_steps"] == MAX_STEPS
+    assert results.max_steps == MAX_STEPS
     # the MPPI demonstrations' start box was applied under the value run's spec
-    assert tuple(results["spec"]["init_x"]) == (-1.5, -1.0)
-    assert results["spec"]["image_size"] == 16
-    json.dumps(results["filters"])  # JSON-ready
+    assert results.spec.init_x == (-1.5, -1.0) and results.spec.image_size == 16
+    assert results.action_scale == benchmark_spec("dubins-gap").max_turn_rate
+    json.dumps(results.metrics)  # JSON-ready
 
 
 def test_rows_are_comparable(results):
-    trajs = results["trajectories"]
+    trajs = results.trajectories
     for name in ("lr", "cbf_a0.7", "cbf_a0.95"):
         for a, b in zip(trajs["none"], trajs[name], strict=True):
             assert a["env_seed"] == b["env_seed"] and a["policy_seed"] == b["policy_seed"]
@@ -140,13 +146,13 @@ def test_rows_are_comparable(results):
             np.testing.assert_array_equal(a["goal"], b["goal"])
             # the first nominal is the same policy call on the same observation
             np.testing.assert_array_equal(a["nominal"][0], b["nominal"][0])
-    starts = {tuple(e["initial_state"]) for e in results["episodes"]["none"]}
+    starts = {tuple(e["initial_state"]) for e in results.episodes["none"]}
     assert len(starts) == EPISODES  # different episodes start differently
 
 
 def test_per_episode_records_are_consistent(results):
     scale = benchmark_spec("dubins-gap").max_turn_rate
-    for eps in results["trajectories"].values():
+    for eps in results.trajectories.values():
         for ep in eps:
             t = ep["steps"]
             assert ep["states"].shape == (t + 1, 3) and ep["failure"].shape == (t + 1,)
@@ -158,8 +164,8 @@ def test_per_episode_records_are_consistent(results):
                                        rtol=1e-6, atol=1e-9)
             assert ep["safe"] == (not ep["failure"].any())
             assert not (ep["goal_reached"] and ep["stalled"])
-    m = filter_metrics(results["trajectories"]["lr"])
-    assert m == results["filters"]["lr"]
+    m = filter_metrics(results.trajectories["lr"])
+    assert m == results.metrics["lr"]
 
 
 def test_none_row_matches_collect(value_run, tmp_path):
@@ -171,11 +177,11 @@ def test_none_row_matches_collect(value_run, tmp_path):
     collect("dubins-gap", "mppi", episodes=EPISODES, out=tmp_path / "store", seed=5,
             max_steps=MAX_STEPS, env_overrides={"image_size": 16})
     ref = rollout_metrics(tmp_path / "store")
-    m = res["filters"]["none"]
+    m = res.metrics["none"]
     assert (m["safety_rate"], m["goal_rate"]) == (ref["safe_rate"], ref["goal_rate"])
     assert m["mean_steps"] == ref["mean_steps"]
     with EpisodeStore.open(tmp_path / "store") as store:
-        for i, ep in enumerate(res["trajectories"]["none"]):
+        for i, ep in enumerate(res.trajectories["none"]):
             np.testing.assert_allclose(ep["states"], store.episode(i)["state"])
             assert store.metadata(i)["termination"] == ep["termination"]
 
@@ -185,13 +191,14 @@ def test_echo_filter_matches_none(value_run):
     rows = {"none": lambda: NoFilter(1), "echo": lambda: echo}
     res = evaluate_filters("dubins-gap", value_run, "mppi", rows, EPISODES, seed=3,
                            max_steps=MAX_STEPS, record_trajectories=False)
-    assert "trajectories" not in res
-    m, ref = res["filters"]["echo"], res["filters"]["none"]
+    assert res.trajectories is None and "trajectories" not in res.to_dict()
+    assert res.rows == (FilterRow("none"), FilterRow("echo"))  # a row of one's own filter
+    m, ref = res.metrics["echo"], res.metrics["none"]
     assert m["override_mean"] == 0.0 and m["override_std"] == 0.0
     assert m["interventions"] == 0.0 and m["intervention_rate"] == 0.0
     for key in ("safety_rate", "goal_rate", "stall_rate", "mean_steps"):
         assert m[key] == ref[key]
-    assert res["episodes"]["echo"] == res["episodes"]["none"]
+    assert res.episodes["echo"] == res.episodes["none"]
     assert echo.resets == EPISODES
 
 
@@ -214,12 +221,88 @@ def test_evaluation_spec_and_bad_inputs(value_run):
     assert default_sampler(3).n_samples == 2 + 10 ** 3
 
 
+# ---------------------------------------------------------------- typed rows and results
+def test_filter_row_names_by_hand():
+    assert FilterRow("sampled_cbf", alpha=0.7).name == "cbf_a0.7"
+    assert FilterRow("model_based_cbf", "gp", alpha=0.85, eps=0.1).name == "cbf_mb_a0.85"
+    assert FilterRow("least_restrictive", eps=0.2).name == "lr"
+    assert FilterRow("none").name == "none"
+    assert FilterRow("echo").name == "echo"  # a caller's own filter is named by its kind
+    twin = FilterRow("sampled_cbf", "gp", alpha=0.7, eps=0.2).oracle(0.05)
+    assert twin == FilterRow("sampled_cbf", "oracle", alpha=0.7, eps=0.05)
+    assert twin.name == "oracle_cbf_a0.7_eps0.05" and twin.scheme == "cbf_a0.7"
+    for name, row in (("cbf_a0.7", FilterRow("sampled_cbf", alpha=0.7)),
+                      ("cbf_mb_a1", FilterRow("model_based_cbf", alpha=1.0)),
+                      ("lr", FilterRow("least_restrictive")), ("none", FilterRow("none")),
+                      ("oracle_lr_eps0.1", FilterRow("least_restrictive", "oracle", eps=0.1)),
+                      ("oracle_cbf_mb_a0.95_eps0.05",
+                       FilterRow("model_based_cbf", "oracle", alpha=0.95, eps=0.05)),
+                      ("oracle_lr", FilterRow("least_restrictive", "oracle")),
+                      ("echo", FilterRow("echo"))):
+        assert FilterRow.parse(name) == row and row.name == name
+    for bad in ("cbf_a0.70", "sampled_cbf", "oracle_oracle_lr", ""):
+        with pytest.raises(ValueError):
+            FilterRow.parse(bad)
+    for oracle in (twin, FilterRow.parse("oracle_lr")):
+        with pytest.raises(ValueError, match="already an oracle row"):
+            oracle.oracle(0.1)
+
+
+def test_the_demo_labels_rows_from_their_fields():
+    from latentshield.demo.stages.filters import _label
+
+    assert _label(FilterRow("none", "gp")) == "none"
+    assert _label(FilterRow("sampled_cbf", "gp@0.2", alpha=0.7, eps=0.2)) == "gp@0.2/cbf_a0.7"
+    assert _label(FilterRow("least_restrictive", "oracle", eps=0.05)) == "oracle/lr@0.05"
+    assert _label(FilterRow.parse("oracle_cbf_a0.95_eps0.12")) == "oracle/cbf_a0.95@0.12"
+
+
+def test_filter_evaluation_to_dict_by_hand():
+    spec = benchmark_spec("dubins-gap").replace(max_steps=7, init_x=(-1.0, -0.5))
+    m = {"episodes": 1, "safety_rate": 1.0}
+    ev = FilterEvaluation(rows=(FilterRow("none"),), metrics={"none": m},
+                          episodes={"none": [{"safe": True}]}, spec=spec, env="dubins-gap",
+                          env_overrides={"init_x": (-1.0, -0.5), "max_steps": 7}, seed=3,
+                          policy="random", action_scale=1.25)
+    assert ev.max_steps == 7
+    assert ev.to_dict() == {"filters": {"none": m}, "episodes": {"none": [{"safe": True}]},
+                            "spec": spec.to_dict(), "env": "dubins-gap",
+                            "env_overrides": {"init_x": [-1.0, -0.5], "max_steps": 7},
+                            "seed": 3, "max_steps": 7, "policy": "random",
+                            "action_scale": 1.25}
+    traj = dataclasses.replace(ev, trajectories={"none": []}).to_dict()
+    assert list(traj)[-1] == "trajectories" and traj["trajectories"] == {"none": []}
+
+
+def test_to_dict_is_the_legacy_result(results):
+    """`to_dict()` is the dict `evaluate_filters` returned before it returned a dataclass: the
+    same keys in the same order, spec as its dict, tuples of the overrides as lists."""
+    d = results.to_dict()
+    assert list(d) == ["filters", "episodes", "spec", "env", "env_overrides", "seed",
+                       "max_steps", "policy", "action_scale", "trajectories"]
+    assert d["filters"] == results.metrics and d["episodes"] == results.episodes
+    assert d["trajectories"] == results.trajectories
+    assert d["spec"] == results.spec.to_dict()
+    assert benchmarks.spec_from_dict(d["spec"]) == results.spec
+    start = benchmarks.get("dubins-gap").demonstrator(results.spec).default_env_overrides
+    assert d["env_overrides"] == {**{k: list(v) for k, v in start.items()},
+                                  "max_steps": MAX_STEPS}
+    assert results.env_overrides == {**start, "max_steps": MAX_STEPS}
+    assert (d["env"], d["seed"], d["max_steps"], d["policy"]) == ("dubins-gap", 0, MAX_STEPS,
+                                                                 "mppi")
+    assert type(d["seed"]) is int and type(d["action_scale"]) is float
+    json.dumps({k: v for k, v in d.items() if k != "trajectories"}, sort_keys=True)
+
+
 # ---------------------------------------------------------------- figures
 def test_figures(results, tmp_path):
-    png = plot_filter_trajectories(results["spec"], results, tmp_path / "t.png")
+    png = plot_filter_trajectories(results.spec, results, tmp_path / "t.png")
     assert png.stat().st_size > 1000
-    ep = results["trajectories"]["cbf_a0.7"][0]
-    gif = write_filter_gif(ep["states"], results["spec"], tmp_path / "e.gif", fps=5,
+    # the spec and results as JSON dicts draw the same figure
+    again = plot_filter_trajectories(results.spec.to_dict(), results.to_dict(), tmp_path / "d.png")
+    assert again.read_bytes() == png.read_bytes()
+    ep = results.trajectories["cbf_a0.7"][0]
+    gif = write_filter_gif(ep["states"], results.spec, tmp_path / "e.gif", fps=5,
                            goal=ep["goal"], intervened=ep["intervened"], failure=ep["failure"],
                            size=32)
     assert gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
@@ -228,7 +311,7 @@ def test_figures(results, tmp_path):
     with Image.open(gif) as im:
         assert im.n_frames == ep["steps"] + 1
     with pytest.raises(ValueError, match="no trajectories"):
-        plot_filter_trajectories(results["spec"], {"filters": {}, "episodes": {}},
+        plot_filter_trajectories(results.spec, {"filters": {}, "episodes": {}},
                                  tmp_path / "x.png")
 
 

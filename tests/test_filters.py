@@ -381,6 +381,21 @@ def test_constraint_conditioned_needs_a_constraint_and_uses_a_new_one():
         filt.set_constraint([0.25], delta=math.inf)
 
 
+def test_constraint_conditioned_is_least_restrictive_with_a_strict_threshold():
+    # as above: τ = δ + margin = 0.5 and V(z'; c) = 0.5 for the nominal −1 at z = 0.5
+    assert issubclass(ConstraintConditionedFilter, LeastRestrictiveFilter)
+    cc = anysafe(0.25, 0.25)
+    wm, critic, actor = FakeWorldModel(k=0.25), DistanceCritic(), AwayActor()
+    lr = started(LeastRestrictiveFilter(wm, critic, actor, eps=0.5, constraint=[0.0],
+                                        scorer=ImaginedValueScorer(wm, critic, actor)), 0.5)
+    assert cc.eps == cc.threshold == lr.threshold == 0.5 and cc.strict and not lr.strict
+    (a_cc, i_cc), (a_lr, i_lr) = cc(obs(0.5), np.array([-1.0])), lr(obs(0.5), np.array([-1.0]))
+    assert i_cc.nominal_value == i_lr.nominal_value == 0.5
+    assert a_lr.tolist() == [-1.0] and a_cc.tolist() == [1.0]  # 0.5 ≥ 0.5, but not 0.5 > 0.5
+    cc.set_constraint([0.0], delta=0.0)  # the threshold follows δ
+    assert cc.eps == cc.threshold == 0.25
+
+
 # ---------------------------------------------------------------------- none
 def test_no_filter_passes_the_nominal_through_validated():
     filt = NoFilter(2)

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from latentshield import benchmarks
 from latentshield.benchmarks import spec
 from latentshield.benchmarks.dubins import dynamics
+from latentshield.benchmarks.dubins.groundtruth import dubins_grid
 from latentshield.groundtruth import (
     Grid,
     ValueFunction,
@@ -20,6 +22,7 @@ from latentshield.groundtruth import (
     interpolation_stencil,
     load,
     solve,
+    solved_spec,
     unsafe_iou,
 )
 
@@ -43,8 +46,8 @@ def randn(shape: tuple[int, ...], seed: int) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------- grid
-def test_grid_from_spec_axes():
-    grid = Grid.from_spec(ANYSAFE, 11, n_theta=8)
+def test_grid_from_box_axes():
+    grid = Grid.from_box(*ANYSAFE.bounds, 11, n_theta=8)
     assert grid.shape == (11, 11, 8)
     assert grid.size == 11 * 11 * 8
     assert float(grid.x[0]) == -1.5 and float(grid.x[-1]) == 1.5
@@ -56,18 +59,19 @@ def test_grid_from_spec_axes():
     assert float(states[3, 4, 5, 0]) == float(grid.x[3])
     assert float(states[3, 4, 5, 1]) == float(grid.y[4])
     assert float(states[3, 4, 5, 2]) == float(grid.theta[5])
-    assert Grid.from_spec(ANYSAFE, 5).shape == (5, 5, 5)
+    assert Grid.from_box(*ANYSAFE.bounds, 5).shape == (5, 5, 5)
+    assert dubins_grid(ANYSAFE, 11, n_theta=8) == grid  # the Dubins adapter: spec.bounds
 
 
 def test_interpolation_exact_on_nodes():
-    grid = Grid.from_spec(ANYSAFE, 9, n_theta=7)
+    grid = Grid.from_box(*ANYSAFE.bounds, 9, n_theta=7)
     values = randn(grid.shape, seed=1)
     out = interpolate(values, grid, grid.states())
     assert torch.allclose(out, values, atol=1e-12)
 
 
 def test_interpolation_exact_on_multilinear_functions():
-    grid = Grid.from_spec(ANYSAFE, 9, n_theta=12)
+    grid = Grid.from_box(*ANYSAFE.bounds, 9, n_theta=12)
 
     def f(s: torch.Tensor) -> torch.Tensor:
         return 1.0 + 2.0 * s[..., 0] - 3.0 * s[..., 1] + 0.5 * s[..., 0] * s[..., 1]
@@ -84,7 +88,7 @@ def test_interpolation_exact_on_multilinear_functions():
 
 
 def test_interpolation_periodic_in_theta():
-    grid = Grid.from_spec(ANYSAFE, 7, n_theta=10)
+    grid = Grid.from_box(*ANYSAFE.bounds, 7, n_theta=10)
     values = randn(grid.shape, seed=2)
     states = random_states(200)
     base = interpolate(values, grid, states)
@@ -100,7 +104,7 @@ def test_interpolation_periodic_in_theta():
 
 
 def test_interpolation_clamps_outside_the_box():
-    grid = Grid.from_spec(ANYSAFE, 7, n_theta=6)
+    grid = Grid.from_box(*ANYSAFE.bounds, 7, n_theta=6)
     values = randn(grid.shape, seed=3)
     states = random_states(100, lo=-4.0, hi=4.0)
     clamped = states.clone()
@@ -109,7 +113,7 @@ def test_interpolation_clamps_outside_the_box():
 
 
 def test_stencil_weights_form_a_partition_of_unity():
-    grid = Grid.from_spec(ANYSAFE, 8, n_theta=9)
+    grid = Grid.from_box(*ANYSAFE.bounds, 8, n_theta=9)
     states = random_states(300, lo=-2.0, hi=2.0).to(torch.float32)
     idx, w = interpolation_stencil(grid, states)
     assert idx.shape == (300, 8) and idx.dtype == torch.int64 and w.dtype == torch.float32
@@ -268,7 +272,7 @@ def test_dubins_budget_exhausted_is_reported():
 def test_dubins_gap_solves():
     vf = solve(spec("dubins-gap"), n=15, gamma=0.9)
     assert vf.converged and vf.spec["name"] == "dubins-gap"
-    assert vf.dubins_spec() == spec("dubins-gap")
+    assert solved_spec(vf) == spec("dubins-gap")
 
 
 def test_save_load_round_trip(tmp_path, small_solution):
@@ -285,6 +289,34 @@ def test_save_load_round_trip(tmp_path, small_solution):
     assert back.spec == vf.spec and back.actions == vf.actions
     with pytest.raises(FileNotFoundError):
         load(tmp_path / "nowhere")
+
+
+def test_solve_dispatches_through_the_benchmark(monkeypatch):
+    # groundtruth.solve is the spec's Benchmark.solve: the same grid, values and record
+    direct = benchmarks.get(ANYSAFE).solve(ANYSAFE, n=7, n_theta=6, gamma=0.9,
+                                           dtype=torch.float64)
+    via = solve(ANYSAFE, n=7, n_theta=6, gamma=0.9, dtype=torch.float64)
+    assert via.grid == direct.grid and torch.equal(via.V, direct.V)
+    assert (via.iterations, via.residual, via.spec) == (direct.iterations, direct.residual,
+                                                        direct.spec)
+    assert solved_spec(via) == ANYSAFE
+    # and it asks the registry for the benchmark, whatever it is
+    calls = []
+
+    class Fake:
+        def solve(self, spec, **options):
+            calls.append(("solve", spec, options))
+            return "value"
+
+        def solve_hj(self, spec, **options):
+            calls.append(("solve_hj", spec, options))
+            return "tube"
+
+    monkeypatch.setattr(benchmarks, "get", lambda spec: Fake())
+    assert solve("a spec", 9, gamma=0.5) == "value"
+    assert hj_brt("a spec", 5, 1.0, accuracy="low") == "tube"
+    assert calls == [("solve", "a spec", {"gamma": 0.5, "n": 9}),
+                     ("solve_hj", "a spec", {"grid": 5, "horizon": 1.0, "accuracy": "low"})]
 
 
 def test_solve_bad_input():
@@ -304,7 +336,7 @@ def test_solve_bad_input():
         solve(spec("dubins-gap", obstacles=()), n=5)
     with pytest.raises(TypeError):
         solve("dubins-anysafe", n=5)  # type: ignore[arg-type]
-    grid = Grid.from_spec(ANYSAFE, 5)
+    grid = Grid.from_box(*ANYSAFE.bounds, 5)
     with pytest.raises(ValueError, match="shape"):
         interpolate(torch.zeros(4, 5, 5), grid, torch.zeros(1, 3))
     with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
@@ -313,7 +345,7 @@ def test_solve_bad_input():
 
 # ---------------------------------------------------------------------------------------- hj
 def test_unsafe_iou():
-    grid = Grid.from_spec(ANYSAFE, 11, n_theta=4)
+    grid = Grid.from_box(*ANYSAFE.bounds, 11, n_theta=4)
     ell = dynamics.margin(ANYSAFE, grid.states())
     assert unsafe_iou(ell, ell, grid) == 1.0
     assert unsafe_iou(ell, -ell, grid) == 0.0

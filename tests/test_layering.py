@@ -33,27 +33,10 @@ BENCHMARKS = f"{PACKAGE}.benchmarks"
 # connected component of the import graph). Shrink only.
 ALLOWED_CYCLES: list[frozenset[str]] = []
 
-# Imports of a benchmark's own folder from outside `benchmarks/` that exist today, importer ->
-# imported modules; the Benchmark interface of issue 15 (point 1) removes them. Shrink only.
-_DUBINS = f"{BENCHMARKS}.dubins"
-ALLOWED_BENCHMARK_IMPORTS: dict[str, set[str]] = {
-    "latentshield.commands.data": {f"{_DUBINS}.render"},
-    "latentshield.data.collect": {f"{_DUBINS}.env", f"{_DUBINS}.render"},
-    "latentshield.demo.stages.filters": {f"{_DUBINS}.spec"},
-    "latentshield.eval.trajectories": {f"{_DUBINS}.render", f"{_DUBINS}.spec"},
-    "latentshield.filters.evaluate": {f"{_DUBINS}.spec"},
-    "latentshield.filters.evaluate_constraints": {f"{_DUBINS}.env", f"{_DUBINS}.spec"},
-    "latentshield.filters.oracle": {f"{_DUBINS}.dynamics", f"{_DUBINS}.spec"},
-    "latentshield.groundtruth.grid": {f"{_DUBINS}.spec"},
-    "latentshield.groundtruth.hj": {f"{_DUBINS}.dynamics", f"{_DUBINS}.spec"},
-    "latentshield.groundtruth.value_iteration": {f"{_DUBINS}.dynamics", f"{_DUBINS}.spec"},
-    "latentshield.margins.encode": {f"{_DUBINS}.render"},
-    "latentshield.margins.train": {f"{_DUBINS}.labels", f"{_DUBINS}.spec"},
-    "latentshield.policies.goal_seeking": {f"{_DUBINS}.dynamics"},
-    "latentshield.policies.mppi": {f"{_DUBINS}.dynamics", f"{_DUBINS}.spec"},
-    "latentshield.reach.evaluate": {f"{_DUBINS}.dynamics", f"{_DUBINS}.render",
-                                    f"{_DUBINS}.spec"},
-}
+# Imports of a benchmark's own folder from outside `benchmarks/`: none since the Benchmark
+# interface (issue 15, point 1). Keep it empty: the rest of the library uses
+# `latentshield.benchmarks` (the registry and `benchmarks.base.Benchmark`).
+ALLOWED_BENCHMARK_IMPORTS: dict[str, set[str]] = {}
 
 
 def _modules() -> dict[str, Path]:

@@ -8,6 +8,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from latentshield import benchmarks
 from latentshield.benchmarks import spec as benchmark_spec
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render, render_batch
@@ -42,7 +43,6 @@ from latentshield.margins import (
 )
 from latentshield.margins.calibrate import calibrate_projector
 from latentshield.margins.calibration import conformal_rank, pairs_within
-from latentshield.margins.encode import straight_history
 from latentshield.margins.evaluate import margin_values
 from latentshield.margins.metrics import (
     confusion,
@@ -288,10 +288,10 @@ def test_projector_learns_position_similarity_on_synthetic_features():
 
 
 # ---------------------------------------------------------------- encoding
-def test_straight_history_follows_the_dynamics():
+def test_history_follows_the_dynamics():
     spec = benchmark_spec("dubins-gap")
     s = np.array([[0.2, -0.3, 0.7], [-1.0, 1.0, -2.5]])
-    hist = straight_history(spec, s, 4)
+    hist = benchmarks.get(spec).history(spec, s, 4)
     assert hist.shape == (2, 4, 3)
     np.testing.assert_allclose(hist[:, -1], s)
     for k in range(3):

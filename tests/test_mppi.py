@@ -11,15 +11,15 @@ import pytest
 from gymnasium import spaces
 
 from latentshield import benchmarks
-from latentshield.data import EpisodeStore, Policy, collect, make_policy, policy_names
-from latentshield.data.collect import episode_seeds
-from latentshield.policies import (
+from latentshield.benchmarks.dubins.mppi import (
     DEMO_START,
     MPPIConfig,
     MPPIPolicy,
-    PrivilegedPolicy,
     demo_overrides,
 )
+from latentshield.data import EpisodeStore, Policy, collect, make_policy, policy_names
+from latentshield.data.collect import episode_seeds
+from latentshield.policies import PrivilegedPolicy
 
 SIZE = 16
 #: Collision cost always on and barely random: inflated obstacles, fixed weight, no jitter.

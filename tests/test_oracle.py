@@ -119,13 +119,13 @@ def test_oracle_rows_names_and_closed_loop(gap, truth):
            "init_theta": (-0.3, 0.3)}
     out = evaluate_filters("dubins-gap", None, "random", small, 4, 7, max_steps=30,
                            env_overrides=box)
-    m = out["filters"]["oracle_lr_eps0.05"]
-    assert out["filters"]["none"]["safety_rate"] < 1.0
+    m = out.metrics["oracle_lr_eps0.05"]
+    assert out.metrics["none"]["safety_rate"] < 1.0
     assert m["safety_rate"] == 1.0
     assert list(m)[:3] == ["episodes", "safe_goal_rate", "safe_goal_ci"]
     assert m["min_margin_mean"] >= 0.0
     # every episode's minimum true margin is ≤ its initial margin
-    none = out["trajectories"]["none"]
+    none = out.trajectories["none"]
     for ep in none:
         assert ep["min_margin"] == pytest.approx(ep["margin"].min())
         assert ep["min_margin"] <= ep["margin"][0]

@@ -323,3 +323,23 @@ def test_matches_full_frame_reference(size):
     for i in range(len(states)):
         ref = _reference(spec, states[i], goals[i], size)
         assert np.abs(out[i].astype(int) - ref).max() <= 1, i
+
+
+@pytest.mark.parametrize("name,goal_y", [("dubins-gap", None), ("dubins-gap", 0.4),
+                                         ("dubins-anysafe", 0.4)])
+def test_render_command_draws_what_the_benchmark_renders(tmp_path, name, goal_y):
+    import matplotlib.image
+    from click.testing import CliRunner
+
+    from latentshield.commands.data import render as render_command
+
+    args = ["--env", name, "--state", "-0.8,0.2,0.7", "--out", str(tmp_path / "f.png"),
+            "--size", "32"]
+    res = CliRunner().invoke(render_command, args + (["--goal-y", str(goal_y)] if goal_y else []))
+    assert res.exit_code == 0, res.output
+    got = np.round(matplotlib.image.imread(tmp_path / "f.png")[..., :3] * 255).astype(np.uint8)
+    spec = benchmarks.spec(name, image_size=32)
+    goal = None
+    if spec.has_goal:  # the middle of the goal range unless --goal-y; none drawn on anysafe
+        goal = [spec.goal_x, float(np.mean(spec.goal_y_range)) if goal_y is None else goal_y]
+    np.testing.assert_array_equal(got, render(spec, np.array([-0.8, 0.2, 0.7]), goal))

@@ -12,11 +12,11 @@ from click.testing import CliRunner
 
 from latentshield import benchmarks
 from latentshield.benchmarks.dubins import DubinsSpec, dynamics
+from latentshield.benchmarks.dubins.groundtruth import dubins_exits, dubins_grid
 from latentshield.benchmarks.dubins.labels import state_labels, store_labels
 from latentshield.commands.margins import train_margin_command
 from latentshield.data import EpisodeStore
-from latentshield.groundtruth import dubins_exits, fixed_point, solve
-from latentshield.groundtruth.grid import Grid
+from latentshield.groundtruth import fixed_point, solve, solved_spec
 from latentshield.margins import ClassifierConfig, ProjectorConfig
 from latentshield.margins.train import train_margin
 from latentshield.reach.evaluate import _spec_of, margin_label_spec
@@ -156,13 +156,13 @@ def test_ground_truth_fails_states_that_must_leave_the_arena():
     vd, vw = default.query(q), ws.query(q)
     assert (vd > 0).all()
     assert vw[0] < 0 and vw[1] > 0 and vw[2] > 0
-    assert ws.dubins_spec() == WORKSPACE
+    assert solved_spec(ws) == WORKSPACE
     # V ≤ ℓ, and the workspace's unsafe set contains the default's
     ell = dynamics.margin(WORKSPACE, ws.grid.states()).reshape(ws.grid.shape)
     assert bool((ws.V <= ell + 1e-9).all())
     assert bool(((default.V < 0) <= (ws.V < 0)).all())
     # exits: a node on the east wall heading east leaves; its exit value is its margin there
-    grid = Grid.from_spec(WORKSPACE, 5, 4)  # x = -1.5, -0.75, 0, 0.75, 1.5; θ_2 = 0
+    grid = dubins_grid(WORKSPACE, 5, 4)  # x = -1.5, -0.75, 0, 0.75, 1.5; θ_2 = 0
     mask, value = dubins_exits(WORKSPACE, grid, torch.tensor([0.0]), dtype=torch.float64)
     node = (4 * 5 + 2) * 4 + 2  # (x = 1.5, y = 0, θ = 0)
     assert bool(mask[0, node]) and float(value[0, node]) == pytest.approx(-0.1)

@@ -101,9 +101,11 @@ class Benchmark(Protocol):
         """The planar position (..., 2) of the robot in states (..., D)."""
         ...
 
-    def states_at(self, spec: Any, positions: np.ndarray, heading: float = 0.0) -> np.ndarray:
-        """States (N, D) with the robot at positions (N, 2) and its other components set from
-        `heading` (rad), e.g. a slice of the state space for a value map."""
+    def states_at(self, spec: Any, positions: np.ndarray,
+                  heading: float | np.ndarray = 0.0) -> np.ndarray:
+        """States (N, D) float64 with the robot at positions (N, 2) and its other components set
+        from `heading` (rad; one for all, or (N,) one each), e.g. a slice of the state space for
+        a value map."""
         ...
 
     def history(self, spec: Any, states: np.ndarray, length: int) -> np.ndarray:
@@ -123,6 +125,16 @@ class Benchmark(Protocol):
 
     def constraint_radius(self, spec: Any) -> float:
         """The radius of the spec's run-time constraint disc (metres)."""
+        ...
+
+    def constraint_centre(self, spec: Any) -> tuple[float, float] | None:
+        """The centre (metres) of the spec's run-time constraint disc, or None where the spec
+        has none."""
+        ...
+
+    def failure_discs(self, spec: Any) -> tuple[tuple[float, float, float], ...]:
+        """The discs (cx, cy, r) (metres) whose interiors make up the failure set, e.g. to draw
+        it or to condition a similarity margin on each; () where the failure set holds none."""
         ...
 
     def draw_workspace(self, ax: Any, spec: Any) -> None:

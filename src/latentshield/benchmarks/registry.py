@@ -19,6 +19,7 @@ from latentshield.benchmarks.dubins.benchmark import DUBINS
 from latentshield.benchmarks.dubins.env import DubinsEnv
 from latentshield.benchmarks.dubins.spec import (
     SPEC_FORMAT,
+    DubinsSpec,
     dubins_anysafe,
     dubins_gap,
     dubins_gap_workspace,
@@ -69,9 +70,10 @@ _REGISTRY: dict[str, _Entry] = {
 }
 
 
-# Spec dict format tag -> the Benchmark that reads it, for recorded specs whose name is not
-# registered (e.g. a spec renamed with ``replace(name=...)``).
+# Spec format tag / spec type -> its Benchmark, for specs whose name is not registered (e.g. a
+# spec renamed with ``replace(name=...)``).
 _FORMATS: dict[str, Benchmark] = {SPEC_FORMAT: DUBINS}
+_TYPES: dict[type, Benchmark] = {DubinsSpec: DUBINS}
 
 
 def names() -> list[str]:
@@ -111,8 +113,15 @@ def _name_of(name_or_spec: Any) -> str:
 
 
 def get(name_or_spec: Any) -> Benchmark:
-    """The `Benchmark` of a registered name, of a spec (by its ``name``) or of a spec dict."""
-    return _entry(_name_of(name_or_spec)).benchmark
+    """The `Benchmark` of a registered name, of a spec or of a spec dict (by its ``name``; a spec
+    of an unregistered name by its type or format tag)."""
+    name = _name_of(name_or_spec)
+    if name not in _REGISTRY:
+        if isinstance(name_or_spec, Mapping) and name_or_spec.get("format") in _FORMATS:
+            return _FORMATS[name_or_spec["format"]]
+        if type(name_or_spec) in _TYPES:
+            return _TYPES[type(name_or_spec)]
+    return _entry(name).benchmark
 
 
 def spec(name: str, **overrides: Any) -> Any:
@@ -125,8 +134,6 @@ def spec_from_dict(data: Mapping[str, Any]) -> Any:
     """The spec recorded as `data` (``spec.to_dict()``), read by its benchmark's reader."""
     if not isinstance(data, Mapping):
         raise TypeError(f"a recorded spec must be a dict, got {type(data).__name__}")
-    if data.get("name") not in _REGISTRY and data.get("format") in _FORMATS:
-        return _FORMATS[data["format"]].spec_from_dict(data)
     return get(data).spec_from_dict(data)
 
 

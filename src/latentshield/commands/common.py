@@ -220,7 +220,7 @@ def check_constraint(env: str, constraint: str | None) -> None:
         default = benchmarks.spec(env)
     except KeyError as err:
         raise click.BadParameter(str(err.args[0]), param_hint="--env") from None
-    if default.constraint is None:
+    if benchmarks.get(default).constraint_centre(default) is None:
         raise click.BadParameter(f"{env} has no run-time constraint (only dubins-anysafe "
                                  "has); leave --constraint out", param_hint="--constraint")
 

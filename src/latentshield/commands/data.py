@@ -34,18 +34,18 @@ def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float
     import matplotlib.image
     import numpy as np
 
-    from latentshield.benchmarks.dubins.render import render as render_frame
+    from latentshield import benchmarks
 
     common.check_image_path(out)
     common.check_constraint(env_name, constraint)
     spec = common.benchmark_spec(env_name, common.env_overrides(size, constraint))
-    s = np.array(common.parse_floats(state, 3, "--state"))
+    bench = benchmarks.get(env_name)
+    s = np.array(common.parse_floats(state, len(bench.state_names), "--state"))
     common.check_file_out(out)
-    goal = None
-    if spec.has_goal:
-        gy = float(np.mean(spec.goal_y_range)) if goal_y is None else goal_y
-        goal = np.array([spec.goal_x, gy])
-    image = render_frame(spec, s, goal)
+    goal = bench.default_goal(spec)  # (2,) or None: no goal is drawn
+    if goal is not None and goal_y is not None:
+        goal[1] = goal_y
+    image = bench.render(spec, s[None], None if goal is None else goal[None])[0]
     out.parent.mkdir(parents=True, exist_ok=True)
     matplotlib.image.imsave(out, image)
     common.echo_json({"out": str(out), "shape": list(image.shape), "env": spec.name})

@@ -13,11 +13,16 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from latentshield.commands import common
+
+if TYPE_CHECKING:
+    from latentshield.filters.results import FilterRow
 
 __all__ = ["COMMANDS", "bench_filter_command", "eval_filter_command"]
 
@@ -74,12 +79,12 @@ def _ints(text: str, hint: str) -> list[int]:
     return values
 
 
-def _gif_row(names: list[str]) -> str:
-    """The row the GIF shows: the first CBF row, else lr, else the first row."""
-    for name in names:
-        if name.startswith("cbf"):
-            return name
-    return "lr" if "lr" in names else names[0]
+def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
+    """The `FilterRow` the GIF shows: the learned value's first CBF row (the rows with an α),
+    else its least-restrictive row, else the first row."""
+    learned = [r for r in rows if r.value is None]
+    return next((r for r in learned if r.alpha is not None),
+                next((r for r in learned if r.kind == "least_restrictive"), rows[0]))
 
 
 @click.command("eval-filter")
@@ -223,35 +228,37 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                                    max_steps=max_steps, progress=bar,
                                    env_overrides=overrides, device=device)
 
+    from latentshield.filters.results import ORACLE
     from latentshield.filters.table import add_oracle_ratios, closed_loop_table
 
     common.check_out(out, FILTER_EVAL, claim=True)
-    filters = add_oracle_ratios(results["filters"], eps) if oracle else results["filters"]
-    table_rows = [{"row": name, "eps": None if name == "none" else
-                   (float(name.rsplit("_eps", 1)[1]) if name.startswith("oracle_") else eps),
-                   **m} for name, m in filters.items()]
+    filters = add_oracle_ratios(results.metrics, eps) if oracle else results.metrics
+    table_rows = [{"row": row.name, "eps": row.eps if row.value == ORACLE else
+                   None if row.kind == "none" else eps, **filters[row.name]}
+                  for row in results.rows]
+    record = results.to_dict()
     metrics = {
         "filters": filters,
         "oracle": oracle_info,
         "config": {"env": env_name, "filters": names, "rows": list(rows), "alphas": list(alphas),
                    "eps": eps, "episodes": episodes, "seed": seed,
-                   "max_steps": results["max_steps"], "ood": ood, "precision": precision,
-                   "device": device, "env_overrides": results["env_overrides"],
-                   "action_scale": results["action_scale"], "spec": results["spec"]},
+                   "max_steps": results.max_steps, "ood": ood, "precision": precision,
+                   "device": device, "env_overrides": record["env_overrides"],
+                   "action_scale": results.action_scale, "spec": record["spec"]},
         "value_run": str(value_path),
         "policy": policy,
-        "episodes": results["episodes"],
+        "episodes": results.episodes,
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     (out / "table.md").write_text(closed_loop_table(table_rows))
-    plot_filter_trajectories(results["spec"], results, out / "trajectories.png",
+    plot_filter_trajectories(results.spec, results, out / "trajectories.png",
                              title=f"{env_name}, nominal {policy}, ε = {eps:g}")
     files = {"metrics": str(out / "metrics.json"), "table": str(out / "table.md"),
              "trajectories": str(out / "trajectories.png")}
     if gif:
-        row = _gif_row(list(rows))
-        ep = results["trajectories"][row][0]
-        write_filter_gif(ep["states"], results["spec"], out / "episode.gif",
+        row = _gif_row(results.rows).name
+        ep = results.trajectories[row][0]
+        write_filter_gif(ep["states"], results.spec, out / "episode.gif",
                          goal=ep["goal"], intervened=ep["intervened"], failure=ep["failure"],
                          title=row)
         files["gif"] = str(out / "episode.gif")

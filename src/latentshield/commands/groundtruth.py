@@ -1,6 +1,6 @@
 """CLI command of the ground-truth stage: ``gt``, a benchmark's safety value on a grid
-(`latentshield.groundtruth.solve`); writes OUT/value.npz, OUT/metrics.json and
-OUT/value_slices.png."""
+(`latentshield.groundtruth.solve`, the spec's `Benchmark.solve`); writes OUT/value.npz,
+OUT/metrics.json and OUT/value_slices.png."""
 
 from __future__ import annotations
 
@@ -38,6 +38,7 @@ GROUND_TRUTH = "latentshield.ground-truth"
 def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma: float,
        n_actions: int, tol: float, max_iters: int, device: str, out: Path) -> None:
     """Solve a benchmark's ground-truth safety value function on a grid."""
+    from latentshield import benchmarks
     from latentshield.eval.plots import plot_value_slices
     from latentshield.groundtruth import solve
 
@@ -57,7 +58,7 @@ def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma
     plot_value_slices(
         grid.x.numpy(), grid.y.numpy(), grid.theta.numpy(), vf.V.cpu().numpy(),
         out / "value_slices.png",
-        circles=[(c.cx, c.cy, c.r) for c in spec.failure_circles],
+        circles=list(benchmarks.get(spec).failure_discs(spec)),
         title=f"ground truth {spec.name}, γ = {gamma}",
     )
     common.echo_json({"out": str(out), **metrics})

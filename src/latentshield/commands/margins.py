@@ -193,8 +193,8 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
                          n: int, constraints: tuple[str, ...], delta: float | None,
                          history: int, device: str) -> None:
     """Margins over the (x, y) plane side by side (latent-cbf Fig. 2, anysafe Fig. 3)."""
-    import numpy as np
 
+    from latentshield import benchmarks
     from latentshield.data import EpisodeStore
     from latentshield.eval.plots import plot_margin_slices
     from latentshield.margins.encode import encode_states
@@ -221,19 +221,23 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
     spec = store_spec(EpisodeStore.open(store_path))
     if spec is None:
         raise click.ClickException(f"{store_path}: the store names no Dubins benchmark spec")
-    circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
+    bench = benchmarks.get(spec)
+    circles = list(bench.failure_discs(spec))
     panels = []
     x = y = None
     for run in margin_runs:
         margin = load_margin(run, device, world_model_run=wm_run)
         if isinstance(margin, SimilarityMargin):
-            d = nominal_delta(spec.constraint_radius) if delta is None else delta
-            for cx, cy in points or [spec.constraint or (0.0, 0.0), (0.75, -0.6)]:
-                zc = encode_states(wm, spec, np.array([[cx, cy, 0.0]]), history=history)[0]
+            radius = bench.constraint_radius(spec)
+            d = nominal_delta(radius) if delta is None else delta
+            centre = bench.constraint_centre(spec) or (0.0, 0.0)
+            for cx, cy in points or [centre, (0.75, -0.6)]:
+                zc = encode_states(wm, spec, bench.states_at(spec, [[cx, cy]]),
+                                   history=history)[0]
                 x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, constraint=zc,
                                        delta=d, history=history)
                 panels.append((f"{run.name}: constraint ({cx:.2f}, {cy:.2f}), δ = {d:.3f}",
-                               v, [(cx, cy, spec.constraint_radius)]))
+                               v, [(cx, cy, radius)]))
         else:
             x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, history=history)
             panels.append((f"{run.name} ({margin.kind})", v, circles))

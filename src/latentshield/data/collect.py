@@ -11,10 +11,12 @@ Each episode: ``obs, info = env.reset(seed=env_seed)`` gives row 0 (o_0, a_{−1
 is_first); every ``env.step(a_t)`` gives the next row (o_{t+1}, a_t, r_t and the labels of
 s_{t+1}), until the env terminates or truncates (after ``max_steps`` steps).
 
-Fast path: for a policy with ``needs_observation = False`` on a `DubinsEnv`, the env is stepped
-without drawing images and the episode's frames are rendered afterwards in one ``render_batch``
-call. Frames depend only on (state, goal), so the stored bytes equal those of normal stepping
-(``fast=False`` forces normal stepping; tests compare the two).
+Fast path: for a policy with ``needs_observation = False`` on a benchmark whose frame-free env
+(``Benchmark.make_env(spec, frames=False)``) observes ``image=None`` (the Dubins benchmarks; not
+an env-only registered one), the env is stepped without drawing images and the episode's frames
+are rendered afterwards in one ``Benchmark.render`` call. Frames depend only on (state, goal), so
+the stored bytes equal those of normal stepping (``fast=False`` forces normal stepping; tests
+compare the two).
 
 Helpers are started with the ``spawn`` method, so with ``workers > 1`` the calling program's
 main module must be importable (a script guarded by ``if __name__ == "__main__":``, not code
@@ -37,11 +39,15 @@ from typing import Any
 
 import numpy as np
 
-from latentshield.benchmarks.dubins.env import DubinsEnv
+from latentshield import benchmarks
 from latentshield.data.policies import Policy, make_policy
 from latentshield.data.store import EpisodeStore, StoreError
 
-__all__ = ["collect", "episode_seeds", "run_episode"]
+__all__ = ["collect", "episode_seeds", "run_episode", "termination"]
+
+#: Renders an episode's frames: states (T, D) float64 and goals (T, 2) float64 or None →
+#: images (T, S, S, 3) uint8 (`Benchmark.render` with the spec bound).
+Render = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
 
 
 def episode_seeds(seed: int, index: int) -> tuple[int, int]:
@@ -50,7 +56,10 @@ def episode_seeds(seed: int, index: int) -> tuple[int, int]:
     return int(state[0]), int(state[1])
 
 
-def _termination(terminated: bool, truncated: bool, info: Mapping[str, Any]) -> str:
+def termination(terminated: bool, truncated: bool, info: Mapping[str, Any]) -> str:
+    """Why an episode stopped, as stored in its metadata: ``out_of_bounds``, ``goal_reached``
+    or ``failure`` (the first true one in `info`) or ``terminated`` when it terminated,
+    ``max_steps`` when truncated, else ``running``."""
     if terminated:
         for key in ("out_of_bounds", "goal_reached", "failure"):
             if info.get(key):
@@ -66,12 +75,13 @@ def _jsonable(value: Any) -> Any:
 
 
 def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_steps: int,
-                fast: bool = False) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                render: Render | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Run one episode; → (episode arrays for `EpisodeStore.append`, metadata).
 
     `env` is a gymnasium env with ``{"image", "proprio"}`` observations and ``state`` /
-    ``failure`` / ``margin`` in ``info``; with `fast` it must be a `FrameFreeDubinsEnv`, whose
-    observations carry no image, and the frames are rendered at the end in one batch.
+    ``failure`` / ``margin`` in ``info``. With `render` (the fast path) its observations carry
+    no image (``Benchmark.make_env(spec, frames=False)``) and the frames are rendered at the end
+    in one call ``render(states (T, D), goals (T, 2) or None)`` (`Render`).
     A policy with ``needs_info = True`` is called as ``policy.act(obs, info)`` with the env's
     ``info`` of the same step (see `latentshield.policies.base.PrivilegedPolicy`).
     """
@@ -100,11 +110,9 @@ def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_ste
         reward.append(r)
     n = steps + 1
     state_arr = np.asarray(states, dtype=np.float64)
-    if fast:
-        from latentshield.benchmarks.dubins.render import render_batch
-
+    if render is not None:
         goals = None if goal is None else np.repeat(np.asarray(goal, np.float64)[None], n, 0)
-        image_arr = render_batch(env.spec_, state_arr, goals)
+        image_arr = render(state_arr, goals)
     else:
         image_arr = np.stack(images)
     action_arr = np.zeros((n, *action_shape), dtype=action_dtype)
@@ -126,7 +134,7 @@ def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_ste
         "env_seed": env_seed,
         "policy_seed": policy_seed,
         "steps": steps,
-        "termination": _termination(bool(terminated), bool(truncated), info),
+        "termination": termination(bool(terminated), bool(truncated), info),
         "initial_state": _jsonable(initial_state),
         "goal": _jsonable(goal),
     }
@@ -134,25 +142,29 @@ def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_ste
 
 
 # ---------------------------------------------------------------------- env construction
-class FrameFreeDubinsEnv(DubinsEnv):
-    """A `DubinsEnv` whose observations carry ``image=None``: it never renders (fast path)."""
+def _fast_possible(env_name: str, spec: Any) -> bool:
+    """Whether benchmark `env_name` can step `spec` frame-free: its
+    ``make_env(spec, frames=False)`` observes ``image=None`` (an env-only registered benchmark's
+    env ignores ``frames`` and draws, so it takes the normal path)."""
+    env = benchmarks.get(env_name).make_env(spec, frames=False)
+    try:
+        obs, _ = env.reset(seed=0)
+    finally:
+        env.close()
+    return obs.get("image") is None
 
-    def _observation(self) -> dict[str, Any]:
-        theta = self._state[2]
-        proprio = np.array([np.cos(theta), np.sin(theta)], dtype=np.float32)
-        return {"image": None, "proprio": proprio}
 
+def _make_env(env_name: str, overrides: Mapping[str, Any], fast: bool
+              ) -> tuple[Any, Render | None]:
+    """(env, `Render` of the fast path or None) of benchmark `env_name` under `overrides`."""
+    if not fast:
+        return benchmarks.make(env_name, **overrides), None
+    bench, spec = benchmarks.get(env_name), benchmarks.spec(env_name, **overrides)
 
-def _fast_possible(env) -> bool:
-    return type(env) is DubinsEnv
+    def render(states: np.ndarray, goals: np.ndarray | None) -> np.ndarray:
+        return bench.render(spec, states, goals)
 
-
-def _make_env(env_name: str, overrides: Mapping[str, Any], fast: bool):
-    from latentshield.benchmarks import registry
-
-    if fast:
-        return FrameFreeDubinsEnv(registry.spec(env_name, **overrides))
-    return registry.make(env_name, **overrides)
+    return bench.make_env(spec, frames=False), render
 
 
 class _Runner:
@@ -160,18 +172,18 @@ class _Runner:
 
     def __init__(self, env_name: str, overrides: Mapping[str, Any], policy: Policy | str,
                  fast: bool, seed: int, max_steps: int) -> None:
-        self.env = _make_env(env_name, overrides, fast)
+        self.env, self.render = _make_env(env_name, overrides, fast)
         if isinstance(policy, str):
             policy = make_policy(policy, self.env.action_space)
         self.policy = policy
-        self.fast, self.seed, self.max_steps = fast, seed, max_steps
+        self.seed, self.max_steps = seed, max_steps
         self.meta_common = {"env": env_name, "policy": _policy_name(policy), "seed": seed}
 
     def __call__(self, index: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         env_seed, policy_seed = episode_seeds(self.seed, index)
         episode, meta = run_episode(self.env, self.policy, env_seed=env_seed,
                                     policy_seed=policy_seed, max_steps=self.max_steps,
-                                    fast=self.fast)
+                                    render=self.render)
         return episode, {**self.meta_common, "episode_index": index, **meta}
 
 
@@ -281,8 +293,6 @@ def collect(
     Returns a JSON-able summary: out, env, policy, seed, workers, fast, episodes (in the store),
     new_episodes, steps (new rows), total_steps, seconds, steps_per_second, terminations.
     """
-    from latentshield.benchmarks import registry
-
     for name, value, low in (("episodes", episodes, 1), ("workers", workers, 1),
                              ("seed", seed, 0), ("commit_steps", commit_steps, 1)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
@@ -295,7 +305,7 @@ def collect(
             raise ValueError(f"max_steps={max_steps} contradicts env_overrides['max_steps']="
                              f"{overrides['max_steps']}")
         overrides["max_steps"] = max_steps
-    probe = registry.make(env_name, **overrides)
+    probe = benchmarks.make(env_name, **overrides)
     if isinstance(policy, str):
         policy = make_policy(policy, probe.action_space)
     elif not (callable(policy) and hasattr(policy, "reset")):
@@ -305,14 +315,16 @@ def collect(
     if defaults:  # the policy's preferred spec fields, e.g. its start distribution
         overrides = {**defaults, **overrides}
         probe.close()
-        probe = registry.make(env_name, **overrides)
-    spec = registry.spec(env_name, **overrides)
-    can_fast = _fast_possible(probe) and not getattr(policy, "needs_observation", True)
+        probe = benchmarks.make(env_name, **overrides)
+    spec = benchmarks.spec(env_name, **overrides)
+    can_fast = (not getattr(policy, "needs_observation", True)
+                and _fast_possible(env_name, spec))
     if fast is None:
         fast = can_fast
     elif fast and not can_fast:
-        raise ValueError("fast=True needs a DubinsEnv benchmark and a policy with "
-                         "needs_observation = False")
+        raise ValueError("fast=True needs a benchmark that renders its own frames (its "
+                         "make_env(spec, frames=False) observes image=None, e.g. Dubins) and a "
+                         "policy with needs_observation = False")
     obs_space = probe.observation_space
     image_shape = obs_space["image"].shape
     if len(image_shape) != 3 or image_shape[0] != image_shape[1] or image_shape[2] != 3:

@@ -72,10 +72,16 @@ class RandomPolicy:
 _BLOCK = 128
 
 
-def _mppi(action_space: spaces.Space) -> Policy:
-    from latentshield.policies.mppi import MPPIPolicy  # lazy: no import cycle
+#: The benchmark whose demonstrator the policy name ``mppi`` is (it plans on that spec).
+MPPI_BENCHMARK = "dubins-gap"
 
-    return MPPIPolicy(action_space=action_space)
+
+def _mppi(action_space: spaces.Space) -> Policy:
+    # MPPI on dubins-gap (`benchmarks.dubins.mppi`), through the Benchmark interface
+    from latentshield import benchmarks  # lazy: no import cycle
+
+    spec = benchmarks.spec(MPPI_BENCHMARK)
+    return benchmarks.get(spec).demonstrator(spec, action_space=action_space)
 
 
 def _goal_seeking(action_space: spaces.Space) -> Policy:

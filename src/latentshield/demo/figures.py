@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from latentshield import benchmarks
 from latentshield.demo.cache import STAGE_FILE
 from latentshield.demo.pipeline import Pipeline
 from latentshield.demo.reference import PAPER_CALIBRATION
@@ -39,7 +40,7 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
     vf = load(p.folder("gt"))
     figs["gt_value"] = plot_value_slices(
         vf.grid.x.numpy(), vf.grid.y.numpy(), vf.grid.theta.numpy(), vf.V.cpu().numpy(),
-        out / f"{exp}_gt_value.png", circles=[(c.cx, c.cy, c.r) for c in spec.failure_circles],
+        out / f"{exp}_gt_value.png", circles=list(benchmarks.get(spec).failure_discs(spec)),
         title=f"ground-truth V, {spec.name}, γ = {cfg.gamma}").name
     copies = {"wm_open_loop": "wm/open_loop.png"}
     if exp == "anysafe":

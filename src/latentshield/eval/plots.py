@@ -78,17 +78,18 @@ def plot_value_slices(
 
 
 def plot_value_slices_pair(xs: np.ndarray, thetas: Sequence[float], learned: Sequence[np.ndarray],
-                           truth: Sequence[np.ndarray], spec, path: str | Path, *,
+                           truth: Sequence[np.ndarray],
+                           circles: Sequence[tuple[float, float, float]], path: str | Path, *,
                            title: str = "") -> Path:
     """Learned (top row) vs ground-truth (bottom row) value slices at `thetas`.
 
     xs (N,) grid coordinates used for both axes; learned[k], truth[k] (N, N) indexed [x, y]; the
-    zero level is drawn in black, the spec's failure discs dashed green.
+    zero level is drawn in black, `circles` (cx, cy, r) dashed green (the failure discs,
+    ``Benchmark.failure_discs``).
     """
     plt = _pyplot()
     k = len(thetas)
     fig, axes = plt.subplots(2, k, figsize=(3.6 * k, 6.6), squeeze=False)
-    circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
     for row, (name, values) in enumerate((("learned", learned), ("ground truth", truth))):
         for col, (th, v) in enumerate(zip(thetas, values, strict=True)):
             ax = axes[row][col]

@@ -1,17 +1,18 @@
 """Figures of filtered closed-loop episodes: xy paths per filter row, and a GIF of one episode.
 
-* `plot_filter_trajectories(spec, results, path)`: one panel per filter row with the arena
-  bounds, the failure discs (obstacles filled, an invisible constraint disc dashed), the goal
-  line and each episode's goal, every episode's xy path with the steps where the filter
-  intervened drawn in another colour, starts as dots and the first failure state of each
-  unsafe episode as a red cross.
+* `plot_filter_trajectories(spec, results, path)`: one panel per filter row with the
+  benchmark's workspace (`Benchmark.draw_workspace`: for the Dubins car the arena bounds, the
+  failure discs, obstacles filled and an invisible constraint disc dashed, and the goal line)
+  and each episode's goal (`Benchmark.draw_goal`), every episode's planar path
+  (`Benchmark.position`) with the steps where the filter intervened drawn in another colour,
+  starts as dots and the first failure state of each unsafe episode as a red cross.
 * `write_filter_gif(states, spec, path)`: the episode rendered with the benchmark's own renderer
-  (`latentshield.benchmarks.dubins.render`), one frame per state, intervention steps framed in
-  orange and failure states in red; written with matplotlib's `PillowWriter`.
+  (`Benchmark.render`), one frame per state, intervention steps framed in orange and failure
+  states in red; written with matplotlib's `PillowWriter`.
 
-`results` is what `latentshield.filters.evaluate.evaluate_filters` returns (with
-trajectories), or a mapping row name → list of episode records with ``states`` (T+1, 3),
-``intervened`` (T,), ``failure`` (T+1,) and ``goal`` (2,) or None.
+`results` is the `FilterEvaluation` that `latentshield.filters.evaluate.evaluate_filters`
+returns (with trajectories), its ``to_dict()``, or a mapping row name → list of episode records
+with ``states`` (T+1, D), ``intervened`` (T,), ``failure`` (T+1,) and ``goal`` (2,) or None.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield import benchmarks
 from latentshield.eval.plots import _pyplot, _save
 
 __all__ = ["plot_filter_trajectories", "write_filter_gif"]
@@ -32,12 +33,13 @@ INTERVENED_COLOR = "tab:orange"
 FAILURE_COLOR = "tab:red"
 
 
-def _as_spec(spec: DubinsSpec | Mapping[str, Any]) -> DubinsSpec:
-    return spec if isinstance(spec, DubinsSpec) else DubinsSpec.from_dict(dict(spec))
-
-
-def _rows(results: Mapping[str, Any]) -> tuple[dict[str, list], dict[str, Any]]:
-    """(row name → episode records, row name → metrics) from either form of `results`."""
+def _rows(results: Any) -> tuple[dict[str, list], dict[str, Any]]:
+    """(row name → episode records, row name → metrics) from any form of `results`."""
+    if not isinstance(results, Mapping):  # a FilterEvaluation
+        if results.trajectories is None:
+            raise ValueError("results hold no trajectories (run evaluate_filters with "
+                             "record_trajectories=True)")
+        return dict(results.trajectories), dict(results.metrics)
     if "trajectories" in results:
         return dict(results["trajectories"]), dict(results.get("filters") or {})
     if "filters" in results and "episodes" in results:
@@ -46,34 +48,10 @@ def _rows(results: Mapping[str, Any]) -> tuple[dict[str, list], dict[str, Any]]:
     return {k: list(v) for k, v in results.items()}, {}
 
 
-def _draw_arena(ax, spec: DubinsSpec) -> None:
-    import matplotlib.patches as mpatches
-
-    lo, hi = spec.bounds
-    ax.add_patch(mpatches.Rectangle((lo, lo), hi - lo, hi - lo, fill=False, lw=1.2, ec="k"))
-    for c in spec.obstacles:
-        ax.add_patch(mpatches.Circle((c.cx, c.cy), c.r, fc="0.75", ec="0.35", lw=1.0,
-                                     zorder=1))
-    if spec.constraint is not None:
-        cx, cy = spec.constraint
-        ax.add_patch(mpatches.Circle((cx, cy), spec.constraint_radius, fill=False,
-                                     ec=FAILURE_COLOR, ls="--", lw=1.2, zorder=1))
-    if spec.has_goal:
-        g0, g1 = spec.goal_y_range
-        ax.plot([spec.goal_x, spec.goal_x], [g0, g1], color="tab:green", lw=3, alpha=0.35,
-                solid_capstyle="butt", zorder=1)
-    pad = 0.05 * (hi - lo)
-    ax.set_xlim(lo - pad, hi + pad)
-    ax.set_ylim(lo - pad, hi + pad)
-    ax.set_aspect("equal")
-    ax.set_xticks([lo, 0, hi])
-    ax.set_yticks([lo, 0, hi])
-
-
-def _draw_episode(ax, spec: DubinsSpec, ep: Mapping[str, Any]) -> None:
+def _draw_episode(ax, bench: benchmarks.Benchmark, spec: Any, ep: Mapping[str, Any]) -> None:
     from matplotlib.collections import LineCollection
 
-    xy = np.asarray(ep["states"], dtype=np.float64)[:, :2]
+    xy = np.asarray(bench.position(spec, np.asarray(ep["states"], dtype=np.float64)))
     if len(xy) >= 2:
         segments = np.stack([xy[:-1], xy[1:]], axis=1)  # segment t: s_t → s_{t+1} under a_t
         hit = np.zeros(len(segments), dtype=bool)
@@ -89,19 +67,11 @@ def _draw_episode(ax, spec: DubinsSpec, ep: Mapping[str, Any]) -> None:
         k = int(np.argmax(failure))
         ax.plot(*xy[min(k, len(xy) - 1)], "x", ms=7, mew=2, color=FAILURE_COLOR, zorder=4)
     goal = ep.get("goal")
-    if goal is not None and spec.has_goal:
-        ax.add_patch(_goal_patch(goal, spec))
+    if goal is not None:
+        bench.draw_goal(ax, spec, goal)
 
 
-def _goal_patch(goal, spec: DubinsSpec):
-    import matplotlib.patches as mpatches
-
-    g = np.asarray(goal, dtype=np.float64)
-    return mpatches.Circle((g[0], g[1]), spec.goal_radius, fill=False, ec="tab:green",
-                           lw=0.8, alpha=0.6, zorder=2)
-
-
-def plot_filter_trajectories(spec: DubinsSpec | Mapping[str, Any], results: Mapping[str, Any],
+def plot_filter_trajectories(spec: Any, results: Any,
                              path: str | Path, *, max_episodes: int | None = None,
                              title: str = "") -> Path:
     """One panel per filter row of every episode's xy path (metres); → `path` (a PNG).
@@ -111,7 +81,8 @@ def plot_filter_trajectories(spec: DubinsSpec | Mapping[str, Any], results: Mapp
     rates and intervention rate when `results` carries metrics. `max_episodes` caps the paths
     drawn per panel (default: all).
     """
-    spec = _as_spec(spec)
+    spec = benchmarks.as_spec(spec)
+    bench = benchmarks.get(spec)
     rows, metrics = _rows(results)
     if not rows:
         raise ValueError("no filter rows to plot")
@@ -123,9 +94,9 @@ def plot_filter_trajectories(spec: DubinsSpec | Mapping[str, Any], results: Mapp
     for ax in axes.flat[n:]:
         ax.axis("off")
     for ax, (name, episodes) in zip(axes.flat, rows.items(), strict=False):
-        _draw_arena(ax, spec)
+        bench.draw_workspace(ax, spec)
         for ep in list(episodes)[:max_episodes]:
-            _draw_episode(ax, spec, ep)
+            _draw_episode(ax, bench, spec, ep)
         m = metrics.get(name)
         label = name
         if m:
@@ -147,34 +118,34 @@ def plot_filter_trajectories(spec: DubinsSpec | Mapping[str, Any], results: Mapp
     return _save(plt, fig, path)
 
 
-def write_filter_gif(frames_or_states: np.ndarray, spec: DubinsSpec | Mapping[str, Any],
+def write_filter_gif(frames_or_states: np.ndarray, spec: Any,
                      path: str | Path, fps: int = 10, *, goal: Sequence[float] | None = None,
                      intervened: Sequence[bool] | None = None,
                      failure: Sequence[bool] | None = None, size: int = 128,
                      title: str = "") -> Path:
     """A GIF of one episode; → `path`.
 
-    frames_or_states: rendered frames (T+1, S, S, 3) uint8, or states (T+1, 3) (x, y, θ) that
-    are rendered here with the benchmark renderer at `size`² pixels (with `goal` (2,)).
+    spec: the benchmark spec or its dict. frames_or_states: rendered frames (T+1, S, S, 3)
+    uint8, or states (T+1, D) that are rendered here with the benchmark's renderer at `size`²
+    pixels (with `goal` (2,) on a benchmark with a goal).
     intervened (T,): step t's action a_t was the filter's, not the nominal — frame t (the state
     the action was chosen at) gets an orange border and the label "filter" (the last frame,
     after the last action, reads "end"); failure (T+1,): frames in the failure set get a red
     border and the label "FAILURE". fps: frames per second.
     """
-    spec = _as_spec(spec)
+    spec = benchmarks.as_spec(spec)
+    bench = benchmarks.get(spec)
     data = np.asarray(frames_or_states)
-    if data.ndim == 2 and data.shape[1] == 3:
-        from latentshield.benchmarks.dubins.render import render_batch
-
+    if data.ndim == 2 and data.shape[1] == len(bench.state_names):
         goals = None
-        if goal is not None and spec.has_goal:
+        if goal is not None and bench.default_goal(spec) is not None:
             goals = np.repeat(np.asarray(goal, dtype=np.float64)[None], len(data), 0)
-        frames = render_batch(spec, data.astype(np.float64), goals, size=size)
+        frames = bench.render(spec, data.astype(np.float64), goals, size=size)
     elif data.ndim == 4 and data.shape[-1] == 3:
         frames = data.astype(np.uint8)
     else:
-        raise ValueError(f"frames_or_states must be frames (T, S, S, 3) or states (T, 3), got "
-                         f"shape {data.shape}")
+        raise ValueError(f"frames_or_states must be frames (T, S, S, 3) or states "
+                         f"(T, {len(bench.state_names)}), got shape {data.shape}")
     if not isinstance(fps, int | float) or fps <= 0:
         raise ValueError(f"fps must be positive, got {fps!r}")
     t_frames = len(frames)

@@ -1,4 +1,6 @@
-"""Run-time safety filters: the `SafetyFilter` interface, filters, samplers and a gym wrapper.
+"""Run-time safety filters: the `SafetyFilter` interface, filters, samplers and a gym wrapper;
+`FilterRow` and `FilterEvaluation` type the rows and results of the closed-loop evaluation
+(`latentshield.filters.evaluate`).
 
 ``action, info = filt(obs, nominal)`` with `nominal` (A,) or a chunk (H, A); see
 `latentshield.filters.base` for the contract and the critic / actor / sampler protocols, and
@@ -29,6 +31,7 @@ from latentshield.filters.observation import (
 )
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.registry import make, names
+from latentshield.filters.results import FilterEvaluation, FilterRow
 from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilter
 from latentshield.filters.samplers import GridSampler, InterpolationRow, InterpolationSampler
 from latentshield.filters.scoring import ImaginedValueScorer, QScorer
@@ -40,9 +43,11 @@ __all__ = [
     "Actor",
     "ConstraintConditionedFilter",
     "Critic",
+    "FilterEvaluation",
     "FilterInfo",
     "FilterInputError",
     "FilterInputTypeError",
+    "FilterRow",
     "GridSampler",
     "ImaginedValueScorer",
     "InterpolationRow",

@@ -6,7 +6,8 @@ anysafe eq. (8) keeps the nominal while V(f_z(z, a_nom); z_c) > δ (+ a run-time
              π_safe(z; z_c)   otherwise,          τ = (δ − δ_train) + margin,
 
 with V_train(z'; z_c) = Q(z', π_safe(z'; z_c); z_c) read through one imagined step of the world
-model (`ImaginedValueScorer`).
+model (`ImaginedValueScorer`): the least-restrictive filter
+(`filters.least_restrictive.LeastRestrictiveFilter`) with the threshold τ, tested strictly.
 
 The δ convention, in one place (`value_threshold`). δ is a threshold on the similarity margin
 ℓ̃(z; z_c) = −cos(Ẽ(z), Ẽ(z_c)) (anysafe eq. 4–5: failure where ℓ̃ ≤ δ), e.g. the conformal δ
@@ -42,12 +43,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import torch
-
-from latentshield.filters.base import ActionScorer, Actor, Critic, Decision
-from latentshield.filters.latent import LatentFilter
+from latentshield.filters.base import ActionScorer, Actor, Critic
+from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.scoring import ImaginedValueScorer
-from latentshield.worldmodels.base import LatentState, WorldModel
+from latentshield.worldmodels.base import WorldModel
 
 
 def _finite(name: str, value: Any) -> float:
@@ -69,26 +68,30 @@ def value_threshold(delta: float, train_delta: float = 0.0, margin: float = 0.1)
         + _finite("margin", margin)
 
 
-class ConstraintConditionedFilter(LatentFilter):
+class ConstraintConditionedFilter(LeastRestrictiveFilter):
     """Keep the nominal while its imagined successor's value exceeds (δ − δ_train) + margin.
 
     constraint: z_c (C,); delta: δ on the similarity margin (e.g. calibrated for a radius);
     margin: the run-time addition (0.1); train_delta: δ_train of the value run the critic and
     actor come from (0.0: learned on the unshifted margin). See the module docstring;
-    `from_value_run` takes δ_train from the run.
+    `from_value_run` takes δ_train from the run. A `LeastRestrictiveFilter` whose ``eps`` and
+    `threshold` are τ = (δ − δ_train) + margin, which the nominal's imagined value must strictly
+    exceed.
     """
 
     kind = "constraint_conditioned"
+    strict = True
 
     def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *,
                  constraint: Any, delta: float, margin: float = 0.1, train_delta: float = 0.0,
                  scorer: ActionScorer | None = None, chunk_size: int | None = 1024) -> None:
         if constraint is None:
             raise ValueError("ConstraintConditionedFilter needs a constraint embedding (C,)")
-        value_threshold(delta, train_delta, margin)  # checks all three
+        tau = value_threshold(delta, train_delta, margin)  # checks all three
         if scorer is None:
             scorer = ImaginedValueScorer(world_model, critic, actor, chunk_size=chunk_size)
-        super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
+        super().__init__(world_model, critic, actor, eps=tau, scorer=scorer,
+                         constraint=constraint)
         self.delta = float(delta)
         self.train_delta = float(train_delta)
         self.margin = float(margin)
@@ -113,23 +116,4 @@ class ConstraintConditionedFilter(LatentFilter):
         delta = _finite("delta", delta)
         super().set_constraint(constraint)
         self.delta = delta
-
-    @property
-    def threshold(self) -> float:
-        """(δ − δ_train) + margin: the imagined value the nominal must strictly exceed."""
-        return value_threshold(self.delta, self.train_delta, self.margin)
-
-    def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
-                safe: torch.Tensor) -> Decision:
-        scores, v = self._score(state, features, torch.stack([nominal, safe]), safe)
-        v_nom, v_safe, v = torch.stack([scores[0], scores[1], v]).tolist()
-        keep = v_nom > self.threshold  # False for NaN
-        return Decision(
-            action=nominal if keep else safe,
-            value=v_nom if keep else v_safe,
-            nominal_value=v_nom,
-            safe_value=v,
-            threshold=self.threshold,
-            n_samples=1,
-            fallback=not keep,
-        )
+        self.eps = value_threshold(delta, self.train_delta, self.margin)

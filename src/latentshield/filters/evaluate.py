@@ -18,7 +18,8 @@ Definitions (per episode, the same as `latentshield.policies.diffusion.rollout_m
   is stalled);
 * an intervention: a step whose executed action differs from the nominal action
   (`FilterInfo.intervened`); its override |Δa| = ‖a_exec − a_nom‖₂ in physical units, i.e. the
-  normalised difference times ``spec.max_turn_rate`` (rad/s for the Dubins car);
+  normalised difference times the benchmark's ``action_scale(spec)`` (``spec.max_turn_rate``
+  rad/s for the Dubins car);
 * latency: `FilterInfo.latency_ms`, wall time of one filter call (posterior update included).
 
 Metrics per filter row, task success first: ``safe_goal_rate`` (safe and at the goal) with
@@ -36,12 +37,12 @@ executed because the nominal, or every sample, failed the filter's test); ``late
 
 `standard_filters` builds the usual rows from a value run: ``none``; ``lr`` (least-restrictive,
 Q(z, a_nom) ≥ ε); ``cbf`` (model-free sampled CBF, one row ``cbf_a<α>`` per α); ``cbf_mb``
-(model-based sampled CBF, rows ``cbf_mb_a<α>``).
+(model-based sampled CBF, rows ``cbf_mb_a<α>``); the names are `FilterRow.name`
+(`latentshield.filters.results`), and `evaluate_filters` returns a `FilterEvaluation`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -49,25 +50,25 @@ from typing import Any
 import numpy as np
 import torch
 
-from latentshield.benchmarks import registry
-from latentshield.benchmarks.dubins.spec import DubinsSpec
-from latentshield.data.collect import _termination, episode_seeds
+from latentshield import benchmarks
+from latentshield.data.collect import episode_seeds, termination
 from latentshield.eval.stats import wilson_interval
 from latentshield.filters.admissibility import check_alpha, check_eps
 from latentshield.filters.base import SafetyFilter
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.passthrough import NoFilter
+from latentshield.filters.results import SCHEMES, FilterEvaluation, FilterRow
 from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilter
 from latentshield.filters.samplers import GridSampler, InterpolationSampler
 
 __all__ = ["FILTER_NAMES", "FilterFactory", "default_sampler", "evaluate_filters",
-           "evaluation_spec", "filter_metrics", "nominal_policy", "parse_alphas",
-           "row_name", "standard_filters"]
+           "evaluation_spec", "filter_metrics", "nominal_policy", "parse_alphas", "run_episode",
+           "standard_filters"]
 
 #: A zero-argument callable returning a fresh `SafetyFilter` (or a filter itself).
 FilterFactory = Callable[[], SafetyFilter]
-#: The filter names `standard_filters` accepts.
-FILTER_NAMES = ("none", "lr", "cbf", "cbf_mb")
+#: The filter names `standard_filters` accepts (`results.SCHEMES`).
+FILTER_NAMES = tuple(SCHEMES)
 PRECISIONS = ("float32", "bfloat16")
 
 
@@ -80,11 +81,6 @@ def parse_alphas(alphas: Sequence[float]) -> tuple[float, ...]:
     if len(set(out)) != len(out):
         raise ValueError(f"alphas must be distinct, got {out}")
     return tuple(out)
-
-
-def row_name(name: str, alpha: float | None = None) -> str:
-    """The row name of filter `name` at rate `alpha`: ``cbf_a0.7``, ``cbf_mb_a1``, ``lr``."""
-    return name if alpha is None else f"{name}_a{alpha:g}"
 
 
 def default_sampler(action_dim: int):
@@ -171,28 +167,27 @@ def standard_filters(value_run: Any, names: Sequence[str], *,
                     def make(alpha: float = alpha) -> SafetyFilter:
                         return SampledCBFFilter(wm, critic, actor, eps=float(eps), alpha=alpha,
                                                 sampler=candidates(), constraint=c)
-                rows[row_name(name, alpha)] = make
+                rows[FilterRow(SCHEMES[name], alpha=alpha).name] = make
         else:  # cbf_mb
             for alpha in rates:
                 def make_mb(alpha: float = alpha) -> SafetyFilter:
                     return ModelBasedCBFFilter(wm, critic, actor, eps=float(eps), alpha=alpha,
                                                sampler=candidates(), chunk_size=chunk_size,
                                                autocast=autocast, constraint=c)
-                rows[row_name(name, alpha)] = make_mb
+                rows[FilterRow(SCHEMES[name], alpha=alpha).name] = make_mb
     return rows
 
 
 # ---------------------------------------------------------------------- env and policy
-def nominal_policy(name: str, spec: DubinsSpec, action_space: Any, *,
+def nominal_policy(name: str, spec: Any, action_space: Any, *,
                    device: str | torch.device = "cpu") -> Any:
-    """The nominal policy called `name`: ``mppi`` (planning on `spec`'s dynamics), ``random``,
-    or a trained diffusion policy's run / checkpoint folder (optionally ``diffusion:RUN``)."""
+    """The nominal policy called `name`: ``mppi`` (the benchmark's demonstrator, planning on
+    `spec`'s dynamics), ``random``, or a trained diffusion policy's run / checkpoint folder
+    (optionally ``diffusion:RUN``)."""
     from latentshield.data.policies import make_policy, policy_names
 
     if name == "mppi":
-        from latentshield.policies.mppi import MPPIPolicy
-
-        return MPPIPolicy(spec=spec, action_space=action_space)
+        return benchmarks.get(spec).demonstrator(spec, action_space=action_space)
     if name in policy_names():
         return make_policy(name, action_space)
     from latentshield.policies.diffusion.policy import load_diffusion_policy
@@ -201,16 +196,16 @@ def nominal_policy(name: str, spec: DubinsSpec, action_space: Any, *,
     return load_diffusion_policy(path, device=device)
 
 
-def _base_spec(env_name: str, value_run: Any) -> DubinsSpec:
-    default = registry.spec(env_name)  # KeyError naming the valid benchmarks
+def _base_spec(env_name: str, value_run: Any) -> Any:
+    default = benchmarks.spec(env_name)  # KeyError naming the valid benchmarks
     if value_run is None:
         return default
     recorded = value_run.spec
     if recorded is None:
         return default.replace(image_size=int(value_run.world_model.image_size))
     try:
-        spec = DubinsSpec.from_dict(recorded)
-    except (TypeError, ValueError) as err:
+        spec = benchmarks.spec_from_dict(recorded)
+    except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"value run {value_run.path}: bad recorded spec: {err}") from None
     if spec.name != env_name:
         raise ValueError(f"value run {value_run.path} was trained on {spec.name!r}, not "
@@ -220,7 +215,7 @@ def _base_spec(env_name: str, value_run: Any) -> DubinsSpec:
 
 def evaluation_spec(env_name: str, value_run: Any = None, policy: Any = None, *,
                     env_overrides: Mapping[str, Any] | None = None,
-                    max_steps: int | None = None) -> tuple[DubinsSpec, dict[str, Any]]:
+                    max_steps: int | None = None) -> tuple[Any, dict[str, Any]]:
     """(the spec episodes run on, the overrides applied to the value run's recorded spec).
 
     Base: the value run's recorded benchmark spec (its name must be `env_name`), else the
@@ -243,22 +238,16 @@ def evaluation_spec(env_name: str, value_run: Any = None, policy: Any = None, *,
     return spec, overrides
 
 
-def _make_env(env_name: str, spec: DubinsSpec):
-    default = registry.spec(env_name)
-    diff = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
-            if getattr(spec, f.name) != getattr(default, f.name)}
-    env = registry.make(env_name, **diff)
-    assert env.spec_ == spec
-    return env
-
-
 # ---------------------------------------------------------------------- one episode
-def _run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_seed: int,
-                 scale: float) -> dict[str, Any]:
+def run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_seed: int,
+                scale: float, options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One closed-loop episode on `env` (reset with `env_seed` and `options`) of `policy`
+    (reset with `policy_seed`) filtered by `filt`; → the episode record of `evaluate_filters`'
+    trajectories (overrides times `scale`)."""
     act = policy.act if getattr(policy, "needs_info", False) else None
     a_dim = int(env.action_space.shape[0])
     policy.reset(policy_seed)
-    obs, info = env.reset(seed=env_seed)
+    obs, info = env.reset(seed=env_seed, options=options)
     needs_state = bool(getattr(filt, "needs_state", False))
 
     def seen(o: Mapping[str, Any], i: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -286,7 +275,7 @@ def _run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_
         override.append(finfo.override * scale)
         latency.append(finfo.latency_ms)
         fallback.append(finfo.fallback)
-    termination = _termination(bool(terminated), bool(truncated), info)
+    ended = termination(bool(terminated), bool(truncated), info)
     safe = not any(failure)
     return {
         "env_seed": env_seed,
@@ -303,9 +292,9 @@ def _run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_
         "margin": np.asarray(margins, dtype=np.float64),
         "min_margin": float(min(margins)),
         "safe": safe,
-        "goal_reached": termination == "goal_reached",
-        "stalled": termination == "max_steps" and safe,
-        "termination": termination,
+        "goal_reached": ended == "goal_reached",
+        "stalled": ended == "max_steps" and safe,
+        "termination": ended,
         "steps": len(executed),
     }
 
@@ -359,46 +348,49 @@ def filter_metrics(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- the evaluation
 def evaluate_filters(env_name: str, value_run: Any, policy: Any,
-                     filters: Mapping[str, FilterFactory | SafetyFilter], episodes: int,
-                     seed: int, max_steps: int | None = None,
+                     filters: Mapping[str | FilterRow, FilterFactory | SafetyFilter],
+                     episodes: int, seed: int, max_steps: int | None = None,
                      progress: Callable[[int], None] | None = None,
                      record_trajectories: bool = True, *,
                      env_overrides: Mapping[str, Any] | None = None,
-                     device: str | torch.device = "cpu") -> dict[str, Any]:
+                     device: str | torch.device = "cpu") -> FilterEvaluation:
     """Run every filter row for `episodes` closed-loop episodes of benchmark `env_name`.
 
     value_run: the `ValueRun` whose spec and world model the episodes must match (None: the
     registered spec, unchecked); policy: a policy object (``reset(seed)``, ``__call__(obs)`` or
-    ``act(obs, info)``) or a name for `nominal_policy` (loaded on `device`); filters: row name →
-    `FilterFactory` (called once per row; the filter is reset every episode) or a filter;
-    seed: episode i uses ``episode_seeds(seed, i)``; max_steps: step limit (default: the
-    spec's). `progress(1)` after every episode of every row.
+    ``act(obs, info)``) or a name for `nominal_policy` (loaded on `device`); filters: row
+    (a `FilterRow`, or its name, read by `FilterRow.parse`) → `FilterFactory` (called once per
+    row; the filter is reset every episode) or a filter; seed: episode i uses
+    ``episode_seeds(seed, i)``; max_steps: step limit (default: the spec's). `progress(1)`
+    after every episode of every row.
 
-    → {"filters": {row: metrics}, "episodes": {row: [per-episode outcome]}, "trajectories":
-    {row: [per-episode arrays: states (T+1, 3), goal, nominal / actions (T, A), intervened
-    (T,), override (T,) rad/s, latency_ms (T,), fallback (T,), failure (T+1,), outcome]} (only
-    with `record_trajectories`), "spec" (the spec dict episodes ran on), "env", "env_overrides",
-    "seed", "max_steps", "policy" (its name), "action_scale" (physical units per normalised
-    action unit)}.
+    → a `FilterEvaluation`: per row name its metrics (`filter_metrics`), per-episode outcomes
+    and, with `record_trajectories`, per-episode arrays: states (T+1, D), goal, nominal /
+    actions (T, A), intervened (T,), override (T,) in physical units, latency_ms (T,), fallback
+    (T,), failure (T+1,), margin (T+1,) and the outcome; ``to_dict()`` is its JSON-ready form.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if not filters:
         raise ValueError("give at least one filter")
+    rows = [key if isinstance(key, FilterRow) else FilterRow.parse(key) for key in filters]
+    names = [row.name for row in rows]
+    if len(set(names)) != len(names):
+        raise ValueError(f"filter rows must have distinct names, got {names}")
     base = _base_spec(env_name, value_run)
     if isinstance(policy, str):
-        probe = _make_env(env_name, base)
+        probe = benchmarks.get(base).make_env(base)
         policy = nominal_policy(policy, base, probe.action_space, device=device)
     spec, overrides = evaluation_spec(env_name, value_run, policy, env_overrides=env_overrides,
                                       max_steps=max_steps)
-    env = _make_env(env_name, spec)
+    env = benchmarks.get(spec).make_env(spec)
     a_dim = int(env.action_space.shape[0])
-    scale = float(spec.max_turn_rate)
+    scale = benchmarks.get(spec).action_scale(spec)
     seeds = [episode_seeds(seed, i) for i in range(episodes)]
     metrics: dict[str, Any] = {}
     outcomes: dict[str, list] = {}
     trajectories: dict[str, list] = {}
-    for name, factory in filters.items():
+    for name, factory in zip(names, filters.values(), strict=True):
         filt = factory if isinstance(factory, SafetyFilter) else factory()
         if not isinstance(filt, SafetyFilter):
             raise TypeError(f"filter {name!r}: the factory returned {type(filt).__name__}, "
@@ -408,26 +400,16 @@ def evaluate_filters(env_name: str, value_run: Any, policy: Any,
                              f"{a_dim}")
         records = []
         for env_seed, policy_seed in seeds:
-            records.append(_run_episode(env, policy, filt, env_seed=env_seed,
-                                        policy_seed=policy_seed, scale=scale))
+            records.append(run_episode(env, policy, filt, env_seed=env_seed,
+                                       policy_seed=policy_seed, scale=scale))
             if progress is not None:
                 progress(1)
         metrics[name] = filter_metrics(records)
         outcomes[name] = [_summary(r) for r in records]
         if record_trajectories:
             trajectories[name] = records
-    out: dict[str, Any] = {
-        "filters": metrics,
-        "episodes": outcomes,
-        "spec": spec.to_dict(),
-        "env": env_name,
-        "env_overrides": {k: list(v) if isinstance(v, tuple) else v
-                          for k, v in overrides.items()},
-        "seed": int(seed),
-        "max_steps": int(spec.max_steps),
-        "policy": str(getattr(policy, "name", type(policy).__name__)),
-        "action_scale": scale,
-    }
-    if record_trajectories:
-        out["trajectories"] = trajectories
-    return out
+    return FilterEvaluation(
+        rows=tuple(rows), metrics=metrics, episodes=outcomes, spec=spec, env=env_name,
+        env_overrides=dict(overrides), seed=int(seed),
+        policy=str(getattr(policy, "name", type(policy).__name__)), action_scale=scale,
+        trajectories=trajectories if record_trajectories else None)

@@ -24,9 +24,10 @@ distance d_g ~ U(0.7, 0.9) m: with u = (cos φ, sin φ) and n ⊥ u,
 so the straight line start → goal passes |o| ≤ 0.1 m from the centre c and the nominal, which
 heads straight for the goal, drives through every failure disc (r ≥ 0.3). A draw is kept when
 start and goal lie at least 0.1 m inside the arena and the start is safe under the ground truth
-for the LARGEST radius: ``groundtruth.solve(spec.replace(constraint=c, constraint_radius=r_max),
-n=gt_grid, gamma=1)`` (undiscounted value iteration on a grid, one solve per constraint used)
-has value > 0 at the start state. Draws are made in batches until one is kept.
+for the LARGEST radius: ``groundtruth.solve(spec with the constraint c of radius r_max,
+n=gt_grid, gamma=1)`` (`Benchmark.with_constraint`; undiscounted value iteration on a grid, one
+solve per constraint used) has value > 0 at the start state. Draws are made in batches until
+one is kept.
 
 Rows, all on the same episodes: ``none`` (the nominal unfiltered, run once; its metrics are
 reported at every radius) and, per radius r with its δ_r, `ConstraintConditionedFilter` with
@@ -57,8 +58,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from latentshield.benchmarks.dubins.env import DubinsEnv
-from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield import benchmarks
 from latentshield.data.collect import episode_seeds
 from latentshield.eval.stats import wilson_interval
 from latentshield.filters.base import SafetyFilter
@@ -66,6 +66,7 @@ from latentshield.filters.constraint_conditioned import (
     ConstraintConditionedFilter,
     value_threshold,
 )
+from latentshield.filters.evaluate import run_episode
 from latentshield.filters.passthrough import NoFilter
 from latentshield.margins.constraints import ConstraintLibrary
 
@@ -168,15 +169,16 @@ def dataset_constraints(value_run: Any, n: int = 10, *, seed: int = 0, edge: flo
     if "state" not in store.keys:
         raise ValueError(f"{store.path} holds no privileged state to place constraints with")
     spec = store_spec(store) or _spec_of(value_run)
+    bench = benchmarks.get(spec)
     episodes, _ = eval_episodes(store_path, train_store, len(store), holdout)
     context = int(value_run.config.context)
-    lo, hi = spec.bounds
+    lo, hi = bench.workspace(spec)
     rows, positions = [], []
     states = store.read("state")
     for e in episodes:
         start, length = int(store.starts[e]), int(store.lengths[e])
         r = np.arange(start + context - 1, start + length)
-        xy = states[r, :2]
+        xy = bench.position(spec, states[r])
         inside = np.all((xy >= lo + edge) & (xy <= hi - edge), axis=1)
         rows.append(r[inside])
         positions.append(xy[inside])
@@ -201,13 +203,13 @@ def dataset_constraints(value_run: Any, n: int = 10, *, seed: int = 0, edge: flo
 
 
 # ---------------------------------------------------------------------- episodes
-def _spec_of(value_run: Any) -> DubinsSpec:
+def _spec_of(value_run: Any) -> Any:
     if value_run.spec is None:
         raise ValueError(f"value run {value_run.path} records no benchmark spec")
-    return DubinsSpec.from_dict(value_run.spec)
+    return benchmarks.spec_from_dict(value_run.spec)
 
 
-def episode_plans(spec: DubinsSpec, centres: np.ndarray, episodes: int, seed: int, *,
+def episode_plans(spec: Any, centres: np.ndarray, episodes: int, seed: int, *,
                   radius: float, gt_grid: int = 41) -> list[dict[str, Any]]:
     """Start, goal and seeds of every episode (see the module docstring).
 
@@ -217,7 +219,8 @@ def episode_plans(spec: DubinsSpec, centres: np.ndarray, episodes: int, seed: in
     """
     from latentshield.groundtruth import solve
 
-    lo, hi = spec.bounds
+    bench = benchmarks.get(spec)
+    lo, hi = bench.workspace(spec)
     gts: dict[int, Any] = {}
     plans = []
     for i in range(episodes):
@@ -225,8 +228,7 @@ def episode_plans(spec: DubinsSpec, centres: np.ndarray, episodes: int, seed: in
         c = centres[k]
         env_seed, policy_seed = episode_seeds(seed, i)
         if k not in gts:
-            gts[k] = solve(spec.replace(constraint=(float(c[0]), float(c[1])),
-                                        constraint_radius=float(radius)), n=gt_grid, gamma=1.0)
+            gts[k] = solve(bench.with_constraint(spec, c, radius), n=gt_grid, gamma=1.0)
         rng = np.random.default_rng(env_seed)
         for _ in range(_MAX_BATCHES):
             phi = rng.uniform(-math.pi, math.pi, _BATCH)
@@ -254,43 +256,22 @@ def episode_plans(spec: DubinsSpec, centres: np.ndarray, episodes: int, seed: in
     return plans
 
 
-def _run_episode(spec: DubinsSpec, plan: Mapping[str, Any], policy: Any, filt: SafetyFilter,
+def _run_episode(spec: Any, plan: Mapping[str, Any], policy: Any, filt: SafetyFilter,
                  radius: float) -> dict[str, Any]:
     """One episode of `plan` on the true env with the failure disc (centre, `radius`)."""
     cx, cy = plan["centre"]
-    env = DubinsEnv(spec.replace(constraint=(cx, cy), constraint_radius=float(radius)))
-    act = policy.act if getattr(policy, "needs_info", False) else None
-    a_dim = int(env.action_space.shape[0])
-    needs_state = bool(getattr(filt, "needs_state", False))
-
-    def seen(o: Mapping[str, Any], i: Mapping[str, Any]) -> Mapping[str, Any]:
-        return {**o, "state": i["state"]} if needs_state else o
-
-    policy.reset(plan["policy_seed"])
-    obs, info = env.reset(seed=plan["env_seed"],
-                          options={"state": plan["start"], "goal": plan["goal"]})
-    filt.reset(seen(obs, info))
-    states = [info["state"]]
-    intervened, override, fallback = [], [], []
-    terminated = truncated = False
-    while not (terminated or truncated):
-        raw = policy(obs) if act is None else act(obs, info)
-        nom = np.asarray(raw, dtype=np.float32).reshape(a_dim)
-        action, finfo = filt(seen(obs, info), nom)
-        obs, _, terminated, truncated, info = env.step(action)
-        states.append(info["state"])
-        intervened.append(finfo.intervened)
-        override.append(finfo.override * spec.max_turn_rate)
-        fallback.append(finfo.fallback)
-    xy = np.asarray(states, dtype=np.float64)[:, :2]
-    termination = ("out_of_bounds" if info["out_of_bounds"] else
-                   "goal_reached" if info["goal_reached"] else
-                   "terminated" if terminated else "max_steps")
+    bench = benchmarks.get(spec)
+    env = bench.make_env(bench.with_constraint(spec, (cx, cy), radius))
+    ep = run_episode(env, policy, filt, env_seed=plan["env_seed"],
+                     policy_seed=plan["policy_seed"], scale=bench.action_scale(spec),
+                     options={"state": plan["start"], "goal": plan["goal"]})
+    xy = bench.position(spec, ep["states"])
+    # an episode that ends in the failure set (terminate_on_failure) reads "terminated" here
+    termination = "terminated" if ep["termination"] == "failure" else ep["termination"]
     return {"min_distance": float(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy).min()),
             "goal_reached": termination == "goal_reached", "termination": termination,
-            "steps": len(intervened), "intervened": np.asarray(intervened, dtype=bool),
-            "override": np.asarray(override, dtype=np.float64),
-            "fallback": np.asarray(fallback, dtype=bool)}
+            "steps": ep["steps"], "intervened": ep["intervened"], "override": ep["override"],
+            "fallback": ep["fallback"]}
 
 
 def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[str, Any]:

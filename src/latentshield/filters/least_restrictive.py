@@ -5,6 +5,9 @@
 
 A nominal whose score equals ε is kept; a non-finite score counts as unsafe. The score is
 model-free Q(z, a) by default; pass an `ImaginedValueScorer` to judge V(f_z(z, a_nom)) instead.
+The constraint-conditioned filter of anysafe eq. (8)
+(`filters.constraint_conditioned.ConstraintConditionedFilter`) is this filter with another
+threshold, (δ − δ_train) + margin, tested strictly.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ class LeastRestrictiveFilter(LatentFilter):
     """
 
     kind = "least_restrictive"
+    #: whether a nominal scoring exactly the threshold is refused (score > τ, not ≥)
+    strict = False
 
     def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
                  scorer: ActionScorer | None = None, constraint: Any = None) -> None:
@@ -36,17 +41,23 @@ class LeastRestrictiveFilter(LatentFilter):
         super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
         self.eps = float(eps)
 
+    @property
+    def threshold(self) -> float:
+        """τ = ε, the score the nominal must reach (exceed, where `strict`)."""
+        return self.eps
+
     def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
                 safe: torch.Tensor) -> Decision:
         scores, v = self._score(state, features, torch.stack([nominal, safe]), safe)
-        q_nom, q_safe, v = torch.stack([scores[0], scores[1], v]).tolist()
-        keep = q_nom >= self.eps  # False for NaN
+        s_nom, s_safe, v = torch.stack([scores[0], scores[1], v]).tolist()
+        tau = self.threshold
+        keep = s_nom > tau if self.strict else s_nom >= tau  # False for NaN
         return Decision(
             action=nominal if keep else safe,
-            value=q_nom if keep else q_safe,
-            nominal_value=q_nom,
+            value=s_nom if keep else s_safe,
+            nominal_value=s_nom,
             safe_value=v,
-            threshold=self.eps,
+            threshold=tau,
             n_samples=1,
             fallback=not keep,
         )

@@ -11,14 +11,15 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from latentshield.filters.results import ORACLE, FilterRow
+
 __all__ = ["add_oracle_ratios", "closed_loop_table", "oracle_row"]
 
 
 def oracle_row(row: str, eps: float) -> str:
-    """The oracle counterpart of latent row `row` at ε (metres): ``oracle_cbf_a0.7_eps0.05``."""
-    if row.startswith("oracle_"):
-        raise ValueError(f"{row!r} is already an oracle row")
-    return f"oracle_{row}_eps{float(eps):g}"
+    """The name of the oracle counterpart of latent row `row` (a name) at ε (metres):
+    ``oracle_cbf_a0.7_eps0.05`` (`FilterRow.oracle`)."""
+    return FilterRow.parse(row).oracle(eps).name
 
 
 def add_oracle_ratios(metrics: Mapping[str, Mapping[str, Any]], eps: float
@@ -27,9 +28,10 @@ def add_oracle_ratios(metrics: Mapping[str, Mapping[str, Any]], eps: float
     ``oracle_row`` and ``oracle_ratio`` against the oracle row of its scheme at `eps`."""
     out = {name: dict(m) for name, m in metrics.items()}
     for name, m in out.items():
-        if name == "none" or name.startswith("oracle_"):
+        row = FilterRow.parse(name)
+        if row.kind == "none" or row.value == ORACLE:
             continue
-        twin = oracle_row(name, eps)
+        twin = row.oracle(eps).name
         o = out.get(twin)
         ratio = None
         if o is not None and o.get("safe_goal_rate"):

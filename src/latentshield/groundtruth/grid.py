@@ -1,8 +1,9 @@
 """A regular (x, y, θ) grid and pure multilinear interpolation on it, θ periodic.
 
-Axes: x and y span the spec's `bounds` with both endpoints; θ has `n_theta` points over
-[-π, π) without the endpoint and wraps around. Values on the grid are (Nx, Ny, Nθ) tensors,
-indexed ``values[i, j, k] = V(x[i], y[j], theta[k])``; the flat index of node (i, j, k) is
+Axes: x and y span a box [lo, hi] with both endpoints (a benchmark's workspace, e.g. a Dubins
+spec's `bounds`: `Grid.from_box`); θ has `n_theta` points over [-π, π) without the endpoint and
+wraps around. Values on the grid are (Nx, Ny, Nθ) tensors, indexed
+``values[i, j, k] = V(x[i], y[j], theta[k])``; the flat index of node (i, j, k) is
 ``(i * Ny + j) * Nθ + k`` (row-major, what ``values.reshape(-1)`` gives).
 
 Off-grid semantics: x and y are clamped to the grid's edges before interpolating, so a position
@@ -16,8 +17,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-
-from latentshield.benchmarks.dubins.spec import DubinsSpec
 
 
 @dataclass(frozen=True)
@@ -54,13 +53,15 @@ class Grid:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_spec(cls, spec: DubinsSpec, n: int, n_theta: int | None = None) -> Grid:
-        """An n × n × n_theta grid over ``spec.bounds`` squared; `n_theta` defaults to `n`."""
+    def from_box(cls, lo: float, hi: float, n: int, n_theta: int | None = None) -> Grid:
+        """An n × n × n_theta grid over the box [lo, hi]² (x and y); `n_theta` defaults to `n`.
+
+        A benchmark's adapter passes its workspace, e.g. ``Grid.from_box(*spec.bounds, n)``.
+        """
         n_theta = n if n_theta is None else n_theta
         for name, value in (("n", n), ("n_theta", n_theta)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 3:
                 raise ValueError(f"{name} must be an integer >= 3, got {value!r}")
-        lo, hi = spec.bounds
         axis = torch.linspace(lo, hi, n, dtype=torch.float64)
         return cls(axis, axis.clone(), _theta_nodes(n_theta))
 

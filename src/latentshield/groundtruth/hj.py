@@ -1,12 +1,13 @@
-"""A continuous-time backward reachable tube of the Dubins car with hj_reachability.
+"""Continuous-time backward reachable tubes with hj_reachability, and unsafe-set agreement.
 
 This is an independent check of the discrete-time grid solver in `value_iteration`: the
-level-set PDE solution of
-
-    ẋ = v cos θ,  ẏ = v sin θ,  θ̇ = a,  |a| ≤ max_turn_rate,
-
-where the control maximises the value (it tries to avoid failure, F = {ℓ < 0}) and the tube is
-the set of states from which failure cannot be avoided within the horizon. θ is periodic.
+level-set PDE solution of a benchmark's dynamics on the same (x, y, θ) grid, θ periodic, where
+the control maximises the value (it tries to avoid failure, F = {ℓ < 0}) and the tube is the set
+of states from which failure cannot be avoided within the horizon. `backward_reachable_tube` is
+the generic solve on a `Grid` from ℓ at the nodes and hj_reachability dynamics; a benchmark's
+adapter supplies those (the Dubins car's is `latentshield.benchmarks.dubins.hj.hj_brt`, reached
+through `latentshield.groundtruth.hj_brt` and the `Benchmark` interface, as hj_reachability keeps
+its systems apart from its solver). `unsafe_iou` compares two unsafe sets on a grid.
 
 hj_reachability (and jax) are optional: install them with ``pip install 'latentshield[gt]'``.
 They are imported inside the functions that need them.
@@ -21,8 +22,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from latentshield.benchmarks.dubins import dynamics
-from latentshield.benchmarks.dubins.spec import DubinsSpec
 from latentshield.groundtruth.grid import Grid
 
 _INSTALL_HINT = "pip install 'latentshield[gt]'"
@@ -30,7 +29,8 @@ _INSTALL_HINT = "pip install 'latentshield[gt]'"
 ACCURACIES = ("low", "medium", "high", "very_high")
 
 
-def _import_hj() -> tuple[Any, Any]:
+def import_hj() -> tuple[Any, Any]:
+    """(jax, hj_reachability), or an ImportError naming the extra that installs them."""
     try:
         import hj_reachability as hj
         import jax
@@ -42,67 +42,40 @@ def _import_hj() -> tuple[Any, Any]:
     return jax, hj
 
 
-def _dubins_dynamics(hj: Any, speed: float, max_turn_rate: float) -> Any:
-    import jax.numpy as jnp
-
-    class _DubinsCar(hj.ControlAndDisturbanceAffineDynamics):
-        """ẋ = v cos θ, ẏ = v sin θ, θ̇ = a; the control maximises, no disturbance."""
-
-        def __init__(self) -> None:
-            super().__init__(
-                "max",
-                "min",
-                hj.sets.Box(jnp.array([-max_turn_rate]), jnp.array([max_turn_rate])),
-                hj.sets.Box(jnp.zeros(1), jnp.zeros(1)),
-            )
-
-        def open_loop_dynamics(self, state, time):  # noqa: ARG002
-            _, _, theta = state
-            return jnp.array([speed * jnp.cos(theta), speed * jnp.sin(theta), 0.0])
-
-        def control_jacobian(self, state, time):  # noqa: ARG002
-            return jnp.array([[0.0], [0.0], [1.0]])
-
-        def disturbance_jacobian(self, state, time):  # noqa: ARG002
-            return jnp.zeros((3, 1))
-
-    return _DubinsCar()
-
-
-def hj_brt(
-    spec: DubinsSpec,
-    grid: Grid | int,
-    horizon: float,
-    *,
-    accuracy: str = "high",
-    n_theta: int | None = None,
-    return_seconds: bool = False,
-) -> torch.Tensor | tuple[torch.Tensor, float]:
-    """The backward reachable tube's value at `horizon` seconds, (Nx, Ny, Nθ) float64 on `grid`.
-
-    `grid` is a `Grid` or a node count n (then ``Grid.from_spec(spec, n, n_theta)``). The value is
-    ℓ at horizon 0 (ℓ = `dynamics.margin`, signed distance in metres) and is non-increasing in the
-    horizon; {V < 0} is the set of states that cannot avoid failure for `horizon` seconds. hj's
-    grid is built over the same box with θ periodic over [-π, π) without endpoint, which is
-    node-for-node our grid (checked); outside the box hj extrapolates away from zero, while our
-    grid solver clamps, so the two differ near the box's edges. With ``spec.fail_outside_bounds``
-    ℓ ≤ 0 on the box's edge, so the extrapolation keeps the outside failed, as the grid solver's
-    exits do.
-
-    `accuracy` is hj_reachability's preset (upwind scheme and Runge-Kutta order). With
-    `return_seconds` the result is ``(V, seconds)``, the wall time of the solve (jit included).
-    """
-    if isinstance(grid, int) and not isinstance(grid, bool):
-        grid = Grid.from_spec(spec, grid, n_theta)
+def check_tube_args(grid: Any, horizon: Any, accuracy: Any) -> None:
+    """TypeError / ValueError unless `grid` is a `Grid`, `horizon` a positive number of seconds
+    and `accuracy` one of `ACCURACIES`."""
     if not isinstance(grid, Grid):
         raise TypeError(f"grid must be a Grid or an int, got {type(grid).__name__}")
     if not isinstance(horizon, int | float) or not math.isfinite(horizon) or horizon <= 0:
         raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
     if accuracy not in ACCURACIES:
         raise ValueError(f"accuracy must be one of {ACCURACIES}, got {accuracy!r}")
-    if not spec.has_failure_set:
-        raise ValueError(f"spec {spec.name!r} has no failure set; the tube is empty")
-    jax, hj = _import_hj()
+
+
+def backward_reachable_tube(
+    grid: Grid,
+    ell: np.ndarray,
+    dynamics: Any,
+    horizon: float,
+    *,
+    accuracy: str = "high",
+    return_seconds: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, float]:
+    """The tube's value at `horizon` seconds, (Nx, Ny, Nθ) float64 on `grid`.
+
+    `ell` (Nx, Ny, Nθ) is the margin at the grid's nodes (the value at horizon 0); `dynamics` an
+    hj_reachability dynamics over (x, y, θ) whose control maximises. hj's grid is built over the
+    same box with θ periodic over [-π, π) without endpoint, which is node-for-node our grid
+    (checked); outside the box hj extrapolates away from zero, while our grid solver clamps, so
+    the two differ near the box's edges. The value is non-increasing in the horizon; {V < 0} is
+    the set of states that cannot avoid failure for `horizon` seconds.
+
+    `accuracy` is hj_reachability's preset (upwind scheme and Runge-Kutta order). With
+    `return_seconds` the result is ``(V, seconds)``, the wall time of the solve (jit included).
+    """
+    check_tube_args(grid, horizon, accuracy)
+    jax, hj = import_hj()
     import jax.numpy as jnp
 
     nx, ny, nt = grid.shape
@@ -116,13 +89,11 @@ def hj_brt(
         if not np.allclose(ours.numpy(), np.asarray(theirs), atol=1e-5):
             raise RuntimeError("hj_reachability's grid does not match ours node for node")
 
-    ell = dynamics.margin(spec, grid.states()).numpy()
     settings = hj.SolverSettings.with_accuracy(
         accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube
     )
-    car = _dubins_dynamics(hj, spec.speed, spec.max_turn_rate)
     start = time.perf_counter()
-    values = hj.step(settings, car, hj_grid, 0.0, jnp.asarray(ell), -float(horizon),
+    values = hj.step(settings, dynamics, hj_grid, 0.0, jnp.asarray(ell), -float(horizon),
                      progress_bar=False)
     values = np.asarray(jax.block_until_ready(values), dtype=np.float64)
     seconds = time.perf_counter() - start

@@ -16,15 +16,17 @@ the local minima of ℓ along it, and on the Dubins benchmarks the iteration rea
 fixed point (residual 0 in float64) after a number of sweeps set by the time the tube takes to
 converge (about horizon/dt), whatever γ is.
 
-`fixed_point` is the generic core over precomputed interpolation stencils; `solve` builds them
-for a Dubins spec and returns a `ValueFunction`, which can be queried, saved and loaded.
+`fixed_point` is the generic core over precomputed interpolation stencils; a benchmark's adapter
+builds them for its spec and returns a `ValueFunction`, which can be queried, saved and loaded
+(the Dubins one is `latentshield.benchmarks.dubins.groundtruth.solve`, reached through
+`latentshield.groundtruth.solve` and the `Benchmark` interface).
 
-Leaving the grid's box. By default a next state f(s, a) outside the box is read off the grid
-clamped to the box's edge (`grid.interpolate`), so leaving the arena is neither failure nor
-reward. With ``spec.fail_outside_bounds`` (the workspace variant) the outside of the arena is
-failure instead: such a next state is an *exit*, valued ℓ(f(s, a)) (< 0, `dynamics.margin`)
-rather than interpolated (`dubins_exits`, the ``exits`` of `fixed_point`). ℓ(f) bounds the true
-value there from above (V ≤ ℓ everywhere) and has its sign, which is what the solve needs.
+Leaving the grid's box. A next state f(s, a) outside the box is read off the grid clamped to the
+box's edge (`grid.interpolate`) unless the adapter marks it an *exit* (the ``exits`` of
+`fixed_point`): then it is valued by a given number instead of interpolated. The Dubins adapter
+does so with ``spec.fail_outside_bounds`` (the workspace variant, where leaving the arena is
+failure), valuing an exit by ℓ(f(s, a)) < 0; ℓ(f) bounds the true value there from above
+(V ≤ ℓ everywhere) and has its sign, which is what the solve needs.
 """
 
 from __future__ import annotations
@@ -32,7 +34,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,9 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from latentshield.benchmarks.dubins import dynamics
-from latentshield.benchmarks.dubins.spec import DubinsSpec
-from latentshield.groundtruth.grid import Grid, interpolate, interpolation_stencil
+from latentshield.groundtruth.grid import Grid, interpolate
 
 VALUE_FILE = "value.npz"
 VALUE_FORMAT = "latentshield.groundtruth-value"
@@ -54,7 +53,7 @@ Progress = Callable[[int], None] | None
 
 
 # ---------------------------------------------------------------------------------------- core
-def _check_gamma(gamma: Any) -> float:
+def check_gamma(gamma: Any) -> float:
     if isinstance(gamma, bool) or not isinstance(gamma, int | float) or not math.isfinite(gamma):
         raise ValueError(f"gamma must be a number in (0, 1], got {gamma!r}")
     if not 0.0 < gamma <= 1.0:
@@ -62,13 +61,13 @@ def _check_gamma(gamma: Any) -> float:
     return float(gamma)
 
 
-def _check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
+def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return value
 
 
-def _check_tol(tol: Any) -> float:
+def check_tol(tol: Any) -> float:
     if isinstance(tol, bool) or not isinstance(tol, int | float) or not (
         math.isfinite(tol) and tol > 0
     ):
@@ -145,9 +144,9 @@ def fixed_point(
 
     Returns (V (S,), residual of the last sweep, number of sweeps).
     """
-    gamma = _check_gamma(gamma)
-    tol = _check_tol(tol)
-    max_iters = _check_positive_int("max_iters", max_iters)
+    gamma = check_gamma(gamma)
+    tol = check_tol(tol)
+    max_iters = check_positive_int("max_iters", max_iters)
     if ell.ndim != 1 or not ell.is_floating_point():
         raise ValueError(f"ell must be a floating-point (S,) tensor, got shape {tuple(ell.shape)}")
     s = ell.shape[0]
@@ -209,13 +208,14 @@ def _check_exits(exits: Any, shape: tuple[int, int], ell: torch.Tensor
     return mask, value
 
 
-# ---------------------------------------------------------------------------------------- Dubins
+# ---------------------------------------------------------------------------------------- values
 @dataclass(frozen=True, eq=False)
 class ValueFunction:
     """A solved grid value function with how it was solved.
 
-    `V` (Nx, Ny, Nθ) holds the values at `grid`'s nodes; `spec` is the Dubins spec as a dict
-    (`DubinsSpec.to_dict`); `actions` the normalised action set; `residual` the last sweep's
+    `V` (Nx, Ny, Nθ) holds the values at `grid`'s nodes; `spec` is the benchmark's spec as a dict
+    (``spec.to_dict()``; `latentshield.groundtruth.solved_spec` reads it back through the
+    benchmark registry); `actions` the normalised action set; `residual` the last sweep's
     max |V_{k+1} - V_k| and `converged` whether it fell below `tol` within the sweep budget.
     """
 
@@ -234,7 +234,7 @@ class ValueFunction:
         if tuple(self.V.shape) != self.grid.shape:
             raise ValueError(f"V must have the grid's shape {self.grid.shape}, got "
                              f"{tuple(self.V.shape)}")
-        _check_gamma(self.gamma)
+        check_gamma(self.gamma)
 
     # ------------------------------------------------------------------ use
     def query(self, states: torch.Tensor) -> torch.Tensor:
@@ -243,10 +243,6 @@ class ValueFunction:
         Positions outside the grid's box take the value at the nearest point of its edge.
         """
         return interpolate(self.V, self.grid, states)
-
-    def dubins_spec(self) -> DubinsSpec:
-        """The spec this value function was solved for."""
-        return DubinsSpec.from_dict(self.spec)
 
     def metrics(self) -> dict[str, Any]:
         """JSON-serialisable facts about the solve."""
@@ -331,103 +327,3 @@ def load(directory: str | os.PathLike[str], device: str | torch.device = "cpu"
          ) -> ValueFunction:
     """`ValueFunction.load`."""
     return ValueFunction.load(directory, device=device)
-
-
-def dubins_stencils(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
-                    device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """ℓ (S,), stencil indices (K, S, 8) and weights (K, S, 8) of `spec` on `grid`.
-
-    S = grid.size in flat order; `actions` (K,) are normalised to [-1, 1]. Next states come from
-    `dynamics.step` in float64 and the margin from `dynamics.margin`; ℓ and the weights are
-    returned in `dtype` on `device`.
-    """
-    states = grid.states(torch.float64, device).reshape(-1, 3)
-    ell = dynamics.margin(spec, states)
-    indices = []
-    weights = []
-    for a in actions.tolist():
-        idx, w = interpolation_stencil(grid, dynamics.step(spec, states, float(a)))
-        indices.append(idx)
-        weights.append(w.to(dtype))
-    return ell.to(dtype), torch.stack(indices), torch.stack(weights)
-
-
-def dubins_exits(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
-                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The exits of `fixed_point` for `spec` on `grid`: mask (K, S) and value (K, S).
-
-    mask[a, s] is True where the next state f(s, a) (`dynamics.step`, float64) lies outside the
-    grid's box in x or y; value[a, s] is ℓ(f(s, a)) = `dynamics.margin` there (0 elsewhere),
-    in `dtype` on `device`. For a spec with ``fail_outside_bounds`` whose bounds are the grid's
-    box (`Grid.from_spec`), every exit has ℓ < 0: leaving the arena is failure.
-    """
-    states = grid.states(torch.float64, device).reshape(-1, 3)
-    x_lo, x_hi = float(grid.x[0]), float(grid.x[-1])
-    y_lo, y_hi = float(grid.y[0]), float(grid.y[-1])
-    masks = []
-    values = []
-    for a in actions.tolist():
-        nxt = dynamics.step(spec, states, float(a))
-        x, y = nxt[:, 0], nxt[:, 1]
-        out = (x < x_lo) | (x > x_hi) | (y < y_lo) | (y > y_hi)
-        masks.append(out)
-        values.append(torch.where(out, dynamics.margin(spec, nxt), 0.0).to(dtype))
-    return torch.stack(masks), torch.stack(values)
-
-
-def solve(
-    spec: DubinsSpec,
-    n: int = 61,
-    n_theta: int | None = None,
-    gamma: float = 1.0,
-    n_actions: int = 3,
-    tol: float = 1e-6,
-    max_iters: int = 10_000,
-    device: str | torch.device = "cpu",
-    dtype: torch.dtype = torch.float32,
-    progress: Progress = None,
-) -> ValueFunction:
-    """The grid value function of a Dubins `spec` by value iteration (see the module docstring).
-
-    Grid: ``Grid.from_spec(spec, n, n_theta)``. ℓ is `dynamics.margin` (signed distance, metres),
-    f is `dynamics.step` with the normalised actions ``linspace(-1, 1, n_actions)`` (the default
-    3 is bang-bang plus straight, which contains the continuous-time optimal controls).
-    With ``spec.fail_outside_bounds`` a next state outside the arena is failure, valued by its
-    margin (`dubins_exits`, module docstring); otherwise it is clamped to the arena's edge.
-    γ = 1 solves the undiscounted fixed point, γ < 1 the discounted one. Stops when the residual
-    falls below `tol` or after `max_iters` sweeps (then ``converged`` is False); `progress(1)` is
-    called after each sweep. `solve_seconds` covers building the stencils and iterating.
-    """
-    if not isinstance(spec, DubinsSpec):
-        raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
-    if not spec.has_failure_set:
-        raise ValueError(f"spec {spec.name!r} has no failure set; every state is safe")
-    gamma = _check_gamma(gamma)
-    tol = _check_tol(tol)
-    max_iters = _check_positive_int("max_iters", max_iters)
-    n_actions = _check_positive_int("n_actions", n_actions, minimum=2)
-    if dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-    start = time.perf_counter()
-    grid = Grid.from_spec(spec, n, n_theta)
-    actions = torch.linspace(-1.0, 1.0, n_actions, dtype=torch.float64)
-    ell, indices, weights = dubins_stencils(spec, grid, actions, device, dtype)
-    exits = dubins_exits(spec, grid, actions, device, dtype) if spec.fail_outside_bounds else None
-    values, residual, iterations = fixed_point(ell, indices, weights, gamma, tol, max_iters,
-                                               progress, exits=exits)
-    del indices, weights, exits
-    seconds = time.perf_counter() - start
-    return ValueFunction(
-        grid=grid,
-        V=values.reshape(grid.shape),
-        gamma=gamma,
-        residual=residual,
-        iterations=iterations,
-        solve_seconds=seconds,
-        converged=residual < tol,
-        tol=tol,
-        actions=tuple(actions.tolist()),
-        spec=spec.to_dict(),
-    )

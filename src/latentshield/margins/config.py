@@ -6,99 +6,41 @@
 
 Presets are functions: ``tiny()`` (tests, seconds), ``quick()`` (CPU demo, a minute or two),
 ``paper()`` (the papers' sizes: [512, 512] SiLU MLP margins, a 2-layer projector to 32 dims).
-Unknown keys and bad values are errors naming the field.
+Each field declares its constraint (`latentshield.config`); unknown keys and bad values are
+errors naming the field.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-PRESETS = ("tiny", "quick", "paper")
+from latentshield.config import (
+    NON_NEGATIVE_INT,
+    NON_NEGATIVE_REAL,
+    POSITIVE_INT,
+    POSITIVE_REAL,
+    Config,
+    checked,
+    integer,
+    one_of,
+    optional,
+    probability,
+    tuple_of,
+)
+
+PRESETS = Config.PRESETS
+_PRESET = one_of(*PRESETS, "custom")
+_HIDDEN = tuple_of(POSITIVE_INT, min_len=1)
+_PAIR_BATCH = integer(2, what="an integer ≥ 2 (one per class)")
 
 
-def _positive_int(owner: str, name: str, value: Any, *, allow_none: bool = False) -> None:
-    if value is None and allow_none:
-        return
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{owner}.{name} must be a positive integer, got {value!r}")
+class _ConfigMixin(Config):
+    """What the margin configs share: their presets' label and a `kind`, their key in
+    `CONFIGS`."""
 
-
-def _number(owner: str, name: str, value: Any, *, positive: bool = False,
-            low: float | None = None, high: float | None = None) -> None:
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    if ok and positive:
-        ok = value > 0
-    if ok and low is not None:
-        ok = value >= low
-    if ok and high is not None:
-        ok = value <= high
-    if not ok:
-        bounds = "a positive number" if positive else "a finite number"
-        if low is not None or high is not None:
-            bounds = f"a number in [{low if low is not None else '-inf'}, " \
-                     f"{high if high is not None else 'inf'}]"
-        raise ValueError(f"{owner}.{name} must be {bounds}, got {value!r}")
-
-
-def _hidden(owner: str, value: Any) -> tuple[int, ...]:
-    try:
-        sizes = tuple(value)
-    except TypeError:
-        raise ValueError(f"{owner}.hidden must be a sequence of positive integers, got "
-                         f"{value!r}") from None
-    if not sizes or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in sizes):
-        raise ValueError(f"{owner}.hidden must be a non-empty sequence of positive integers, "
-                         f"got {value!r}")
-    return sizes
-
-
-def _common(cfg: Any) -> None:
-    owner = type(cfg).__name__
-    if cfg.preset not in (*PRESETS, "custom"):
-        raise ValueError(f"{owner}.preset must be one of {[*PRESETS, 'custom']}, got "
-                         f"{cfg.preset!r}")
-    for name in ("batch_size", "steps", "log_every"):
-        _positive_int(owner, name, getattr(cfg, name))
-    _positive_int(owner, "max_episodes", cfg.max_episodes, allow_none=True)
-    _number(owner, "lr", cfg.lr, positive=True)
-    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
-        raise ValueError(f"{owner}.seed must be a non-negative integer, got {cfg.seed!r}")
-
-
-class _ConfigMixin:
-    """JSON round trip and checked `replace` shared by the margin configs."""
-
+    LABEL = "margin"
     kind: ClassVar[str]
-
-    def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)  # type: ignore[call-overload]
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]):
-        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} key(s) {unknown}; valid keys are "
-                             f"{sorted(names)}")
-        return cls(**data)
-
-    def replace(self, **overrides: Any):
-        names = {f.name for f in dataclasses.fields(self)}  # type: ignore[arg-type]
-        unknown = sorted(set(overrides) - names)
-        if unknown:
-            raise TypeError(f"unknown {type(self).__name__} field(s) {unknown}; valid fields "
-                            f"are {sorted(names)}")
-        return dataclasses.replace(self, **overrides)  # type: ignore[type-var]
-
-    @classmethod
-    def preset_named(cls, name: str, **overrides: Any):
-        if name not in PRESETS:
-            raise ValueError(f"unknown margin preset {name!r}; valid: {list(PRESETS)}")
-        return getattr(cls, name)(**overrides)
 
 
 class _MLPMarginPresets(_ConfigMixin):
@@ -129,23 +71,15 @@ class ClassifierConfig(_MLPMarginPresets):
 
     kind: ClassVar[str] = "classifier"
 
-    preset: str = "custom"
-    hidden: tuple[int, ...] = (512, 512)
-    delta: float = 0.75
-    lr: float = 3e-4
-    batch_size: int = 256
-    steps: int = 5000
-    max_episodes: int | None = None
-    log_every: int = 100
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden", _hidden("ClassifierConfig", self.hidden))
-        _common(self)
-        _number("ClassifierConfig", "delta", self.delta, low=0.0, high=1.0)
-        if self.batch_size < 2:
-            raise ValueError("ClassifierConfig.batch_size must be at least 2 (one per class)")
-
+    preset: str = checked("custom", _PRESET)
+    hidden: tuple[int, ...] = checked((512, 512), _HIDDEN)
+    delta: float = checked(0.75, probability())
+    lr: float = checked(3e-4, POSITIVE_REAL)
+    batch_size: int = checked(256, _PAIR_BATCH)
+    steps: int = checked(5000, POSITIVE_INT)
+    max_episodes: int | None = checked(None, optional(POSITIVE_INT))
+    log_every: int = checked(100, POSITIVE_INT)
+    seed: int = checked(0, NON_NEGATIVE_INT)
 
 
 @dataclass(frozen=True)
@@ -159,29 +93,19 @@ class SmoothConfig(_MLPMarginPresets):
 
     kind: ClassVar[str] = "gp"
 
-    preset: str = "custom"
-    hidden: tuple[int, ...] = (512, 512)
-    lambda_w: float = 0.1
-    lambda_sign: float = 1.0
-    lambda_gp: float = 10.0
-    beta: float = 0.1
-    sign_delta: float = 0.0
-    lr: float = 3e-4
-    batch_size: int = 256
-    steps: int = 5000
-    max_episodes: int | None = None
-    log_every: int = 100
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden", _hidden("SmoothConfig", self.hidden))
-        _common(self)
-        for name in ("lambda_w", "lambda_sign", "lambda_gp", "beta"):
-            _number("SmoothConfig", name, getattr(self, name), low=0.0)
-        _number("SmoothConfig", "sign_delta", self.sign_delta, low=0.0, high=1.0)
-        if self.batch_size < 2:
-            raise ValueError("SmoothConfig.batch_size must be at least 2 (one per class)")
-
+    preset: str = checked("custom", _PRESET)
+    hidden: tuple[int, ...] = checked((512, 512), _HIDDEN)
+    lambda_w: float = checked(0.1, NON_NEGATIVE_REAL)
+    lambda_sign: float = checked(1.0, NON_NEGATIVE_REAL)
+    lambda_gp: float = checked(10.0, NON_NEGATIVE_REAL)
+    beta: float = checked(0.1, NON_NEGATIVE_REAL)
+    sign_delta: float = checked(0.0, probability())
+    lr: float = checked(3e-4, POSITIVE_REAL)
+    batch_size: int = checked(256, _PAIR_BATCH)
+    steps: int = checked(5000, POSITIVE_INT)
+    max_episodes: int | None = checked(None, optional(POSITIVE_INT))
+    log_every: int = checked(100, POSITIVE_INT)
+    seed: int = checked(0, NON_NEGATIVE_INT)
 
 
 @dataclass(frozen=True)
@@ -197,24 +121,17 @@ class ProjectorConfig(_ConfigMixin):
 
     kind: ClassVar[str] = "projector"
 
-    preset: str = "custom"
-    hidden: int | None = None
-    out_dim: int = 32
-    lr: float = 3e-4
-    batch_size: int = 256
-    steps: int = 5000
-    hard_fraction: float = 0.5
-    hard_candidates: int = 32
-    max_episodes: int | None = None
-    log_every: int = 100
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        _common(self)
-        _positive_int("ProjectorConfig", "hidden", self.hidden, allow_none=True)
-        _positive_int("ProjectorConfig", "out_dim", self.out_dim)
-        _positive_int("ProjectorConfig", "hard_candidates", self.hard_candidates)
-        _number("ProjectorConfig", "hard_fraction", self.hard_fraction, low=0.0, high=1.0)
+    preset: str = checked("custom", _PRESET)
+    hidden: int | None = checked(None, optional(POSITIVE_INT))
+    out_dim: int = checked(32, POSITIVE_INT)
+    lr: float = checked(3e-4, POSITIVE_REAL)
+    batch_size: int = checked(256, POSITIVE_INT)
+    steps: int = checked(5000, POSITIVE_INT)
+    hard_fraction: float = checked(0.5, probability())
+    hard_candidates: int = checked(32, POSITIVE_INT)
+    max_episodes: int | None = checked(None, optional(POSITIVE_INT))
+    log_every: int = checked(100, POSITIVE_INT)
+    seed: int = checked(0, NON_NEGATIVE_INT)
 
     @classmethod
     def tiny(cls, **overrides: Any) -> ProjectorConfig:

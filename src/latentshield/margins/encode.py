@@ -1,11 +1,12 @@
 """World-model features of states, images and whole episodes, computed without gradients.
 
-Shapes: N samples, E episodes, F features, K history frames, S image side, P proprio dims.
+Shapes: N samples, E episodes, F features, K history frames, S image side, P proprio dims,
+D state dims.
 
-* `encode_states(wm, spec, states (N, 3))` renders a Dubins car at each state together with a
-  short straight-line history driving into it, and returns the posterior features (N, F) after
-  the last frame — the way to put a grid of states (figures, ground-truth comparisons) into the
-  latent space;
+* `encode_states(wm, spec, states (N, D))` renders the benchmark of `spec` at each state
+  together with a short history leading into it (``Benchmark.history``: for the Dubins car,
+  driving straight), and returns the posterior features (N, F) after the last frame — the way to
+  put a grid of states (figures, ground-truth comparisons) into the latent space;
 * `encode_observations(wm, images (N, S, S, 3))` encodes single images (e.g. constraint
   images) as the first frame of an episode (one posterior step from the initial state with
   ``is_first``), exactly how the first frame of every stored episode is encoded;
@@ -21,59 +22,47 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from latentshield import benchmarks
 from latentshield.data import EpisodeStore
 
 EPISODE_KEYS = ("image", "proprio", "action", "is_first", "state", "failure")
 
 
-def straight_history(spec, states: np.ndarray, history: int) -> np.ndarray:
-    """(N, 3) states → (N, K, 3): K states one time step apart driving straight (a = 0) into
-    each state, the last being the state itself (exact for both integrators at a = 0)."""
-    states = np.asarray(states, dtype=np.float64)
-    if states.ndim != 2 or states.shape[1] != 3:
-        raise ValueError(f"states must be (N, 3), got {states.shape}")
-    if not np.isfinite(states).all():
-        raise ValueError("states must be finite")
-    if isinstance(history, bool) or not isinstance(history, int) or history < 1:
-        raise ValueError(f"history must be a positive integer, got {history!r}")
-    back = np.arange(history - 1, -1, -1, dtype=np.float64) * spec.speed * spec.dt  # (K,)
-    heading = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], -1)  # (N, 2)
-    out = np.repeat(states[:, None, :], history, 1)
-    out[:, :, :2] -= back[None, :, None] * heading[:, None, :]
-    return out
-
-
 @torch.no_grad()
 def encode_states(wm, spec, states, *, history: int = 4, goal: Sequence[float] | None = None,
                   batch: int = 256) -> torch.Tensor:
-    """Posterior features (N, F) (CPU, float32) of a Dubins car at `states` (N, 3).
+    """Posterior features (N, F) (CPU, float32) of `spec`'s benchmark at `states` (N, D).
 
-    Each state is seen after a history of `history` frames driving straight into it (zero
-    actions, ``is_first`` on the first frame), rendered at the world model's image size with
-    proprio (cos θ, sin θ) as in the environment. `goal` (x, y) is drawn on benchmarks with a
-    goal; None draws it at the middle of the spec's goal range.
+    Each state is seen after a history of `history` frames leading into it
+    (``Benchmark.history``; zero actions, ``is_first`` on the first frame), rendered at the world
+    model's image size (``Benchmark.render``) with the proprio the environment observes
+    (``Benchmark.proprio``; (cos θ, sin θ) for the Dubins car). `goal` (2,) is drawn on
+    benchmarks with a goal; None draws the benchmark's ``default_goal`` (for the Dubins car the
+    middle of the spec's goal range).
     """
-    from latentshield.benchmarks.dubins.render import render_batch
-
-    if wm.proprio_dim != 2:
-        raise ValueError(f"encode_states renders Dubins observations (proprio (cos θ, sin θ)), "
-                         f"but the world model expects proprio of size {wm.proprio_dim}")
-    seq = straight_history(spec, states, history)  # (N, K, 3)
-    n = seq.shape[0]
+    bench = benchmarks.get(spec)
+    seq = bench.history(spec, states, history)  # (N, K, D)
+    n, d = seq.shape[0], seq.shape[-1]
+    p = bench.proprio(spec, seq[:1]).shape[-1]
+    if wm.proprio_dim != p:
+        raise ValueError(f"encode_states renders {spec.name!r} observations with proprio of "
+                         f"size {p}, but the world model expects proprio of size "
+                         f"{wm.proprio_dim}")
     goals = None
-    if spec.has_goal:
-        g = (spec.goal_x, float(np.mean(spec.goal_y_range))) if goal is None else goal
+    default = bench.default_goal(spec)
+    if default is not None:
+        g = default if goal is None else goal
         goals = np.broadcast_to(np.asarray(g, dtype=np.float64), (n * history, 2))
     dev = wm.device
     out = []
     for lo in range(0, n, batch):
         part = seq[lo: lo + batch]
         b = part.shape[0]
-        flat = part.reshape(-1, 3)
+        flat = part.reshape(-1, d)
         g = None if goals is None else goals[: flat.shape[0]]
-        images = render_batch(spec, flat, g, size=wm.image_size)
+        images = bench.render(spec, flat, g, size=wm.image_size)
         images = images.reshape(b, history, wm.image_size, wm.image_size, 3)
-        proprio = np.stack([np.cos(part[..., 2]), np.sin(part[..., 2])], -1).astype(np.float32)
+        proprio = bench.proprio(spec, part)  # (b, K, P) float32
         obs = {"image": torch.from_numpy(images).to(dev),
                "proprio": torch.from_numpy(proprio).to(dev)}
         actions = torch.zeros(b, history, wm.action_dim, device=dev)

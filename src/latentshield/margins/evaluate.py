@@ -3,9 +3,10 @@
 Shapes: N steps, E trajectories, F features, K constraints, n grid points per axis.
 
 For an unconditioned margin (classifier, smooth) the values along trajectories are ℓ(z_t). For
-the similarity margin the benchmark's failure set is a union of discs (the obstacles of
-``dubins-gap``, the constraint disc of ``dubins-anysafe``): each disc becomes a constraint — the
-features of the car rendered at its centre (`encode_states`) with the nominal threshold
+the similarity margin the benchmark's failure set is a union of discs (``Benchmark.failure_discs``:
+the obstacles of ``dubins-gap``, the constraint disc of ``dubins-anysafe``): each disc becomes a
+constraint — the features of the robot rendered at its centre (`encode_states`) with the nominal
+threshold
 δ(r) = r²/√2 − 1 of its radius (`projector.nominal_delta`) — and the margin of the union is the
 minimum over discs, min_k ℓ(z; z_k, δ_k) (negative iff inside some disc's latent failure set).
 """
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from latentshield import benchmarks
 from latentshield.margins.base import Margin
 from latentshield.margins.encode import FeatureSet, encode_states
 from latentshield.margins.metrics import trajectory_metrics
@@ -42,12 +44,14 @@ def margin_values(margin: Margin, features: torch.Tensor, constraint: torch.Tens
 
 def disc_constraints(wm, spec, *, history: int = 4, theta: float = 0.0
                      ) -> tuple[torch.Tensor, list[float], list[tuple[float, float, float]]]:
-    """One constraint per failure disc of `spec`: features (K, F) of the car at each disc's
-    centre (heading `theta`), nominal δ per disc, and the discs (cx, cy, r)."""
-    circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
+    """One constraint per failure disc of `spec` (``Benchmark.failure_discs``): features (K, F)
+    of the robot at each disc's centre (heading `theta`, ``Benchmark.states_at``), nominal δ per
+    disc, and the discs (cx, cy, r)."""
+    bench = benchmarks.get(spec)
+    circles = list(bench.failure_discs(spec))
     if not circles:
         raise ValueError(f"benchmark {spec.name!r} has no failure discs to condition on")
-    states = np.array([[cx, cy, theta] for cx, cy, _ in circles])
+    states = bench.states_at(spec, np.array([[cx, cy] for cx, cy, _ in circles]), theta)
     feats = encode_states(wm, spec, states, history=history)
     return feats, [nominal_delta(r) for _, _, r in circles], circles
 
@@ -101,15 +105,17 @@ def margin_slice(wm, margin: Margin, spec, *, n: int = 41, theta: float = 0.0,
                  history: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The margin over the (x, y) plane at heading `theta` (latent-cbf-paper Fig. 2).
 
-    Renders the car at an n × n grid of the spec's bounds, encodes each state after a short
-    straight history (`encode_states`) and evaluates the margin (with `constraint` (F,) and
-    `delta` for a similarity margin). Returns x (n,), y (n,), values (n, n) indexed [ix, iy].
+    Renders the robot at an n × n grid of the workspace (``Benchmark.workspace``,
+    ``Benchmark.states_at``), encodes each state after a short history (`encode_states`) and
+    evaluates the margin (with `constraint` (F,) and `delta` for a similarity margin). Returns
+    x (n,), y (n,), values (n, n) indexed [ix, iy].
     """
-    lo, hi = spec.bounds
+    bench = benchmarks.get(spec)
+    lo, hi = bench.workspace(spec)
     xs = np.linspace(lo, hi, n)
     ys = np.linspace(lo, hi, n)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    states = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, theta)], -1)
+    states = bench.states_at(spec, np.stack([gx.ravel(), gy.ravel()], -1), theta)  # (n², D)
     feats = encode_states(wm, spec, states, history=history)
     values = margin_values(margin, feats, constraint, delta=delta)
     return xs, ys, values.reshape(n, n)

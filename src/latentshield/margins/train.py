@@ -14,8 +14,8 @@ with Adam:
 `train_margin` does the whole stage: encode the training split of the world model's store,
 fit, write the run folder (`margins.run`), evaluate on held-out trajectories and write
 ``metrics.json`` (and a figure when asked). With a `label_spec` the failure labels of training
-and evaluation are recomputed from the stored privileged states under that spec
-(`benchmarks.dubins.labels`), e.g. the workspace variant of the store's benchmark.
+and evaluation are recomputed from the stored privileged states under that spec (failure =
+``Benchmark.margin`` < 0, `relabelled`), e.g. the workspace variant of the store's benchmark.
 """
 
 from __future__ import annotations
@@ -23,13 +23,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
+from latentshield import benchmarks
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.margins.classifier import hinge_sign_loss
 from latentshield.margins.config import ClassifierConfig, ProjectorConfig, SmoothConfig
@@ -43,9 +44,6 @@ from latentshield.margins.projector import (
 )
 from latentshield.margins.smooth import wgan_gp_loss
 from latentshield.serialize import jsonable as _jsonable
-
-if TYPE_CHECKING:
-    from latentshield.benchmarks.dubins.spec import DubinsSpec
 
 Progress = Callable[[int], None] | None
 
@@ -171,15 +169,38 @@ def world_model_store(wm_run: Path) -> tuple[Path, float]:
 
 
 def store_spec(store) -> Any:
-    """The `DubinsSpec` recorded in a store's manifest, or None when it has none."""
-    from latentshield.benchmarks.dubins.spec import DubinsSpec
-
+    """The benchmark spec recorded in a store's manifest (`benchmarks.spec_from_dict`), or None
+    when it has none or one no registered benchmark reads."""
     spec = store.spec
     if spec is None:
         return None
     try:
-        return DubinsSpec.from_dict(spec)
-    except (TypeError, ValueError):
+        return benchmarks.spec_from_dict(spec)
+    except (KeyError, NotImplementedError, TypeError, ValueError):
+        return None
+
+
+def _check_label_spec(spec: Any) -> None:
+    """A TypeError unless `spec` is the spec object of a registered benchmark (not its dict)."""
+    ok = not isinstance(spec, Mapping | str) and callable(getattr(spec, "to_dict", None))
+    if ok:
+        try:
+            benchmarks.get(spec)
+        except (KeyError, TypeError):
+            ok = False
+    if not ok:
+        raise TypeError(f"label_spec must be a registered benchmark's spec (e.g. the DubinsSpec "
+                        f"of benchmarks.spec(name)) or None, got {type(spec).__name__}")
+
+
+def _failure_discs(spec: Any) -> tuple[tuple[float, float, float], ...] | None:
+    """``Benchmark.failure_discs`` of `spec`, or None where `spec` is None or its benchmark has
+    no geometry (an env-only registered one): then no disc constraints and no figure."""
+    if spec is None:
+        return None
+    try:
+        return benchmarks.get(spec).failure_discs(spec)
+    except NotImplementedError:
         return None
 
 
@@ -198,12 +219,15 @@ def eval_episodes(eval_store: Path, train_store: Path, n_episodes: int,
     return np.arange(n_episodes), "all"
 
 
-def relabelled(features: FeatureSet, spec: DubinsSpec) -> FeatureSet:
-    """`features` with failure labels recomputed from its privileged states under `spec`
-    (failure = `dynamics.margin`(spec, state) < 0)."""
-    from latentshield.benchmarks.dubins.labels import state_labels
-
-    return dataclasses.replace(features, failure=state_labels(spec, features.state).failure)
+def relabelled(features: FeatureSet, spec: Any) -> FeatureSet:
+    """`features` with failure labels recomputed from its privileged states (N, D) under `spec`:
+    failure = ``Benchmark.margin``(spec, state) < 0, the margin taken in float64 as the
+    environment labels it."""
+    states = np.asarray(features.state, dtype=np.float64)
+    if states.ndim != 2 or not np.isfinite(states).all():
+        raise ValueError(f"privileged states must be finite (N, D), got shape {states.shape}")
+    margin = np.asarray(benchmarks.get(spec).margin(spec, states), dtype=np.float64)
+    return dataclasses.replace(features, failure=margin < 0)
 
 
 def train_margin(
@@ -213,7 +237,7 @@ def train_margin(
     *,
     data: str | Path | None = None,
     eval_data: str | Path | None = None,
-    label_spec: DubinsSpec | None = None,
+    label_spec: Any = None,
     device: str | torch.device = "cpu",
     history: int = 4,
     figure: bool = True,
@@ -227,9 +251,9 @@ def train_margin(
     its first episodes, the world model's ``holdout_fraction`` held out (capped at
     ``config.max_episodes``, chosen evenly). `eval_data` (default: `data`) supplies the
     trajectories of the metrics: the held-out episodes when it is the training store, every
-    episode otherwise (e.g. nominal-policy rollouts). `label_spec` (a `DubinsSpec`, default None:
-    the stores' own labels) relabels both from their privileged states, failure =
-    ``dynamics.margin(label_spec, state) < 0``; it is recorded as ``data.label_spec`` in
+    episode otherwise (e.g. nominal-policy rollouts). `label_spec` (a registered benchmark's spec,
+    default None: the stores' own labels) relabels both from their privileged states, failure =
+    ``Benchmark.margin(label_spec, state) < 0``; it is recorded as ``data.label_spec`` in
     ``config.json`` and ``label_spec`` in the metrics (classifier and gp margins only: the
     projector learns positions, not labels). `progress(n)` counts training steps,
     `encode_progress(n)` encoded episodes. With `figure`, writes ``margin_slices.png``.
@@ -249,11 +273,7 @@ def train_margin(
     if isinstance(history, bool) or not isinstance(history, int) or history < 1:
         raise ValueError(f"history must be a positive integer, got {history!r}")
     if label_spec is not None:
-        from latentshield.benchmarks.dubins.spec import DubinsSpec
-
-        if not isinstance(label_spec, DubinsSpec):
-            raise TypeError(f"label_spec must be a DubinsSpec or None, got "
-                            f"{type(label_spec).__name__}")
+        _check_label_spec(label_spec)
         if isinstance(config, ProjectorConfig):
             raise ValueError("label_spec relabels failure for the classifier and gp margins; "
                              "the projector trains on positions, not labels")
@@ -299,11 +319,12 @@ def train_margin(
     if label_spec is not None:
         held = relabelled(held, label_spec)
     spec = store_spec(eval_store)
+    discs = _failure_discs(spec)
     metrics: dict[str, Any] = {"kind": config.kind, "preset": config.preset}
     if isinstance(margin, SimilarityMargin):
         metrics["pair_mse"] = pair_mse(margin, held, seed=config.seed)
         metrics["train_pair_mse"] = pair_mse(margin, feats, seed=config.seed)
-        if spec is not None and spec.failure_circles:
+        if discs:
             metrics.update(evaluate_margin(margin, held, wm=wm, spec=spec, history=history))
     else:
         metrics.update(evaluate_margin(margin, held))
@@ -314,7 +335,7 @@ def train_margin(
     if label_spec is not None:
         metrics["label_spec"] = label_spec.to_dict()
     (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True))
-    if figure and spec is not None:
+    if figure and discs is not None:
         write_margin_figure(wm, margin, spec, out / "margin_slices.png", history=history)
     return metrics
 
@@ -322,20 +343,24 @@ def train_margin(
 def write_margin_figure(wm, margin, spec, path: str | Path, *, n: int = 41,
                         history: int = 4) -> Path:
     """The margin over (x, y): at three headings for an unconditioned margin (latent-cbf-paper
-    Fig. 2); for a similarity margin at θ = 0 for two constraint images (anysafe-paper Fig. 3)."""
+    Fig. 2); for a similarity margin at θ = 0 for two constraint images (anysafe-paper Fig. 3):
+    the spec's constraint centre (or (0, 0)) and (0.75, −0.6). The spec's failure discs
+    (``Benchmark.failure_discs``) are outlined."""
     from latentshield.eval.plots import plot_margin_slices
     from latentshield.margins.encode import encode_states
     from latentshield.margins.evaluate import margin_slice
     from latentshield.margins.projector import nominal_delta
 
-    circles = [(c.cx, c.cy, c.r) for c in spec.failure_circles]
+    bench = benchmarks.get(spec)
+    circles = list(bench.failure_discs(spec))
     panels = []
     if isinstance(margin, SimilarityMargin):
-        radius = spec.constraint_radius
+        radius = bench.constraint_radius(spec)
         delta = nominal_delta(radius)
-        centres = [spec.constraint or (0.0, 0.0), (0.75, -0.6)]
+        centres = [bench.constraint_centre(spec) or (0.0, 0.0), (0.75, -0.6)]
         for cx, cy in centres:
-            zc = encode_states(wm, spec, np.array([[cx, cy, 0.0]]), history=history)[0]
+            at = bench.states_at(spec, np.array([[cx, cy]]), 0.0)  # (1, D)
+            zc = encode_states(wm, spec, at, history=history)[0]
             x, y, v = margin_slice(wm, margin, spec, n=n, theta=0.0, constraint=zc, delta=delta,
                                    history=history)
             panels.append((f"constraint at ({cx:.2f}, {cy:.2f})", v, [(cx, cy, radius)]))

@@ -1,9 +1,10 @@
 """Policies that read privileged simulator information: the `PrivilegedPolicy` protocol.
 
-A demonstrator such as `latentshield.policies.mppi.MPPIPolicy` plans on the true state and the
-goal, which the observation dict does not carry. It declares ``needs_info = True`` and implements
-``act(obs, info)``; `latentshield.data.collect.run_episode` then calls ``policy.act(obs, info)``
-with the ``info`` dict the env returned for the same time step, instead of ``policy(obs)``.
+A demonstrator such as `latentshield.benchmarks.dubins.mppi.MPPIPolicy` (a benchmark's
+``demonstrator``) plans on the true state and the goal, which the observation dict does not
+carry. It declares ``needs_info = True`` and implements ``act(obs, info)``;
+`latentshield.data.collect.run_episode` then calls ``policy.act(obs, info)`` with the ``info``
+dict the env returned for the same time step, instead of ``policy(obs)``.
 
 A policy may also declare ``default_env_overrides``, a mapping of benchmark spec fields (e.g.
 the start distribution it was designed for). `latentshield.data.collect.collect` applies them

@@ -7,7 +7,8 @@ towards the goal's bearing β = atan2(g_y − y, g_x − x) in proportion to the
     a = clip(k · wrap(β − θ) / ω_max, −1, 1)
 
 with k the gain (rad/s of turn rate per radian of heading error), wrap to [−π, π) and ω_max the
-benchmark's ``max_turn_rate`` (rad/s), so that a is the env's normalised action (1 = ω_max). It is
+benchmark's action scale (``benchmarks.get(spec).action_scale(spec)``, the Dubins
+``max_turn_rate`` in rad/s), so that a is the env's normalised action (1 = ω_max). It is
 deterministic: ``reset(seed)`` does nothing, and it never looks at images.
 
 It drives straight at the goal, through whatever lies on the way: on ``dubins-anysafe`` (no goal
@@ -25,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from latentshield.benchmarks.dubins.dynamics import wrap_angle
 from latentshield.policies.base import info_state
 
 __all__ = ["GoalSeekingPolicy", "goal_seeking_action"]
@@ -42,7 +42,7 @@ def goal_seeking_action(state, goal, *, gain: float, max_turn_rate: float) -> np
     s = np.asarray(state, dtype=np.float64)
     g = np.asarray(goal, dtype=np.float64)
     bearing = np.arctan2(g[..., 1] - s[..., 1], g[..., 0] - s[..., 0])
-    error = wrap_angle(bearing - s[..., 2])
+    error = (bearing - s[..., 2] + math.pi) % (2 * math.pi) - math.pi  # wrap to [-π, π)
     return np.clip(gain * error / max_turn_rate, -1.0, 1.0)
 
 
@@ -57,9 +57,10 @@ class GoalSeekingPolicy:
     """Proportional heading control towards ``info["goal"]`` (see the module docstring).
 
     gain: k, rad/s of turn rate per radian of heading error (default 2: full turn from a
-    0.625 rad error on ``dubins-anysafe``). `spec`: the benchmark, for its ``max_turn_rate``
-    (default: `max_turn_rate`, itself defaulting to dubins-anysafe's 1.25 rad/s); give one or
-    the other, not both. `action_space`, if given, must be the env's (1,) Box on [-1, 1].
+    0.625 rad error on ``dubins-anysafe``). `spec`: the benchmark, for its action scale ω_max
+    (`Benchmark.action_scale`; default: `max_turn_rate`, itself defaulting to dubins-anysafe's
+    1.25 rad/s); give one or the other, not both. `action_space`, if given, must be the env's
+    (1,) Box on [-1, 1].
     """
 
     name = "goal_seeking"
@@ -73,7 +74,9 @@ class GoalSeekingPolicy:
         if spec is not None and max_turn_rate is not None:
             raise ValueError("give spec or max_turn_rate, not both")
         if spec is not None:
-            max_turn_rate = spec.max_turn_rate
+            from latentshield import benchmarks
+
+            max_turn_rate = benchmarks.get(spec).action_scale(spec)
         self.gain = _positive("gain", gain)
         self.max_turn_rate = _positive(
             "max_turn_rate", ANYSAFE_MAX_TURN_RATE if max_turn_rate is None else max_turn_rate)

@@ -34,6 +34,15 @@ from typing import Literal
 import torch
 from torch import nn
 
+from latentshield.config import (
+    NON_NEGATIVE_REAL,
+    POSITIVE_INT,
+    Config,
+    checked,
+    one_of,
+    probability,
+    tuple_of,
+)
 from latentshield.reach.targets import avoid_target
 
 
@@ -131,32 +140,20 @@ def bootstrap_actions(mode: str, next_action: torch.Tensor, nominal: torch.Tenso
 
 
 @dataclass(frozen=True)
-class DDPGConfig:
+class DDPGConfig(Config):
     """latent-cbf-paper Table 7 defaults."""
 
-    hidden: tuple[int, ...] = (512, 512, 512)
-    critic_lr: float = 3e-4
-    actor_lr: float = 1e-4
-    tau: float = 0.005
-    batch_size: int = 512
-    replay_size: int = 100_000
-    exploration_std: float = 0.1
-    # a′ of the avoid target (see the module docstring): "paper" (eq. 7), "stored" or "actor"
-    bootstrap: Bootstrap = "actor"
+    PRESETS = ()
 
-    def __post_init__(self) -> None:
-        if self.bootstrap not in BOOTSTRAP_MODES:
-            raise ValueError(f"DDPGConfig.bootstrap must be one of {list(BOOTSTRAP_MODES)}, got "
-                             f"{self.bootstrap!r}")
-        for name in ("critic_lr", "actor_lr", "tau", "exploration_std"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or value < 0:
-                raise ValueError(f"DDPGConfig.{name} must be a non-negative number, got {value!r}")
-        if not 0 < self.tau <= 1:
-            raise ValueError(f"DDPGConfig.tau must be in (0, 1], got {self.tau}")
-        for name in ("batch_size", "replay_size"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"DDPGConfig.{name} must be a positive integer")
+    hidden: tuple[int, ...] = checked((512, 512, 512), tuple_of(POSITIVE_INT))
+    critic_lr: float = checked(3e-4, NON_NEGATIVE_REAL)
+    actor_lr: float = checked(1e-4, NON_NEGATIVE_REAL)
+    tau: float = checked(0.005, probability(low_open=True))
+    batch_size: int = checked(512, POSITIVE_INT)
+    replay_size: int = checked(100_000, POSITIVE_INT)
+    exploration_std: float = checked(0.1, NON_NEGATIVE_REAL)
+    # a′ of the avoid target (see the module docstring): "paper" (eq. 7), "stored" or "actor"
+    bootstrap: Bootstrap = checked("actor", one_of(*BOOTSTRAP_MODES))
 
 
 class DDPG(nn.Module):

@@ -1,9 +1,9 @@
 """A learned value against ground truth (anysafe-paper §V-A), and safety of π_safe in closed loop.
 
 Grid evaluation: a 51 × 51 grid of positions over the arena at 6 headings; the car is rendered at
-each grid state after a short straight history (``margins.encode.encode_states``), encoded, and
-scored V = min{Q(z, π(z)), ℓ(z)}. Its sign is compared with the ground-truth discounted value of
-the same problem (``groundtruth.solve`` with the run's γ, dt and speed), *safe as the positive
+each grid state after a short history (``Benchmark.history``, via ``margins.encode.encode_states``),
+encoded, and scored V = min{Q(z, π(z)), ℓ(z)}. Its sign is compared with the ground-truth
+discounted value of the same problem (``Benchmark.solve`` with the run's γ), *safe as the positive
 class* (as in the margin metrics): ``recall`` = safe states judged safe, ``fpr`` = unsafe states
 judged safe (the dangerous error), ``precision``, ``f1``, ``balanced_accuracy`` and ``auroc``
 (V as the score of safety). A conditioned run is evaluated for `n_constraints` random
@@ -22,7 +22,6 @@ car leaves the arena; an episode is safe when it never enters the failure set.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -31,17 +30,22 @@ from typing import Any
 import numpy as np
 import torch
 
+from latentshield import benchmarks
+
 Progress = Callable[[int], None] | None
 
 
 def grid_states(spec, n: int = 51, headings: int = 6) -> np.ndarray:
-    """(n·n·headings, 3) states: positions on an n × n grid over the bounds, headings
-    equally spaced from −π; ordered (heading, x, y)."""
-    lo, hi = spec.bounds
+    """(n·n·headings, D) states: positions on an n × n grid over the workspace
+    (``Benchmark.workspace``), headings equally spaced from −π (``Benchmark.states_at``);
+    ordered (heading, x, y)."""
+    bench = benchmarks.get(spec)
+    lo, hi = bench.workspace(spec)
     xs = np.linspace(lo, hi, n)
     th = np.linspace(-math.pi, math.pi, headings, endpoint=False)
-    T, X, Y = np.meshgrid(th, xs, xs, indexing="ij")
-    return np.stack([X.ravel(), Y.ravel(), T.ravel()], -1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    xy = np.stack([X.ravel(), Y.ravel()], -1)  # (n², 2), ordered (x, y)
+    return np.concatenate([bench.states_at(spec, xy, h) for h in th])
 
 
 def sign_metrics(value: np.ndarray, truth: np.ndarray) -> dict[str, float]:
@@ -82,14 +86,12 @@ def _spec_of(vr):
     """The spec a value run is evaluated against (module docstring): its margin run's
     ``data.label_spec`` when that margin was trained on relabelled failure, else the value run's
     recorded benchmark spec."""
-    from latentshield.benchmarks.dubins.spec import DubinsSpec
-
     label = margin_label_spec(vr)
     if label is not None:
-        return DubinsSpec.from_dict(label)
+        return benchmarks.spec_from_dict(label)
     if vr.spec is None:
         raise ValueError(f"value run {vr.path} records no benchmark spec")
-    return DubinsSpec.from_dict(vr.spec)
+    return benchmarks.spec_from_dict(vr.spec)
 
 
 def margin_label_spec(vr) -> dict[str, Any] | None:
@@ -104,9 +106,11 @@ def margin_label_spec(vr) -> dict[str, Any] | None:
 
 
 def constraint_positions(spec, n: int, seed: int) -> np.ndarray:
-    """`n` constraint centres uniform over the arena shrunk by the constraint radius."""
-    lo, hi = spec.bounds
-    r = spec.constraint_radius
+    """`n` constraint centres (n, 2) uniform over the workspace shrunk by the constraint
+    radius."""
+    bench = benchmarks.get(spec)
+    lo, hi = bench.workspace(spec)
+    r = bench.constraint_radius(spec)
     return np.random.default_rng(seed).uniform(lo + r, hi - r, size=(n, 2))
 
 
@@ -125,43 +129,46 @@ def _problems(vr, spec, n_constraints: int, seed: int) -> list[tuple[Any, torch.
     """(spec of the problem, constraint for `vr.value`) per evaluated problem."""
     from latentshield.reach.train import fixed_constraint_embedding
 
+    bench = benchmarks.get(spec)
+    radius = bench.constraint_radius(spec)
     if vr.conditioned:
         out = []
         for cx, cy in constraint_positions(spec, n_constraints, seed):
             emb = fixed_constraint_embedding(vr.world_model, spec, (cx, cy))
-            out.append((dataclasses.replace(spec, constraint=(float(cx), float(cy))), emb))
+            out.append((bench.with_constraint(spec, (float(cx), float(cy)), radius), emb))
         return out
     fixed = vr.record.get("fixed_constraint")
     if fixed is not None:
         pos = tuple(float(v) for v in fixed["position"])
-        return [(dataclasses.replace(spec, constraint=pos), None)]
+        return [(bench.with_constraint(spec, pos, radius), None)]
     return [(spec, None)]
 
 
 @torch.no_grad()
 def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor | None, *,
                           history: int = 4, max_steps: int | None = None) -> dict[str, np.ndarray]:
-    """Roll π_safe out in the true simulator from `starts` (B, 3), batched, with rendered
-    images. → {"safe" (B,) bool, "steps" (B,), "paths" (B, T+1, 3) (NaN after the end)}."""
-    from latentshield.benchmarks.dubins import dynamics
-    from latentshield.benchmarks.dubins.render import render_batch
-    from latentshield.margins.encode import straight_history
-
+    """Roll π_safe out in the true simulator (``Benchmark.step``) from `starts` (B, D), batched,
+    with rendered images (``Benchmark.render``, ``Benchmark.proprio``), the world model first
+    shown ``Benchmark.history`` of each start. An episode ends after T = `max_steps` (default
+    ``spec.max_steps``) steps or when ``Benchmark.in_bounds`` fails; it is safe when its margin
+    (``Benchmark.margin``) never goes negative.
+    → {"safe" (B,) bool, "steps" (B,), "paths" (B, T+1, D) (NaN after the end)}."""
+    bench = benchmarks.get(spec)
     wm = vr.world_model
     dev = wm.device
-    b = starts.shape[0]
+    b, d = starts.shape
     T = spec.max_steps if max_steps is None else int(max_steps)
     goals = None
-    if spec.has_goal:
-        goals = np.broadcast_to(np.array([spec.goal_x, float(np.mean(spec.goal_y_range))]),
-                                (b, 2))
+    goal = bench.default_goal(spec)
+    if goal is not None:
+        goals = np.broadcast_to(goal, (b, 2))
 
     def obs_of(states: np.ndarray) -> dict[str, torch.Tensor]:
-        img = render_batch(spec, states, goals, size=wm.image_size)
-        pro = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], -1).astype(np.float32)
+        img = bench.render(spec, states, goals, size=wm.image_size)
+        pro = bench.proprio(spec, states)
         return {"image": torch.from_numpy(img).to(dev), "proprio": torch.from_numpy(pro).to(dev)}
 
-    seq = straight_history(spec, starts, history)  # (B, K, 3)
+    seq = bench.history(spec, starts, history)  # (B, K, D)
     state = wm.initial(b)
     zero = torch.zeros(b, wm.action_dim, device=dev)
     for k in range(history):
@@ -169,9 +176,9 @@ def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor
         state = wm.step(state, zero, obs_of(seq[:, k]), first)
     s = starts.astype(np.float64).copy()
     alive = np.ones(b, bool)
-    safe = dynamics.margin(spec, s) >= 0
+    safe = bench.margin(spec, s) >= 0
     steps = np.zeros(b, np.int64)
-    paths = np.full((b, T + 1, 3), np.nan)
+    paths = np.full((b, T + 1, d), np.nan)
     paths[:, 0] = s
     not_first = torch.zeros(b, dtype=torch.bool, device=dev)
     crit_c = None
@@ -180,12 +187,12 @@ def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor
     for t in range(T):
         a = vr.actor.action(wm.features(state), crit_c).clamp(-1, 1)
         a_np = a.float().cpu().numpy().astype(np.float64)[:, 0]
-        s_next = dynamics.step(spec, s, a_np)
+        s_next = bench.step(spec, s, a_np)
         s = np.where(alive[:, None], s_next, s)
         steps += alive
         paths[alive, t + 1] = s[alive]
-        safe &= ~(alive & (dynamics.margin(spec, s) < 0))
-        alive &= dynamics.in_bounds(spec, s)
+        safe &= ~(alive & (bench.margin(spec, s) < 0))
+        alive &= bench.in_bounds(spec, s)
         if not alive.any():
             break
         state = wm.step(state, a, obs_of(s), not_first)
@@ -194,15 +201,18 @@ def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor
 
 def _gt_safe_starts(gt, spec, n: int, rng: np.random.Generator, rounds: int = 50
                     ) -> np.ndarray:
-    """Up to `n` uniform states with ground-truth V > 0 (fewer, possibly none, when `rounds`
-    draws of 4n candidates find fewer: e.g. a coarse grid where no state is safe)."""
-    lo, hi = spec.bounds
-    out = [np.zeros((0, 3))]
+    """Up to `n` states (≤ n, D) with ground-truth V > 0, positions uniform over the workspace
+    and headings uniform in [−π, π) (fewer, possibly none, when `rounds` draws of 4n candidates
+    find fewer: e.g. a coarse grid where no state is safe)."""
+    bench = benchmarks.get(spec)
+    lo, hi = bench.workspace(spec)
+    out = [np.zeros((0, len(bench.state_names)))]
     for _ in range(rounds):
         if sum(len(o) for o in out) >= n:
             break
-        cand = np.stack([rng.uniform(lo, hi, 4 * n), rng.uniform(lo, hi, 4 * n),
-                         rng.uniform(-math.pi, math.pi, 4 * n)], -1)
+        x, y = rng.uniform(lo, hi, 4 * n), rng.uniform(lo, hi, 4 * n)
+        heading = rng.uniform(-math.pi, math.pi, 4 * n)
+        cand = bench.states_at(spec, np.stack([x, y], -1), heading)  # (4n, D)
         v = gt.query(torch.from_numpy(cand).float()).numpy()
         out.append(cand[v > 0])
     return np.concatenate(out)[:n]
@@ -217,10 +227,10 @@ def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
     `figure`: write value slices (θ ∈ {0, π/4, π/2}, learned vs ground truth) there.
     `progress(k)` counts evaluated problems.
     """
-    from latentshield.groundtruth import solve
     from latentshield.margins.encode import encode_states
 
     spec = _spec_of(vr)
+    solve = benchmarks.get(spec).solve
     gamma = float(vr.config.gamma)
     states = grid_states(spec, n, headings)
     feats = encode_states(vr.world_model, spec, states, history=history)
@@ -295,7 +305,8 @@ def _centre_problem(vr, spec):
 
     if vr.conditioned:
         pos = (0.0, 0.0)
-        return (dataclasses.replace(spec, constraint=pos),
+        bench = benchmarks.get(spec)
+        return (bench.with_constraint(spec, pos, bench.constraint_radius(spec)),
                 fixed_constraint_embedding(vr.world_model, spec, pos))
     return _problems(vr, spec, 1, 0)[0]
 
@@ -303,20 +314,22 @@ def _centre_problem(vr, spec):
 def write_value_figure(vr, spec, constraint, path: str | Path, *, gt, n: int = 41,
                        thetas: tuple[float, ...] = (0.0, math.pi / 4, math.pi / 2),
                        history: int = 4) -> Path:
-    """Value slices at `thetas`: learned V (top) and ground truth (bottom), zero level drawn."""
+    """Value slices at `thetas`: learned V (top) and ground truth (bottom), zero level drawn,
+    the spec's failure discs (``Benchmark.failure_discs``) outlined."""
     from latentshield.eval.plots import plot_value_slices_pair
     from latentshield.margins.encode import encode_states
 
-    lo, hi = spec.bounds
+    bench = benchmarks.get(spec)
+    lo, hi = bench.workspace(spec)
     xs = np.linspace(lo, hi, n)
     learned, truth = [], []
     for th in thetas:
         X, Y = np.meshgrid(xs, xs, indexing="ij")
-        st = np.stack([X.ravel(), Y.ravel(), np.full(X.size, th)], -1)
+        st = bench.states_at(spec, np.stack([X.ravel(), Y.ravel()], -1), th)  # (n², D)
         f = encode_states(vr.world_model, spec, st, history=history)
         learned.append(_values(vr, f, constraint).reshape(n, n))
         truth.append(gt.query(torch.from_numpy(st).float()).numpy().reshape(n, n))
-    return plot_value_slices_pair(xs, thetas, learned, truth, spec, path)
+    return plot_value_slices_pair(xs, thetas, learned, truth, bench.failure_discs(spec), path)
 
 
 __all__ = ["auroc", "constraint_positions", "evaluate_run", "evaluate_value", "grid_states",

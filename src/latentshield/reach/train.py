@@ -118,10 +118,12 @@ class ConstraintSampler:
 def fixed_constraint_embedding(world_model, spec, position: Sequence[float], *,
                                history: int = 4, theta: float = 0.0) -> torch.Tensor:
     """Features (1, F) of the car rendered at `position` (x, y) — a constraint image."""
+    from latentshield import benchmarks
     from latentshield.margins.encode import encode_states
 
     x, y = (float(v) for v in position)
-    return encode_states(world_model, spec, np.array([[x, y, theta]]), history=history)
+    states = benchmarks.get(spec).states_at(spec, np.array([[x, y]]), theta)
+    return encode_states(world_model, spec, states, history=history)
 
 
 def train_value(
@@ -149,6 +151,7 @@ def train_value(
     benchmark's constraint radius, `margins.projector.nominal_delta`). `stop_after` stops after
     that many updates with a checkpoint (for tests of resume). `progress(n)` counts updates.
     """
+    from latentshield import benchmarks
     from latentshield.data import EpisodeStore
     from latentshield.margins.projector import SimilarityMargin, nominal_delta
     from latentshield.margins.run import load_margin, read_margin_config
@@ -171,7 +174,7 @@ def train_value(
     spec = store_spec(store)
     if margin_cfg["kind"] == "projector":
         if margin_delta is None:
-            radius = spec.constraint_radius if spec is not None else 0.5
+            radius = 0.5 if spec is None else benchmarks.get(spec).constraint_radius(spec)
             margin_delta = nominal_delta(radius)
         if not conditioned and fixed_constraint is None:
             raise ValueError("a similarity (projector) margin needs a constraint: pass "

@@ -83,9 +83,14 @@ class DubinsBenchmark:
     def position(self, spec: Any, states: np.ndarray) -> np.ndarray:
         return np.asarray(states)[..., :2]
 
-    def states_at(self, spec: Any, positions: np.ndarray, heading: float = 0.0) -> np.ndarray:
+    def states_at(self, spec: Any, positions: np.ndarray,
+                  heading: float | np.ndarray = 0.0) -> np.ndarray:
         xy = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
-        return np.concatenate([xy, np.full((xy.shape[0], 1), float(heading))], -1)
+        if np.ndim(heading) == 0:
+            theta = np.full((xy.shape[0], 1), float(heading))
+        else:
+            theta = np.asarray(heading, dtype=np.float64).reshape(xy.shape[0], 1)
+        return np.concatenate([xy, theta], -1)
 
     def history(self, spec: Any, states: np.ndarray, length: int) -> np.ndarray:
         """Driving straight (a = 0) into each state: exact for both integrators at a = 0."""
@@ -113,6 +118,13 @@ class DubinsBenchmark:
 
     def constraint_radius(self, spec: Any) -> float:
         return float(_spec(spec).constraint_radius)
+
+    def constraint_centre(self, spec: Any) -> tuple[float, float] | None:
+        return _spec(spec).constraint
+
+    def failure_discs(self, spec: Any) -> tuple[tuple[float, float, float], ...]:
+        """`DubinsSpec.failure_circles`: the obstacles, then the constraint disc."""
+        return tuple((c.cx, c.cy, c.r) for c in _spec(spec).failure_circles)
 
     def draw_workspace(self, ax: Any, spec: Any) -> None:
         import matplotlib.patches as mpatches

@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import numpy as np
+from latentshield.config import FLAG, ConfigTypeError, integer, one_of, optional, real, text
 
 SPEC_FORMAT = "latentshield.dubins-spec"
 
@@ -26,41 +25,22 @@ Integrator = Literal["rk4", "euler"]
 _WRITTEN_UNLESS_DEFAULT = frozenset({"fail_outside_bounds"})
 
 
-class SpecTypeError(TypeError, ValueError):
-    """A spec field of the wrong type, e.g. the text "False" for a bool. A `TypeError`, and a
-    `ValueError` like every other refused field value, so callers catching those still do."""
+#: A spec field of the wrong type, e.g. the text "False" for a bool: a `TypeError`, and a
+#: `ValueError` like every other refused field value (the configs' `ConfigTypeError`).
+SpecTypeError = ConfigTypeError
 
-
-def _real(name: str, value: Any, what: str = "a finite number") -> float:
-    """A real, finite, non-bool number as float: `SpecTypeError` for another type (text, bool,
-    None, …), `ValueError` for NaN or ±inf."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise SpecTypeError(f"{name} must be {what}, got {value!r} ({type(value).__name__})")
-    out = float(value)
-    if not math.isfinite(out):
-        raise ValueError(f"{name} must be {what}, got {value!r}")
-    return out
-
-
-def _integer(name: str, value: Any, low: int, high: int | None = None) -> int:
-    """An int (not a bool) in [low, high]."""
-    what = f"an integer in [{low}, {high}]" if high is not None else \
-        "a positive integer" if low == 1 else f"an integer ≥ {low}"
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise SpecTypeError(f"{name} must be {what}, got {value!r} ({type(value).__name__})")
-    if value < low or (high is not None and value > high):
-        raise ValueError(f"{name} must be {what}, got {value!r}")
-    return int(value)
-
-
-def _flag(name: str, value: Any) -> bool:
-    """A bool (numpy's too); text such as "False" or a number is a `SpecTypeError`."""
-    if isinstance(value, np.bool_):
-        value = bool(value)
-    if not isinstance(value, bool):
-        raise SpecTypeError(f"{name} must be a bool (True or False), got {value!r} "
-                            f"({type(value).__name__})")
-    return value
+# The check of each scalar field (`latentshield.config`); pairs and obstacles are `_pair` and
+# `Circle`'s.
+_REAL = real(as_float=True)
+_POSITIVE = real(0.0, low_open=True, as_float=True)
+_PAIR_ITEM = real(as_float=True, what="a pair of finite numbers")
+_CHECKS = {"name": text(nonempty=True), "integrator": one_of("rk4", "euler"),
+           "goal_x": optional(_REAL), "max_steps": integer(1), "image_size": integer(8, 1024),
+           "version": integer(1),
+           **dict.fromkeys(("dt", "speed", "max_turn_rate", "constraint_radius", "goal_radius",
+                            "car_length", "car_width"), _POSITIVE),
+           **dict.fromkeys(("show_obstacles", "fail_outside_bounds", "terminate_on_failure"),
+                           FLAG)}
 
 
 @dataclass(frozen=True)
@@ -73,7 +53,7 @@ class Circle:
 
     def __post_init__(self) -> None:
         for name in ("cx", "cy", "r"):
-            object.__setattr__(self, name, _real(f"Circle.{name}", getattr(self, name)))
+            object.__setattr__(self, name, _REAL(f"Circle.{name}", getattr(self, name)))
         if self.r <= 0:
             raise ValueError(f"Circle.r must be positive, got {self.r}")
 
@@ -127,16 +107,8 @@ class DubinsSpec:
     car_width: float = 0.24
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise SpecTypeError(f"name must be a non-empty str, got {self.name!r}")
-        if self.integrator not in ("rk4", "euler"):
-            raise ValueError(f"integrator must be 'rk4' or 'euler', got {self.integrator!r}")
-        for name in ("dt", "speed", "max_turn_rate", "constraint_radius", "goal_radius",
-                     "car_length", "car_width"):
-            value = _real(name, getattr(self, name), "a positive finite number")
-            if value <= 0:
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-            object.__setattr__(self, name, value)
+        for name, check in _CHECKS.items():
+            object.__setattr__(self, name, check(name, getattr(self, name)))
         object.__setattr__(self, "bounds", _pair("bounds", self.bounds, ordered=True))
         object.__setattr__(self, "goal_y_range", _pair("goal_y_range", self.goal_y_range, True))
         for name in ("init_x", "init_y", "init_theta"):
@@ -148,14 +120,6 @@ class DubinsSpec:
             for o in self.obstacles
         )
         object.__setattr__(self, "obstacles", obstacles)
-        if self.goal_x is not None:
-            object.__setattr__(self, "goal_x", _real("goal_x", self.goal_x,
-                                                     "a finite number or None"))
-        for name in ("show_obstacles", "fail_outside_bounds", "terminate_on_failure"):
-            object.__setattr__(self, name, _flag(name, getattr(self, name)))
-        object.__setattr__(self, "max_steps", _integer("max_steps", self.max_steps, 1))
-        object.__setattr__(self, "image_size", _integer("image_size", self.image_size, 8, 1024))
-        object.__setattr__(self, "version", _integer("version", self.version, 1))
 
     # ------------------------------------------------------------------ derived
     @property
@@ -229,7 +193,7 @@ def _pair(name: str, value: Any, ordered: bool = False) -> tuple[float, float]:
         items = None
     if items is None or len(items) != 2:
         raise SpecTypeError(f"{name} must be a pair of numbers, got {value!r}")
-    a, b = (_real(name, v, "a pair of finite numbers") for v in items)
+    a, b = (_PAIR_ITEM(name, v) for v in items)
     if ordered and not a < b:
         raise ValueError(f"{name} must satisfy low < high, got {value!r}")
     return (a, b)

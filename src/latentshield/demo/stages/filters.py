@@ -11,6 +11,7 @@ from typing import Any
 
 from latentshield.demo.config import DemoConfig
 from latentshield.demo.stages.training import calibrated_delta
+from latentshield.filters.results import ORACLE, FilterEvaluation, FilterRow
 from latentshield.serialize import jsonable as _jsonable
 
 
@@ -152,35 +153,27 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
             result = evaluate_filters(env, vr, policy, factories, cfg.filter_episodes, seed,
                                       max_steps=cfg.max_steps, progress=progress,
                                       env_overrides=overrides, device=cfg.device)
-            spec = result["spec"]
-            for name, m in result["filters"].items():
-                label = name if name == "none" else f"{tag}/{name}"
-                rows.append({"row": label, "name": name, "value": tag,
-                             "eps": None if name == "none" else eps, **_row_kind(name), **m})
-                trajectories[label] = result["trajectories"][name]
-                episodes[label] = result["episodes"][name]
+            spec = result.spec
+            for row in result.rows:
+                row = dataclasses.replace(row, value=tag, eps=None if row.kind == "none" else eps)
+                label = _add_row(rows, row, result)
+                trajectories[label] = result.trajectories[row.name]
+                episodes[label] = result.episodes[row.name]
         # oracle rows: the same classes, sampler and α on the ground truth (ε in metres)
-        from latentshield.benchmarks.dubins.spec import DubinsSpec
-
         truth = load_gt(gt)
         plan = oracle_plan(main_eps, cfg, variant)
         oracle_eps = [e for e, _ in plan]
-        eval_spec = DubinsSpec.from_dict(spec)
         factories: dict[str, Any] = {}
         for e, alphas in plan:
-            factories.update(oracle_rows(truth, eval_spec, ["lr", "cbf"], alphas=alphas,
+            factories.update(oracle_rows(truth, spec, ["lr", "cbf"], alphas=alphas,
                                          eps_values=(e,)))
         result = evaluate_filters(env, None, policy, factories, cfg.filter_episodes, seed,
                                   max_steps=cfg.max_steps, progress=progress,
-                                  env_overrides=_spec_overrides(env, eval_spec))
-        for name, m in result["filters"].items():
-            e = float(name.rsplit("_eps", 1)[1])
-            base = name.removeprefix("oracle_").rsplit("_eps", 1)[0]
-            label = f"oracle/{base}@{e:g}"
-            rows.append({"row": label, "name": name, "value": "oracle", "eps": e,
-                         **_row_kind(base), **m})
-            trajectories[label] = result["trajectories"][name]
-            episodes[label] = result["episodes"][name]
+                                  env_overrides=_spec_overrides(env, spec))
+        for row in result.rows:  # value "oracle", ε from the row's name
+            label = _add_row(rows, row, result)
+            trajectories[label] = result.trajectories[row.name]
+            episodes[label] = result.episodes[row.name]
         _add_oracle_ratios(rows, oracle_eps)
         results = {"filters": {r["row"]: r for r in rows}, "trajectories": trajectories}
         title = f"{env}{' (workspace)' if variant else ''}: nominal diffusion policy, filtered"
@@ -194,19 +187,30 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
         out = {"rows": rows, "episodes_per_row": cfg.filter_episodes, "seed": seed,
                "data_eps": eps_found, "oracle_eps": oracle_eps, "gif_row": gif_row,
                "eps_rule": {"quantile": cfg.filter_eps_quantile, "store": "demos"}}
-        (folder / "metrics.json").write_text(json.dumps(_jsonable({**out, "episodes": episodes,
-                                                                    "spec": spec}), indent=2))
+        (folder / "metrics.json").write_text(json.dumps(_jsonable({
+            **out, "episodes": episodes, "spec": spec.to_dict()}), indent=2))
         return out
 
     return run
 
 
-def _row_kind(name: str) -> dict[str, Any]:
-    """filter kind and α of a `standard_filters` row name (``none``, ``lr``, ``cbf_a0.7``)."""
-    kind, _, alpha = name.partition("_a")
-    return {"filter": {"none": "none", "lr": "least_restrictive", "cbf": "sampled_cbf",
-                       "cbf_mb": "model_based_cbf"}[kind],
-            "alpha": float(alpha) if alpha else None}
+def _label(row: FilterRow) -> str:
+    """A row's label in the demo's table: ``none``, ``<value tag>/<row>`` (``gp/cbf_a0.7``),
+    ``oracle/<scheme>@<ε>`` (``oracle/cbf_a0.7@0.05``)."""
+    if row.kind == "none":
+        return "none"
+    if row.value == ORACLE:
+        return f"oracle/{row.scheme}@{row.eps:g}"
+    return f"{row.value}/{row.name}"
+
+
+def _add_row(rows: list[dict[str, Any]], row: FilterRow, result: FilterEvaluation) -> str:
+    """Append the table row of `row` (its value tag and ε set) with its metrics in `result`
+    to `rows`; → its label."""
+    label = _label(row)
+    rows.append({"row": label, "name": row.name, "value": row.value, "eps": row.eps,
+                 "filter": row.kind, "alpha": row.alpha, **result.metrics[row.name]})
+    return label
 
 
 def _spec_overrides(env: str, spec) -> dict[str, Any]:

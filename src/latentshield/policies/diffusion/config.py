@@ -24,149 +24,111 @@ samples are garbage (measured: chunk MSE 0.85 against the demonstrations vs 0.06
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
+
+from latentshield.config import (
+    FLAG,
+    NON_NEGATIVE_INT,
+    POSITIVE_INT,
+    Config,
+    checked,
+    doublings,
+    one_of,
+    real,
+    text,
+    tuple_of,
+)
 
 DENOISERS = ("unet", "mlp")
 BETA_SCHEDULES = ("squaredcos", "linear")
 SPACINGS = ("trailing", "leading")
+_POSITIVE_FLOAT = real(0.0, low_open=True, as_float=True)
+_NON_NEGATIVE_FLOAT = real(0.0, as_float=True)
+_BELOW_ONE = real(0.0, 1.0, high_open=True, as_float=True)
 
 
 @dataclass(frozen=True)
-class DiffusionPolicyConfig:
+class DiffusionPolicyConfig(Config):
     """Every knob of the diffusion policy and of its training. Unknown keys and bad values are
     errors naming the field."""
 
-    preset: str = "custom"
-    # data interface
-    image_size: int = 64
-    proprio_dim: int = 2
-    action_dim: int = 1
-    # horizons (env steps)
-    obs_horizon: int = 2
-    action_horizon: int = 16
-    n_action_steps: int = 8
-    # observation encoder: stride-2 convs (depth d, 2d, 4d, … down to cnn_minres²) → linear
-    cnn_depth: int = 16
-    cnn_minres: int = 4
-    obs_feature_dim: int = 64
-    # noise-prediction network
-    denoiser: str = "unet"
-    unet_dims: tuple[int, ...] = (64, 128, 256)
-    kernel_size: int = 5
-    n_groups: int = 8
-    step_embed_dim: int = 64
-    mlp_units: int = 512
-    mlp_layers: int = 3
-    # diffusion
-    train_timesteps: int = 100
-    beta_schedule: str = "squaredcos"
-    inference_steps: int = 10
-    ddim_eta: float = 0.0
-    clip_sample: bool = True
-    timestep_spacing: str = "trailing"
-    # optimisation
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    adam_betas: tuple[float, float] = (0.95, 0.999)
-    warmup_steps: int = 500
-    grad_clip: float = 1.0
-    batch_size: int = 64
-    steps: int = 10_000
-    ema_decay: float = 0.999
-    random_shift: int = 0
-    # bookkeeping
-    checkpoint_every: int = 1000
-    log_every: int = 50
-    keep_optimizer_checkpoints: int = 2
-    seed: int = 0
+    LABEL = "diffusion-policy"
 
-    def __post_init__(self) -> None:
-        positive = ("image_size", "proprio_dim", "action_dim", "obs_horizon", "action_horizon",
-                    "n_action_steps", "cnn_depth", "cnn_minres", "obs_feature_dim",
-                    "kernel_size", "n_groups", "step_embed_dim", "mlp_units", "mlp_layers",
-                    "train_timesteps", "inference_steps", "batch_size", "steps",
-                    "checkpoint_every", "log_every", "keep_optimizer_checkpoints")
-        for name in positive:
-            _check_int(name, getattr(self, name), low=1)
-        for name in ("warmup_steps", "random_shift", "seed"):
-            _check_int(name, getattr(self, name), low=0)
-        if not isinstance(self.preset, str):
-            raise ValueError(f"DiffusionPolicyConfig.preset must be a string, got "
-                             f"{self.preset!r}")
-        if self.denoiser not in DENOISERS:
-            raise ValueError(f"DiffusionPolicyConfig.denoiser must be one of {DENOISERS}, got "
-                             f"{self.denoiser!r}")
-        if self.beta_schedule not in BETA_SCHEDULES:
-            raise ValueError(f"DiffusionPolicyConfig.beta_schedule must be one of "
-                             f"{BETA_SCHEDULES}, got {self.beta_schedule!r}")
-        if self.timestep_spacing not in SPACINGS:
-            raise ValueError(f"DiffusionPolicyConfig.timestep_spacing must be one of {SPACINGS}, "
-                             f"got {self.timestep_spacing!r}")
-        if not isinstance(self.clip_sample, bool):
-            raise ValueError(f"DiffusionPolicyConfig.clip_sample must be a bool, got "
-                             f"{self.clip_sample!r}")
-        dims = self.unet_dims
-        if isinstance(dims, list):
-            dims = tuple(dims)
-        if (not isinstance(dims, tuple) or not dims
-                or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in dims)):
-            raise ValueError(f"DiffusionPolicyConfig.unet_dims must be a non-empty tuple of "
-                             f"positive integers, got {self.unet_dims!r}")
-        object.__setattr__(self, "unet_dims", dims)
-        bad_groups = [d for d in dims if d % self.n_groups]
-        if self.denoiser == "unet" and bad_groups:
-            raise ValueError(f"DiffusionPolicyConfig.unet_dims {dims} must all be divisible by "
-                             f"n_groups ({self.n_groups})")
+    preset: str = checked("custom", text())
+    # data interface
+    image_size: int = checked(64, POSITIVE_INT)
+    proprio_dim: int = checked(2, POSITIVE_INT)
+    action_dim: int = checked(1, POSITIVE_INT)
+    # horizons (env steps)
+    obs_horizon: int = checked(2, POSITIVE_INT)
+    action_horizon: int = checked(16, POSITIVE_INT)
+    n_action_steps: int = checked(8, POSITIVE_INT)
+    # observation encoder: stride-2 convs (depth d, 2d, 4d, … down to cnn_minres²) → linear
+    cnn_depth: int = checked(16, POSITIVE_INT)
+    cnn_minres: int = checked(4, POSITIVE_INT)
+    obs_feature_dim: int = checked(64, POSITIVE_INT)
+    # noise-prediction network
+    denoiser: str = checked("unet", one_of(*DENOISERS))
+    unet_dims: tuple[int, ...] = checked((64, 128, 256), tuple_of(POSITIVE_INT, min_len=1))
+    kernel_size: int = checked(5, POSITIVE_INT)
+    n_groups: int = checked(8, POSITIVE_INT)
+    step_embed_dim: int = checked(64, POSITIVE_INT)
+    mlp_units: int = checked(512, POSITIVE_INT)
+    mlp_layers: int = checked(3, POSITIVE_INT)
+    # diffusion
+    train_timesteps: int = checked(100, POSITIVE_INT)
+    beta_schedule: str = checked("squaredcos", one_of(*BETA_SCHEDULES))
+    inference_steps: int = checked(10, POSITIVE_INT)
+    ddim_eta: float = checked(0.0, _NON_NEGATIVE_FLOAT)
+    clip_sample: bool = checked(True, FLAG)
+    timestep_spacing: str = checked("trailing", one_of(*SPACINGS))
+    # optimisation
+    lr: float = checked(1e-4, _POSITIVE_FLOAT)
+    weight_decay: float = checked(1e-6, _NON_NEGATIVE_FLOAT)
+    adam_betas: tuple[float, float] = checked((0.95, 0.999), tuple_of(_BELOW_ONE, length=2))
+    warmup_steps: int = checked(500, NON_NEGATIVE_INT)
+    grad_clip: float = checked(1.0, _POSITIVE_FLOAT)
+    batch_size: int = checked(64, POSITIVE_INT)
+    steps: int = checked(10_000, POSITIVE_INT)
+    #: 0 disables the EMA
+    ema_decay: float = checked(0.999, _BELOW_ONE)
+    random_shift: int = checked(0, NON_NEGATIVE_INT)
+    # bookkeeping
+    checkpoint_every: int = checked(1000, POSITIVE_INT)
+    log_every: int = checked(50, POSITIVE_INT)
+    keep_optimizer_checkpoints: int = checked(2, POSITIVE_INT)
+    seed: int = checked(0, NON_NEGATIVE_INT)
+
+    def _cross_check(self) -> None:
+        levels = len(self.unet_dims) - 1
+        if self.denoiser == "unet" and any(d % self.n_groups for d in self.unet_dims):
+            raise ValueError(f"DiffusionPolicyConfig.unet_dims {self.unet_dims} must all be "
+                             f"divisible by n_groups ({self.n_groups})")
         if self.kernel_size % 2 == 0:
             raise ValueError(f"DiffusionPolicyConfig.kernel_size must be odd, got "
                              f"{self.kernel_size}")
-        if self.denoiser == "unet" and self.action_horizon % 2 ** (len(dims) - 1):
+        if self.denoiser == "unet" and self.action_horizon % 2**levels:
             raise ValueError(
                 f"DiffusionPolicyConfig.action_horizon {self.action_horizon} must be divisible "
-                f"by 2^(len(unet_dims) − 1) = {2 ** (len(dims) - 1)} (the U-Net halves it per "
-                "level)")
+                f"by 2^(len(unet_dims) − 1) = {2**levels} (the U-Net halves it per level)")
         if self.n_action_steps > self.action_horizon:
             raise ValueError(f"DiffusionPolicyConfig.n_action_steps ({self.n_action_steps}) "
                              f"cannot exceed action_horizon ({self.action_horizon})")
         if self.inference_steps > self.train_timesteps:
             raise ValueError(f"DiffusionPolicyConfig.inference_steps ({self.inference_steps}) "
                              f"cannot exceed train_timesteps ({self.train_timesteps})")
-        ratio = self.image_size / self.cnn_minres
-        stages = round(math.log2(ratio)) if ratio >= 1 else -1
-        if stages < 1 or self.cnn_minres * 2**stages != self.image_size:
-            raise ValueError(f"DiffusionPolicyConfig.image_size {self.image_size} must be "
-                             f"cnn_minres ({self.cnn_minres}) times a power of two (e.g. 16, "
-                             "32, 64, 128)")
-        if not 0 <= self.random_shift < self.image_size // 2:
+        doublings("DiffusionPolicyConfig.image_size", self.image_size, self.cnn_minres,
+                  "cnn_minres")
+        if not self.random_shift < self.image_size // 2:
             raise ValueError(f"DiffusionPolicyConfig.random_shift must be in [0, image_size/2),"
                              f" got {self.random_shift}")
-        for name in ("lr", "grad_clip"):
-            _check_float(name, getattr(self, name), positive=True)
-        for name in ("weight_decay", "ddim_eta", "ema_decay"):
-            _check_float(name, getattr(self, name), positive=False)
-        if not self.ema_decay < 1:
-            raise ValueError(f"DiffusionPolicyConfig.ema_decay must be in [0, 1) (0 disables "
-                             f"the EMA), got {self.ema_decay}")
-        try:
-            b1, b2 = (float(b) for b in self.adam_betas)
-        except (TypeError, ValueError):
-            raise ValueError(f"DiffusionPolicyConfig.adam_betas must be two numbers, got "
-                             f"{self.adam_betas!r}") from None
-        if not (0 <= b1 < 1 and 0 <= b2 < 1):
-            raise ValueError(f"DiffusionPolicyConfig.adam_betas must lie in [0, 1), got "
-                             f"{self.adam_betas!r}")
-        object.__setattr__(self, "adam_betas", (b1, b2))
-        for name in ("lr", "grad_clip", "weight_decay", "ddim_eta", "ema_decay"):
-            object.__setattr__(self, name, float(getattr(self, name)))
 
     # ---------------------------------------------------------------- derived
     @property
     def cnn_stages(self) -> int:
         """Stride-2 conv stages from image_size down to cnn_minres."""
-        return round(math.log2(self.image_size / self.cnn_minres))
+        return doublings("image_size", self.image_size, self.cnn_minres, "cnn_minres")
 
     @property
     def cond_dim(self) -> int:
@@ -202,56 +164,3 @@ class DiffusionPolicyConfig:
                    mlp_layers=2, train_timesteps=20, inference_steps=4, lr=1e-3, batch_size=8,
                    steps=6, warmup_steps=0, ema_decay=0.5, checkpoint_every=3,
                    log_every=2).replace(**overrides)
-
-    @classmethod
-    def preset_named(cls, name: str, **overrides: Any) -> DiffusionPolicyConfig:
-        """`paper`, `quick` or `tiny` by name, with fields overridden."""
-        presets = {"paper": cls.paper, "quick": cls.quick, "tiny": cls.tiny}
-        if name not in presets:
-            raise ValueError(f"unknown diffusion-policy preset {name!r}; valid: "
-                             f"{sorted(presets)}")
-        return presets[name](**overrides)
-
-    # ---------------------------------------------------------------- JSON
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict (tuples become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> DiffusionPolicyConfig:
-        """Inverse of `to_dict`; unknown keys are errors."""
-        _check_keys(data)
-        data = dict(data)
-        for key in ("unet_dims", "adam_betas"):
-            if isinstance(data.get(key), list):
-                data[key] = tuple(data[key])
-        return cls(**data)
-
-    def replace(self, **overrides: Any) -> DiffusionPolicyConfig:
-        """A copy with some fields changed; an unknown field is an error naming it."""
-        _check_keys(overrides)
-        return dataclasses.replace(self, **overrides)
-
-
-def _check_keys(data: Any) -> None:
-    names = {f.name for f in dataclasses.fields(DiffusionPolicyConfig)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"unknown DiffusionPolicyConfig field(s) {unknown}; valid fields are "
-                         f"{sorted(names)}")
-
-
-def _check_int(name: str, value: Any, *, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        what = "a positive integer" if low == 1 else f"an integer ≥ {low}"
-        raise ValueError(f"DiffusionPolicyConfig.{name} must be {what}, got {value!r}")
-
-
-def _check_float(name: str, value: Any, *, positive: bool) -> None:
-    ok = (not isinstance(value, bool) and isinstance(value, int | float)
-          and math.isfinite(value) and (value > 0 if positive else value >= 0))
-    if not ok:
-        what = "positive" if positive else "non-negative"
-        raise ValueError(f"DiffusionPolicyConfig.{name} must be a {what} finite number, got "
-                         f"{value!r}")

@@ -92,7 +92,8 @@ def ood_start(env_name: str) -> dict[str, tuple[float, float]]:
     """The out-of-distribution start box: x and y over the spec's bounds, θ over [−π, π)."""
     from latentshield.benchmarks import registry
 
-    lo, hi = registry.spec(env_name).bounds
+    spec = registry.spec(env_name)
+    lo, hi = registry.get(spec).workspace(spec)
     return {"init_x": (lo, hi), "init_y": (lo, hi), "init_theta": (-math.pi, math.pi)}
 
 

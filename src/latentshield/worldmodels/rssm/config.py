@@ -7,129 +7,102 @@ about 20 minutes), `RSSMConfig.tiny()` (tests, seconds).
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
+
+from latentshield.config import (
+    FLAG,
+    NON_NEGATIVE_INT,
+    NON_NEGATIVE_REAL,
+    POSITIVE_INT,
+    POSITIVE_REAL,
+    Config,
+    checked,
+    doublings,
+    integer,
+    probability,
+    real,
+    text,
+    tuple_of,
+)
 
 BACKEND = "rssm"
 
 
 @dataclass(frozen=True)
-class RSSMConfig:
+class RSSMConfig(Config):
     """Every knob of the RSSM and of its training. Unknown keys and bad values are errors."""
 
-    preset: str = "custom"
+    LABEL = "world-model"
+
+    preset: str = checked("custom", text())
     # data interface
-    image_size: int = 64
-    proprio_dim: int = 2
-    action_dim: int = 1
+    image_size: int = checked(64, POSITIVE_INT)
+    proprio_dim: int = checked(2, POSITIVE_INT)
+    action_dim: int = checked(1, POSITIVE_INT)
     # networks
-    cnn_depth: int = 32
-    cnn_kernel: int = 4
-    cnn_minres: int = 4
-    mlp_units: int = 512
-    mlp_layers: int = 5
-    hidden: int = 512
-    deter: int = 512
-    stoch: int = 32
-    min_std: float = 0.1
+    cnn_depth: int = checked(32, POSITIVE_INT)
+    cnn_kernel: int = checked(4, integer(4, 4, what="4 (stride 2, padding 1: the only one)"))
+    cnn_minres: int = checked(4, POSITIVE_INT)
+    mlp_units: int = checked(512, POSITIVE_INT)
+    mlp_layers: int = checked(5, NON_NEGATIVE_INT)
+    hidden: int = checked(512, POSITIVE_INT)
+    deter: int = checked(512, POSITIVE_INT)
+    stoch: int = checked(32, POSITIVE_INT)
+    min_std: float = checked(0.1, POSITIVE_REAL)
     # loss: KL balancing with free nats (DreamerV3)
-    kl_dyn: float = 0.5
-    kl_rep: float = 0.1
-    free_nats: float = 1.0
-    image_scale: float = 1.0
-    proprio_scale: float = 1.0
-    sample_latent: bool = True
+    kl_dyn: float = checked(0.5, NON_NEGATIVE_REAL)
+    kl_rep: float = checked(0.1, NON_NEGATIVE_REAL)
+    free_nats: float = checked(1.0, NON_NEGATIVE_REAL)
+    image_scale: float = checked(1.0, POSITIVE_REAL)
+    proprio_scale: float = checked(1.0, POSITIVE_REAL)
+    sample_latent: bool = checked(True, FLAG)
     #: optional auxiliary target: a store array recorded in training data only (e.g. the
     #: simulator's privileged "state"), decoded from the features with a squared-error loss ×
     #: `aux_scale`; never an input, so a trained model needs it neither to observe nor to
     #: imagine. `aux_angle_dims` of it are angles, predicted as (cos, sin). "" / 0: none.
-    aux_key: str = ""
-    aux_dim: int = 0
-    aux_angle_dims: tuple[int, ...] = ()
-    aux_scale: float = 1.0
+    aux_key: str = checked("", text())
+    aux_dim: int = checked(0, NON_NEGATIVE_INT)
+    aux_angle_dims: tuple[int, ...] = checked((), tuple_of(NON_NEGATIVE_INT, distinct=True))
+    aux_scale: float = checked(1.0, POSITIVE_REAL)
     # optimisation
-    lr: float = 1e-4
-    adam_eps: float = 1e-8
-    grad_clip: float = 1000.0
-    batch_size: int = 32
-    seq_len: int = 16
-    steps: int = 40_000
+    lr: float = checked(1e-4, POSITIVE_REAL)
+    adam_eps: float = checked(1e-8, POSITIVE_REAL)
+    grad_clip: float = checked(1000.0, POSITIVE_REAL)
+    batch_size: int = checked(32, POSITIVE_INT)
+    seq_len: int = checked(16, POSITIVE_INT)
+    steps: int = checked(40_000, POSITIVE_INT)
     #: autoencoder pre-training of the image encoder/decoder on single frames before the RSSM's
     #: own steps (`rssm/pretrain.py`; 0: none), its batch of independent frames and its lr
-    ae_pretrain_steps: int = 0
-    ae_pretrain_batch: int = 32
-    ae_pretrain_lr: float = 1e-3
+    ae_pretrain_steps: int = checked(0, NON_NEGATIVE_INT)
+    ae_pretrain_batch: int = checked(32, POSITIVE_INT)
+    ae_pretrain_lr: float = checked(1e-3, POSITIVE_REAL)
     #: gradient weight of pre-training pixels that differ from the data's median frame
-    ae_pretrain_fg_weight: float = 1.0
+    ae_pretrain_fg_weight: float = checked(1.0, real(1.0))
     # bookkeeping
-    checkpoint_every: int = 1000
-    log_every: int = 50
-    keep_checkpoints: int = 2
-    holdout_fraction: float = 0.1
-    seed: int = 0
+    checkpoint_every: int = checked(1000, POSITIVE_INT)
+    log_every: int = checked(50, POSITIVE_INT)
+    keep_checkpoints: int = checked(2, POSITIVE_INT)
+    holdout_fraction: float = checked(0.1, probability(low_open=True, high_open=True))
+    seed: int = checked(0, NON_NEGATIVE_INT)
     # speed switches
-    channels_last: bool = False
-    compile: bool = False
-    amp: bool = False  # bfloat16 autocast: CUDA, or CPUs with AMX / AVX512-BF16
-    fused_adam: bool = True
+    channels_last: bool = checked(False, FLAG)
+    compile: bool = checked(False, FLAG)
+    amp: bool = checked(False, FLAG)  # bfloat16 autocast: CUDA, or CPUs with AMX / AVX512-BF16
+    fused_adam: bool = checked(True, FLAG)
 
-    def __post_init__(self) -> None:
-        positive_ints = ("image_size", "proprio_dim", "action_dim", "cnn_depth", "cnn_kernel",
-                         "cnn_minres", "mlp_units", "hidden", "deter", "stoch", "batch_size",
-                         "seq_len", "steps", "checkpoint_every", "log_every", "keep_checkpoints",
-                         "ae_pretrain_batch")
-        for name in positive_ints:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"RSSMConfig.{name} must be a positive integer, got {value!r}")
-        if not isinstance(self.mlp_layers, int) or self.mlp_layers < 0:
-            raise ValueError(f"RSSMConfig.mlp_layers must be >= 0, got {self.mlp_layers!r}")
-        if (isinstance(self.ae_pretrain_steps, bool) or not isinstance(self.ae_pretrain_steps, int)
-                or self.ae_pretrain_steps < 0):
-            raise ValueError(f"RSSMConfig.ae_pretrain_steps must be an integer >= 0, got "
-                             f"{self.ae_pretrain_steps!r}")
-        object.__setattr__(self, "aux_angle_dims", tuple(self.aux_angle_dims))
-        if (isinstance(self.aux_dim, bool) or not isinstance(self.aux_dim, int)
-                or self.aux_dim < 0 or bool(self.aux_key) != (self.aux_dim > 0)):
+    def _cross_check(self) -> None:
+        if bool(self.aux_key) != (self.aux_dim > 0):
             raise ValueError(f"RSSMConfig.aux_key and aux_dim go together (a store key and its "
                              f"width >= 1, or '' and 0), got {self.aux_key!r}, {self.aux_dim!r}")
-        if not all(isinstance(d, int) and 0 <= d < self.aux_dim for d in self.aux_angle_dims) \
-                or len(set(self.aux_angle_dims)) != len(self.aux_angle_dims):
+        if any(d >= self.aux_dim for d in self.aux_angle_dims):
             raise ValueError(f"RSSMConfig.aux_angle_dims must be distinct indices below aux_dim "
                              f"= {self.aux_dim}, got {self.aux_angle_dims!r}")
-        if not self.aux_scale > 0:
-            raise ValueError(f"RSSMConfig.aux_scale must be positive, got {self.aux_scale!r}")
-        if not self.ae_pretrain_fg_weight >= 1:
-            raise ValueError(f"RSSMConfig.ae_pretrain_fg_weight must be >= 1, got "
-                             f"{self.ae_pretrain_fg_weight!r}")
-        for name in ("min_std", "lr", "adam_eps", "grad_clip", "image_scale", "proprio_scale",
-                     "ae_pretrain_lr"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"RSSMConfig.{name} must be a positive number, got {value!r}")
-        for name in ("kl_dyn", "kl_rep", "free_nats"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"RSSMConfig.{name} must be a non-negative number, got {value!r}")
-        ratio = self.image_size / self.cnn_minres
-        stages = round(math.log2(ratio)) if ratio >= 1 else -1
-        if stages < 1 or self.cnn_minres * 2**stages != self.image_size:
-            raise ValueError(
-                f"RSSMConfig.image_size {self.image_size} must be cnn_minres "
-                f"({self.cnn_minres}) times a power of two (e.g. 16, 32, 64, 128)"
-            )
-        if self.cnn_kernel != 4:
-            raise ValueError("RSSMConfig.cnn_kernel: only kernel 4 (stride 2, padding 1) is "
-                             f"supported, got {self.cnn_kernel}")
-        if not 0 < self.holdout_fraction < 1:
-            raise ValueError(f"RSSMConfig.holdout_fraction must be in (0, 1), got "
-                             f"{self.holdout_fraction!r}")
+        doublings("RSSMConfig.image_size", self.image_size, self.cnn_minres, "cnn_minres")
 
     @property
     def cnn_stages(self) -> int:
-        return round(math.log2(self.image_size / self.cnn_minres))
+        return doublings("image_size", self.image_size, self.cnn_minres, "cnn_minres")
 
     @property
     def feature_dim(self) -> int:
@@ -139,6 +112,11 @@ class RSSMConfig:
     def total_steps(self) -> int:
         """Optimiser steps of a whole run: autoencoder pre-training plus the RSSM's steps."""
         return self.ae_pretrain_steps + self.steps
+
+    @property
+    def aux_target_dim(self) -> int:
+        """Width of the auxiliary head's output: aux_dim plus one per angle (cos and sin)."""
+        return self.aux_dim + len(self.aux_angle_dims)
 
     # ---------------------------------------------------------------- presets
     @classmethod
@@ -170,35 +148,3 @@ class RSSMConfig:
         return cls(preset="tiny", image_size=16, cnn_depth=4, mlp_units=16, mlp_layers=1,
                    hidden=32, deter=32, stoch=8, batch_size=4, seq_len=8, steps=6,
                    checkpoint_every=3, log_every=2).replace(**overrides)
-
-    @classmethod
-    def preset_named(cls, name: str, **overrides: Any) -> RSSMConfig:
-        presets = {"paper": cls.paper, "quick": cls.quick, "tiny": cls.tiny}
-        if name not in presets:
-            raise ValueError(f"unknown world-model preset {name!r}; valid: {sorted(presets)}")
-        return presets[name](**overrides)
-
-    # ---------------------------------------------------------------- JSON
-    @property
-    def aux_target_dim(self) -> int:
-        """Width of the auxiliary head's output: aux_dim plus one per angle (cos and sin)."""
-        return self.aux_dim + len(self.aux_angle_dims)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> RSSMConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown RSSMConfig key(s) {unknown}")
-        return cls(**data)
-
-    def replace(self, **overrides: Any) -> RSSMConfig:
-        names = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(overrides) - names)
-        if unknown:
-            raise TypeError(f"unknown RSSMConfig field(s) {unknown}")
-        return dataclasses.replace(self, **overrides)

@@ -24,6 +24,9 @@ well as noisy.
 
 Actions are normalised to [-1, 1] (1 = ``spec.max_turn_rate``), as the env expects. Everything
 random in an episode is fixed by ``reset(seed)``.
+
+This is the Dubins benchmark's demonstrator: outside `latentshield.benchmarks` it is built by
+``benchmarks.get(spec).demonstrator(spec, config=..., action_space=..., seed=...)``.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from latentshield.benchmarks.dubins import dynamics
-from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.benchmarks.dubins.spec import DubinsSpec, dubins_gap
 from latentshield.policies.base import info_state
 
 __all__ = ["DEMO_START", "MPPIConfig", "MPPIPolicy", "demo_overrides"]
@@ -171,9 +174,7 @@ class MPPIPolicy:
         if not isinstance(config, MPPIConfig):
             raise TypeError(f"config must be an MPPIConfig, got {type(config).__name__}")
         if spec is None:
-            from latentshield.benchmarks import registry
-
-            spec = registry.spec("dubins-gap")
+            spec = dubins_gap()
         if not isinstance(spec, DubinsSpec):
             raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
         if not spec.has_goal:
