@@ -11,6 +11,7 @@ from latentshield.demo.reference import (
     PAPER_MARGINS,
     PAPER_VALUES,
 )
+from latentshield.demo.targets import demo_targets, mark
 
 
 def fmt(value: Any) -> str:
@@ -47,6 +48,7 @@ def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         "their own setups (GPU, paper sizes); a tiny or quick profile is not expected to match "
         "them. See docs/pipeline.md for the stages.",
         "",
+        *_targets_section(report),
         "## Stage times",
         "",
         *([f"Wall time {report['wall_seconds'] / 60:.1f} min with {report.get('jobs', 1)} "
@@ -88,6 +90,22 @@ def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         lines += ["", "![latency](filter_latency.png)"]
     lines.append("")
     return "\n".join(lines)
+
+
+def _targets_section(report: dict[str, Any]) -> list[str]:
+    """The "Targets" table: target | value | threshold | ✓/✗/– (rows of `demo_targets`)."""
+    rows = report.get("targets")
+    if rows is None:
+        rows = demo_targets(report.get("latent_cbf"), report.get("anysafe"))
+    lines = ["## Targets", "",
+             "The demo's own acceptance thresholds (issue 14; the rules are in "
+             "`latentshield.demo.targets`). – = the stage did not run or a number is missing; "
+             "a tiny or quick profile is not expected to meet them.", "",
+             "| target | value | threshold | met |", "|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['target']} | {fmt(r.get('value'))} | {r['threshold']} | "
+                     f"{mark(r.get('met'))} |")
+    return lines + [""]
 
 
 def _common_section(m: dict[str, Any]) -> list[str]:

@@ -16,6 +16,7 @@ from latentshield.demo.parallel import run_concurrently
 from latentshield.demo.pipeline import Pipeline, Progress
 from latentshield.demo.report import markdown
 from latentshield.demo.stages.filters import BENCH_FILE
+from latentshield.demo.targets import demo_targets
 from latentshield.serialize import jsonable as _jsonable
 
 
@@ -67,6 +68,7 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     report["stages"] = [
         {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows
     ]
+    report["targets"] = demo_targets(report.get("latent_cbf"), report.get("anysafe"))
     report["wall_seconds"] = time.perf_counter() - start
     report = _jsonable(report)
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True))
