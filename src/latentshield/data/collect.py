@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from latentshield import benchmarks
+from latentshield.config import POSITIVE_INT, integer
 from latentshield.data.policies import Policy, make_policy
 from latentshield.data.store import EpisodeStore, StoreError
 
@@ -295,12 +296,10 @@ def collect(
     """
     for name, value, low in (("episodes", episodes, 1), ("workers", workers, 1),
                              ("seed", seed, 0), ("commit_steps", commit_steps, 1)):
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-            raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+        integer(low, what=f"an integer ≥ {low}")(name, value)
     overrides = dict(env_overrides or {})
     if max_steps is not None:
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        max_steps = POSITIVE_INT("max_steps", max_steps)
         if overrides.get("max_steps", max_steps) != max_steps:
             raise ValueError(f"max_steps={max_steps} contradicts env_overrides['max_steps']="
                              f"{overrides['max_steps']}")

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from latentshield.config import POSITIVE_INT
 from latentshield.data.store import EpisodeStore
 
 __all__ = ["WindowSampler"]
@@ -55,12 +56,9 @@ class WindowSampler:
         in_memory: Iterable[str] = (),
         cache_bytes: int = 128 << 20,
     ) -> None:
-        for name, value in (("batch_size", batch_size), ("length", length)):
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.store = store
-        self.batch_size = int(batch_size)
-        self.length = int(length)
+        self.batch_size = POSITIVE_INT("batch_size", batch_size)
+        self.length = POSITIVE_INT("length", length)
         self.keys = tuple(store.keys if keys is None else keys)
         for k in self.keys:
             store.shape(k)  # raises KeyError naming the valid keys

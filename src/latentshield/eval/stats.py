@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from latentshield.config import integer
+
 __all__ = ["wilson_interval"]
 
 
@@ -19,9 +21,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054
     clipped to [0, 1]. Unlike the normal approximation it stays inside [0, 1] and is not
     degenerate at k = 0 or k = n (e.g. 100 / 100 gives [0.963, 1]).
     """
-    for name, v in (("successes", successes), ("n", n)):
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ValueError(f"{name} must be an integer, got {v!r}")
+    successes, n = integer()("successes", successes), integer()("n", n)
     if n < 1 or not 0 <= successes <= n:
         raise ValueError(f"need 0 ≤ successes ≤ n and n ≥ 1, got {successes} / {n}")
     if not math.isfinite(z) or z <= 0:

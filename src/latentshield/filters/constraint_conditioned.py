@@ -40,19 +40,15 @@ encodes uint8 (S, S, 3) images.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
+from latentshield.config import real
 from latentshield.filters.base import ActionScorer, Actor, Critic
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.scoring import ImaginedValueScorer
 from latentshield.worldmodels.base import WorldModel
 
-
-def _finite(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return float(value)
+_finite = real(as_float=True)
 
 
 def value_threshold(delta: float, train_delta: float = 0.0, margin: float = 0.1) -> float:

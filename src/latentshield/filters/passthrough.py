@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from latentshield.config import integer
 from latentshield.filters.base import Decision, SafetyFilter
 
 
@@ -24,9 +25,8 @@ class NoFilter(SafetyFilter):
                  proprio_dim: int | None = None) -> None:
         for name, value, low in (("action_dim", action_dim, 1), ("image_size", image_size, 1),
                                  ("proprio_dim", proprio_dim, 0)):
-            if (value is not None or name == "action_dim") and (
-                    isinstance(value, bool) or not isinstance(value, int) or value < low):
-                raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+            if value is not None or name == "action_dim":
+                integer(low, what=f"an integer ≥ {low}")(name, value)
         self._action_dim = action_dim
         self._image_size = image_size
         self._proprio_dim = proprio_dim

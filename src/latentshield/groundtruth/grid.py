@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import torch
 
+from latentshield.config import integer
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -59,9 +61,8 @@ class Grid:
         A benchmark's adapter passes its workspace, e.g. ``Grid.from_box(*spec.bounds, n)``.
         """
         n_theta = n if n_theta is None else n_theta
-        for name, value in (("n", n), ("n_theta", n_theta)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 3:
-                raise ValueError(f"{name} must be an integer >= 3, got {value!r}")
+        n, n_theta = (integer(3, what="an integer >= 3")(name, value)
+                      for name, value in (("n", n), ("n_theta", n_theta)))
         axis = torch.linspace(lo, hi, n, dtype=torch.float64)
         return cls(axis, axis.clone(), _theta_nodes(n_theta))
 

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from latentshield.config import integer, real
 from latentshield.groundtruth.grid import Grid, interpolate
 
 VALUE_FILE = "value.npz"
@@ -54,25 +55,15 @@ Progress = Callable[[int], None] | None
 
 # ---------------------------------------------------------------------------------------- core
 def check_gamma(gamma: Any) -> float:
-    if isinstance(gamma, bool) or not isinstance(gamma, int | float) or not math.isfinite(gamma):
-        raise ValueError(f"gamma must be a number in (0, 1], got {gamma!r}")
-    if not 0.0 < gamma <= 1.0:
-        raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
-    return float(gamma)
+    return real(0.0, 1.0, low_open=True, as_float=True)("gamma", gamma)
 
 
 def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return value
+    return integer(minimum, what=f"an integer >= {minimum}")(name, value)
 
 
 def check_tol(tol: Any) -> float:
-    if isinstance(tol, bool) or not isinstance(tol, int | float) or not (
-        math.isfinite(tol) and tol > 0
-    ):
-        raise ValueError(f"tol must be a positive number, got {tol!r}")
-    return float(tol)
+    return real(0.0, low_open=True, as_float=True, what="a positive number")("tol", tol)
 
 
 def _backup_operator(indices: torch.Tensor, weights: torch.Tensor,

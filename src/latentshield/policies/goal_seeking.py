@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from latentshield.config import real
 from latentshield.policies.base import info_state
 
 __all__ = ["GoalSeekingPolicy", "goal_seeking_action"]
@@ -46,11 +47,7 @@ def goal_seeking_action(state, goal, *, gain: float, max_turn_rate: float) -> np
     return np.clip(gain * error / max_turn_rate, -1.0, 1.0)
 
 
-def _positive(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not (
-            math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
+_positive = real(0.0, low_open=True, as_float=True)
 
 
 class GoalSeekingPolicy:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import torch
 
+from latentshield.config import NON_NEGATIVE_INT, POSITIVE_INT
+
 FIELDS = ("features", "action", "margin", "next_features", "next_action", "done", "nominal")
 BOOL_FIELDS = ("done", "nominal")
 
@@ -28,13 +30,9 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, feature_dim: int, action_dim: int, constraint_dim: int = 0,
                  *, device: str | torch.device = "cpu", seed: int = 0) -> None:
-        for name, value in (("capacity", capacity), ("feature_dim", feature_dim),
-                            ("action_dim", action_dim)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not isinstance(constraint_dim, int) or constraint_dim < 0:
-            raise ValueError(f"constraint_dim must be a non-negative integer, got "
-                             f"{constraint_dim!r}")
+        capacity, feature_dim, action_dim = (POSITIVE_INT(name, value) for name, value in (
+            ("capacity", capacity), ("feature_dim", feature_dim), ("action_dim", action_dim)))
+        constraint_dim = NON_NEGATIVE_INT("constraint_dim", constraint_dim)
         self.capacity, self.device = capacity, torch.device(device)
         f, a = feature_dim, action_dim
         shapes = {"features": (f,), "action": (a,), "margin": (), "next_features": (f,),

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from latentshield.config import POSITIVE_INT
 from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.worldmodels.base import LatentState, index_state
 
@@ -39,9 +40,8 @@ class ImaginationEnv:
     def __init__(self, world_model, margin: MarginFn, store: EpisodeStore, *, num_envs: int,
                  horizon: int, context: int = 4, episodes: np.ndarray | None = None,
                  seed: int = 0) -> None:
-        for name, value in (("num_envs", num_envs), ("horizon", horizon), ("context", context)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        num_envs, horizon, context = (POSITIVE_INT(name, value) for name, value in (
+            ("num_envs", num_envs), ("horizon", horizon), ("context", context)))
         self.wm, self.margin_fn = world_model, margin
         self.num_envs, self.horizon, self.context = num_envs, horizon, context
         keys = ("image", "proprio", "action", "is_first")

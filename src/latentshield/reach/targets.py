@@ -16,6 +16,11 @@ from dataclasses import dataclass
 
 import torch
 
+from latentshield.config import NON_NEGATIVE_INT, Config, checked, real
+
+#: γ of a schedule, in [0, 1) (as `ValueConfig.gamma` declares it)
+_GAMMA = real(0.0, 1.0, high_open=True)
+
 
 def avoid_target(ell: torch.Tensor, q_next: torch.Tensor, gamma: float | torch.Tensor,
                  done: torch.Tensor | None = None) -> torch.Tensor:
@@ -36,7 +41,7 @@ def avoid_target(ell: torch.Tensor, q_next: torch.Tensor, gamma: float | torch.T
 
 
 @dataclass(frozen=True)
-class GammaSchedule:
+class GammaSchedule(Config):
     """γ as a function of the update step.
 
     ``warmup`` steps at γ = 0 (the critic first fits ℓ), then either a fixed ``final`` γ
@@ -44,21 +49,12 @@ class GammaSchedule:
     log(1 − γ) so that the effective horizon 1/(1 − γ) grows geometrically, then held.
     """
 
-    final: float = 0.9999
-    warmup: int = 0
-    start: float = 0.9
-    anneal: int = 0
+    final: float = checked(0.9999, _GAMMA)
+    warmup: int = checked(0, NON_NEGATIVE_INT)
+    start: float = checked(0.9, _GAMMA)
+    anneal: int = checked(0, NON_NEGATIVE_INT)
 
-    def __post_init__(self) -> None:
-        for name in ("final", "start"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not 0 <= value < 1:
-                raise ValueError(f"GammaSchedule.{name} must be in [0, 1), got {value!r}")
-        for name in ("warmup", "anneal"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"GammaSchedule.{name} must be a non-negative integer, got "
-                                 f"{value!r}")
+    def _cross_check(self) -> None:
         if self.anneal and self.start > self.final:
             raise ValueError(f"GammaSchedule.start ({self.start}) must not exceed final "
                              f"({self.final})")

@@ -35,16 +35,10 @@ from gymnasium import spaces
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.config import real
 
 #: The keys `DubinsEnv.reset` accepts in ``options``.
 RESET_OPTIONS = ("state", "goal", "goal_y")
-
-
-def _finite_number(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
-            or not np.isfinite(value):
-        raise ValueError(f"the reset option {name!r} must be a finite number, got {value!r}")
-    return float(value)
 
 
 def _goal_point(goal: Any) -> np.ndarray:
@@ -108,7 +102,7 @@ class DubinsEnv(gym.Env):
             if not spec.has_goal:
                 raise ValueError(f"the reset option 'goal_y' needs a benchmark with a goal; "
                                  f"{spec.name!r} has none: give 'goal' (x, y) instead")
-            goal_y = _finite_number("goal_y", goal_y)
+            goal_y = real(as_float=True)("the reset option 'goal_y'", goal_y)
         if state is None:
             lows_highs = (spec.init_x, spec.init_y, spec.init_theta)
             state = np.array([rng.uniform(lo, hi) for lo, hi in lows_highs])

@@ -31,7 +31,6 @@ This is the Dubins benchmark's demonstrator: outside `latentshield.benchmarks` i
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import types
 from collections.abc import Mapping
@@ -42,6 +41,7 @@ import numpy as np
 
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.spec import DubinsSpec, dubins_gap
+from latentshield.config import POSITIVE_INT, Check, Config, checked, real
 from latentshield.policies.base import info_state
 
 __all__ = ["DEMO_START", "MPPIConfig", "MPPIPolicy", "demo_overrides"]
@@ -61,8 +61,15 @@ def demo_overrides(**extra: Any) -> dict[str, Any]:
     return {**DEMO_START, **extra}
 
 
+_POSITIVE = real(0.0, low_open=True, as_float=True)
+_NON_NEGATIVE = real(0.0, as_float=True)
+#: a (low, high) range: its form, finiteness and order are checked in `_cross_check`, whose
+#: messages the callers know ("must be finite with low ≤ high")
+_RANGE = Check("a (low, high) pair of numbers", lambda value: value)
+
+
 @dataclass(frozen=True)
-class MPPIConfig:
+class MPPIConfig(Config):
     """Settings of `MPPIPolicy`; see the module docstring for the cost.
 
     Units: distances in metres, actions normalised to [-1, 1], horizon in env steps.
@@ -70,72 +77,33 @@ class MPPIConfig:
     (low == high fixes the value).
     """
 
-    samples: int = 256
-    horizon: int = 20
-    iterations: int = 1
-    noise_std: float = 0.6
-    temperature: float = 0.5
-    goal_weight: float = 1.0
-    terminal_weight: float = 5.0
-    effort_weight: float = 0.05
-    bounds_weight: float = 1000.0
-    collision_weight: tuple[float, float] = (2.0, 50.0)
-    radius_offset: tuple[float, float] = (-0.12, 0.08)
-    rollout_radius_std: float = 0.03
+    samples: int = checked(256, POSITIVE_INT)
+    horizon: int = checked(20, POSITIVE_INT)
+    iterations: int = checked(1, POSITIVE_INT)
+    noise_std: float = checked(0.6, _POSITIVE)
+    temperature: float = checked(0.5, _POSITIVE)
+    goal_weight: float = checked(1.0, _NON_NEGATIVE)
+    terminal_weight: float = checked(5.0, _NON_NEGATIVE)
+    effort_weight: float = checked(0.05, _NON_NEGATIVE)
+    bounds_weight: float = checked(1000.0, _NON_NEGATIVE)
+    collision_weight: tuple[float, float] = checked((2.0, 50.0), _RANGE)
+    radius_offset: tuple[float, float] = checked((-0.12, 0.08), _RANGE)
+    rollout_radius_std: float = checked(0.03, _NON_NEGATIVE)
 
-    def __post_init__(self) -> None:
-        for name in ("samples", "horizon", "iterations"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"MPPIConfig.{name} must be a positive integer, got {value!r}")
-            object.__setattr__(self, name, int(value))
+    def _cross_check(self) -> None:
         if self.samples < 2:
             raise ValueError(f"MPPIConfig.samples must be at least 2, got {self.samples}")
-        for name in ("noise_std", "temperature"):
-            _check_float(name, getattr(self, name), positive=True)
-        for name in ("goal_weight", "terminal_weight", "effort_weight", "bounds_weight",
-                     "rollout_radius_std"):
-            _check_float(name, getattr(self, name), positive=False)
         weight = _range("collision_weight", self.collision_weight)
         if weight[0] < 0:
             raise ValueError(f"MPPIConfig.collision_weight must be ≥ 0, got {weight}")
         object.__setattr__(self, "collision_weight", weight)
         object.__setattr__(self, "radius_offset", _range("radius_offset", self.radius_offset))
-        for name in ("noise_std", "temperature", "goal_weight", "terminal_weight",
-                     "effort_weight", "bounds_weight", "rollout_radius_std"):
-            object.__setattr__(self, name, float(getattr(self, name)))
-
-    def replace(self, **changes: Any) -> MPPIConfig:
-        """A copy with some fields changed; an unknown field is an error naming it."""
-        _check_keys(changes)
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict (ranges become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> MPPIConfig:
-        """Inverse of `to_dict`; unknown keys are errors."""
-        _check_keys(data)
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
-
-
-def _check_keys(data: Mapping[str, Any]) -> None:
-    names = {f.name for f in dataclasses.fields(MPPIConfig)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"unknown MPPIConfig field(s) {unknown}; valid fields are "
-                         f"{sorted(names)}")
-
-
-def _check_float(name: str, value: Any, *, positive: bool) -> None:
-    ok = (not isinstance(value, bool) and isinstance(value, int | float | np.floating)
-          and math.isfinite(value) and (value > 0 if positive else value >= 0))
-    if not ok:
-        what = "positive" if positive else "non-negative"
-        raise ValueError(f"MPPIConfig.{name} must be a {what} finite number, got {value!r}")
+    def from_dict(cls, data: dict[str, Any]) -> MPPIConfig:
+        """Inverse of `to_dict`; unknown keys are errors ("unknown MPPIConfig field(s)")."""
+        cls._refuse_unknown(data, "field")
+        return cls(**data)
 
 
 def _range(name: str, value: Any) -> tuple[float, float]:
@@ -147,7 +115,6 @@ def _range(name: str, value: Any) -> tuple[float, float]:
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
         raise ValueError(f"MPPIConfig.{name} must be finite with low ≤ high, got {value!r}")
     return (lo, hi)
-
 
 class MPPIPolicy:
     """MPPI on the privileged state of a goal-reaching Dubins benchmark.
