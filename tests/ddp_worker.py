@@ -1,7 +1,9 @@
 """Run by tests/test_worldmodel.py under torchrun: train a few DDP steps on fixed windows.
 
-argv: STORE OUT_DIR STEPS. Rank r trains on windows drawn with seed 100 + r; rank 0 writes the
-final parameters to OUT_DIR/model.safetensors (through the normal trainer).
+argv: STORE OUT_DIR STEPS [DEVICE]. DEVICE (default cpu) is passed as given, e.g. ``cuda``,
+which each rank turns into its own ``cuda:LOCAL_RANK``. Rank r trains on windows drawn with
+seed 100 + r; rank 0 writes the final parameters to OUT_DIR/model.safetensors (through the
+normal trainer).
 """
 
 import sys
@@ -28,4 +30,5 @@ if __name__ == "__main__":
     rank = int(os.environ["RANK"])
     cfg = ddp_config(steps)
     windows = fixed_windows(store_path, 100 + rank, cfg.batch_size, cfg.seq_len, steps)
-    train_world_model(store_path, out, cfg, batches=iter(windows))
+    device = sys.argv[4] if len(sys.argv) > 4 else "cpu"
+    train_world_model(store_path, out, cfg, batches=iter(windows), device=device)

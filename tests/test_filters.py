@@ -597,7 +597,8 @@ def test_wrapper_on_dubins_gap_filters_and_reports():
     json.dumps(seen)
     for recorded, f in zip(inner.actions, seen, strict=True):
         assert recorded.tolist() == f["action"] and f["nominal"] == [-1.0]
-        assert f["filter"] == "least_restrictive" and f["latency_ms"] > 0
+        assert f["filter"] == "least_restrictive" and "latency_ms" not in f
+    assert env.last_latency_ms > 0
     assert seen[0]["intervened"] and seen[0]["action"] == [0.5]
     with pytest.raises(ValueError, match="does not match"):
         SafetyFilterWrapper(benchmarks.make("dubins-gap", image_size=16), NoFilter(2))

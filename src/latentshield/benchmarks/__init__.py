@@ -4,6 +4,7 @@ from latentshield.benchmarks.base import Benchmark, failed
 from latentshield.benchmarks.registry import (
     as_spec,
     get,
+    gym_id,
     make,
     names,
     register,
@@ -11,5 +12,5 @@ from latentshield.benchmarks.registry import (
     spec_from_dict,
 )
 
-__all__ = ["Benchmark", "as_spec", "failed", "get", "make", "names", "register", "spec",
-           "spec_from_dict"]
+__all__ = ["Benchmark", "as_spec", "failed", "get", "gym_id", "make", "names", "register",
+           "spec", "spec_from_dict"]

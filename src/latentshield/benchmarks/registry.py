@@ -1,5 +1,9 @@
 """Name → benchmark registry: ``make(name, **overrides)``, ``spec(name)``, ``get(name)``.
 
+Every name is also registered with gymnasium (`gym_id`: ``latentshield/DubinsGap-v0``), so
+``gymnasium.make("latentshield/DubinsGap-v0", image_size=32)`` works with gymnasium's wrappers
+once this module is imported.
+
 Each name holds a spec factory, an env class and a `Benchmark` (`benchmarks.base`): the
 operations the pipeline needs on the name's specs. The three Dubins benchmarks share
 `benchmarks.dubins.benchmark.DUBINS`. A benchmark registered with only ``spec_fn`` and
@@ -13,6 +17,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import gymnasium as gym
+import gymnasium.envs.registration as gym_registration
 
 from latentshield.benchmarks.base import Benchmark, missing
 from latentshield.benchmarks.dubins.benchmark import DUBINS
@@ -76,6 +81,28 @@ _FORMATS: dict[str, Benchmark] = {SPEC_FORMAT: DUBINS}
 _TYPES: dict[type, Benchmark] = {DubinsSpec: DUBINS}
 
 
+#: The gymnasium namespace every benchmark is registered under (`gym_id`).
+GYM_NAMESPACE = "latentshield"
+
+
+def gym_id(name: str) -> str:
+    """The gymnasium id of benchmark `name`: ``dubins-gap`` → ``latentshield/DubinsGap-v0``
+    (v0 is a spec's version 1; `gymnasium.make` needs ``import latentshield.benchmarks``
+    first, or the id ``"latentshield.benchmarks:latentshield/DubinsGap-v0"``)."""
+    camel = "".join(part[:1].upper() + part[1:] for part in name.replace("_", "-").split("-"))
+    return f"{GYM_NAMESPACE}/{camel}-v0"
+
+
+def gym_make(name: str, render_mode: str | None = None, **overrides: Any) -> gym.Env:
+    """The gymnasium entry point of every registered benchmark (`make`)."""
+    return make(name, render_mode=render_mode, **overrides)
+
+
+def _register_gym(name: str) -> None:
+    gym_registration.register(id=gym_id(name), kwargs={"name": name},
+                              entry_point="latentshield.benchmarks.registry:gym_make")
+
+
 def names() -> list[str]:
     """The registered benchmark names, sorted."""
     return sorted(_REGISTRY)
@@ -90,6 +117,8 @@ def register(name: str, spec_fn: Callable[[], Any], env_cls: Callable[..., gym.E
     if benchmark is None:
         benchmark = EnvOnlyBenchmark(name, spec_fn, env_cls)
     _REGISTRY[name] = _Entry(spec_fn, env_cls, benchmark)
+    if gym_id(name) not in gym_registration.registry:
+        _register_gym(name)
 
 
 def _entry(name: str) -> _Entry:
@@ -145,3 +174,8 @@ def as_spec(spec_or_dict: Any) -> Any:
 def make(name: str, *, render_mode: str | None = None, **overrides: Any) -> gym.Env:
     """A fresh gymnasium env of benchmark `name`; keyword overrides replace spec fields."""
     return _entry(name).env_cls(spec(name, **overrides), render_mode=render_mode)
+
+
+for _name in _REGISTRY:
+    if gym_id(_name) not in gym_registration.registry:
+        _register_gym(_name)

@@ -6,6 +6,7 @@ or lies outside [-1, 1] raises ``ValueError``, one that is not real numbers (tex
 objects) ``TypeError``; nothing is clipped silently.
 
 ``info`` holds the privileged ``state`` (x, y, θ), ``failure`` (inside the failure set),
+``cost`` (``float(failure)``, the per-step cost of safe-RL libraries such as Safety-Gymnasium),
 ``margin`` (signed distance to the failure set, negative inside), ``goal_reached``,
 ``out_of_bounds`` and ``goal`` (the goal point, or None).
 
@@ -190,6 +191,7 @@ class DubinsEnv(gym.Env):
         return {
             "state": self._state.copy(),
             "failure": bool(m < 0),
+            "cost": float(m < 0),
             "margin": m,
             "goal_reached": goal_reached,
             "out_of_bounds": not bool(dynamics.in_bounds(spec, self._state)),
