@@ -143,6 +143,9 @@ class DemoConfig(Config):
     #: the constraints drawn from dataset frames
     closed_loop_episodes: int = checked(100, POSITIVE_INT)
     closed_loop_constraints: int = checked(10, POSITIVE_INT)
+    #: the run-time margin of that filter, in value units: it keeps the nominal while the
+    #: imagined V ≥ (δ − δ_train) + margin (`filters.admissibility.value_threshold`)
+    closed_loop_margin: float = checked(0.1, real(as_float=True))
     #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
     #: timed calls per cell and network sizes (the paper's by default)
     bench_samples: tuple[int, ...] = checked((10, 30, 50, 3800, 7600), _POSITIVE_INTS)

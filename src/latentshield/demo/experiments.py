@@ -91,7 +91,8 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
                       fixed_constraint=(0.0, 0.0), calibration=cal))
     n = cfg.closed_loop_episodes
     p.run("closed-loop", {"episodes": n, "constraints": cfg.closed_loop_constraints,
-                          "grid": cfg.grid, "max_steps": cfg.max_steps},
+                          "grid": cfg.grid, "max_steps": cfg.max_steps,
+                          "margin": cfg.closed_loop_margin},
           ["value-cond", "calibrate"],
           closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))
