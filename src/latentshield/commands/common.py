@@ -79,7 +79,13 @@ def seed_option(default: int = 0, help: str | None = None):
                         show_default=True, help=help)
 
 
-# ``--seed``, ``--device``, ``--resume`` and ``--tensorboard`` of a training command.
+wandb_option = click.option(
+    "--wandb", "wandb_project", metavar="PROJECT", default=None,
+    help="Also log the scalars and figures to the W&B project PROJECT ([wandb] extra; "
+         "WANDB_MODE=offline for no network). A run continued with --resume continues its "
+         "W&B run (the id in OUT/wandb_run.json).")
+
+# ``--seed``, ``--device``, ``--resume``, ``--tensorboard`` and ``--wandb`` of a training command.
 training_run_options = option_set(
     seed_option(),
     device_option,
@@ -87,7 +93,43 @@ training_run_options = option_set(
                  help="Continue the run in --out from its last checkpoint."),
     click.option("--tensorboard", is_flag=True,
                  help="Also write TensorBoard scalars to OUT/tensorboard ([tb] extra)."),
+    wandb_option,
 )
+
+
+@contextlib.contextmanager
+def wandb_logger(project: str | None, out: Path, command: str, config, *,
+                 resume: bool = False, **inputs: object) -> Iterator[list]:
+    """``[WandbLogger]`` for ``--wandb PROJECT`` (none, and no wandb import, without it): the
+    extra loggers of a training command, finished when the block ends (failed if it raised).
+    The W&B config is the run's config plus the command, the run folder and `inputs`."""
+    if project is None:
+        yield []
+        return
+    from latentshield.logger import WandbLogger
+
+    record = {"command": command, "run_dir": str(out.resolve()),
+              **{k: str(v) if isinstance(v, Path) else v for k, v in inputs.items()},
+              **config.to_dict()}
+    try:
+        logger = WandbLogger(project, out, config=record, resume=resume)
+    except ImportError as err:
+        raise click.ClickException(str(err)) from None
+    except ValueError as err:
+        raise click.BadParameter(str(err), param_hint="--wandb") from None
+    failed = True
+    try:
+        yield [logger]
+        failed = False
+    finally:
+        logger.close(failed=failed)
+
+
+def log_figure(loggers: list, step: int, key: str, path: Path) -> None:
+    """The figure `path` (if written) to the `wandb_logger` loggers."""
+    if path.is_file():
+        for logger in loggers:
+            logger.log_image(step, key, path)
 
 
 # ---------------------------------------------------------------- the terminal

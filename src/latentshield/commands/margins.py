@@ -42,6 +42,7 @@ CALIBRATION = "latentshield.calibration"
               help="Write OUT/margin_slices.png.")
 @common.device_option
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars ([tb] extra).")
+@common.wandb_option
 @click.option("--fail-outside-bounds", is_flag=True,
               help="Relabel failure from the stored states with leaving the arena as failure "
                    "too (the training store's spec with fail_outside_bounds; classifier and "
@@ -50,7 +51,7 @@ CALIBRATION = "latentshield.calibration"
 def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps: int | None,
                          seed: int, eval_data: Path | None, train_data: Path | None,
                          history: int, figure: bool, device: str, tensorboard: bool,
-                         fail_outside_bounds: bool) -> None:
+                         wandb_project: str | None, fail_outside_bounds: bool) -> None:
     """Train a margin function on frozen world-model features; write OUT/metrics.json."""
     from latentshield.data import EpisodeStore
     from latentshield.margins.config import config_for
@@ -71,12 +72,16 @@ def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps:
         if base is None:
             raise click.ClickException(f"{path} records no benchmark spec to relabel with")
         label_spec = base.replace(fail_outside_bounds=True)
-    with common.progress_bar(None, "encode", "episode") as enc, \
-            common.progress_bar(config.steps, f"train-margin {kind}", "step") as bar:
-        metrics = train_margin(wm_run, out, config, data=train_data, eval_data=eval_data,
-                               label_spec=label_spec, device=device, history=history,
-                               figure=figure, tensorboard=tensorboard, progress=bar,
-                               encode_progress=enc)
+    with common.wandb_logger(wandb_project, out, "train-margin", config, kind=kind,
+                             wm=wm_run) as extra:
+        with common.progress_bar(None, "encode", "episode") as enc, \
+                common.progress_bar(config.steps, f"train-margin {kind}", "step") as bar:
+            metrics = train_margin(wm_run, out, config, data=train_data, eval_data=eval_data,
+                                   label_spec=label_spec, device=device, history=history,
+                                   figure=figure, tensorboard=tensorboard, progress=bar,
+                                   encode_progress=enc, extra_loggers=extra)
+        for logger in extra:
+            logger.summary({"eval": metrics})
     keys = ("f1", "confusion", "smoothness_mean", "smoothness_std", "abs_margin_mean",
             "pair_mse")
     common.echo_json({"out": str(out), "kind": kind,

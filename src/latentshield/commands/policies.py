@@ -37,7 +37,8 @@ POLICY_HELP = ("A trained diffusion policy: its run folder, or one of its checkp
 @common.maps_errors(TypeError)
 def train_policy(data: Path, out: Path, preset: str, steps: int | None, batch_size: int | None,
                  lr: float | None, denoiser: str | None, checkpoint_every: int | None,
-                 seed: int, device: str, resume: bool, tensorboard: bool) -> None:
+                 seed: int, device: str, resume: bool, tensorboard: bool,
+                 wandb_project: str | None) -> None:
     """Train the diffusion nominal policy on demonstrations in an episode store."""
     from latentshield.data import EpisodeStore
     from latentshield.policies.diffusion import DiffusionPolicyConfig, train_diffusion_policy
@@ -65,10 +66,12 @@ def train_policy(data: Path, out: Path, preset: str, steps: int | None, batch_si
         if resume:
             resumable = [p for p in checkpoints(out) if (p / "optimizer.safetensors").is_file()]
             done = checkpoint_step(resumable[-1]) if resumable else 0
-        with common.progress_bar(config.steps, "train-policy", "step") as bar:
+        with common.wandb_logger(wandb_project, out, "train-policy", config, resume=resume,
+                                 data=data) as extra, \
+                common.progress_bar(config.steps, "train-policy", "step") as bar:
             bar(done)
             train_diffusion_policy(store, out, config, device=device, progress=bar,
-                                   resume=resume, tensorboard=tensorboard)
+                                   resume=resume, tensorboard=tensorboard, extra_loggers=extra)
     summary = run_summary(out)
     summary.pop("data", None)
     common.echo_json(summary)

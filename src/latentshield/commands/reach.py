@@ -81,6 +81,7 @@ _eval_options = common.option_set(
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint.")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard scalars ([tb] extra).")
+@common.wandb_option
 @click.option("--eval/--no-eval", "do_eval", default=True, show_default=True,
               help="Evaluate against ground truth afterwards (OUT/metrics.json).")
 @_eval_options
@@ -88,8 +89,9 @@ _eval_options = common.option_set(
 def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float,
                         conditioned: bool, constraint: str | None, delta: float | None,
                         bootstrap: str, preset: str, updates: int | None, seed: int,
-                        out: Path, device: str, resume: bool, tensorboard: bool, do_eval: bool,
-                        grid_n: int, headings: int, constraints: int, starts: int) -> None:
+                        out: Path, device: str, resume: bool, tensorboard: bool,
+                        wandb_project: str | None, do_eval: bool, grid_n: int, headings: int,
+                        constraints: int, starts: int) -> None:
     """Learn a safety value (critic + safety actor) by DDPG in the world model's imagination."""
     from latentshield.margins.run import read_margin_config
     from latentshield.reach.config import ValueConfig
@@ -113,13 +115,20 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
         overrides["updates"] = updates
     config = ValueConfig.preset_named(preset, **overrides)
     policy = load_nominal(nominal, device=device, seed=seed)
-    with common.progress_bar(config.updates, "train-value", "update") as update:
-        train_value(wm_run, margin_run, out, config, nominal=policy, nominal_name=nominal,
-                    conditioned=conditioned, fixed_constraint=_position(constraint),
-                    margin_delta=delta, device=device, resume=resume,
-                    tensorboard=tensorboard, progress=update)
+    with common.wandb_logger(wandb_project, out, "train-value", config, resume=resume,
+                             wm=wm_run, margin=margin_run, nominal=nominal) as extra:
+        with common.progress_bar(config.updates, "train-value", "update") as update:
+            train_value(wm_run, margin_run, out, config, nominal=policy, nominal_name=nominal,
+                        conditioned=conditioned, fixed_constraint=_position(constraint),
+                        margin_delta=delta, device=device, resume=resume,
+                        tensorboard=tensorboard, progress=update, extra_loggers=extra)
+        if do_eval:
+            metrics = _evaluate(out, device, grid_n, headings, constraints, starts, seed)
+            common.log_figure(extra, config.updates, "value/slices", out / "value_slices.png")
+            for logger in extra:
+                logger.summary({"eval": {"grid": metrics["grid"],
+                                         "safe_rate": metrics["safe_rate"]}})
     if do_eval:
-        metrics = _evaluate(out, device, grid_n, headings, constraints, starts, seed)
         common.echo_json({"grid": metrics["grid"], "safe_rate": metrics["safe_rate"]})
 
 

@@ -27,12 +27,14 @@ __all__ = ["COMMANDS", "train_wm"]
               help="Evaluate on held-out episodes afterwards (writes OUT/metrics.json).")
 @common.maps_errors()
 def train_wm(data: Path, out: Path, preset: str, steps: int | None, batch_size: int | None,
-             seed: int, device: str, resume: bool, tensorboard: bool, compile_: bool,
-             channels_last: bool | None, amp: bool, do_eval: bool) -> None:
+             seed: int, device: str, resume: bool, tensorboard: bool,
+             wandb_project: str | None, compile_: bool, channels_last: bool | None, amp: bool,
+             do_eval: bool) -> None:
     """Train a world model (RSSM) offline on an episode store.
 
     Under `torchrun --nproc_per_node K latentshield train-wm ...` it trains with
-    DistributedDataParallel; only rank 0 writes.
+    DistributedDataParallel; only rank 0 writes. With --device cuda each rank trains on
+    cuda:LOCAL_RANK.
     """
     import os
 
@@ -59,19 +61,24 @@ def train_wm(data: Path, out: Path, preset: str, steps: int | None, batch_size: 
     with common.usage_errors():
         config = RSSMConfig.preset_named(preset, **overrides)
     rank = int(os.environ.get("RANK", "0"))
-    if rank != 0:
+    if rank != 0:  # only rank 0 writes, TensorBoard and W&B included
         train_world_model(data, out, config, resume=resume, device=device)
         return
     done = 0
     if resume and (ck := latest_checkpoint(out)) is not None:
         done = config.ae_pretrain_steps + int(ck.name.split("_")[1])
-    with common.progress_bar(config.total_steps, "train-wm", "step") as bar:
-        bar(done)
-        train_world_model(data, out, config, resume=resume, device=device, progress=bar,
-                          tensorboard=tensorboard)
-    summary: dict = {"out": str(out), "steps": config.steps}
-    if do_eval:
-        summary["metrics"] = _evaluate_run(out, data, device)
+    with common.wandb_logger(wandb_project, out, "train-wm", config, resume=resume,
+                             data=data) as extra:
+        with common.progress_bar(config.total_steps, "train-wm", "step") as bar:
+            bar(done)
+            train_world_model(data, out, config, resume=resume, device=device, progress=bar,
+                              tensorboard=tensorboard, extra_loggers=extra)
+        summary: dict = {"out": str(out), "steps": config.steps}
+        if do_eval:
+            summary["metrics"] = _evaluate_run(out, data, device)
+            common.log_figure(extra, config.steps, "wm/open_loop", out / "open_loop.png")
+            for logger in extra:
+                logger.summary({"eval": summary["metrics"]})
     common.echo_json(summary)
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -244,6 +244,7 @@ def train_margin(
     tensorboard: bool = False,
     progress: Progress = None,
     encode_progress: Progress = None,
+    extra_loggers: Sequence[ScalarLogger] = (),
 ) -> dict[str, Any]:
     """Train a margin of `config`'s kind on the world-model run `world_model`; write run `out`.
 
@@ -257,6 +258,8 @@ def train_margin(
     ``config.json`` and ``label_spec`` in the metrics (classifier and gp margins only: the
     projector learns positions, not labels). `progress(n)` counts training steps,
     `encode_progress(n)` encoded episodes. With `figure`, writes ``margin_slices.png``.
+    `extra_loggers` (e.g. a `WandbLogger`) also receive the scalars and the figure (as
+    ``margin/slices``); the caller closes them.
 
     Returns the metrics also written to ``out/metrics.json``.
     """
@@ -297,7 +300,7 @@ def train_margin(
     loggers.append(JsonlLogger(out / "log.jsonl"))
     if tensorboard:
         loggers.append(TensorBoardLogger(out / "tensorboard"))
-    logger = MultiLogger(*loggers)
+    logger = MultiLogger(*loggers, borrowed=extra_loggers)
     try:
         margin = fit_margin(config, feats.features, feats.failure, feats.positions,
                             device=device, progress=progress, logger=logger)
@@ -336,7 +339,8 @@ def train_margin(
         metrics["label_spec"] = label_spec.to_dict()
     (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True))
     if figure and discs is not None:
-        write_margin_figure(wm, margin, spec, out / "margin_slices.png", history=history)
+        path = write_margin_figure(wm, margin, spec, out / "margin_slices.png", history=history)
+        MultiLogger(borrowed=extra_loggers).log_image(config.steps, "margin/slices", path)
     return metrics
 
 

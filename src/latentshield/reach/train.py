@@ -143,6 +143,7 @@ def train_value(
     tensorboard: bool = False,
     stop_after: int | None = None,
     progress: Progress = None,
+    extra_loggers: Sequence[ScalarLogger] = (),
 ) -> Path:
     """Learn a safety critic and actor for the world-model run `world_model` and the margin run
     `margin`; write the value run `out` (see `latentshield.reach.run`) and return its path.
@@ -150,6 +151,7 @@ def train_value(
     `margin_delta` is the similarity margin's threshold δ (default: the nominal δ of the
     benchmark's constraint radius, `margins.projector.nominal_delta`). `stop_after` stops after
     that many updates with a checkpoint (for tests of resume). `progress(n)` counts updates.
+    `extra_loggers` (e.g. a `WandbLogger`) also receive the scalars; the caller closes them.
     """
     from latentshield import benchmarks
     from latentshield.data import EpisodeStore
@@ -284,7 +286,7 @@ def train_value(
     loggers: list[ScalarLogger] = [JsonlLogger(out / "log.jsonl")]
     if tensorboard:
         loggers.append(TensorBoardLogger(out / "tensorboard"))
-    logger = MultiLogger(*loggers)
+    logger = MultiLogger(*loggers, borrowed=extra_loggers)
     t0 = time.perf_counter() - start_seconds
     imagined = 0
     imag_seconds = 0.0

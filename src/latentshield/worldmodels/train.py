@@ -15,8 +15,9 @@ killed during pre-training has no checkpoint and pre-trains again, identically).
 Resume restarts from the newest checkpoint with the model, optimizer, torch RNG and sampler RNG
 restored, so a killed-and-resumed run reaches exactly the parameters of an uninterrupted one.
 
-Distributed: under ``torchrun`` (``WORLD_SIZE`` > 1) each rank builds the same model, wraps it
-in DistributedDataParallel (gloo on CPU, nccl on CUDA), samples its own shard of the training
+Distributed: under ``torchrun`` (``WORLD_SIZE`` > 1) each rank builds the same model on its own
+device (``cuda`` becomes ``cuda:LOCAL_RANK``, `worldmodels.distributed`), wraps it in
+DistributedDataParallel (gloo on CPU, nccl on CUDA), samples its own shard of the training
 episodes with its own seed, and only rank 0 writes checkpoints, logs and weights. The batch
 size in the config is per rank.
 """
@@ -24,9 +25,8 @@ size in the config is per rank.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,7 @@ from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.data.compat import DataMismatchError, check_store_matches
 from latentshield.data.split import DataSplit
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
+from latentshield.worldmodels import distributed
 from latentshield.worldmodels.registry import (
     build_world_model,
     latest_checkpoint,
@@ -71,20 +72,6 @@ def to_batch(arrays: dict[str, np.ndarray], device: torch.device,
     return out
 
 
-def _dist_info() -> tuple[int, int]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    return rank, world
-
-
-def _init_distributed(device: torch.device) -> tuple[int, int]:
-    rank, world = _dist_info()
-    if world > 1 and not torch.distributed.is_initialized():
-        backend = "nccl" if device.type == "cuda" else "gloo"
-        torch.distributed.init_process_group(backend=backend)
-    return rank, world
-
-
 def train_world_model(
     data: str | Path,
     out: str | Path,
@@ -97,16 +84,21 @@ def train_world_model(
     tensorboard: bool = False,
     stop_after: int | None = None,
     batches: Iterator[dict[str, np.ndarray]] | None = None,
+    extra_loggers: Sequence[ScalarLogger] = (),
 ) -> Path:
     """Train a world model on the store at `data`; write the run to `out`; return `out`.
 
     `resume` continues the run in `out` from its newest checkpoint (its config must equal
     `config`). `stop_after` stops (with a checkpoint) after that many total steps — as if killed
     right after a checkpoint; used by tests and for staged training. `batches` replaces the
-    window sampler (an iterator of numpy windows, for tests and custom data).
+    window sampler (an iterator of numpy windows, for tests and custom data). `extra_loggers`
+    (e.g. a `WandbLogger`) also receive the scalars, on rank 0 only; the caller closes them.
     """
-    data, out, device = Path(data), Path(out), torch.device(device)
-    rank, world = _init_distributed(device)
+    ranks = distributed.Ranks.from_env()
+    data, out = Path(data), Path(out)
+    device = distributed.rank_device(device, ranks)
+    distributed.init(device, ranks)
+    rank, world = ranks.rank, ranks.world
     store = EpisodeStore.open(data)
     check_store_matches(store, config)
     split = DataSplit.of(len(store), config.holdout_fraction)
@@ -159,14 +151,14 @@ def train_world_model(
         loggers.append(jl)
         if tensorboard:
             loggers.append(TensorBoardLogger(out / "tensorboard"))
-    logger = MultiLogger(*loggers)
+    logger = MultiLogger(*loggers, borrowed=extra_loggers if writer else ())
 
     if ckpt is None and config.ae_pretrain_steps > 0:
         _pretrain(model, store, split, config, out, writer, progress)
 
     net = model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model)
+        net = distributed.wrap(model, device)
     use_amp = config.amp
     last = config.steps if stop_after is None else min(config.steps, stop_after)
     model.train()

@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -98,6 +98,7 @@ def train_diffusion_policy(
     resume: bool = False,
     stop_after: int | None = None,
     tensorboard: bool = False,
+    extra_loggers: Sequence[ScalarLogger] = (),
 ) -> Path:
     """Train on the demonstrations in `store` (a store or its path); write the run to `out`.
 
@@ -105,7 +106,8 @@ def train_diffusion_policy(
     config, so a resumed run may use another). `resume` continues the run in `out` (its config
     must equal `config`); otherwise `out` must not hold a run yet. `stop_after` stops (with a
     checkpoint) after that many total updates, as if killed right after it. `progress(n)` is
-    called with the number of updates just done. Returns `out`.
+    called with the number of updates just done. `extra_loggers` (e.g. a `WandbLogger`) also
+    receive the scalars; the caller closes them. Returns `out`.
     """
     if not isinstance(config, DiffusionPolicyConfig):
         raise TypeError(f"config must be a DiffusionPolicyConfig, got {type(config).__name__}")
@@ -152,7 +154,7 @@ def train_diffusion_policy(
     loggers: list[ScalarLogger] = [jl]
     if tensorboard:
         loggers.append(TensorBoardLogger(out / "tensorboard"))
-    logger = MultiLogger(*loggers)
+    logger = MultiLogger(*loggers, borrowed=extra_loggers)
 
     last = config.steps if stop_after is None else min(config.steps, int(stop_after))
     sums: dict[str, float] = {}
