@@ -93,7 +93,9 @@ def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
 @click.option("--value", "value_path", type=click.Path(path_type=Path), required=True,
               help="Value run folder (train-value): world model, margin, critic, actor.")
 @click.option("--policy", default="mppi", show_default=True,
-              help="Nominal policy: mppi, random, or a trained diffusion policy's run folder.")
+              help="Nominal policy: mppi, random, a trained diffusion policy's run folder, or "
+                   "lerobot:MODULE:FACTORY (a LeRobot-style policy, or a LeRobotNominal, "
+                   "returned by FACTORY() from a module on sys.path or a .py file).")
 @click.option("--filters", "filter_list", default="none,lr,cbf", show_default=True,
               help="Comma-separated rows: none, lr (least-restrictive), cbf (model-free sampled "
                    "CBF, one row per alpha), cbf_mb (model-based sampled CBF, per alpha).")

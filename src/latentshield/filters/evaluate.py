@@ -182,10 +182,15 @@ def standard_filters(value_run: Any, names: Sequence[str], *,
 def nominal_policy(name: str, spec: Any, action_space: Any, *,
                    device: str | torch.device = "cpu") -> Any:
     """The nominal policy called `name`: ``mppi`` (the benchmark's demonstrator, planning on
-    `spec`'s dynamics), ``random``, or a trained diffusion policy's run / checkpoint folder
-    (optionally ``diffusion:RUN``)."""
+    `spec`'s dynamics), ``random``, ``lerobot:MODULE:FACTORY`` (a LeRobot-style policy from a
+    user factory, `latentshield.policies.lerobot.lerobot_nominal`, on `device`), or a trained
+    diffusion policy's run / checkpoint folder (optionally ``diffusion:RUN``)."""
     from latentshield.data.policies import make_policy, policy_names
 
+    if name.startswith("lerobot:"):
+        from latentshield.policies.lerobot import lerobot_nominal
+
+        return lerobot_nominal(name, device=device)
     if name == "mppi":
         return benchmarks.get(spec).demonstrator(spec, action_space=action_space)
     if name in policy_names():
