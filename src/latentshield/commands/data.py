@@ -1,9 +1,12 @@
-"""CLI commands of the data stage: ``render``, ``collect``, ``merge-data`` and ``check-store``.
+"""CLI commands of the data stage: ``render``, ``collect``, ``merge-data``, ``check-store``,
+``import-lerobot`` and ``export-lerobot``.
 
 * ``render``: one frame of a benchmark at a given state, as a PNG.
 * ``collect``: episodes of a benchmark into an episode store (`latentshield.data.collect`).
 * ``merge-data``: episode stores of one benchmark into one (`latentshield.data.merge_stores`).
 * ``check-store``: every chunk of a store read and checked; exit 1 when any is damaged.
+* ``import-lerobot`` / ``export-lerobot``: a LeRobot v3.0 dataset into a store and back
+  (`latentshield.data.lerobot`, the ``[lerobot]`` extra).
 """
 
 from __future__ import annotations
@@ -14,7 +17,8 @@ import click
 
 from latentshield.commands import common
 
-__all__ = ["COMMANDS", "check_store", "collect", "merge_data", "render"]
+__all__ = ["COMMANDS", "check_store", "collect", "export_lerobot", "import_lerobot",
+           "merge_data", "render"]
 
 STORE_OUT_HELP = "Store directory to create."
 
@@ -151,4 +155,85 @@ def check_store(store: Path) -> None:
         raise SystemExit(1)
 
 
-COMMANDS = (render, collect, merge_data, check_store)
+@click.command("import-lerobot")
+@click.argument("source", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--image-key", required=True,
+              help="Image or video feature to store as the image, e.g. observation.images.top.")
+@click.option("--failure-key", default=None,
+              help="Bool/int column labelling failure frames (non-zero: failure).")
+@click.option("--failure-fn", default=None,
+              help="MODULE:FN called per episode with its columns {feature: (T, ...) array}, "
+                   "returning (T,) failure bools (instead of --failure-key).")
+@click.option("--proprio-key", default=None,
+              help="Feature stored as proprio (default: observation.state if present, else "
+                   "one zero column).")
+@click.option("--state-key", default=None,
+              help="Feature stored as the privileged state (default: "
+                   "observation.environment_state if present, else the proprio).")
+@click.option("--image-size", type=click.IntRange(min=8), default=None,
+              help="Centre-crop frames to a square and resize to this side (default: frames "
+                   "must be square and keep their size).")
+@click.option("--normalize-actions", is_flag=True,
+              help="Map each action dimension's [min, max] onto [-1, 1] (export undoes it); "
+                   "without it, actions outside [-1, 1] are refused.")
+@click.option("--out", type=common.OUT_DIR, required=True, help=STORE_OUT_HELP)
+@common.overwrite_option
+@common.maps_errors(ImportError)
+def import_lerobot(source: Path, image_key: str, failure_key: str | None,
+                   failure_fn: str | None, proprio_key: str | None, state_key: str | None,
+                   image_size: int | None, normalize_actions: bool, out: Path,
+                   overwrite: bool) -> None:
+    """Import a LeRobot v3.0 dataset (SOURCE folder) into an episode store.
+
+    LeRobot's row t holds (o_t, a_t); the store's holds o_t with a_(t-1), so each episode's
+    last action is dropped.
+    """
+    from latentshield.data.lerobot import import_lerobot as run_import
+    from latentshield.data.lerobot import read_info
+    from latentshield.outputs import STORE
+
+    if (failure_key is None) == (failure_fn is None):
+        raise click.UsageError("give exactly one of --failure-key and --failure-fn")
+    common.check_out(out, STORE)
+    total = read_info(source).get("total_episodes")
+    with common.progress_bar(total, "import-lerobot", "episode") as update:
+        summary = run_import(source, out, image_key=image_key, failure_key=failure_key,
+                             failure_fn=failure_fn, proprio_key=proprio_key,
+                             state_key=state_key, image_size=image_size,
+                             normalize_actions=normalize_actions, overwrite=overwrite,
+                             progress=update)
+    common.echo_json(summary)
+
+
+@click.command("export-lerobot")
+@click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=common.OUT_DIR, required=True,
+              help="Dataset folder to create (new or empty).")
+@click.option("--fps", type=click.IntRange(min=1), default=None,
+              help="Frames per second (default: the imported dataset's, else 1/dt of the "
+                   "store's benchmark, else 10).")
+@click.option("--task", default=None, help="Task string of every episode (default: the "
+                                           "benchmark's name).")
+@click.option("--robot-type", default=None, help="info.json robot_type.")
+@click.option("--image-key", default="observation.image", show_default=True,
+              help="Feature name of the images (stored as lossless PNG).")
+@common.maps_errors(ImportError)
+def export_lerobot(store: Path, out: Path, fps: int | None, task: str | None,
+                   robot_type: str | None, image_key: str) -> None:
+    """Export an episode store as a LeRobot v3.0 dataset (PNG image features).
+
+    LeRobot's action[t] is the store's action[t+1]; each episode's last action, which the
+    store does not hold, repeats the one before it.
+    """
+    from latentshield.data import EpisodeStore
+    from latentshield.data.lerobot import export_lerobot as run_export
+
+    with EpisodeStore.open(store) as s:
+        total = len(s)
+    with common.progress_bar(total, "export-lerobot", "episode") as update:
+        summary = run_export(store, out, fps=fps, task=task, robot_type=robot_type,
+                             image_key=image_key, progress=update)
+    common.echo_json(summary)
+
+
+COMMANDS = (render, collect, merge_data, check_store, import_lerobot, export_lerobot)
