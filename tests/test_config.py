@@ -239,13 +239,24 @@ def _dicts(monkeypatch):
     out["DDPGConfig.default"] = dataclasses.asdict(DDPGConfig())
     for name in PRESETS:
         out[f"DDPGConfig.value.{name}"] = dataclasses.asdict(ValueConfig.preset_named(name).ddpg())
-        out[f"DemoConfig.{name}"] = DemoConfig.preset_named(name).to_dict()
+        out[f"DemoConfig.{name}"] = _before(DemoConfig.preset_named(name).to_dict())
         for stage, cfg in _demo_stage_configs(name, monkeypatch).items():
             out[f"demo.{name}.{stage}"] = cfg.to_dict()
-    out["DemoConfig.paper.cpu"] = DemoConfig.paper(device="cpu").to_dict()
-    out["DemoConfig.paper.reproduce"] = DemoConfig.preset_named("paper", device="cpu", seed=3,
-                                                                workers=2).to_dict()
+    out["DemoConfig.paper.cpu"] = _before(DemoConfig.paper(device="cpu").to_dict())
+    out["DemoConfig.paper.reproduce"] = _before(DemoConfig.preset_named(
+        "paper", device="cpu", seed=3, workers=2).to_dict())
     return out
+
+
+#: DemoConfig fields added after the golden dump (each changes only its own stage's key)
+_ADDED_LATER = ("closed_loop_margin",)
+
+
+def _before(d: dict) -> dict:
+    """`d` without the fields added after the golden dump (they must be present)."""
+    for name in _ADDED_LATER:
+        d.pop(name)
+    return d
 
 
 # sha256 (first 16 hex digits) of repr(dict) — keys in order, values with their types — as the
