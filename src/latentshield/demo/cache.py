@@ -32,13 +32,9 @@ def cached_stage(folder: Path, key: dict[str, Any], run: Callable[[Path], dict[s
     """
     record_path = folder / STAGE_FILE
     digest = key_digest(key)
-    if record_path.is_file():
-        try:
-            record = json.loads(record_path.read_text())
-        except json.JSONDecodeError:
-            record = {}
-        if record.get("digest") == digest:
-            return record["metrics"], True
+    found = finished_metrics(folder, digest)
+    if found is not None:
+        return found, True
     folder.mkdir(parents=True, exist_ok=True)
     record_path.unlink(missing_ok=True)
     attempt_path = folder / ATTEMPT_FILE
@@ -54,6 +50,14 @@ def cached_stage(folder: Path, key: dict[str, Any], run: Callable[[Path], dict[s
     tmp.replace(record_path)
     attempt_path.unlink(missing_ok=True)
     return metrics, False
+
+
+def finished_metrics(folder: Path, digest: str) -> dict[str, Any] | None:
+    """The metrics of the finished stage in `folder` if its record has key digest `digest`."""
+    record = read_json(folder / STAGE_FILE)
+    if isinstance(record, dict) and record.get("digest") == digest:
+        return record["metrics"]
+    return None
 
 
 def resume_attempt(folder: Path) -> bool:

@@ -127,7 +127,8 @@ def run_latent_cbf(p: Pipeline, spec, env: str) -> None:
     value_cfg = value_config(cfg)
     evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_gt_grid",
                                           "eval_starts")}
-    for kind, tag in (("classifier", "nogp"), ("gp", "gp")):
+    # GP first: the second lane's value seeds wait for its margin
+    for kind, tag in (("gp", "gp"), ("classifier", "nogp")):
         margin_cfg = margin_config(cfg, kind)
         p.run(f"margin-{kind}", {"config": margin_cfg.to_dict()}, ["wm", "nominal"],
               margin_stage(cfg, kind, wm_run, p.tick(f"margin-{kind}", margin_cfg.steps),
@@ -198,6 +199,22 @@ def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "") -> None
                         p.folder("demos") / "store",
                         p.tick(f"filters{variant}", (n_latent + n_oracle) *
                                cfg.filter_episodes), variant))
+
+
+#: each experiment's lanes: a lane name → whether it owns a stage; the first lane owns what the
+#: others do not. With `run_demo(jobs > 1)` each lane runs in its own process (after the first
+#: lanes of every experiment), waiting for the upstream stages of the lanes before it.
+LANES: dict[str, tuple[str, ...]] = {"latent-cbf": ("main", "seeds-ws"), "anysafe": ("main",)}
+
+
+def lane_owns(exp: str, lane: str, stage: str) -> bool:
+    """Whether `lane` of experiment `exp` computes `stage`. latent-cbf's second lane
+    (``seeds-ws``) takes the GP value's further seeds and the workspace variant, which need only
+    the world model, the nominal data, the policy and the GP margin of the first."""
+    if exp == "latent-cbf":
+        second = stage.startswith("value-gp-s") or stage.endswith("-ws")
+        return second if lane == "seeds-ws" else not second
+    return lane == "main"
 
 
 def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:

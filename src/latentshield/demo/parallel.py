@@ -1,5 +1,5 @@
-"""The process pool: experiments side by side, each in a spawned process sharing the torch
-threads, reporting progress and results to the parent."""
+"""The process pool: experiments side by side, each lane of an experiment (`experiments.LANES`)
+in a spawned process sharing the torch threads, reporting progress and results to the parent."""
 
 from __future__ import annotations
 
@@ -8,17 +8,24 @@ from pathlib import Path
 from typing import Any
 
 from latentshield.demo.config import DemoConfig
-from latentshield.demo.experiments import run_experiment
+from latentshield.demo.experiments import LANES, lane_owns, run_experiment
 from latentshield.demo.pipeline import Pipeline, Progress
 
 #: stages a concurrent experiment process leaves to the parent (timings need the whole machine)
 _ALONE_STAGES = ("bench",)
 
 
+def lanes(experiments: tuple[str, ...]) -> list[tuple[str, str]]:
+    """The (experiment, lane) processes in the order they start: every experiment's first lane,
+    then the further lanes (they wait for the first lanes' stages)."""
+    first = [(e, LANES[e][0]) for e in experiments]
+    return first + [(e, lane) for e in experiments for lane in LANES[e][1:]]
+
+
 def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
                      progress: Progress, jobs: int) -> dict[tuple[str, str], tuple[float, bool]]:
-    """Run each experiment's stages (but `_ALONE_STAGES`) in a spawned process, `jobs` at a
-    time; forward their progress; return {(experiment, stage): (seconds, cached)}."""
+    """Run each experiment lane's stages (but `_ALONE_STAGES`) in a spawned process, `jobs` at
+    a time; forward their progress; return {(experiment, stage): (seconds, cached)}."""
     import multiprocessing as mp
     import os
     import queue as queue_mod
@@ -29,7 +36,7 @@ def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
     ctx = mp.get_context("spawn")
     messages = ctx.Queue()
     active = ctx.Value("i", 0)  # experiment processes running: each takes threads // active
-    waiting = list(experiments)
+    waiting = [f"{e}:{lane}" for e, lane in lanes(experiments)]
     running: dict[str, Any] = {}
     found: dict[tuple[str, str], tuple[float, bool]] = {}
     failures: dict[str, str] = {}
@@ -43,7 +50,8 @@ def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
         while waiting or running:
             while waiting and len(running) < jobs:
                 exp = waiting.pop(0)
-                proc = ctx.Process(target=_experiment_process, name=f"latentshield-{exp}",
+                proc = ctx.Process(target=_experiment_process,
+                                   name=f"latentshield-{exp.replace(':', '-')}",
                                    args=(str(work), exp, cfg.to_dict(), threads, active,
                                          messages, os.getpid()))
                 with active.get_lock():
@@ -94,12 +102,12 @@ def _exit_with_parent(parent: int, period: float = 2.0) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _experiment_process(work: str, exp: str, cfg_dict: dict[str, Any], threads: int,
+def _experiment_process(work: str, unit: str, cfg_dict: dict[str, Any], threads: int,
                         active: Any, messages: Any, parent: int) -> None:
-    """Body of one `run_concurrently` process: the experiment's stages, reported on `messages`
-    as ("progress", exp, label, done, total), then ("done", exp, rows) or ("error", exp, text).
-    Before each stage it takes ``threads // active`` torch threads (`active`: the experiment
-    processes running), so the last one left gets the whole machine."""
+    """Body of one `run_concurrently` process: the stages of lane `unit` ("experiment:lane"),
+    reported on `messages` as ("progress", unit, label, done, total), then ("done", unit, rows)
+    or ("error", unit, text). Before each stage it takes ``threads // active`` torch threads
+    (`active`: the lane processes running), so the last one left gets the whole machine."""
     import os
     import traceback
 
@@ -120,10 +128,12 @@ def _experiment_process(work: str, exp: str, cfg_dict: dict[str, Any], threads: 
         rows: list[tuple[str, str, float, bool]] = []
 
         def progress(label: str, done: int, total: int) -> None:
-            messages.put(("progress", exp, label, done, total))
+            messages.put(("progress", unit, label, done, total))
 
+        exp, lane = unit.split(":")
         run_experiment(Pipeline(Path(work), exp, cfg, rows, progress,
-                                skip_stages=_ALONE_STAGES, before_stage=before_stage))
-        messages.put(("done", exp, rows))
+                                skip_stages=_ALONE_STAGES, before_stage=before_stage,
+                                owns=lambda stage: lane_owns(exp, lane, stage)))
+        messages.put(("done", unit, rows))
     except BaseException:  # noqa: BLE001 — reported to the parent, which raises
-        messages.put(("error", exp, traceback.format_exc()))
+        messages.put(("error", unit, traceback.format_exc()))

@@ -1,4 +1,9 @@
-"""One experiment's stage chain: each stage's key includes its upstream stages' keys."""
+"""One experiment's stage chain: each stage's key includes its upstream stages' keys.
+
+A chain may be split into lanes run by separate processes (`demo.parallel`): a `Pipeline` with
+``owns`` computes only the stages it owns; before one of them runs it waits until the stage
+folders of its upstream stages that another lane owns hold their finished records.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from latentshield import __version__
-from latentshield.demo.cache import cached_stage, key_digest
+from latentshield.demo.cache import cached_stage, finished_metrics, key_digest
 from latentshield.demo.config import DemoConfig
 from latentshield.serialize import jsonable as _jsonable
 
@@ -30,10 +35,14 @@ class Pipeline:
 
     def __init__(self, work: Path, exp: str, cfg: DemoConfig, rows: list, progress: Progress,
                  skip_stages: Sequence[str] = (),
-                 before_stage: Callable[[], None] | None = None) -> None:
+                 before_stage: Callable[[], None] | None = None,
+                 owns: Callable[[str], bool] | None = None,
+                 wait: Callable[[Path, str], dict[str, Any]] | None = None) -> None:
         self.work, self.exp, self.cfg, self.rows, self.progress = work, exp, cfg, rows, progress
         self.skip_stages = tuple(skip_stages)
         self.before_stage = before_stage
+        self.owns = owns
+        self.wait = wait if wait is not None else wait_for_stage
         self.keys: dict[str, str] = {}
         self.metrics: dict[str, Any] = {}
 
@@ -51,6 +60,13 @@ class Pipeline:
         if stage in self.skip_stages:  # left to another process; nothing downstream needs it
             self.metrics[stage] = {}
             return {}
+        if self.owns is not None:
+            if not self.owns(stage):  # another lane's: waited for when a stage here needs it
+                self.metrics[stage] = {}
+                return {}
+            for u in upstream:
+                if not self.owns(u) and not self.metrics.get(u):
+                    self.metrics[u] = self.wait(self.folder(u), self.keys[u])
         if self.before_stage is not None:
             self.before_stage()
         m, skipped = cached_stage(self.folder(stage), key, fn)
@@ -60,3 +76,13 @@ class Pipeline:
 
     def skip(self, stage: str, reason: str) -> None:
         self.metrics[stage] = {"skipped": reason}
+
+
+def wait_for_stage(folder: Path, digest: str, poll: float = 2.0) -> dict[str, Any]:
+    """Block until `folder` holds the finished record of the stage with key `digest` (computed
+    by another lane's process); → its metrics. The parent ends every lane when one fails."""
+    import time
+
+    while (metrics := finished_metrics(folder, digest)) is None:
+        time.sleep(poll)
+    return metrics

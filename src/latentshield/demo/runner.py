@@ -12,7 +12,7 @@ from latentshield.demo.cache import read_json
 from latentshield.demo.config import EXPERIMENTS, DemoConfig
 from latentshield.demo.experiments import run_experiment
 from latentshield.demo.figures import bench_figure, experiment_figures
-from latentshield.demo.parallel import run_concurrently
+from latentshield.demo.parallel import lanes, run_concurrently
 from latentshield.demo.pipeline import Pipeline, Progress
 from latentshield.demo.report import markdown
 from latentshield.demo.stages.filters import BENCH_FILE
@@ -29,8 +29,11 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     `progress(label, done, total)` is called as stages advance (episodes, training steps).
     `bench`: a filter-latency JSON (``latentshield bench-filter`` / ``benchmarks/
     filter_speed.py``) to report instead of the latent-cbf bench stage's (e.g. one measured on a
-    GPU). `jobs` > 1 runs up to that many experiments at the same time, each in its own
-    (spawned) process; before each stage a process takes an equal share of
+    GPU). `jobs` > 1 runs up to that many experiment lanes at the same time, each in its own
+    (spawned) process (`parallel.lanes`: the experiments' first lanes, then latent-cbf's second
+    lane, which computes the further GP value seeds and the workspace variant once the first
+    lane's world model and GP margin are there); before each stage a process takes an equal
+    share of
     ``torch.get_num_threads()`` among the processes still running (on 2 CPU cores two 1-thread
     processes get about 1.3 times the work done of one 2-thread process). The filter-latency
     stage then runs afterwards, alone, with every thread. Returns the report's metrics dict
@@ -46,9 +49,9 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     start = time.perf_counter()
     report: dict[str, Any] = {"preset": cfg.preset, "config": cfg.to_dict(),
                               "version": __version__, "seed": cfg.seed, "device": cfg.device,
-                              "jobs": min(jobs, len(experiments))}
+                              "jobs": min(jobs, len(lanes(experiments)))}
     concurrent: dict[tuple[str, str], tuple[float, bool]] = {}
-    if jobs > 1 and len(experiments) > 1:
+    if jobs > 1 and len(lanes(experiments)) > 1:
         concurrent = run_concurrently(work, cfg, experiments, progress, jobs)
     rows: list[tuple[str, str, float, bool]] = []
     for exp in experiments:
