@@ -31,13 +31,6 @@ from latentshield.policies.diffusion import (
     train_diffusion_policy,
 )
 from latentshield.policies.diffusion.data import WindowBatcher, window_rows
-from latentshield.policies.diffusion.schedule import (
-    alphas_cumprod,
-    betas,
-    ddim_step,
-    ddim_timesteps,
-    q_sample,
-)
 from latentshield.policies.diffusion.train import learning_rate
 
 SIZE = 16
@@ -145,55 +138,8 @@ def test_random_shift_moves_both_frames_together(tmp_path):
 
 
 # ---------------------------------------------------------------------- schedule
-def test_noise_schedules_by_hand():
-    for name in ("squaredcos", "linear"):
-        abar = alphas_cumprod(betas(name, 100))
-        assert abar.shape == (100,)
-        assert torch.all(abar[1:] < abar[:-1]) and 0 < abar[-1] and abar[0] < 1
-    # cosine: ᾱ_0 = f(1)/f(0), f(t) = cos²((t/T + s)/(1 + s) · π/2), s = 0.008, T = 100
-    f = [math.cos((t / 100 + 0.008) / 1.008 * math.pi / 2) ** 2 for t in (0, 1, 2)]
-    abar = alphas_cumprod(betas("squaredcos", 100))
-    assert abar[0].item() == pytest.approx(f[1] / f[0], rel=1e-12)
-    assert abar[1].item() == pytest.approx(f[2] / f[0], rel=1e-12)
-    assert abar[0].item() == pytest.approx(0.999369, abs=1e-6)  # cos²(.02805)/cos²(.01247)
-    # linear with T = 100: β from 1e-3 to 0.2 (Ho et al.'s range scaled by 1000/T)
-    b = betas("linear", 100)
-    assert b[0].item() == pytest.approx(1e-3) and b[-1].item() == pytest.approx(0.2)
-    assert alphas_cumprod(b)[1].item() == pytest.approx((1 - 1e-3) * (1 - b[1].item()))
-    with pytest.raises(ValueError, match="unknown beta schedule"):
-        betas("quadratic", 10)
-
-
-def test_forward_process_and_ddim_is_ddpm_at_eta_one():
-    abar = alphas_cumprod(betas("squaredcos", 100))
-    x0, eps = torch.randn(3, H, 1, dtype=torch.float64), torch.randn(3, H, 1, dtype=torch.float64)
-    t = torch.tensor([0, 50, 99])
-    xt = q_sample(x0, t, eps, abar)
-    a = abar[t].reshape(-1, 1, 1)
-    torch.testing.assert_close(xt, a.sqrt() * x0 + (1 - a).sqrt() * eps)
-    # η = 1, t → t − 1 with the true ε: DDPM posterior mean and variance β̃_t
-    k = 40
-    at, ap = abar[k].item(), abar[k - 1].item()
-    beta = 1 - at / ap
-    x = math.sqrt(at) * x0[1] + math.sqrt(1 - at) * eps[1]  # x_k
-    mean = (math.sqrt(ap) * beta / (1 - at)) * x0[1] + (math.sqrt(1 - beta) * (1 - ap)
-                                                       / (1 - at)) * x
-    zero = torch.zeros_like(x)
-    torch.testing.assert_close(ddim_step(x, eps[1], at, ap, 1.0, zero), mean)
-    var = (1 - ap) / (1 - at) * beta
-    one = torch.ones_like(x)
-    torch.testing.assert_close(ddim_step(x, eps[1], at, ap, 1.0, one) - mean,
-                               torch.full_like(x, math.sqrt(var)))
-    # η = 0 to the clean level recovers x_0 from the true ε
-    torch.testing.assert_close(ddim_step(x, eps[1], at, 1.0, 0.0, None), x0[1])
-    assert ddim_timesteps(100, 10) == [99, 89, 79, 69, 59, 49, 39, 29, 19, 9]
-    assert ddim_timesteps(100, 10, "leading") == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
-    assert ddim_timesteps(5, 5) == ddim_timesteps(5, 5, "leading") == [4, 3, 2, 1, 0]
-    # clipping x̂_0: a step to the clean level returns the clipped estimate
-    big = torch.full((H, 1), 3.0, dtype=torch.float64)
-    x = math.sqrt(at) * big + math.sqrt(1 - at) * eps[1]
-    torch.testing.assert_close(ddim_step(x, eps[1], at, 1.0, 0.0, None, clip=1.0),
-                               torch.ones_like(x))
+# The noise schedule, forward process, samplers and EMA against the former hand-written math:
+# tests/test_diffusion_schedulers.py.
 
 
 def test_learning_rate_warmup_then_cosine():
@@ -242,6 +188,8 @@ def test_training_writes_a_self_describing_run(run):
     ckpt = load_file(str(run / "checkpoints/step_00000006/model.safetensors"))
     for k, v in final.items():
         torch.testing.assert_close(v, ckpt["ema." + k], rtol=0, atol=0)
+    saved = json.loads((run / "checkpoints/step_00000006/state.json").read_text())
+    assert saved["extra"]["ema"]["optimization_step"] == 6  # EMAModel's update count
 
 
 def test_resume_reaches_the_uninterrupted_weights(demos, run, tmp_path):

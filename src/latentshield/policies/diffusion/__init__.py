@@ -2,7 +2,7 @@
 action chunks conditioned on the last two images and headings.
 
     config.py    `DiffusionPolicyConfig` with presets tiny / quick / paper
-    schedule.py  noise schedules, forward process and the DDIM / DDPM update (pure functions)
+    schedule.py  diffusers' DDPMScheduler / DDIMScheduler built from the config; the sampling loop
     model.py     observation encoder, FiLM 1-D U-Net (or MLP) denoiser, loss and sampling
     data.py      (o_{t−1}, o_t) → (a_t … a_{t+15}) windows from an episode store
     train.py     `train_diffusion_policy` → a run folder with periodic checkpoints

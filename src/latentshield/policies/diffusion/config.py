@@ -11,11 +11,13 @@ Horizons (in env steps): the policy sees the last ``obs_horizon`` observations
 itself it executes the first ``n_action_steps`` of them before sampling a new chunk (receding
 horizon, Chi et al. 2024). Filters receive the whole chunk (H, A) instead.
 
-Diffusion: ``train_timesteps`` noise levels with a ``beta_schedule`` ("squaredcos": Nichol &
-Dhariwal's cosine schedule, Chi et al.'s choice; "linear": Ho et al.'s β from 1e-4 to 0.02,
-rescaled to the number of steps). Sampling is DDIM over ``inference_steps`` evenly spaced noise
-levels (``timestep_spacing``) with stochasticity ``ddim_eta`` (0: deterministic given the
-initial noise; 1 with ``inference_steps == train_timesteps``: exactly ancestral DDPM sampling).
+Diffusion (diffusers' schedulers, `latentshield.policies.diffusion.schedule`):
+``train_timesteps`` noise levels with a ``beta_schedule`` ("squaredcos": Nichol & Dhariwal's
+cosine schedule, Chi et al.'s choice; "linear": Ho et al.'s β from 1e-4 to 0.02, rescaled to the
+number of steps). Sampling is DDIM over ``inference_steps`` evenly spaced noise levels
+(``timestep_spacing``; inference_steps must divide train_timesteps) with stochasticity
+``ddim_eta`` in [0, 1] (0: deterministic given the initial noise; 1 with ``inference_steps ==
+train_timesteps``: ancestral DDPM sampling, diffusers' `DDPMScheduler`).
 With ``clip_sample`` (Chi et al.'s setting) every step clips its estimate of the clean chunk x̂_0
 to [−1, 1], the range of the library's actions: without it, the first step from pure noise at
 ᾱ_{T−1} ≈ 2e-7 (cosine schedule) amplifies the network's error by 1/√ᾱ and 10-step DDIM
@@ -46,6 +48,7 @@ SPACINGS = ("trailing", "leading")
 _POSITIVE_FLOAT = real(0.0, low_open=True, as_float=True)
 _NON_NEGATIVE_FLOAT = real(0.0, as_float=True)
 _BELOW_ONE = real(0.0, 1.0, high_open=True, as_float=True)
+_UNIT = real(0.0, 1.0, as_float=True)
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,7 @@ class DiffusionPolicyConfig(Config):
     train_timesteps: int = checked(100, POSITIVE_INT)
     beta_schedule: str = checked("squaredcos", one_of(*BETA_SCHEDULES))
     inference_steps: int = checked(10, POSITIVE_INT)
-    ddim_eta: float = checked(0.0, _NON_NEGATIVE_FLOAT)
+    ddim_eta: float = checked(0.0, _UNIT)
     clip_sample: bool = checked(True, FLAG)
     timestep_spacing: str = checked("trailing", one_of(*SPACINGS))
     # optimisation
@@ -118,6 +121,10 @@ class DiffusionPolicyConfig(Config):
         if self.inference_steps > self.train_timesteps:
             raise ValueError(f"DiffusionPolicyConfig.inference_steps ({self.inference_steps}) "
                              f"cannot exceed train_timesteps ({self.train_timesteps})")
+        if self.train_timesteps % self.inference_steps:
+            raise ValueError(f"DiffusionPolicyConfig.inference_steps ({self.inference_steps}) "
+                             f"must divide train_timesteps ({self.train_timesteps}): diffusers' "
+                             "DDIM steps evenly, from t to t − train_timesteps // inference_steps")
         doublings("DiffusionPolicyConfig.image_size", self.image_size, self.cnn_minres,
                   "cnn_minres")
         if not self.random_shift < self.image_size // 2:

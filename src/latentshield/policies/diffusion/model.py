@@ -13,9 +13,10 @@ P proprio dims, S image side.
   the spirit of Chi et al. (2024); each level halves the chunk length.
 * `MLPDenoiser`: the flattened chunk, step embedding and conditioning through an MLP (a lighter
   alternative, ``denoiser="mlp"``).
-* `DiffusionPolicyModel`: ε-prediction loss and DDIM sampling (`latentshield.policies.
-  diffusion.schedule`). Images are scaled to [−0.5, 0.5]; actions are used as they are, since
-  the library's actions are already normalised to [−1, 1] (the identity is the normaliser).
+* `DiffusionPolicyModel`: ε-prediction loss and DDIM / DDPM sampling with diffusers'
+  schedulers (`latentshield.policies.diffusion.schedule`). Images are scaled to [−0.5, 0.5];
+  actions are used as they are, since the library's actions are already normalised to
+  [−1, 1] (the identity is the normaliser).
 """
 
 from __future__ import annotations
@@ -27,13 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
-from latentshield.policies.diffusion.schedule import (
-    alphas_cumprod,
-    betas,
-    ddim_step,
-    ddim_timesteps,
-    q_sample,
-)
+from latentshield.policies.diffusion.schedule import noise_scheduler, sample_loop, sampler
 
 __all__ = ["ConditionalUnet1D", "DiffusionPolicyModel", "MLPDenoiser", "ObservationEncoder",
            "sinusoidal_embedding"]
@@ -191,9 +186,10 @@ class DiffusionPolicyModel(nn.Module):
         self.encoder = ObservationEncoder(config)
         self.denoiser = (ConditionalUnet1D(config) if config.denoiser == "unet"
                          else MLPDenoiser(config))
-        abar = alphas_cumprod(betas(config.beta_schedule, config.train_timesteps))
-        self.register_buffer("abar", abar.float(), persistent=False)
-        self._abar64 = abar  # float64 copy for the sampler's scalar arithmetic
+        # diffusers schedulers (no tensors in the state_dict): the training one, and the
+        # samplers by (steps, η, clip, spacing), built on first use
+        self.noise_scheduler = noise_scheduler(config)
+        self._samplers: dict[tuple, object] = {}
 
     def _check(self, images: torch.Tensor, proprio: torch.Tensor) -> None:
         cfg = self.config
@@ -226,7 +222,7 @@ class DiffusionPolicyModel(nn.Module):
         device = actions.device
         t = torch.randint(0, cfg.train_timesteps, (b,), device=device, generator=generator)
         noise = torch.randn(actions.shape, device=device, generator=generator)
-        x_t = q_sample(actions.float(), t, noise, self.abar)
+        x_t = self.noise_scheduler.add_noise(actions.float(), noise, t)
         eps = self.denoiser(x_t, t, cond)
         loss = F.mse_loss(eps, noise)
         return loss, {"loss": float(loss.detach())}
@@ -236,29 +232,27 @@ class DiffusionPolicyModel(nn.Module):
                generator: torch.Generator | None = None, inference_steps: int | None = None,
                eta: float | None = None, clip_sample: bool | None = None,
                spacing: str | None = None) -> torch.Tensor:
-        """DDIM samples of action chunks → (B, H_a, A) float32.
+        """DDIM (or, with η = 1 over all levels, DDPM) samples of action chunks → (B, H_a, A)
+        float32.
 
         Noise is drawn on the CPU from `generator` (so a seed gives the same chunk on any
-        device). `inference_steps`, `eta`, `clip_sample` (clip each step's x̂_0 to [−1, 1]) and
-        `spacing` default to the config's. The returned chunk itself is not clipped.
+        device): the initial x_{T'}, then one tensor per stochastic step. `inference_steps`,
+        `eta`, `clip_sample` (clip each step's x̂_0 to [−1, 1]) and `spacing` default to the
+        config's. The returned chunk itself is not clipped.
         """
         cfg = self.config
-        steps = cfg.inference_steps if inference_steps is None else int(inference_steps)
-        eta = cfg.ddim_eta if eta is None else float(eta)
-        clip = cfg.clip_sample if clip_sample is None else bool(clip_sample)
-        levels = ddim_timesteps(cfg.train_timesteps, steps,
-                                cfg.timestep_spacing if spacing is None else spacing)
+        key = (cfg.inference_steps if inference_steps is None else int(inference_steps),
+               cfg.ddim_eta if eta is None else float(eta),
+               cfg.clip_sample if clip_sample is None else bool(clip_sample),
+               cfg.timestep_spacing if spacing is None else spacing)
+        scheduler = self._samplers.get(key)
+        if scheduler is None:
+            if len(self._samplers) >= 8:
+                self._samplers.clear()
+            scheduler = self._samplers[key] = sampler(cfg, inference_steps=key[0], eta=key[1],
+                                                      clip_sample=key[2], spacing=key[3])
         cond = self.encode(images, proprio)
-        b = cond.shape[0]
-        shape = (b, cfg.action_horizon, cfg.action_dim)
-        device = cond.device
-        x = torch.randn(shape, generator=generator).to(device)
-        abar = self._abar64.tolist()
-        for i, t in enumerate(levels):
-            prev = abar[levels[i + 1]] if i + 1 < len(levels) else 1.0
-            eps = self.denoiser(x, torch.full((b,), t, device=device, dtype=torch.long), cond)
-            noise = None
-            if eta > 0 and prev < 1:
-                noise = torch.randn(shape, generator=generator).to(device)
-            x = ddim_step(x, eps, abar[t], prev, eta, noise, 1.0 if clip else None)
-        return x
+        shape = (cond.shape[0], cfg.action_horizon, cfg.action_dim)
+        x = torch.randn(shape, generator=generator).to(cond.device)
+        return sample_loop(scheduler, lambda x, t: self.denoiser(x, t, cond), x, eta=key[1],
+                           generator=generator)

@@ -1,105 +1,116 @@
-"""DDPM noise schedules and the DDIM update, as pure functions of tensors.
+"""The diffusion policy's noise schedule and samplers: diffusers' `DDPMScheduler` and
+`DDIMScheduler`, configured from a `DiffusionPolicyConfig`.
 
 Notation (Ho et al. 2020; Song et al. 2021): noise levels t = 0 … T−1, β_t the variance added at
-step t, α_t = 1 − β_t, ᾱ_t = ∏_{s ≤ t} α_s. The forward process is
+step t, ᾱ_t = ∏_{s ≤ t} (1 − β_s). The forward process (`DDPMScheduler.add_noise`) is
 
     x_t = √ᾱ_t · x_0 + √(1 − ᾱ_t) · ε,     ε ~ N(0, I)
 
-and the network predicts ε from (x_t, t, observation). One DDIM step from level t to level
+and the network predicts ε (``prediction_type="epsilon"``). One DDIM step from level t to
 t' < t (t' = −1 means "clean", ᾱ_{−1} = 1) with x̂_0 = (x_t − √(1−ᾱ_t) ε̂) / √ᾱ_t is
 
     σ = η · √((1 − ᾱ_t') / (1 − ᾱ_t)) · √(1 − ᾱ_t / ᾱ_t')
-    x_t' = √ᾱ_t' · x̂_0 + √(1 − ᾱ_t' − σ²) · ε̂ + σ · z,     z ~ N(0, I).
+    x_t' = √ᾱ_t' · x̂_0 + √(1 − ᾱ_t' − σ²) · ε̂ + σ · z,     z ~ N(0, I);
 
-With η = 1 and t' = t − 1 this is exactly the DDPM ancestral step (σ² = β̃_t, the posterior
-variance, and the same posterior mean), so one sampler covers both. x̂_0 may be clipped to
-the data's range (`ddim_step`'s ``clip``).
+with η = 1 it is the DDPM posterior step (σ² = β̃_t, ``variance_type="fixed_small"``). With
+``clip_sample`` x̂_0 is clipped to [−1, 1] and ε̂ recomputed from it
+(``use_clipped_model_output``), Chi et al.'s setting.
+
+Schedules: ``"squaredcos"`` is diffusers' ``"squaredcos_cap_v2"`` (Nichol & Dhariwal 2021:
+ᾱ(t) = f(t)/f(0), f(t) = cos²(((t/T) + 0.008)/1.008 · π/2), β_t = min(1 − ᾱ(t+1)/ᾱ(t), 0.999));
+``"linear"`` is β evenly spaced from 1e-4 to 0.02, both scaled by 1000/T (Ho et al.'s range for
+any step count). diffusers keeps β and ᾱ in float32.
+
+`sampler` picks the sampler of a sampling run: `DDPMScheduler` for ancestral sampling over all
+T levels (η = 1, ``inference_steps == train_timesteps``: the paper preset), `DDIMScheduler`
+otherwise. The visited levels come from the scheduler's ``timestep_spacing``: ``"trailing"``
+(T−1, T−1−k, …, k = T / inference_steps) or ``"leading"`` (…, 2k, k, 0); the config requires
+inference_steps to divide T, since diffusers' DDIM steps from t to t − ⌊T/n⌋.
+
+diffusers is imported when a schedule is first built (it loads torch's compiler stack, about
+2 s), so importing the policy's modules stays cheap.
 """
 
 from __future__ import annotations
 
-import math
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-__all__ = ["alphas_cumprod", "betas", "ddim_step", "ddim_timesteps", "q_sample"]
+from latentshield.policies.diffusion.config import DiffusionPolicyConfig
+
+if TYPE_CHECKING:
+    from diffusers import DDIMScheduler, DDPMScheduler
+
+__all__ = ["noise_scheduler", "sample_loop", "sampler", "scheduler_kwargs"]
+
+_SCHEDULES = {"squaredcos": "squaredcos_cap_v2", "linear": "linear"}
 
 
-def betas(schedule: str, timesteps: int) -> torch.Tensor:
-    """β_t (T,) float64 of a named schedule.
+def scheduler_kwargs(config: DiffusionPolicyConfig, *, clip_sample: bool | None = None,
+                     spacing: str | None = None) -> dict[str, Any]:
+    """The diffusers scheduler arguments (shared by DDPM and DDIM) of `config`'s schedule;
+    `clip_sample` and `spacing` default to the config's."""
+    if config.beta_schedule not in _SCHEDULES:
+        raise ValueError(f"unknown beta schedule {config.beta_schedule!r}; valid: "
+                         f"{sorted(_SCHEDULES)}")
+    scale = 1000 / config.train_timesteps
+    return {"num_train_timesteps": config.train_timesteps,
+            "beta_schedule": _SCHEDULES[config.beta_schedule],
+            "beta_start": 1e-4 * scale, "beta_end": 0.02 * scale,
+            "clip_sample": config.clip_sample if clip_sample is None else bool(clip_sample),
+            "clip_sample_range": 1.0, "prediction_type": "epsilon",
+            "timestep_spacing": config.timestep_spacing if spacing is None else spacing}
 
-    ``"squaredcos"`` (Nichol & Dhariwal 2021): ᾱ(t) = f(t)/f(0) with
-    f(t) = cos²(((t/T) + s)/(1 + s) · π/2), s = 0.008, and β_t = min(1 − ᾱ(t+1)/ᾱ(t), 0.999).
-    ``"linear"`` (Ho et al. 2020): β evenly spaced from 1e-4 to 0.02, both scaled by 1000/T
-    so that other step counts keep the same total noise.
+
+def noise_scheduler(config: DiffusionPolicyConfig) -> DDPMScheduler:
+    """The training schedule: a `DDPMScheduler` (``add_noise`` is the forward process)."""
+    from diffusers import DDPMScheduler
+
+    return DDPMScheduler(variance_type="fixed_small", **scheduler_kwargs(config))
+
+
+def sampler(config: DiffusionPolicyConfig, *, inference_steps: int, eta: float,
+            clip_sample: bool, spacing: str) -> DDPMScheduler | DDIMScheduler:
+    """A scheduler ready to sample (its ``timesteps`` set): `DDPMScheduler` when η = 1 and all
+    levels are visited, `DDIMScheduler` otherwise."""
+    from diffusers import DDIMScheduler, DDPMScheduler
+
+    # the run-time overrides go through the config's own checks (range, divisibility)
+    config.replace(inference_steps=inference_steps, ddim_eta=eta, clip_sample=clip_sample,
+                   timestep_spacing=spacing)
+    kwargs = scheduler_kwargs(config, clip_sample=clip_sample, spacing=spacing)
+    if eta == 1.0 and inference_steps == config.train_timesteps:
+        scheduler = DDPMScheduler(variance_type="fixed_small", **kwargs)
+    else:
+        scheduler = DDIMScheduler(set_alpha_to_one=True, steps_offset=0, **kwargs)
+    scheduler.set_timesteps(inference_steps)
+    return scheduler
+
+
+def sample_loop(scheduler: DDPMScheduler | DDIMScheduler, denoise, x: torch.Tensor, *,
+                eta: float, generator: torch.Generator | None) -> torch.Tensor:
+    """Run the reverse process from x = x_{T'} (B, …): ``denoise(x, t (B,) long) → ε̂``.
+
+    The noise z of each stochastic step is drawn on the CPU from `generator` after the
+    network's evaluation, one tensor of x's shape per step that has σ > 0 (none for the last
+    step to the clean level, none at all for η = 0), so a seed gives the same samples on any
+    device.
     """
-    if isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1:
-        raise ValueError(f"timesteps must be a positive integer, got {timesteps!r}")
-    if schedule == "squaredcos":
-        s = 0.008
+    from diffusers import DDPMScheduler
 
-        def f(t: float) -> float:
-            return math.cos((t / timesteps + s) / (1 + s) * math.pi / 2) ** 2
-
-        values = [min(1 - f(t + 1) / f(t), 0.999) for t in range(timesteps)]
-        return torch.tensor(values, dtype=torch.float64)
-    if schedule == "linear":
-        scale = 1000 / timesteps
-        return torch.linspace(1e-4 * scale, 0.02 * scale, timesteps, dtype=torch.float64)
-    raise ValueError(f"unknown beta schedule {schedule!r}; valid: ['linear', 'squaredcos']")
-
-
-def alphas_cumprod(beta: torch.Tensor) -> torch.Tensor:
-    """ᾱ_t = ∏_{s ≤ t} (1 − β_s): (T,) → (T,)."""
-    return torch.cumprod(1 - beta, dim=0)
-
-
-def q_sample(x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor,
-             abar: torch.Tensor) -> torch.Tensor:
-    """Forward process: x_0 (B, …), levels t (B,) int, ε (B, …), ᾱ (T,) → x_t (B, …)."""
-    a = abar.to(x0.dtype)[t].reshape(-1, *([1] * (x0.dim() - 1)))
-    return a.sqrt() * x0 + (1 - a).sqrt() * noise
-
-
-def ddim_timesteps(train_timesteps: int, inference_steps: int,
-                   spacing: str = "trailing") -> list[int]:
-    """The levels visited at inference, descending (all of them, T−1 … 0, when the counts are
-    equal). With k = T / inference_steps: ``"trailing"`` (Lin et al. 2024) visits T−1, T−1−k, …
-    so that sampling starts at the level the network saw for pure noise; ``"leading"`` (DDIM's
-    original spacing) visits …, 2k, k, 0 and starts below T−1."""
-    if not 1 <= inference_steps <= train_timesteps:
-        raise ValueError(f"inference_steps must be in [1, {train_timesteps}], got "
-                         f"{inference_steps}")
-    stride = train_timesteps / inference_steps
-    if spacing == "trailing":
-        return [int(round(train_timesteps - i * stride)) - 1 for i in range(inference_steps)]
-    if spacing == "leading":
-        return [int(i * stride) for i in reversed(range(inference_steps))]
-    raise ValueError(f"unknown timestep spacing {spacing!r}; valid: ['leading', 'trailing']")
-
-
-def ddim_step(x_t: torch.Tensor, eps: torch.Tensor, abar_t: float, abar_prev: float,
-              eta: float, noise: torch.Tensor | None, clip: float | None = None
-              ) -> torch.Tensor:
-    """One DDIM update x_t → x_t' (any shape); see the module docstring.
-
-    `abar_t` = ᾱ_t, `abar_prev` = ᾱ_t' (1.0 for the final, clean step); `noise` z of the same
-    shape is needed when σ > 0. With `clip` c, the predicted x̂_0 is clipped to [−c, c] and ε̂
-    recomputed from it, ε̂ = (x_t − √ᾱ_t x̂_0) / √(1 − ᾱ_t) (the ``clip_sample`` of Chi et al.'s
-    sampler; near ᾱ_t = 0 an unclipped x̂_0 amplifies any error in ε̂ by 1/√ᾱ_t).
-    """
-    x0 = (x_t - math.sqrt(1 - abar_t) * eps) / math.sqrt(abar_t)
-    if clip is not None:
-        x0 = x0.clamp(-clip, clip)
-        eps = (x_t - math.sqrt(abar_t) * x0) / math.sqrt(1 - abar_t)
-    sigma = 0.0
-    if eta > 0 and abar_prev < 1:
-        sigma = eta * math.sqrt((1 - abar_prev) / (1 - abar_t)) * math.sqrt(
-            max(0.0, 1 - abar_t / abar_prev))
-    direction = math.sqrt(max(0.0, 1 - abar_prev - sigma**2))
-    out = math.sqrt(abar_prev) * x0 + direction * eps
-    if sigma > 0:
-        if noise is None:
-            raise ValueError("ddim_step with eta > 0 needs noise")
-        out = out + sigma * noise
-    return out
+    b, device = x.shape[0], x.device
+    levels = [int(t) for t in scheduler.timesteps]
+    clip = bool(scheduler.config.clip_sample)
+    for i, t in enumerate(levels):
+        eps = denoise(x, torch.full((b,), t, device=device, dtype=torch.long))
+        if isinstance(scheduler, DDPMScheduler):  # draws z from `generator` when t > 0
+            x = scheduler.step(eps, t, x, generator=generator, return_dict=False)[0]
+            continue
+        z = None
+        if eta > 0:  # σ = 0 on the last step: pass zeros rather than draw
+            z = (torch.randn(x.shape, generator=generator, dtype=x.dtype).to(device)
+                 if i + 1 < len(levels) else torch.zeros_like(x))
+        x = scheduler.step(eps, t, x, eta=eta, use_clipped_model_output=clip,
+                           variance_noise=z, return_dict=False)[0]
+    return x

@@ -3,8 +3,10 @@
 The run folder's layout is in `latentshield.policies.diffusion.run`. Training: the examples of
 `latentshield.policies.diffusion.data` (all episodes; the demonstrations are few), ε-prediction
 loss, AdamW with linear warm-up then cosine decay to 0 (`learning_rate`), gradient-norm
-clipping, and an exponential moving average of the weights with the warm-up
-decay_k = min(ema_decay, (1 + k) / (10 + k)) after update k; the EMA weights are the policy.
+clipping, and an exponential moving average of the weights (diffusers' `EMAModel`) with the
+warm-up decay_k = min(ema_decay, (1 + k) / (10 + k)) after update k; the EMA weights are the
+policy. Checkpoints hold the EMA weights as ``ema.*`` tensors and its update count in
+``state.json`` (``extra.ema.optimization_step``).
 
 Resume (``resume=True``) restarts from the newest checkpoint that kept its optimizer state, with
 the weights, EMA, optimizer, torch RNG and batch-sampler RNG restored, so it reaches the same
@@ -46,15 +48,34 @@ def learning_rate(step: int, config: DiffusionPolicyConfig) -> float:
 
 
 class TrainState(nn.Module):
-    """The trained model and its EMA copy (``model.*`` and ``ema.*`` in a checkpoint)."""
+    """The trained model and its EMA copy (``model.*`` and ``ema.*`` in a checkpoint).
+
+    The EMA is diffusers' `EMAModel` whose shadow parameters *are* the parameters of ``ema``
+    (updated in place), so the checkpoint's ``ema.*`` tensors are always current. Its decay
+    after update k is min(ema_decay, (1 + k)/(10 + k)): `EMAModel`'s default warm-up, with
+    ``update_after_step=-1`` so that its step count is k (it subtracts update_after_step + 1).
+    """
 
     def __init__(self, config: DiffusionPolicyConfig) -> None:
         super().__init__()
         self.model = DiffusionPolicyModel(config)
-        self.ema = copy.deepcopy(self.model) if config.ema_decay > 0 else None
-        if self.ema is not None:
+        self.ema = None
+        self.ema_tracker = None
+        if config.ema_decay > 0:
+            from diffusers.training_utils import EMAModel  # lazy: diffusers loads slowly
+
+            self.ema = copy.deepcopy(self.model)
             self.ema.requires_grad_(False)
-        self.decay = config.ema_decay
+            self.ema_tracker = EMAModel(self.ema.parameters(), decay=config.ema_decay,
+                                        min_decay=0.0, update_after_step=-1,
+                                        use_ema_warmup=False, foreach=True)
+            self.ema_tracker.shadow_params = list(self.ema.parameters())  # share, not copy
+
+    def _apply(self, fn, *args, **kwargs):  # .to(device) & co.: keep sharing the tensors
+        out = super()._apply(fn, *args, **kwargs)
+        if self.ema_tracker is not None:
+            self.ema_tracker.shadow_params = list(self.ema.parameters())
+        return out
 
     def policy_model(self) -> DiffusionPolicyModel:
         """The weights the policy uses: the EMA copy when there is one."""
@@ -63,11 +84,26 @@ class TrainState(nn.Module):
     @torch.no_grad()
     def update_ema(self, updates: int) -> None:
         """Blend the EMA towards the model after `updates` optimizer updates."""
-        if self.ema is None:
+        if self.ema_tracker is None:
             return
-        decay = min(self.decay, (1 + updates) / (10 + updates))
-        for e, p in zip(self.ema.parameters(), self.model.parameters(), strict=True):
-            e.lerp_(p, 1 - decay)
+        if self.ema_tracker.optimization_step != updates - 1:
+            raise RuntimeError(f"EMA out of step: {self.ema_tracker.optimization_step} updates "
+                               f"seen, this is update {updates}")
+        self.ema_tracker.step(self.model.parameters())
+
+    def ema_state(self) -> dict | None:
+        """The EMA's scalars for ``state.json`` (its weights are the ``ema.*`` tensors)."""
+        if self.ema_tracker is None:
+            return None
+        return {k: v for k, v in self.ema_tracker.state_dict().items() if k != "shadow_params"}
+
+    def load_ema_state(self, state: dict | None, updates: int) -> None:
+        """Restore the EMA's scalars (checkpoints without them: `updates` updates done)."""
+        if self.ema_tracker is None:
+            return
+        state = dict(state or {"optimization_step": int(updates)})
+        state.pop("shadow_params", None)  # never replace the shared tensors
+        self.ema_tracker.load_state_dict(state)
 
 
 def _open_store(store: EpisodeStore | str | Path) -> tuple[EpisodeStore, bool]:
@@ -147,6 +183,7 @@ def train_diffusion_policy(
         saved = load_checkpoint(ckpt, model=state, optimizer=optimizer, device=device)
         start = int(saved["step"])
         batcher.set_state(saved["extra"]["batcher"])
+        state.load_ema_state(saved["extra"].get("ema"), start)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path.write_text(json.dumps(run_config(config, data_info), indent=2))
     jl = JsonlLogger(out / "log.jsonl")
@@ -197,7 +234,7 @@ def _checkpoint(out: Path, state: TrainState, optimizer, step: int, batcher: Win
                 config: DiffusionPolicyConfig) -> None:
     folder = out / "checkpoints" / f"step_{step:08d}"
     save_checkpoint(folder, model=state, optimizer=optimizer, step=step,
-                    extra={"batcher": batcher.get_state()})
+                    extra={"batcher": batcher.get_state(), "ema": state.ema_state()})
     # Older checkpoints stay loadable as policies but drop their optimizer state.
     with_optimizer = [p for p in checkpoints(out) if (p / "optimizer.safetensors").is_file()]
     for old in with_optimizer[: -config.keep_optimizer_checkpoints]:
