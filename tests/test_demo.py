@@ -13,7 +13,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 ANYSAFE_STAGES = ["collect", "gt", "wm", "proj", "calibrate", "value-cond", "value-fixed",
                   "closed-loop"]
 LATENT_CBF_STAGES = ["collect", "gt", "demos", "policy", "rollouts", "merge", "wm", "nominal",
-                     "margin-classifier", "value-nogp", "margin-gp", "value-gp", "value-gp-s1",
+                     "margin-gp", "value-gp", "margin-classifier", "value-nogp", "value-gp-s1",
                      "bench", "filters", "gt-ws", "margin-gp-ws", "value-gp-ws", "filters-ws"]
 
 

@@ -36,7 +36,8 @@ def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
     ctx = mp.get_context("spawn")
     messages = ctx.Queue()
     active = ctx.Value("i", 0)  # experiment processes running: each takes threads // active
-    waiting = [f"{e}:{lane}" for e, lane in lanes(experiments)]
+    # a first lane is named by its experiment, a further one "experiment:lane"
+    waiting = [e if lane == LANES[e][0] else f"{e}:{lane}" for e, lane in lanes(experiments)]
     running: dict[str, Any] = {}
     found: dict[tuple[str, str], tuple[float, bool]] = {}
     failures: dict[str, str] = {}
@@ -65,6 +66,8 @@ def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
                     if not proc.is_alive():  # died without a word (killed, out of memory)
                         failures[exp] = f"the process exited with code {proc.exitcode}"
                         retire(exp)
+                if failures:  # a lane waiting for this one's stages would wait for ever
+                    break
                 continue
             if kind == "progress":
                 if progress is not None:
@@ -75,8 +78,7 @@ def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
                 found.update({(e, s): (sec, c) for e, s, sec, c in rest[0]})
             else:
                 failures[exp] = rest[0]
-                for other in running.values():  # fail fast: the report needs every experiment
-                    other.terminate()
+                break  # fail fast (the finally below ends the others): the report needs all
     finally:
         for proc in running.values():
             proc.terminate()
@@ -104,7 +106,8 @@ def _exit_with_parent(parent: int, period: float = 2.0) -> None:
 
 def _experiment_process(work: str, unit: str, cfg_dict: dict[str, Any], threads: int,
                         active: Any, messages: Any, parent: int) -> None:
-    """Body of one `run_concurrently` process: the stages of lane `unit` ("experiment:lane"),
+    """Body of one `run_concurrently` process: the stages of lane `unit` ("experiment" for its
+    first lane, "experiment:lane" for another),
     reported on `messages` as ("progress", unit, label, done, total), then ("done", unit, rows)
     or ("error", unit, text). Before each stage it takes ``threads // active`` torch threads
     (`active`: the lane processes running), so the last one left gets the whole machine."""
@@ -130,7 +133,8 @@ def _experiment_process(work: str, unit: str, cfg_dict: dict[str, Any], threads:
         def progress(label: str, done: int, total: int) -> None:
             messages.put(("progress", unit, label, done, total))
 
-        exp, lane = unit.split(":")
+        exp, _, lane = unit.partition(":")
+        lane = lane or LANES[exp][0]
         run_experiment(Pipeline(Path(work), exp, cfg, rows, progress,
                                 skip_stages=_ALONE_STAGES, before_stage=before_stage,
                                 owns=lambda stage: lane_owns(exp, lane, stage)))
