@@ -52,20 +52,27 @@ def _stage_bars() -> Callable[[str, int, int], None]:
                                  "filter_speed.py) to report instead of the bench stage's "
                                  "(e.g. one measured on a GPU).")
 @click.option("--jobs", type=click.IntRange(min=1), default=2, show_default=True,
-              help="Experiments run at the same time, each in its own process with an equal "
-                   "share of the torch threads (1: one after the other).")
+              help="Experiment lanes run at the same time, each in its own process with an "
+                   "equal share of the torch threads (1: one after the other).")
+@click.option("--wm-aux-state/--no-wm-aux-state", default=None,
+              help="Train the world models with the simulator's state as a training-only "
+                   "auxiliary target (a research option: nothing is image-only then; the "
+                   "report and metrics.json say so). Default: the preset's.")
 def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None,
-         jobs: int) -> None:
+         jobs: int, wm_aux_state: bool | None) -> None:
     """Run the whole pipeline of both papers' experiments and write a report.
 
-    anysafe: collect → gt → hj → wm → proj → calibrate → value-cond, value-fixed.
-    latent-cbf: collect → gt → demos → policy → rollouts → merge → wm → nominal →
-    margin-classifier / margin-gp → value-nogp / value-gp → filters. Finished stages in WORK
-    are reused; a change upstream re-runs the stages below it (docs/pipeline.md).
+    anysafe: collect → gt → hj → wm → proj → calibrate → value-cond, value-fixed →
+    closed-loop. latent-cbf: collect → gt → demos → policy → rollouts → merge → wm → nominal
+    → margin-gp / margin-classifier → value-gp / value-nogp / value-gp-s1 → filters, and the
+    workspace variant gt-ws → margin-gp-ws → value-gp-ws → filters-ws. Finished stages in
+    WORK are reused; a change upstream re-runs the stages below it (docs/pipeline.md).
     """
     from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
 
     cfg = DemoConfig.preset_named(preset)
+    if wm_aux_state is not None:
+        cfg = cfg.replace(wm_aux_state=wm_aux_state)
     experiments = tuple(EXPERIMENTS) if experiment in ("all", "both") else (experiment,)
     common.check_out(out, "latentshield.demo-report")
     common.check_out(work, "latentshield.demo-work")

@@ -48,11 +48,16 @@ def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         "their own setups (GPU, paper sizes); a tiny or quick profile is not expected to match "
         "them. See docs/pipeline.md for the stages.",
         "",
+        ("World models: **image-only** (images and proprioception; no simulator state in "
+         "training)." if report.get("image_only", True) else
+         "World models: trained with the simulator's state (x, y, θ) as a training-only "
+         "auxiliary target (`wm_aux_state`), so their numbers are **not image-only**."),
+        "",
         *_targets_section(report),
         "## Stage times",
         "",
         *([f"Wall time {report['wall_seconds'] / 60:.1f} min with {report.get('jobs', 1)} "
-           "experiment process(es) at a time (with more than one, the stages of different "
+           "experiment lane process(es) at a time (with more than one, the stages of different "
            "experiments overlap, so the stage times add up to more than the wall time).", ""]
           if "wall_seconds" in report else []),
         "| experiment | stage | seconds | cached |",

@@ -49,7 +49,9 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     start = time.perf_counter()
     report: dict[str, Any] = {"preset": cfg.preset, "config": cfg.to_dict(),
                               "version": __version__, "seed": cfg.seed, "device": cfg.device,
-                              "jobs": min(jobs, len(lanes(experiments)))}
+                              "jobs": min(jobs, len(lanes(experiments))),
+                              # privileged state in world-model training makes nothing image-only
+                              "image_only": not cfg.wm_aux_state}
     concurrent: dict[tuple[str, str], tuple[float, bool]] = {}
     if jobs > 1 and len(lanes(experiments)) > 1:
         concurrent = run_concurrently(work, cfg, experiments, progress, jobs)
