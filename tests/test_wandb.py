@@ -8,8 +8,10 @@ as images, rank ≠ 0 logs nothing, and without ``--wandb`` wandb is not even im
 
 from __future__ import annotations
 
+import importlib.machinery
 import json
 import struct
+import time
 import sys
 import types
 from pathlib import Path
@@ -58,6 +60,8 @@ def fake_wandb(monkeypatch):
     """A fake ``wandb`` in sys.modules; `.calls` lists ("init", kwargs), ("log", step, data),
     ("finish", exit_code); `.runs` the runs `init` returned."""
     mod = types.ModuleType("wandb")
+    # libraries probe for wandb with importlib.util.find_spec (diffusers does), which needs one
+    mod.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
     mod.calls, mod.runs = [], []
 
     def init(**kwargs):
@@ -153,9 +157,15 @@ def test_offline_train_wm_logs_scalars_and_figure_and_resumes_the_same_run(
 
     runs = sorted((wandb_offline / "wandb").glob(f"offline-run-*-{run_id}"))
     assert len(runs) == 2  # the first part and the resumed part, one W&B run id
-    history = _history(runs[0]) | _history(runs[1])
     logged = _jsonl(out / "log.jsonl")
     assert sorted(logged) == [2, 3, 4, 6]
+    # wandb's service process may still be writing the resumed part's file: wait for it
+    deadline = time.monotonic() + 30
+    while True:
+        history = _history(runs[0]) | _history(runs[1])
+        if set(logged) <= set(history) or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
     for step, row in logged.items():
         assert history[step]["wm/loss"] == pytest.approx(row["wm/loss"])
     image = history[config.steps]["wm/open_loop"]
