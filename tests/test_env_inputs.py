@@ -82,4 +82,4 @@ def test_numpy_numbers_are_accepted_and_the_spec_stays_json():
     assert DubinsSpec.from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
     for name in benchmarks.names():  # the registered specs are unchanged by the checks
         s = benchmarks.spec(name)
-        assert DubinsSpec.from_dict(json.loads(json.dumps(s.to_dict()))) == s
+        assert benchmarks.spec_from_dict(json.loads(json.dumps(s.to_dict()))) == s

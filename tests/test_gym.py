@@ -18,6 +18,9 @@ from latentshield.filters.observation import FilterInputError
 IDS = {"dubins-gap": "latentshield/DubinsGap-v0",
        "dubins-gap-workspace": "latentshield/DubinsGapWorkspace-v0",
        "dubins-anysafe": "latentshield/DubinsAnysafe-v0"}
+# gym-pusht's benchmarks (the extra latentshield[pusht]; tests/test_pusht.py makes and checks them)
+PUSHT_IDS = {"pusht-keepout": "latentshield/PushTKeepout-v0",
+             "pusht-anysafe": "latentshield/PushTAnysafe-v0"}
 
 
 def _check(env: gym.Env) -> list[str]:
@@ -29,7 +32,7 @@ def _check(env: gym.Env) -> list[str]:
 
 
 def test_every_benchmark_has_a_gymnasium_id():
-    assert {n: benchmarks.gym_id(n) for n in benchmarks.names()} == IDS
+    assert {n: benchmarks.gym_id(n) for n in benchmarks.names()} == {**IDS, **PUSHT_IDS}
     for name, gid in IDS.items():
         env = gym.make(gid, image_size=16)
         assert env.spec.id == gid

@@ -6,9 +6,12 @@ once this module is imported.
 
 Each name holds a spec factory, an env class and a `Benchmark` (`benchmarks.base`): the
 operations the pipeline needs on the name's specs. The three Dubins benchmarks share
-`benchmarks.dubins.benchmark.DUBINS`. A benchmark registered with only ``spec_fn`` and
-``env_cls`` gets `EnvOnlyBenchmark`: it collects, trains world models, margins and values, and
-every operation that needs the true dynamics raises `NotImplementedError` naming it.
+`benchmarks.dubins.benchmark.DUBINS`, the two PushT benchmarks
+`benchmarks.pusht.benchmark.PUSHT` (their envs and frames need the optional gym-pusht,
+``latentshield[pusht]``, imported only when one is built or drawn). A benchmark registered with
+only ``spec_fn`` and ``env_cls`` gets `EnvOnlyBenchmark`: it collects, trains world models,
+margins and values, and every operation that needs the true dynamics raises
+`NotImplementedError` naming it.
 """
 
 from __future__ import annotations
@@ -29,6 +32,10 @@ from latentshield.benchmarks.dubins.spec import (
     dubins_gap,
     dubins_gap_workspace,
 )
+from latentshield.benchmarks.pusht.benchmark import PUSHT
+from latentshield.benchmarks.pusht.env import PushTSafetyEnv
+from latentshield.benchmarks.pusht.spec import SPEC_FORMAT as PUSHT_SPEC_FORMAT
+from latentshield.benchmarks.pusht.spec import PushTSpec, pusht_anysafe, pusht_keepout
 
 
 class _Entry(NamedTuple):
@@ -72,13 +79,19 @@ _REGISTRY: dict[str, _Entry] = {
     "dubins-gap": _Entry(dubins_gap, DubinsEnv, DUBINS),
     "dubins-gap-workspace": _Entry(dubins_gap_workspace, DubinsEnv, DUBINS),
     "dubins-anysafe": _Entry(dubins_anysafe, DubinsEnv, DUBINS),
+    "pusht-keepout": _Entry(pusht_keepout, PushTSafetyEnv, PUSHT),
+    "pusht-anysafe": _Entry(pusht_anysafe, PushTSafetyEnv, PUSHT),
 }
 
 
 # Spec format tag / spec type -> its Benchmark, for specs whose name is not registered (e.g. a
 # spec renamed with ``replace(name=...)``).
-_FORMATS: dict[str, Benchmark] = {SPEC_FORMAT: DUBINS}
-_TYPES: dict[type, Benchmark] = {DubinsSpec: DUBINS}
+_FORMATS: dict[str, Benchmark] = {SPEC_FORMAT: DUBINS, PUSHT_SPEC_FORMAT: PUSHT}
+_TYPES: dict[type, Benchmark] = {DubinsSpec: DUBINS, PushTSpec: PUSHT}
+
+# Gymnasium ids not spelled by `gym_id`'s rule (the T of PushT is a capital).
+_GYM_IDS: dict[str, str] = {"pusht-keepout": "latentshield/PushTKeepout-v0",
+                            "pusht-anysafe": "latentshield/PushTAnysafe-v0"}
 
 
 #: The gymnasium namespace every benchmark is registered under (`gym_id`).
@@ -88,7 +101,10 @@ GYM_NAMESPACE = "latentshield"
 def gym_id(name: str) -> str:
     """The gymnasium id of benchmark `name`: ``dubins-gap`` → ``latentshield/DubinsGap-v0``
     (v0 is a spec's version 1; `gymnasium.make` needs ``import latentshield.benchmarks``
-    first, or the id ``"latentshield.benchmarks:latentshield/DubinsGap-v0"``)."""
+    first, or the id ``"latentshield.benchmarks:latentshield/DubinsGap-v0"``). The PushT names
+    keep PushT's capital T: ``pusht-keepout`` → ``latentshield/PushTKeepout-v0``."""
+    if name in _GYM_IDS:
+        return _GYM_IDS[name]
     camel = "".join(part[:1].upper() + part[1:] for part in name.replace("_", "-").split("-"))
     return f"{GYM_NAMESPACE}/{camel}-v0"
 

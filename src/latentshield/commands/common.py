@@ -29,8 +29,9 @@ RUN_DIR = click.Path(file_okay=False, exists=True, path_type=Path)
 OUT_DIR = click.Path(file_okay=False, path_type=Path)
 OUT_FILE = click.Path(dir_okay=False, path_type=Path)
 
-ENV_HELP = "Benchmark name, e.g. dubins-gap or dubins-anysafe."
-CONSTRAINT_HELP = "Failure-disc centre 'x,y' for benchmarks with a constraint (dubins-anysafe)."
+ENV_HELP = "Benchmark name, e.g. dubins-gap, dubins-anysafe or pusht-keepout."
+CONSTRAINT_HELP = ("Failure-disc centre 'x,y' for benchmarks with a constraint (dubins-anysafe; "
+                   "pusht-anysafe, in px).")
 DEVICE_HELP = "torch device, e.g. cpu, cuda."
 
 env_option = click.option("--env", "env_name", required=True, help=ENV_HELP)
@@ -263,8 +264,9 @@ def check_constraint(env: str, constraint: str | None) -> None:
     except KeyError as err:
         raise click.BadParameter(str(err.args[0]), param_hint="--env") from None
     if benchmarks.get(default).constraint_centre(default) is None:
-        raise click.BadParameter(f"{env} has no run-time constraint (only dubins-anysafe "
-                                 "has); leave --constraint out", param_hint="--constraint")
+        raise click.BadParameter(f"{env} has no run-time constraint (dubins-anysafe and "
+                                 "pusht-anysafe have one); leave --constraint out",
+                                 param_hint="--constraint")
 
 
 # ---------------------------------------------------------------- errors

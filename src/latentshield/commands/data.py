@@ -58,8 +58,9 @@ def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float
 @click.command()
 @common.env_option
 @click.option("--policy", default="random", show_default=True,
-              help="Data-collection policy: random, mppi, or the path of a trained "
-                   "diffusion-policy run or one of its checkpoints.")
+              help="Data-collection policy: random, mppi (dubins-gap), pusht_demo "
+                   "(pusht-*), or the path of a trained diffusion-policy run or one of its "
+                   "checkpoints.")
 @click.option("--episodes", type=click.IntRange(min=1), required=True,
               help="Number of episodes in the finished store.")
 @common.max_steps_option

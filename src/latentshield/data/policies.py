@@ -1,5 +1,5 @@
 """Data-collection policies: a tiny protocol, the uniform random policy and a name lookup
-(``random``, ``mppi``, ``goal_seeking``)."""
+(``random``, ``mppi``, ``goal_seeking``, ``pusht_demo``)."""
 
 from __future__ import annotations
 
@@ -84,6 +84,19 @@ def _mppi(action_space: spaces.Space) -> Policy:
     return benchmarks.get(spec).demonstrator(spec, action_space=action_space)
 
 
+#: The benchmark whose demonstrator the policy name ``pusht_demo`` is (the scripted pusher; it
+#: reads each episode's failure discs from ``info``, so it drives ``pusht-anysafe`` too).
+PUSHT_DEMO_BENCHMARK = "pusht-keepout"
+
+
+def _pusht_demo(action_space: spaces.Space) -> Policy:
+    # the PushT demonstrator (`benchmarks.pusht.demonstrator`), through the Benchmark interface
+    from latentshield import benchmarks  # lazy: no import cycle
+
+    spec = benchmarks.spec(PUSHT_DEMO_BENCHMARK)
+    return benchmarks.get(spec).demonstrator(spec, action_space=action_space)
+
+
 def _goal_seeking(action_space: spaces.Space) -> Policy:
     # proportional heading control towards info["goal"], scaled for dubins-anysafe's 1.25 rad/s
     from latentshield.policies.goal_seeking import GoalSeekingPolicy  # lazy: no import cycle
@@ -92,7 +105,8 @@ def _goal_seeking(action_space: spaces.Space) -> Policy:
 
 
 _POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy, "mppi": _mppi,
-                                               "goal_seeking": _goal_seeking}
+                                               "goal_seeking": _goal_seeking,
+                                               "pusht_demo": _pusht_demo}
 
 
 def policy_names() -> list[str]:

@@ -1,0 +1,208 @@
+"""PushT with a keep-out disc as a `latentshield.benchmarks.base.Benchmark`.
+
+State (agent x, agent y, block x, block y, block angle), px of gym-pusht's 512 × 512 table and
+rad; two actions, the agent's target (x, y) normalised to [-1, 1] (1.0 = 256 px from the table's
+centre); proprio the agent's position in [-1, 1]². The margin and the failure labels are exact
+geometry on states (`geometry`, numpy, batched; no simulator), frames and envs need gym-pusht
+(``latentshield[pusht]``, imported lazily).
+
+What the pipeline reads as *the* position of a state (`position`, `states_at`, the plots'
+paths, the constraint's distance) is the **block's**: failure and the goal are about the T, and
+the agent's own position is the proprio. `states_at` puts the block at given positions and
+angle with the agent resting against the middle of the bar's outer edge, where it pushes from.
+
+Contact dynamics rule out three members: `step` (a state holds no velocities and the next state
+comes from gym-pusht's solver, not a formula; step the env), `solve` and `solve_hj` (no grid
+reach-avoid solver over a 5-D contact system). They raise `NotImplementedError` saying so;
+`demonstrator` is the scripted pusher (`benchmarks.pusht.demonstrator`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from latentshield.benchmarks.pusht import geometry
+from latentshield.benchmarks.pusht.env import FrameFreePushTSafetyEnv, PushTSafetyEnv, proprio_of
+from latentshield.benchmarks.pusht.render import render_batch
+from latentshield.benchmarks.pusht.spec import TABLE, PushTSpec
+from latentshield.benchmarks.pusht.success import in_table, reached
+
+#: Colours of the drawn workspace (matplotlib names).
+FAILURE_COLOR = "tab:red"
+GOAL_COLOR = "tab:green"
+
+
+def _spec(spec: Any) -> PushTSpec:
+    if not isinstance(spec, PushTSpec):
+        raise TypeError(f"spec must be a PushTSpec, got {type(spec).__name__}")
+    return spec
+
+
+def _no_contact_model(what: str) -> NotImplementedError:
+    return NotImplementedError(
+        f"the PushT benchmarks have no {what}: the block moves by contact with the agent "
+        "(gym-pusht's pymunk solver), a state (agent x, y, block x, y, θ) carries no velocities, "
+        "and no grid solver covers the 5-D contact system; step the env instead "
+        "(benchmarks.make(name)), and use a benchmark with true dynamics (dubins-*) for "
+        "ground truth, eval-value and oracle filter rows")
+
+
+class PushTBenchmark:
+    """``pusht-keepout`` and ``pusht-anysafe``: one object for every `PushTSpec`."""
+
+    state_names = ("agent_x", "agent_y", "block_x", "block_y", "block_angle")
+    action_names = ("target_x", "target_y")
+    action_units = "px"
+
+    # ------------------------------------------------------------------ specs and envs
+    def spec_from_dict(self, data: Mapping[str, Any]) -> PushTSpec:
+        return PushTSpec.from_dict(dict(data))
+
+    def make_env(self, spec: Any, *, render_mode: str | None = None,
+                 frames: bool = True) -> PushTSafetyEnv:
+        cls = PushTSafetyEnv if frames else FrameFreePushTSafetyEnv
+        return cls(_spec(spec), render_mode=render_mode)
+
+    # ------------------------------------------------------------------ observations
+    def render(self, spec: Any, states: np.ndarray, goals: np.ndarray | None = None,
+               size: int | None = None) -> np.ndarray:
+        return render_batch(_spec(spec), states, goals, size=size)
+
+    def proprio(self, spec: Any, states: np.ndarray) -> np.ndarray:
+        _spec(spec)
+        return proprio_of(states)
+
+    # ------------------------------------------------------------------ true dynamics
+    def step(self, spec: Any, states: Any, actions: Any) -> Any:
+        raise _no_contact_model("true dynamics on states (Benchmark.step)")
+
+    def margin(self, spec: Any, states: Any) -> np.ndarray:
+        """The signed distance (...,) between the T and the nearest failure disc, px
+        (`geometry.disc_margin`: minus the T's depth into the disc where they overlap); +inf
+        for a spec without one."""
+        return geometry.disc_margin(states, _spec(spec).failure_discs)
+
+    def in_bounds(self, spec: Any, states: Any) -> np.ndarray:
+        _spec(spec)
+        return in_table(states)
+
+    def default_goal(self, spec: Any) -> np.ndarray:
+        """The goal T's position (x, y) (its angle is ``spec.goal[2]``)."""
+        return np.array(_spec(spec).goal[:2], dtype=np.float64)
+
+    def reached(self, spec: Any, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        return reached(_spec(spec), states, goal)
+
+    # ------------------------------------------------------------------ geometry
+    def workspace(self, spec: Any) -> tuple[float, float]:
+        """The table, [0, 512]² px."""
+        _spec(spec)
+        return (0.0, TABLE)
+
+    def position(self, spec: Any, states: np.ndarray) -> np.ndarray:
+        """The block's position (..., 2) (see the module docstring)."""
+        return np.asarray(states)[..., 2:4]
+
+    def states_at(self, spec: Any, positions: np.ndarray,
+                  heading: float | np.ndarray = 0.0) -> np.ndarray:
+        """States (N, 5): the block at positions (N, 2) with angle `heading`, the agent resting
+        against the middle of the bar's outer edge (``AGENT_RADIUS`` px out from the block's
+        position, away from the stem)."""
+        xy = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+        theta = np.broadcast_to(np.asarray(heading, dtype=np.float64).reshape(-1),
+                                (xy.shape[0],)).copy()
+        out = np.empty((xy.shape[0], 5))
+        out[:, 2:4], out[:, 4] = xy, theta
+        # the bar's outward normal is R(θ)(0, −1) = (sin θ, −cos θ)
+        out[:, 0] = xy[:, 0] + geometry.AGENT_RADIUS * np.sin(theta)
+        out[:, 1] = xy[:, 1] - geometry.AGENT_RADIUS * np.cos(theta)
+        return out
+
+    def history(self, spec: Any, states: np.ndarray, length: int) -> np.ndarray:
+        """Each state repeated (N, K, 5): at rest, the agent holding its position (the action
+        that targets it, `proprio`) leaves agent and block where they are."""
+        states = np.asarray(states, dtype=np.float64)
+        if states.ndim != 2 or states.shape[1] != 5:
+            raise ValueError(f"states must be (N, 5), got {states.shape}")
+        if not np.isfinite(states).all():
+            raise ValueError("states must be finite")
+        if isinstance(length, bool) or not isinstance(length, int) or length < 1:
+            raise ValueError(f"history must be a positive integer, got {length!r}")
+        return np.repeat(states[:, None, :], length, 1)
+
+    def action_scale(self, spec: Any) -> float:
+        """256 px: the agent's target moves that far from the table's centre per unit."""
+        _spec(spec)
+        return TABLE / 2
+
+    def with_constraint(self, spec: Any, centre: tuple[float, float],
+                        radius: float) -> PushTSpec:
+        return _spec(spec).replace(constraint=(float(centre[0]), float(centre[1])),
+                                   constraint_radius=float(radius))
+
+    def constraint_radius(self, spec: Any) -> float:
+        return float(_spec(spec).constraint_radius)
+
+    def constraint_centre(self, spec: Any) -> tuple[float, float] | None:
+        return _spec(spec).constraint
+
+    def failure_discs(self, spec: Any) -> tuple[tuple[float, float, float], ...]:
+        """`PushTSpec.failure_discs`: the drawn zone, then the constraint."""
+        return _spec(spec).failure_discs
+
+    def draw_workspace(self, ax: Any, spec: Any) -> None:
+        """The table, the zone (filled) or constraint (dashed) and the goal T, y pointing down
+        as in the frames."""
+        import matplotlib.patches as mpatches
+
+        spec = _spec(spec)
+        ax.add_patch(mpatches.Rectangle((0, 0), TABLE, TABLE, fill=False, lw=1.2, ec="k"))
+        if spec.zone is not None:
+            ax.add_patch(mpatches.Circle(spec.zone, spec.zone_radius, fc=FAILURE_COLOR,
+                                         alpha=0.35, ec=FAILURE_COLOR, lw=1.0, zorder=1))
+        if spec.constraint is not None:
+            ax.add_patch(mpatches.Circle(spec.constraint, spec.constraint_radius, fill=False,
+                                         ec=FAILURE_COLOR, ls="--", lw=1.2, zorder=1))
+        self.draw_goal(ax, spec, self.default_goal(spec))
+        pad = 0.05 * TABLE
+        ax.set_xlim(-pad, TABLE + pad)
+        ax.set_ylim(TABLE + pad, -pad)
+        ax.set_aspect("equal")
+        ax.set_xticks([0, TABLE / 2, TABLE])
+        ax.set_yticks([0, TABLE / 2, TABLE])
+
+    def draw_goal(self, ax: Any, spec: Any, goal: np.ndarray) -> None:
+        """The goal T's outline at `goal` (2,), and the position tolerance disc under
+        ``success="position"``."""
+        import matplotlib.patches as mpatches
+
+        spec = _spec(spec)
+        g = np.asarray(goal, dtype=np.float64).reshape(2)
+        outline = geometry.t_polygon(np.array([0.0, 0.0, g[0], g[1], spec.goal[2]]))
+        ax.add_patch(mpatches.Polygon(outline, closed=True, fill=False, ec=GOAL_COLOR, lw=1.0,
+                                      alpha=0.8, zorder=2))
+        if spec.success == "position":
+            ax.add_patch(mpatches.Circle(g, spec.goal_tolerance, fill=False, ec=GOAL_COLOR,
+                                         lw=0.8, alpha=0.6, zorder=2))
+
+    # ------------------------------------------------------------------ optional
+    def demonstrator(self, spec: Any, **options: Any) -> Any:
+        """`PushTDemonstrator` on `spec` (options: ``config``, ``action_space``, ``seed``)."""
+        from latentshield.benchmarks.pusht.demonstrator import PushTDemonstrator
+
+        return PushTDemonstrator(spec=_spec(spec), **options)
+
+    def solve(self, spec: Any, **options: Any) -> Any:
+        raise _no_contact_model("ground-truth reach-avoid solver (Benchmark.solve)")
+
+    def solve_hj(self, spec: Any, **options: Any) -> Any:
+        raise _no_contact_model("hj_reachability tube (Benchmark.solve_hj)")
+
+
+#: The one instance the registry hands out.
+PUSHT = PushTBenchmark()
+
+__all__ = ["PUSHT", "PushTBenchmark"]
