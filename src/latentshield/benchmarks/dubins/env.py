@@ -33,6 +33,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from latentshield.benchmarks.actions import normalised_action
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
@@ -153,26 +154,7 @@ class DubinsEnv(gym.Env):
         return None if self._goal is None else self._goal.copy()
 
     def _validate_action(self, action) -> np.ndarray:
-        if isinstance(action, str | bytes):
-            raise TypeError(f"action must be numbers, got the text {action!r}")
-        try:
-            raw = np.asarray(action)
-        except (TypeError, ValueError):
-            raise TypeError(f"action must be numbers, got {type(action).__name__}") from None
-        if raw.dtype.kind not in "iuf":  # bool, complex, text, objects
-            raise TypeError(f"action must be real numbers, got {action!r} (dtype {raw.dtype})")
-        a = raw.astype(np.float64)
-        if a.size != 1 or a.ndim > 1:
-            raise ValueError(f"action must have shape (1,), got shape {a.shape}")
-        a = a.reshape(1)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        if np.any(np.abs(a) > 1.0):
-            raise ValueError(
-                f"action {a.tolist()} lies outside [-1, 1]; actions are normalised "
-                f"(1.0 = {self.spec_.max_turn_rate} rad/s) and are not clipped"
-            )
-        return a
+        return normalised_action(action, 1, f"1.0 = {self.spec_.max_turn_rate} rad/s")
 
     def _observation(self) -> dict[str, np.ndarray]:
         # Only benchmarks with a goal draw it (see the module docstring).

@@ -38,6 +38,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from latentshield.benchmarks.actions import normalised_action
 from latentshield.benchmarks.pusht import geometry, sim
 from latentshield.benchmarks.pusht.render import render_batch
 from latentshield.benchmarks.pusht.spec import TABLE, PushTSpec
@@ -175,23 +176,7 @@ class PushTSafetyEnv(gym.Env):
                          "disc or the goal)")
 
     def _validate_action(self, action) -> np.ndarray:
-        if isinstance(action, str | bytes):
-            raise TypeError(f"action must be numbers, got the text {action!r}")
-        try:
-            raw = np.asarray(action)
-        except (TypeError, ValueError):
-            raise TypeError(f"action must be numbers, got {type(action).__name__}") from None
-        if raw.dtype.kind not in "iuf":  # bool, complex, text, objects
-            raise TypeError(f"action must be real numbers, got {action!r} (dtype {raw.dtype})")
-        a = raw.astype(np.float64)
-        if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        if np.any(np.abs(a) > 1.0):
-            raise ValueError(f"action {a.tolist()} lies outside [-1, 1]; actions are normalised "
-                             f"(the agent's target, 256 · (a + 1) px) and are not clipped")
-        return a
+        return normalised_action(action, 2, "the agent's target, 256 · (a + 1) px")
 
     def _observation(self) -> dict[str, Any]:
         image = render_batch(self.spec_, self._state[None], self._goal[None])[0]
