@@ -249,7 +249,7 @@ def _dicts(monkeypatch):
 
 
 #: DemoConfig fields added after the golden dump (each changes only its own stage's key)
-_ADDED_LATER = ("closed_loop_margin",)
+_ADDED_LATER = ("closed_loop_margin", "cond_value_updates")
 
 
 def _before(d: dict) -> dict:

@@ -101,6 +101,10 @@ class DemoConfig(Config):
     margin_steps: int | None = checked(None, optional(_stage("margin", "steps")))
     value_preset: str = checked("quick", _stage("value"))
     value_updates: int | None = checked(None, optional(_stage("value", "updates")))
+    #: updates of anysafe's constraint-conditioned value (None: as the other values); the
+    #: quick demo doubles them (closed loop kept 0.96 / 0.88 / 0.76 against 0.81 / 0.76 / 0.63
+    #: with 6,000, docs/safe-and-successful.md), off the critical path
+    cond_value_updates: int | None = checked(None, optional(_stage("value", "updates")))
     policy_preset: str = checked("quick", _stage("policy"))
     policy_steps: int | None = checked(None, optional(_stage("policy", "steps")))
     demo_episodes: int = checked(200, POSITIVE_INT)
@@ -178,9 +182,11 @@ class DemoConfig(Config):
     def quick(cls, **overrides: Any) -> DemoConfig:
         """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
         presets with bfloat16 world models trained with the privileged state as an auxiliary
-        target (`wm_aux_state`), the quick diffusion policy (6,000 steps)."""
+        target (`wm_aux_state`), the quick diffusion policy (6,000 steps), 12,000 updates for
+        the conditioned anysafe value."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
-                   wm_amp=True, wm_aux_state=True).replace(**overrides)
+                   wm_amp=True, wm_aux_state=True,
+                   cond_value_updates=12000).replace(**overrides)
 
     @classmethod
     def paper(cls, device: str = "cuda", **overrides: Any) -> DemoConfig:

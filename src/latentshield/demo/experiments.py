@@ -81,9 +81,10 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
     evals["value_delta"] = cfg.value_delta
     # the value stages read the calibration only with value_delta "calibrated"
     value_up = ["proj", "calibrate"] if cal is not None else ["proj"]
-    p.run("value-cond", {"config": value_cfg.to_dict(), "conditioned": True, **evals},
+    cond_cfg = value_config(cfg, conditioned=True)
+    p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True, **evals},
           value_up,
-          value_stage(cfg, wm_run, proj_run, p.tick("value-cond", value_cfg.updates),
+          value_stage(cfg, wm_run, proj_run, p.tick("value-cond", cond_cfg.updates),
                       conditioned=True, calibration=cal))
     p.run("value-fixed", {"config": value_cfg.to_dict(), "fixed_constraint": [0.0, 0.0],
                           **evals}, value_up,

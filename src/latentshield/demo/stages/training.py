@@ -167,12 +167,14 @@ def calibrated_delta(calibration: Path, radius: float) -> float | None:
     return None
 
 
-def value_config(cfg: DemoConfig, seed: int | None = None):
+def value_config(cfg: DemoConfig, seed: int | None = None, conditioned: bool = False):
     from latentshield.reach.config import ValueConfig
 
     overrides: dict[str, Any] = {"seed": cfg.seed if seed is None else seed}
     if cfg.value_updates is not None:
         overrides["updates"] = cfg.value_updates
+    if conditioned and cfg.cond_value_updates is not None:
+        overrides["updates"] = cfg.cond_value_updates
     return ValueConfig.preset_named(cfg.value_preset, **overrides)
 
 
@@ -186,7 +188,7 @@ def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
         from latentshield.reach.nominal import load_nominal
         from latentshield.reach.train import train_value
 
-        config = value_config(cfg, seed)
+        config = value_config(cfg, seed, conditioned=conditioned)
         delta = None if calibration is None else calibrated_delta(calibration, 0.5)
         nominal_name = str(policy_run) if policy_run is not None else "none"
         nominal = load_nominal(nominal_name, device=cfg.device, seed=cfg.seed)
