@@ -125,8 +125,7 @@ class LeRobotStats:
         mode, s = self._get(key, x)
         if mode == "MEAN_STD":
             return (x - s["mean"]) / (s["std"] + EPS)
-        denom = s["max"] - s["min"]
-        denom = torch.where(denom == 0, torch.full_like(denom, EPS), denom)
+        denom = _span(s)
         return 2.0 * (x - s["min"]) / denom - 1.0
 
     def unnormalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
@@ -138,8 +137,7 @@ class LeRobotStats:
         mode, s = self._get(key, x)
         if mode == "MEAN_STD":
             return x * s["std"] + s["mean"]
-        denom = s["max"] - s["min"]
-        denom = torch.where(denom == 0, torch.full_like(denom, EPS), denom)
+        denom = _span(s)
         return (x + 1.0) / 2.0 * denom + s["min"]
 
 
@@ -395,3 +393,9 @@ def lerobot_nominal(target: str, *, device: str | torch.device | None = "cpu") -
     if isinstance(policy, LeRobotNominal):
         return policy
     return LeRobotNominal(policy, device=device, name=f"lerobot:{target}")
+
+
+def _span(stats: dict[str, torch.Tensor]) -> torch.Tensor:
+    """max − min of MIN_MAX stats, with EPS where a feature is constant (no division by 0)."""
+    denom = stats["max"] - stats["min"]
+    return torch.where(denom == 0, torch.full_like(denom, EPS), denom)
