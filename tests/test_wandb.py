@@ -151,6 +151,9 @@ def test_offline_train_wm_logs_scalars_and_figure_and_resumes_the_same_run(
     stored = json.loads((out / WANDB_RUN_FILE).read_text())
     run_id = stored["id"]
     assert stored == {"project": "ls-test", "id": run_id}
+    # W&B names an offline run's folder by the second it started in: a resumed part that
+    # starts in the same second would share the first part's folder (CI, stop 21)
+    time.sleep(1.1)
     res = CliRunner().invoke(main, _wm_args(anysafe40_store, out, "--resume", "--wandb", "ls-test"))
     assert res.exit_code == 0, res.output
     assert json.loads((out / WANDB_RUN_FILE).read_text()) == stored  # the same W&B run
