@@ -220,9 +220,11 @@ def test_demo_config_checks_its_stage_presets_and_overrides_when_built():
 def _demo_stage_configs(name, monkeypatch):
     """The stage configs of demo preset `name` as its stages build them (demo/stages/training.py)
     for a store of proprio size 2 and action size 1 at the demo's image size."""
+    from latentshield import precision
     from latentshield.demo.stages import training
 
     cfg = DemoConfig.preset_named(name)
+    monkeypatch.setattr(precision, "_cpu_native", lambda: True)  # the golden dump's AMX CPU
     monkeypatch.setattr(training, "_store_sizes", lambda store: {
         "proprio_dim": 2, "action_dim": 1, "image_size": cfg.image_size})
     return {"wm": training.wm_config(cfg, Path("store")),
@@ -253,9 +255,13 @@ _ADDED_LATER = ("closed_loop_margin", "cond_value_updates")
 
 
 def _before(d: dict) -> dict:
-    """`d` without the fields added after the golden dump (they must be present)."""
+    """`d` without the fields added after the golden dump (they must be present), and with the
+    quick preset's ``wm_amp`` as it was then (True; None, "where native", since 2026-12-22)."""
     for name in _ADDED_LATER:
         d.pop(name)
+    if d["preset"] == "quick":
+        assert d["wm_amp"] is None
+        d["wm_amp"] = True
     return d
 
 

@@ -4,12 +4,12 @@ another lane's stages."""
 import threading
 import time
 
+from test_demo import ANYSAFE_STAGES, LATENT_CBF_STAGES
+
 from latentshield.demo import DemoConfig, cached_stage
 from latentshield.demo.experiments import LANES, lane_owns
 from latentshield.demo.parallel import lanes
 from latentshield.demo.pipeline import Pipeline, wait_for_stage
-
-from test_demo import ANYSAFE_STAGES, LATENT_CBF_STAGES
 
 
 def test_every_stage_has_exactly_one_lane():

@@ -11,8 +11,8 @@ from __future__ import annotations
 import importlib.machinery
 import json
 import struct
-import time
 import sys
+import time
 import types
 from pathlib import Path
 

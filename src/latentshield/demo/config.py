@@ -90,8 +90,9 @@ class DemoConfig(Config):
     wm_preset: str = checked("quick", _stage("wm"))
     wm_steps: int | None = checked(None, optional(_stage("wm", "steps")))
     wm_holdout: float | None = checked(None, optional(_stage("wm", "holdout_fraction")))
-    #: bfloat16 autocast for the world models (CPUs with AMX / AVX512-BF16, or CUDA)
-    wm_amp: bool = checked(False, _stage("wm", "amp"))
+    #: bfloat16 autocast for the world models; None: where the device runs bfloat16 natively
+    #: (CPUs with AMX / AVX512-BF16, CUDA; `latentshield.precision.native_bfloat16`)
+    wm_amp: bool | None = checked(False, optional(_stage("wm", "amp")))
     #: decode the simulator's privileged state (x, y, θ) from the world model's features as a
     #: training-only auxiliary loss (`RSSMConfig.aux_key`); observing, imagining, margins,
     #: values and filters still see only images and heading. The quick CPU schedule needs it:
@@ -181,11 +182,12 @@ class DemoConfig(Config):
     @classmethod
     def quick(cls, **overrides: Any) -> DemoConfig:
         """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
-        presets with bfloat16 world models trained with the privileged state as an auxiliary
+        presets with world models in bfloat16 where the CPU runs it natively (float32
+        elsewhere), trained with the privileged state as an auxiliary
         target (`wm_aux_state`), the quick diffusion policy (6,000 steps), 12,000 updates for
         the conditioned anysafe value."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
-                   wm_amp=True, wm_aux_state=True,
+                   wm_amp=None, wm_aux_state=True,
                    cond_value_updates=12000).replace(**overrides)
 
     @classmethod

@@ -51,7 +51,11 @@ def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         ("World models: **image-only** (images and proprioception; no simulator state in "
          "training)." if report.get("image_only", True) else
          "World models: trained with the simulator's state (x, y, θ) as a training-only "
-         "auxiliary target (`wm_aux_state`), so their numbers are **not image-only**."),
+         "auxiliary target (`wm_aux_state`), so their numbers are **not image-only**.")
+        + (f" They train in {report['wm_precision']}"
+           + (" (this device has no native bfloat16)." if report["wm_precision"] == "float32"
+              and report["config"].get("wm_amp", False) is None else ".")
+           if "wm_precision" in report else ""),
         "",
         *_targets_section(report),
         "## Stage times",

@@ -16,6 +16,7 @@ from latentshield.demo.parallel import lanes, run_concurrently
 from latentshield.demo.pipeline import Pipeline, Progress
 from latentshield.demo.report import markdown
 from latentshield.demo.stages.filters import BENCH_FILE
+from latentshield.demo.stages.training import wm_amp
 from latentshield.demo.targets import demo_targets
 from latentshield.serialize import jsonable as _jsonable
 
@@ -51,7 +52,8 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
                               "version": __version__, "seed": cfg.seed, "device": cfg.device,
                               "jobs": min(jobs, len(lanes(experiments))),
                               # privileged state in world-model training makes nothing image-only
-                              "image_only": not cfg.wm_aux_state}
+                              "image_only": not cfg.wm_aux_state,
+                              "wm_precision": "bfloat16" if wm_amp(cfg) else "float32"}
     concurrent: dict[tuple[str, str], tuple[float, bool]] = {}
     if jobs > 1 and len(lanes(experiments)) > 1:
         concurrent = run_concurrently(work, cfg, experiments, progress, jobs)

@@ -68,10 +68,12 @@ from latentshield.filters.constraint_conditioned import (
 )
 from latentshield.filters.evaluate import run_episode
 from latentshield.filters.passthrough import NoFilter
+from latentshield.filters.samplers import GridSampler
 from latentshield.margins.constraints import ConstraintLibrary
 
-__all__ = ["ANYSAFE_TABLE_III", "PlacedConstraints", "constraint_metrics", "dataset_constraints",
-           "episode_plans", "evaluate_constraint_filter"]
+__all__ = ["ANYSAFE_TABLE_III", "FALLBACKS", "FALLBACK_GRID", "PlacedConstraints",
+           "constraint_metrics", "dataset_constraints", "episode_plans",
+           "evaluate_constraint_filter"]
 
 #: anysafe-paper Table III (AnySafe, one filter, δ calibrated at each radius): radius →
 #: mean minimum distance to the constraint (m) and safe rate.
@@ -80,6 +82,11 @@ ANYSAFE_TABLE_III: Mapping[float, Mapping[str, float]] = {
     0.4: {"mean_min_distance": 0.477, "safe_rate": 0.880},
     0.5: {"mean_min_distance": 0.569, "safe_rate": 0.924},
 }
+
+#: what replaces a refused nominal: the safety actor π_safe, or the best-scoring grid sample
+FALLBACKS = ("actor", "best")
+#: grid points per action dimension of the "best" fallback (`GridSampler`, π_safe included)
+FALLBACK_GRID = 25
 
 # Episode geometry (metres), see the module docstring.
 LATERAL = 0.1
@@ -339,6 +346,7 @@ def evaluate_constraint_filter(
     max_steps: int | None = None,
     gt_grid: int = 41,
     policy: Any = None,
+    fallback: str = "actor",
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
@@ -350,11 +358,14 @@ def evaluate_constraint_filter(
     filter's threshold is `value_threshold(δ, value_run.delta, margin)`). episodes, seed: as
     in the module docstring. max_steps: step limit (default the spec's). gt_grid: grid size of
     the ground-truth solve that checks starts. policy: the nominal (default a
-    `GoalSeekingPolicy` for the spec), driven as ``act(obs, info)``. `progress(1)` after every
-    episode of every row (episodes × (radii + 1) in all).
+    `GoalSeekingPolicy` for the spec), driven as ``act(obs, info)``. fallback: what replaces a
+    refused nominal, one of `FALLBACKS`: "actor" (π_safe, anysafe eq. 8) or "best" (the
+    best-scoring of a 25-point action grid plus π_safe,
+    `LeastRestrictiveFilter`'s ``fallback_sampler``). `progress(1)` after every episode of
+    every row (episodes × (radii + 1) in all).
 
     → {"rows": {"<r>": {"filter": metrics, "none": metrics}}, "radii", "deltas" {"<r>": δ},
-    "thresholds" {"<r>": τ}, "train_delta", "margin", "episodes", "seed", "max_steps",
+    "thresholds" {"<r>": τ}, "train_delta", "margin", "fallback", "episodes", "seed", "max_steps",
     "gt_grid", "spec" (the spec dict, without the per-episode constraint), "policy",
     "constraints" [{"name", "centre"}], "plans" [per episode: constraint, centre, start, goal,
     env_seed, policy_seed, gt_value], "outcomes" {"none" | "<r>": [per episode:
@@ -370,6 +381,8 @@ def evaluate_constraint_filter(
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if isinstance(gt_grid, bool) or not isinstance(gt_grid, int) or gt_grid < 3:
         raise ValueError(f"gt_grid must be an integer ≥ 3, got {gt_grid!r}")
+    if fallback not in FALLBACKS:
+        raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
     radii = _check_deltas(deltas)
     thresholds = {r: value_threshold(d, value_run.delta, margin) for r, d in radii.items()}
     spec = _spec_of(value_run)
@@ -401,12 +414,14 @@ def evaluate_constraint_filter(
         return records
 
     a_dim = int(value_run.world_model.action_dim)
+    sampler = GridSampler(a_dim, FALLBACK_GRID) if fallback == "best" else None
     none = run_row(NoFilter(a_dim), max(radii), None)
     rows: dict[str, Any] = {}
     outcomes: dict[str, Any] = {"none": [_outcome(r) for r in none]}
     for r, d in radii.items():
         filt = ConstraintConditionedFilter.from_value_run(value_run, constraints.embedding(0), d,
-                                                          margin=margin)
+                                                          margin=margin,
+                                                          fallback_sampler=sampler)
         records = run_row(filt, r, d)
         rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
                                     "threshold": thresholds[r]},
@@ -419,6 +434,7 @@ def evaluate_constraint_filter(
         "thresholds": {_key(r): t for r, t in thresholds.items()},
         "train_delta": float(value_run.delta),
         "margin": float(margin),
+        "fallback": fallback,
         "episodes": episodes,
         "seed": int(seed),
         "max_steps": int(spec.max_steps),

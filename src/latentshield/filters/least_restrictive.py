@@ -5,6 +5,13 @@
 
 A nominal whose score equals ε is kept; a non-finite score counts as unsafe. The score is
 model-free Q(z, a) by default; pass an `ImaginedValueScorer` to judge V(f_z(z, a_nom)) instead.
+
+The fallback is the safety actor π_safe(z) (the paper's). With a ``fallback_sampler`` (e.g.
+`GridSampler`) a refused nominal is replaced by the best-scoring of its samples instead,
+argmax_i s(z, a_i): the same scorer maximised over explicit samples rather than through the
+actor's approximation of the argmax (with `GridSampler` the samples include π_safe, so the
+choice scores at least as well as π_safe). The samples are scored only when the nominal is
+refused.
 The constraint-conditioned filter of anysafe eq. (8)
 (`filters.constraint_conditioned.ConstraintConditionedFilter`) is this filter with another
 threshold, (δ − δ_train) + margin, tested strictly.
@@ -17,7 +24,7 @@ from typing import Any
 import torch
 
 from latentshield.filters.admissibility import check_eps
-from latentshield.filters.base import ActionScorer, Actor, Critic, Decision
+from latentshield.filters.base import ActionSampler, ActionScorer, Actor, Critic, Decision
 from latentshield.filters.latent import LatentFilter
 from latentshield.filters.scoring import QScorer
 from latentshield.worldmodels.base import LatentState, WorldModel
@@ -27,6 +34,8 @@ class LeastRestrictiveFilter(LatentFilter):
     """Switch to the safety policy when the nominal action scores below ε.
 
     ``eps=-math.inf`` never intervenes: a monitor that still reports values.
+    fallback_sampler: None (π_safe replaces a refused nominal) or a sampler whose best-scoring
+    sample does (module docstring).
     """
 
     kind = "least_restrictive"
@@ -34,12 +43,17 @@ class LeastRestrictiveFilter(LatentFilter):
     strict = False
 
     def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
-                 scorer: ActionScorer | None = None, constraint: Any = None) -> None:
+                 scorer: ActionScorer | None = None, constraint: Any = None,
+                 fallback_sampler: ActionSampler | None = None) -> None:
         eps = check_eps(eps, monitor=True)
         if scorer is None:
             scorer = QScorer(critic)
+        if fallback_sampler is not None and not callable(fallback_sampler):
+            raise TypeError(f"fallback_sampler must be callable, got "
+                            f"{type(fallback_sampler).__name__}")
         super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
         self.eps = float(eps)
+        self.fallback_sampler = fallback_sampler
 
     @property
     def threshold(self) -> float:
@@ -52,12 +66,26 @@ class LeastRestrictiveFilter(LatentFilter):
         s_nom, s_safe, v = torch.stack([scores[0], scores[1], v]).tolist()
         tau = self.threshold
         keep = s_nom > tau if self.strict else s_nom >= tau  # False for NaN
-        return Decision(
-            action=nominal if keep else safe,
-            value=s_nom if keep else s_safe,
-            nominal_value=s_nom,
-            safe_value=v,
-            threshold=tau,
-            n_samples=1,
-            fallback=not keep,
-        )
+        action, value, n = (nominal, s_nom, 1) if keep else (safe, s_safe, 1)
+        if not keep and self.fallback_sampler is not None:
+            action, value, n = self._best_sample(state, features, nominal, safe)
+        return Decision(action=action, value=value, nominal_value=s_nom, safe_value=v,
+                        threshold=tau, n_samples=n, fallback=not keep)
+
+    def _best_sample(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
+                     safe: torch.Tensor) -> tuple[torch.Tensor, float, int]:
+        """The fallback sampler's best-scoring sample (non-finite scores never win): (action,
+        its score, the number of samples); π_safe when every score is non-finite."""
+        samples = self.fallback_sampler(nominal, safe)
+        if not isinstance(samples, torch.Tensor) or samples.ndim != 2 \
+                or samples.shape[0] < 1 or samples.shape[1] != self.action_dim:
+            shape = tuple(samples.shape) if isinstance(samples, torch.Tensor) else type(samples)
+            raise RuntimeError(f"fallback_sampler must return (N ≥ 1, {self.action_dim}) "
+                               f"samples, got {shape}")
+        samples = samples.to(device=self.device, dtype=torch.float32).clamp(-1.0, 1.0)
+        scores, _ = self._score(state, features, samples, safe)
+        scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, -torch.inf))
+        best = int(torch.argmax(scores))
+        if not torch.isfinite(scores[best]):
+            return safe, float("nan"), int(samples.shape[0])
+        return samples[best], float(scores[best]), int(samples.shape[0])

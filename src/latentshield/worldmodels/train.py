@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,7 @@ from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.data.compat import DataMismatchError, check_store_matches
 from latentshield.data.split import DataSplit
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
+from latentshield.precision import native_bfloat16
 from latentshield.worldmodels import distributed
 from latentshield.worldmodels.registry import (
     build_world_model,
@@ -160,6 +162,10 @@ def train_world_model(
     if world > 1:
         net = distributed.wrap(model, device)
     use_amp = config.amp
+    if use_amp and not native_bfloat16(device):
+        warnings.warn(f"RSSMConfig.amp: {device} has no native bfloat16 (no AMX / AVX512-BF16 "
+                      "on a CPU): autocast emulates it, many times slower than float32",
+                      RuntimeWarning, stacklevel=2)
     last = config.steps if stop_after is None else min(config.steps, stop_after)
     model.train()
     try:

@@ -227,15 +227,19 @@ def bench_stage(cfg: DemoConfig, progress: Callable[[int], None]
                 ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.filters.bench import bench_filter
+        from latentshield.precision import native_bfloat16
 
-        result = bench_filter(cfg.bench_samples, 7, cfg.device, "both", cfg.bench_repeats,
+        # bfloat16 rows only where the device runs it natively (emulated, they take minutes)
+        precision = "both" if native_bfloat16(cfg.device) else "float32"
+        result = bench_filter(cfg.bench_samples, 7, cfg.device, precision, cfg.bench_repeats,
                               warmup=1, hidden=cfg.bench_hidden,
                               feature_dim=cfg.bench_feature_dim, seed=cfg.seed,
                               progress=progress)
         (folder / BENCH_FILE).write_text(json.dumps(_jsonable(result), indent=2))
         n = max(cfg.bench_samples)
         m: dict[str, Any] = {"device_name": result["device_name"],
-                             "threads": result["threads"], "samples": n}
+                             "threads": result["threads"], "samples": n,
+                             "precisions": precision}
         for row in result["rows"]:
             if row["samples"] == n:
                 m[f"{row['kind']}/{row['critic']}/{row['precision']}_ms"] = row["median_ms"]

@@ -38,6 +38,15 @@ def _store_sizes(store: Path) -> dict[str, int]:
                 "image_size": data.image_size}
 
 
+def wm_amp(cfg: DemoConfig) -> bool:
+    """`DemoConfig.wm_amp`, with None resolved for the demo's device (bfloat16 where native)."""
+    if cfg.wm_amp is not None:
+        return cfg.wm_amp
+    from latentshield.precision import native_bfloat16
+
+    return native_bfloat16(cfg.device)
+
+
 def wm_config(cfg: DemoConfig, store: Path):
     from latentshield.worldmodels.rssm import RSSMConfig
 
@@ -47,7 +56,7 @@ def wm_config(cfg: DemoConfig, store: Path):
         overrides["steps"] = cfg.wm_steps
     if cfg.wm_holdout is not None:
         overrides["holdout_fraction"] = cfg.wm_holdout
-    if cfg.wm_amp:
+    if wm_amp(cfg):
         overrides["amp"] = True
     if cfg.wm_aux_state:  # the simulator's (x, y, θ), a training-only target
         overrides |= {"aux_key": "state", "aux_dim": 3, "aux_angle_dims": (2,)}
