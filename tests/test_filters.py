@@ -251,6 +251,111 @@ def test_least_restrictive_treats_nan_critic_as_unsafe_and_minus_inf_eps_monitor
     assert info.nominal_value == pytest.approx(1 - 1.5 - 0.9)
 
 
+def test_least_restrictive_best_sample_fallback_beats_a_poor_actor():
+    # a* = 0.5 but the actor says −1: Q(z=0.25, −1) = 1 − 1.5 − 0.25 = −0.75. The fallback
+    # sampler's grid holds 0.5 exactly (−1 + 18/12), whose Q = 0.75 wins.
+    wm = FakeWorldModel()
+    critic = VCritic()
+    plain = started(LeastRestrictiveFilter(wm, critic, ConstActor(-1.0), eps=0.5), 0.25)
+    action, info = plain(obs(0.25), np.array([0.0]))
+    assert action.tolist() == [-1.0] and info.value == -0.75 and info.n_samples == 1
+    best = started(LeastRestrictiveFilter(wm, critic, ConstActor(-1.0), eps=0.5,
+                                          fallback_sampler=GridSampler(1, 25)), 0.25)
+    critic.calls.clear()
+    action, info = best(obs(0.25), np.array([0.0]))
+    assert action.tolist() == pytest.approx([0.5]) and info.value == pytest.approx(0.75)
+    assert info.fallback and info.intervened and info.n_samples == 27
+    assert info.nominal_value == pytest.approx(0.25) and info.threshold == 0.5
+    # nominal and π_safe, then the 27 samples (only when refused); QScorer adds π_safe for V(z)
+    assert critic.calls == [3, 28]
+    # a kept nominal costs no samples
+    critic.calls.clear()
+    action, info = best(obs(0.25), np.array([0.4]))
+    assert action.tolist() == pytest.approx([0.4]) and not info.fallback
+    assert critic.calls == [3]
+
+
+def test_least_restrictive_best_sample_fallback_skips_non_finite_scores():
+    class HalfNaN(VCritic):  # NaN for actions above 0: the best finite sample is 0 (Q = 0.25)
+        def q(self, features, actions, constraint=None):
+            q = super().q(features, actions, constraint)
+            return torch.where(actions[:, 0] > 1e-6, torch.full_like(q, math.nan), q)
+
+    filt = started(LeastRestrictiveFilter(FakeWorldModel(), HalfNaN(), ConstActor(1.0),
+                                          eps=0.9, fallback_sampler=GridSampler(1, 25)), 0.25)
+    action, info = filt(obs(0.25), np.array([-1.0]))
+    assert action.tolist() == pytest.approx([0.0], abs=1e-6) and info.value == pytest.approx(0.25)
+
+    class AllNaN(VCritic):
+        def q(self, features, actions, constraint=None):
+            return torch.full((actions.shape[0],), math.nan)
+
+    filt = started(LeastRestrictiveFilter(FakeWorldModel(), AllNaN(), ConstActor(0.5),
+                                          eps=0.0, fallback_sampler=GridSampler(1, 25)), 0.0)
+    assert filt(obs(0.0), np.array([-1.0]))[0].tolist() == [0.5]  # π_safe, as without it
+    with pytest.raises(TypeError, match="fallback_sampler must be callable"):
+        LeastRestrictiveFilter(FakeWorldModel(), VCritic(), ConstActor(), eps=0.0,
+                               fallback_sampler=3)
+
+
+def test_held_action_lookahead_scores_the_worst_margin_and_the_terminal_value():
+    # features z, imagine z += a/4, margin |z − c| with the constraint at c = 0.5; from z = 0:
+    # holding +1: z = 0.25, 0.5, 0.75 → margins 0.25, 0, 0.25 → worst 0;
+    # holding −1: z = −0.25, −0.5, −0.75 → 0.75, 1, 1.25 → worst 0.75; holding 0: 0.5.
+    # Terminal V(z_3) = Q(z_3, sign(z_3 − c)) = |z_3 + sign/4 − c|: +1 → 0.5, −1 → 1.5, 0 → 0.75.
+    from latentshield.filters.lookahead import HeldActionLookahead
+
+    wm = FakeWorldModel()
+    def margin(f, c):
+        return (f - c).abs().sum(-1)
+    state = {"z": torch.zeros(1, 1)}
+    c = torch.tensor([[0.5]])
+    actions = torch.tensor([[1.0], [-1.0], [0.0]])
+    plain = HeldActionLookahead(wm, margin, DistanceCritic(), AwayActor(), horizon=3,
+                                terminal_value=False)
+    scores, v = plain(state, state["z"], actions, torch.tensor([-1.0]), c)
+    assert scores.tolist() == pytest.approx([0.0, 0.75, 0.5])
+    assert float(v) == pytest.approx(0.75)  # Q(z, −1) = |0 − 0.25 − 0.5|
+    assert wm.imagine_calls[-3:] == [3, 3, 3]  # one batch of all candidates per step
+    class HalfCritic(DistanceCritic):  # V halved: V(z_3) = 0.25 / 0.75 / 0.375
+        def q(self, features, actions, constraint=None):
+            return 0.5 * super().q(features, actions, constraint)
+
+    boot = HeldActionLookahead(wm, margin, HalfCritic(), AwayActor(), horizon=3)
+    scores, _ = boot(state, state["z"], actions, torch.tensor([-1.0]), c)
+    assert scores.tolist() == pytest.approx([0.0, 0.75, 0.375])  # the terminal V binds for 0
+    short = HeldActionLookahead(wm, margin, DistanceCritic(), AwayActor(), horizon=1)
+    scores, _ = short(state, state["z"], actions, torch.tensor([-1.0]), c)
+    # z_1 = 0.25 / −0.25 / 0: margins 0.25 / 0.75 / 0.5; V(z_1) = 0.5 / 1.0 / 0.75
+    assert scores.tolist() == pytest.approx([0.25, 0.75, 0.5])
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="horizon"):
+            HeldActionLookahead(wm, margin, DistanceCritic(), AwayActor(), horizon=bad)
+
+
+def test_constraint_filter_with_a_lookahead_fallback_turns_to_the_side_with_room():
+    # The actor drives at the constraint (towards +); the look-ahead over the grid picks −1.
+    from latentshield.filters.lookahead import HeldActionLookahead
+
+    class TowardsActor:
+        def action(self, features, constraint=None):
+            return torch.ones(features.shape[0], 1)
+
+    wm = FakeWorldModel()
+    def margin(f, c):
+        return (f - c).abs().sum(-1)
+    look = HeldActionLookahead(wm, margin, DistanceCritic(), TowardsActor(), horizon=3,
+                               terminal_value=False)
+    filt = ConstraintConditionedFilter(wm, DistanceCritic(), TowardsActor(),
+                                       constraint=torch.tensor([0.5]), delta=0.9, margin=0.0,
+                                       fallback_sampler=GridSampler(1, 5), fallback_scorer=look)
+    started(filt, 0.0)
+    action, info = filt(obs(0.0), np.array([1.0]))  # V(f(z, +1)) = |0.25 + 0.25 − 0.5| = 0
+    assert info.fallback and action.tolist() == [-1.0] and info.value == pytest.approx(0.75)
+    with pytest.raises(ValueError, match="give both"):
+        LeastRestrictiveFilter(wm, VCritic(), ConstActor(), eps=0.0, fallback_scorer=look)
+
+
 # ---------------------------------------------------------------------- sampled CBF
 def cbf(z=0.0, *, eps=0.25, alpha=0.5, a_star=0.5, safe=0.5, c0=1.0, **kw):
     wm = FakeWorldModel()

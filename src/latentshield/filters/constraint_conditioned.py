@@ -72,7 +72,7 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
     actor come from (0.0: learned on the unshifted margin). See the module docstring;
     `from_value_run` takes δ_train from the run. A `LeastRestrictiveFilter` whose ``eps`` and
     `threshold` are τ = (δ − δ_train) + margin, which the nominal's imagined value must strictly
-    exceed. fallback_sampler: as for `LeastRestrictiveFilter` (None: π_safe).
+    exceed. fallback_sampler, fallback_scorer: as for `LeastRestrictiveFilter` (None: π_safe).
     """
 
     kind = "constraint_conditioned"
@@ -81,14 +81,16 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
     def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *,
                  constraint: Any, delta: float, margin: float = 0.1, train_delta: float = 0.0,
                  scorer: ActionScorer | None = None, chunk_size: int | None = 1024,
-                 fallback_sampler: ActionSampler | None = None) -> None:
+                 fallback_sampler: ActionSampler | None = None,
+                 fallback_scorer: ActionScorer | None = None) -> None:
         if constraint is None:
             raise ValueError("ConstraintConditionedFilter needs a constraint embedding (C,)")
         tau = value_threshold(delta, train_delta, margin)  # checks all three
         if scorer is None:
             scorer = ImaginedValueScorer(world_model, critic, actor, chunk_size=chunk_size)
         super().__init__(world_model, critic, actor, eps=tau, scorer=scorer,
-                         constraint=constraint, fallback_sampler=fallback_sampler)
+                         constraint=constraint, fallback_sampler=fallback_sampler,
+                         fallback_scorer=fallback_scorer)
         self.delta = float(delta)
         self.train_delta = float(train_delta)
         self.margin = float(margin)
@@ -97,7 +99,8 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
     def from_value_run(cls, value_run: Any, constraint: Any, delta: float, *,
                        margin: float = 0.1, scorer: ActionScorer | None = None,
                        chunk_size: int | None = 1024,
-                       fallback_sampler: ActionSampler | None = None
+                       fallback_sampler: ActionSampler | None = None,
+                       fallback_scorer: ActionScorer | None = None
                        ) -> ConstraintConditionedFilter:
         """The filter of a constraint-conditioned `ValueRun` (`reach.run.load_value_run`): its
         world model, critic and safety actor, with δ_train = ``value_run.delta``."""
@@ -107,7 +110,7 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
         return cls(value_run.world_model, value_run.critic, value_run.actor,
                    constraint=constraint, delta=delta, margin=margin,
                    train_delta=float(value_run.delta), scorer=scorer, chunk_size=chunk_size,
-                   fallback_sampler=fallback_sampler)
+                   fallback_sampler=fallback_sampler, fallback_scorer=fallback_scorer)
 
     def set_constraint(self, constraint: Any, delta: float) -> None:  # type: ignore[override]
         """Condition on a new constraint embedding (C,) with its own δ (δ_train stays)."""

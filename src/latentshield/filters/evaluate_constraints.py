@@ -67,6 +67,7 @@ from latentshield.filters.constraint_conditioned import (
     value_threshold,
 )
 from latentshield.filters.evaluate import run_episode
+from latentshield.filters.lookahead import HeldActionLookahead
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.samplers import GridSampler
 from latentshield.margins.constraints import ConstraintLibrary
@@ -83,8 +84,10 @@ ANYSAFE_TABLE_III: Mapping[float, Mapping[str, float]] = {
     0.5: {"mean_min_distance": 0.569, "safe_rate": 0.924},
 }
 
-#: what replaces a refused nominal: the safety actor π_safe, or the best-scoring grid sample
-FALLBACKS = ("actor", "best")
+#: what replaces a refused nominal: the safety actor π_safe; the best-scoring grid sample by
+#: the filter's one-step score; or by its worst margin held for `horizon` imagined steps
+#: (`filters.lookahead.HeldActionLookahead`, with the terminal value)
+FALLBACKS = ("actor", "best", "lookahead")
 #: grid points per action dimension of the "best" fallback (`GridSampler`, π_safe included)
 FALLBACK_GRID = 25
 
@@ -347,6 +350,7 @@ def evaluate_constraint_filter(
     gt_grid: int = 41,
     policy: Any = None,
     fallback: str = "actor",
+    horizon: int = 16,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
@@ -359,10 +363,12 @@ def evaluate_constraint_filter(
     in the module docstring. max_steps: step limit (default the spec's). gt_grid: grid size of
     the ground-truth solve that checks starts. policy: the nominal (default a
     `GoalSeekingPolicy` for the spec), driven as ``act(obs, info)``. fallback: what replaces a
-    refused nominal, one of `FALLBACKS`: "actor" (π_safe, anysafe eq. 8) or "best" (the
-    best-scoring of a 25-point action grid plus π_safe,
-    `LeastRestrictiveFilter`'s ``fallback_sampler``). `progress(1)` after every episode of
-    every row (episodes × (radii + 1) in all).
+    refused nominal, one of `FALLBACKS`: "actor" (π_safe, anysafe eq. 8), "best" (the
+    best-scoring of a 25-point action grid plus π_safe, `LeastRestrictiveFilter`'s
+    ``fallback_sampler``) or "lookahead" (the same samples, each held for `horizon` imagined
+    steps and scored by its worst margin and terminal value, `HeldActionLookahead`); horizon:
+    those steps. `progress(1)` after every episode of every row (episodes × (radii + 1) in
+    all).
 
     → {"rows": {"<r>": {"filter": metrics, "none": metrics}}, "radii", "deltas" {"<r>": δ},
     "thresholds" {"<r>": τ}, "train_delta", "margin", "fallback", "episodes", "seed", "max_steps",
@@ -414,14 +420,19 @@ def evaluate_constraint_filter(
         return records
 
     a_dim = int(value_run.world_model.action_dim)
-    sampler = GridSampler(a_dim, FALLBACK_GRID) if fallback == "best" else None
+    sampler = GridSampler(a_dim, FALLBACK_GRID) if fallback != "actor" else None
+    lookahead = None
+    if fallback == "lookahead":
+        lookahead = HeldActionLookahead(value_run.world_model, value_run.margin.margin,
+                                        value_run.critic, value_run.actor, horizon=horizon)
     none = run_row(NoFilter(a_dim), max(radii), None)
     rows: dict[str, Any] = {}
     outcomes: dict[str, Any] = {"none": [_outcome(r) for r in none]}
     for r, d in radii.items():
         filt = ConstraintConditionedFilter.from_value_run(value_run, constraints.embedding(0), d,
                                                           margin=margin,
-                                                          fallback_sampler=sampler)
+                                                          fallback_sampler=sampler,
+                                                          fallback_scorer=lookahead)
         records = run_row(filt, r, d)
         rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
                                     "threshold": thresholds[r]},
@@ -435,6 +446,7 @@ def evaluate_constraint_filter(
         "train_delta": float(value_run.delta),
         "margin": float(margin),
         "fallback": fallback,
+        **({"horizon": horizon} if fallback == "lookahead" else {}),
         "episodes": episodes,
         "seed": int(seed),
         "max_steps": int(spec.max_steps),

@@ -11,7 +11,9 @@ The fallback is the safety actor π_safe(z) (the paper's). With a ``fallback_sam
 argmax_i s(z, a_i): the same scorer maximised over explicit samples rather than through the
 actor's approximation of the argmax (with `GridSampler` the samples include π_safe, so the
 choice scores at least as well as π_safe). The samples are scored only when the nominal is
-refused.
+refused, by ``fallback_scorer`` where given (e.g. `filters.lookahead.HeldActionLookahead`, which
+holds each sample for several imagined steps), else by the filter's own scorer. Among samples
+within 1e-6 of the best score, the one nearest the nominal wins.
 The constraint-conditioned filter of anysafe eq. (8)
 (`filters.constraint_conditioned.ConstraintConditionedFilter`) is this filter with another
 threshold, (δ − δ_train) + margin, tested strictly.
@@ -35,7 +37,7 @@ class LeastRestrictiveFilter(LatentFilter):
 
     ``eps=-math.inf`` never intervenes: a monitor that still reports values.
     fallback_sampler: None (π_safe replaces a refused nominal) or a sampler whose best-scoring
-    sample does (module docstring).
+    sample does, scored by ``fallback_scorer`` (default: the filter's scorer; module docstring).
     """
 
     kind = "least_restrictive"
@@ -44,16 +46,21 @@ class LeastRestrictiveFilter(LatentFilter):
 
     def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
                  scorer: ActionScorer | None = None, constraint: Any = None,
-                 fallback_sampler: ActionSampler | None = None) -> None:
+                 fallback_sampler: ActionSampler | None = None,
+                 fallback_scorer: ActionScorer | None = None) -> None:
         eps = check_eps(eps, monitor=True)
         if scorer is None:
             scorer = QScorer(critic)
-        if fallback_sampler is not None and not callable(fallback_sampler):
-            raise TypeError(f"fallback_sampler must be callable, got "
-                            f"{type(fallback_sampler).__name__}")
+        for name, obj in (("fallback_sampler", fallback_sampler),
+                          ("fallback_scorer", fallback_scorer)):
+            if obj is not None and not callable(obj):
+                raise TypeError(f"{name} must be callable, got {type(obj).__name__}")
+        if fallback_scorer is not None and fallback_sampler is None:
+            raise ValueError("fallback_scorer scores the fallback_sampler's samples: give both")
         super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
         self.eps = float(eps)
         self.fallback_sampler = fallback_sampler
+        self.fallback_scorer = fallback_scorer
 
     @property
     def threshold(self) -> float:
@@ -83,9 +90,19 @@ class LeastRestrictiveFilter(LatentFilter):
             raise RuntimeError(f"fallback_sampler must return (N ≥ 1, {self.action_dim}) "
                                f"samples, got {shape}")
         samples = samples.to(device=self.device, dtype=torch.float32).clamp(-1.0, 1.0)
-        scores, _ = self._score(state, features, samples, safe)
+        if self.fallback_scorer is None:
+            scores, _ = self._score(state, features, samples, safe)
+        else:
+            scores, _ = self.fallback_scorer(state, features, samples, safe, self._constraint)
+            if scores.shape != (samples.shape[0],):
+                raise RuntimeError(f"fallback_scorer must return ({samples.shape[0]},) scores, "
+                                   f"got {tuple(scores.shape)}")
+            scores = scores.float()
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, -torch.inf))
-        best = int(torch.argmax(scores))
-        if not torch.isfinite(scores[best]):
+        top = scores.max()
+        if not torch.isfinite(top):
             return safe, float("nan"), int(samples.shape[0])
+        near = scores >= top - 1e-6  # ties: the sample nearest the nominal
+        dist = ((samples - nominal.float()) ** 2).sum(-1)
+        best = int(torch.argmin(torch.where(near, dist, torch.full_like(dist, torch.inf))))
         return samples[best], float(scores[best]), int(samples.shape[0])
