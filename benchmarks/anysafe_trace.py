@@ -10,8 +10,9 @@ episode and writes every trace as JSON.
     python benchmarks/anysafe_trace.py --value runs/demo/anysafe/value-cond/run \
         --calibration runs/demo/anysafe/calibrate --radius 0.5 --episodes 20 --out trace.json
 
-`--candidates K` makes the fallback the best, by the filter's own score, of the safety policy's
-action and K evenly spaced actions in [-1, 1] (a variant to compare, not the library's filter).
+`--fallback best|lookahead` replaces a refused nominal as `evaluate_constraint_filter` does
+(the best of a 25-point action grid and π_safe by the one-step score, or held for --horizon
+imagined steps); the default is π_safe, anysafe's.
 """
 
 from __future__ import annotations
@@ -21,33 +22,20 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from latentshield import benchmarks
 from latentshield.demo.stages.training import calibrated_delta
-from latentshield.filters.base import Decision
 from latentshield.filters.constraint_conditioned import ConstraintConditionedFilter
-from latentshield.filters.evaluate_constraints import dataset_constraints, episode_plans
+from latentshield.filters.evaluate_constraints import (
+    FALLBACK_GRID,
+    FALLBACKS,
+    dataset_constraints,
+    episode_plans,
+)
+from latentshield.filters.lookahead import HeldActionLookahead
+from latentshield.filters.samplers import GridSampler
 from latentshield.policies.goal_seeking import GoalSeekingPolicy
 from latentshield.reach.run import load_value_run
-
-
-class BestOfCandidates(ConstraintConditionedFilter):
-    """The eq. 8 filter whose fallback is the best-scoring of π_safe(z) and `k` fixed actions."""
-
-    k = 0
-
-    def _choose(self, state, features, nominal, safe):
-        d = super()._choose(state, features, nominal, safe)
-        if not d.fallback or self.k == 0:
-            return d
-        grid = torch.linspace(-1, 1, self.k, device=safe.device).reshape(self.k, 1)
-        cands = torch.cat([safe.reshape(1, -1), grid.expand(self.k, safe.numel())])
-        scores, _ = self._score(state, features, cands, safe)
-        j = int(torch.argmax(scores))
-        return Decision(action=cands[j], value=float(scores[j]), nominal_value=d.nominal_value,
-                        safe_value=d.safe_value, threshold=d.threshold, n_samples=self.k + 1,
-                        fallback=True)
 
 
 def main() -> None:
@@ -62,7 +50,8 @@ def main() -> None:
     ap.add_argument("--constraints", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--gt-grid", type=int, default=61)
-    ap.add_argument("--candidates", type=int, default=0)
+    ap.add_argument("--fallback", choices=FALLBACKS, default="actor")
+    ap.add_argument("--horizon", type=int, default=16)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
 
@@ -74,8 +63,13 @@ def main() -> None:
     plans = episode_plans(spec, cons.centres, args.episodes, args.seed,
                           radius=args.largest_radius, gt_grid=args.gt_grid)
     policy = GoalSeekingPolicy(spec=spec)
-    filt = BestOfCandidates.from_value_run(vr, cons.embedding(0), delta, margin=args.margin)
-    filt.k = args.candidates
+    sampler = GridSampler(1, FALLBACK_GRID) if args.fallback != "actor" else None
+    scorer = HeldActionLookahead(vr.world_model, vr.margin.margin, vr.critic, vr.actor,
+                                 horizon=args.horizon) if args.fallback == "lookahead" else None
+    filt = ConstraintConditionedFilter.from_value_run(vr, cons.embedding(0), delta,
+                                                      margin=args.margin,
+                                                      fallback_sampler=sampler,
+                                                      fallback_scorer=scorer)
     episodes = []
     for plan in plans:
         filt.set_constraint(cons.embedding(plan["constraint"]), delta)
@@ -105,7 +99,7 @@ def main() -> None:
               f"min distance {min(d):.3f} m, {len(steps)} steps, first intervention at "
               f"{'-' if first is None else f'{first:.3f} m'}", flush=True)
     dmin = np.array([e["min_distance"] for e in episodes])
-    summary = {"radius": args.radius, "margin": args.margin, "candidates": args.candidates,
+    summary = {"radius": args.radius, "margin": args.margin, "fallback": args.fallback,
                "episodes": len(episodes), "kept_rate": float((dmin >= args.radius).mean()),
                "mean_min_distance": float(dmin.mean())}
     args.out.write_text(json.dumps({**summary, "episodes_detail": episodes}, indent=1))
