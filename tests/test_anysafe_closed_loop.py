@@ -13,6 +13,7 @@ from latentshield.data.policies import make_policy, policy_names
 from latentshield.filters import ConstraintConditionedFilter, value_threshold
 from latentshield.filters.evaluate_constraints import (
     ANYSAFE_TABLE_III,
+    FALLBACKS,
     dataset_constraints,
     episode_plans,
     evaluate_constraint_filter,
@@ -242,6 +243,31 @@ def test_evaluate_constraint_filter_end_to_end(conditioned):
     assert row["filter"]["mean_min_distance"] == row["none"]["mean_min_distance"]
 
 
+def test_evaluate_constraint_filter_fallbacks(conditioned):
+    """The fallbacks replace only refused nominals: with a δ that refuses every nominal, each
+    fallback drives every step; the best-sample ones score at least as well as π_safe."""
+    vr = conditioned
+    kw = {"episodes": 2, "seed": 0, "max_steps": 6, "gt_grid": 21}
+    pc = dataset_constraints(vr, 2, seed=0)
+    base = evaluate_constraint_filter(vr, pc, {0.5: 1e6}, **kw)
+    assert base["fallback"] == "actor" and "horizon" not in base
+    for fallback in ("best", "lookahead"):
+        out = evaluate_constraint_filter(vr, pc, {0.5: 1e6}, fallback=fallback, horizon=2, **kw)
+        row = out["rows"]["0.5"]["filter"]
+        assert out["fallback"] == fallback and row["fallback_rate"] == 1.0
+        assert out["plans"] == base["plans"] and out["rows"]["0.5"]["none"] == \
+            base["rows"]["0.5"]["none"]
+        assert ("horizon" in out) is (fallback == "lookahead")
+    # a δ every nominal passes: no fallback acts, the outcomes are the actor fallback's
+    free = {f: evaluate_constraint_filter(vr, pc, {0.5: vr.delta}, margin=-1e9, fallback=f,
+                                          horizon=2, **kw)["outcomes"] for f in FALLBACKS}
+    assert free["best"] == free["actor"] == free["lookahead"]
+    with pytest.raises(ValueError, match="fallback must be one of"):
+        evaluate_constraint_filter(vr, pc, {0.5: 0.0}, fallback="random", **kw)
+    with pytest.raises(ValueError, match="horizon"):
+        evaluate_constraint_filter(vr, pc, {0.5: 0.0}, fallback="lookahead", horizon=0, **kw)
+
+
 def test_evaluate_constraint_filter_refuses_bad_inputs(conditioned):
     kw = {"episodes": 1, "seed": 0}
     with pytest.raises(ValueError, match="radii"):
@@ -272,9 +298,10 @@ def test_cli_eval_filter_conditioned_value(conditioned, tmp_path):
     res = CliRunner().invoke(eval_filter_command, [
         "--env", "dubins-anysafe", "--value", str(conditioned.path), "--calibration", str(cal),
         "--deltas", "0.3:-0.9", "--constraints", "2", "--episodes", "2", "--max-steps", "10",
-        "--oracle-grid", "21", "--out", str(out)])
+        "--oracle-grid", "21", "--fallback", "lookahead", "--horizon", "2", "--out", str(out)])
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["fallback"] == "lookahead" and metrics["horizon"] == 2
     assert metrics["deltas"] == {"0.3": -0.9, "0.5": -0.8}
     assert set(metrics["rows"]) == {"0.3", "0.5"}
     assert 0.0 <= metrics["rows"]["0.5"]["filter"]["kept_rate"] <= 1.0

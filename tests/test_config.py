@@ -251,7 +251,8 @@ def _dicts(monkeypatch):
 
 
 #: DemoConfig fields added after the golden dump (each changes only its own stage's key)
-_ADDED_LATER = ("closed_loop_margin", "cond_value_updates")
+_ADDED_LATER = ("closed_loop_margin", "cond_value_updates", "closed_loop_fallback",
+                "closed_loop_horizon")
 
 
 def _before(d: dict) -> dict:

@@ -137,13 +137,22 @@ def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
               help="Conditioned value: constraint images drawn from dataset frames.")
 @click.option("--margin", "cc_margin", type=float, default=0.1, show_default=True,
               help="Conditioned value: the run-time addition to δ of anysafe eq. 8.")
+@click.option("--fallback", type=click.Choice(["actor", "best", "lookahead"]), default="actor",
+              show_default=True,
+              help="Conditioned value: what replaces a refused nominal: the safety actor "
+                   "(anysafe's), the best one-step score of a 25-point action grid and the "
+                   "actor's action, or those held for --horizon imagined steps and scored by "
+                   "their worst margin and terminal value.")
+@click.option("--horizon", type=click.IntRange(min=1), default=16, show_default=True,
+              help="Conditioned value: imagined steps of --fallback lookahead.")
 @common.maps_errors(TypeError, KeyError)
 def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_list: str,
                         alpha_list: str, eps: float, episodes: int, seed: int,
                         max_steps: int | None, ood: bool, precision: str, device: str,
                         out: Path, gif: bool, oracle: bool, oracle_eps_list: str | None,
                         oracle_grid: int, calibrations: tuple[Path, ...],
-                        delta_list: str | None, n_constraints: int, cc_margin: float) -> None:
+                        delta_list: str | None, n_constraints: int, cc_margin: float,
+                        fallback: str, horizon: int) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
 
     A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
@@ -200,7 +209,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                                      param_hint="--oracle")
         _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
                                 episodes, seed, max_steps, device, out, n_constraints,
-                                cc_margin, oracle_grid)
+                                cc_margin, oracle_grid, fallback, horizon)
         return
     if calibrations or delta_list is not None:
         raise click.BadParameter(f"the value run {str(value_path)!r} is not "
@@ -338,7 +347,8 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None,
 
 def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episodes: int,
                             seed: int, max_steps: int | None, device: str, out: Path,
-                            n_constraints: int, margin: float, grid: int) -> None:
+                            n_constraints: int, margin: float, grid: int, fallback: str,
+                            horizon: int) -> None:
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
@@ -348,7 +358,8 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
     with common.progress_bar(episodes * (len(deltas) + 1), "eval-filter", "episode") as bar:
         result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
                                             margin=margin, max_steps=max_steps,
-                                            gt_grid=grid, progress=bar)
+                                            gt_grid=grid, fallback=fallback, horizon=horizon,
+                                            progress=bar)
     common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))

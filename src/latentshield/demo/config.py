@@ -151,6 +151,10 @@ class DemoConfig(Config):
     #: the run-time margin of that filter, in value units: it keeps the nominal while the
     #: imagined V ≥ (δ − δ_train) + margin (`filters.admissibility.value_threshold`)
     closed_loop_margin: float = checked(0.1, real(as_float=True))
+    #: what replaces a refused nominal in that filter ("actor": π_safe, anysafe's; "best",
+    #: "lookahead": `filters.evaluate_constraints.FALLBACKS`) and the look-ahead's horizon
+    closed_loop_fallback: str = checked("actor", one_of("actor", "best", "lookahead"))
+    closed_loop_horizon: int = checked(16, POSITIVE_INT)
     #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
     #: timed calls per cell and network sizes (the paper's by default)
     bench_samples: tuple[int, ...] = checked((10, 30, 50, 3800, 7600), _POSITIVE_INTS)

@@ -93,7 +93,12 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
     n = cfg.closed_loop_episodes
     p.run("closed-loop", {"episodes": n, "constraints": cfg.closed_loop_constraints,
                           "grid": cfg.grid, "max_steps": cfg.max_steps,
-                          "margin": cfg.closed_loop_margin},
+                          "margin": cfg.closed_loop_margin,
+                          # keys as before for anysafe's own fallback
+                          **({} if cfg.closed_loop_fallback == "actor" else
+                             {"fallback": cfg.closed_loop_fallback}),
+                          **({"horizon": cfg.closed_loop_horizon}
+                             if cfg.closed_loop_fallback == "lookahead" else {})},
           ["value-cond", "calibrate"],
           closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))

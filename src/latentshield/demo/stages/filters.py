@@ -32,6 +32,8 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
         result = evaluate_constraint_filter(vr, cfg.closed_loop_constraints, deltas,
                                             cfg.closed_loop_episodes, cfg.seed,
                                             margin=cfg.closed_loop_margin,
+                                            fallback=cfg.closed_loop_fallback,
+                                            horizon=cfg.closed_loop_horizon,
                                             max_steps=cfg.max_steps, gt_grid=cfg.grid,
                                             progress=progress)
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
