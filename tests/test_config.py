@@ -198,13 +198,20 @@ def test_demo_config_checks_its_stage_presets_and_overrides_when_built():
                        ({"margin_preset": "custom"}, "margin_preset"),
                        ({"value_preset": "Quick"}, "value_preset"),
                        ({"policy_preset": None}, "policy_preset"),
-                       ({"wm_steps": 0}, r"DemoConfig\.wm_steps must be a positive integer or "
-                                         "None, got 0"),
-                       ({"wm_holdout": 1.0}, r"wm_holdout must be a number in \(0, 1\) or None"),
+                       ({"wm": {"steps": 0}}, r"DemoConfig\.wm: steps must be a positive "
+                                              "integer, got 0"),
+                       ({"wm": {"holdout_fraction": 1.0}},
+                        r"holdout_fraction must be a number in \(0, 1\)"),
+                       ({"wm": {"stepz": 3}}, r"DemoConfig\.wm: unknown field\(s\) \['stepz'\]"),
+                       ({"wm": [("steps", 3)]}, "DemoConfig.wm must be a mapping of RSSMConfig"),
+                       ({"wm": {"seed": 3}}, r"DemoConfig\.wm cannot set \['seed'\]"),
+                       ({"policy": {"image_size": 32}}, "cannot set"),
+                       ({"margin": {"gp_weight": 1.0}}, "unknown field"),  # not every kind's
                        ({"wm_amp": "yes"}, "wm_amp must be a bool"),
-                       ({"margin_steps": 2.5}, "margin_steps"),
-                       ({"value_updates": -1}, "value_updates"),
-                       ({"policy_steps": True}, "policy_steps"),
+                       ({"margin": {"steps": 2.5}}, "DemoConfig.margin: steps"),
+                       ({"value": {"updates": -1}}, "DemoConfig.value: updates"),
+                       ({"value_cond": {"updates": 0}}, "DemoConfig.value_cond: updates"),
+                       ({"policy": {"steps": True}}, "DemoConfig.policy: steps"),
                        ({"filter_alphas": (0.7, 0.7)}, "filter_alphas.*distinct"),
                        ({"filter_alphas": (1.5,)}, r"filter_alphas: alpha must be a number in "),
                        ({"filter_reference_eps": (math.inf,)}, "filter_reference_eps: eps"),
@@ -212,8 +219,13 @@ def test_demo_config_checks_its_stage_presets_and_overrides_when_built():
                        ({"hj_check": "False"}, "hj_check"), ({"device": ""}, "device")):
         with pytest.raises(ValueError, match=match):
             DemoConfig.preset_named("tiny", **bad)
-    cfg = DemoConfig.tiny(filter_alphas=[0, 1], wm_steps=np.int64(5))
-    assert cfg.filter_alphas == (0.0, 1.0) and type(cfg.wm_steps) is int
+    cfg = DemoConfig.tiny(filter_alphas=[0, 1], wm={"amp": False, "steps": np.int64(5)})
+    assert cfg.filter_alphas == (0.0, 1.0) and type(cfg.wm["steps"]) is int
+    assert list(cfg.wm) == ["steps", "amp"]  # RSSMConfig's field order, whatever was given
+    with pytest.raises(TypeError):  # read-only
+        cfg.wm["steps"] = 6
+    assert cfg.to_dict()["wm"] == {"steps": 5, "amp": False}
+    assert DemoConfig.from_dict(cfg.to_dict()) == cfg
 
 
 # ---------------------------------------------------------------- dicts, round trips, presets
@@ -251,19 +263,34 @@ def _dicts(monkeypatch):
 
 
 #: DemoConfig fields added after the golden dump (each changes only its own stage's key)
-_ADDED_LATER = ("closed_loop_margin", "cond_value_updates", "closed_loop_fallback",
-                "closed_loop_horizon")
+_ADDED_LATER = ("closed_loop_margin", "closed_loop_fallback", "closed_loop_horizon")
 
 
 def _before(d: dict) -> dict:
-    """`d` without the fields added after the golden dump (they must be present), and with the
-    quick preset's ``wm_amp`` as it was then (True; None, "where native", since 2026-12-22)."""
+    """`d` as the golden dump's fields had it: without the fields added after it (they must be
+    present); the stage overrides (``wm``, ``margin``, ``value``, ``value_cond``, ``policy``,
+    2026-12-22) as the fields they replaced (``wm_steps``, ``wm_holdout``, ``margin_steps``,
+    ``value_updates``, ``policy_steps``; ``cond_value_updates`` came after the dump); the quick
+    preset's ``wm_amp`` as it was then (True; None, "where native", since 2026-12-22)."""
     for name in _ADDED_LATER:
         d.pop(name)
-    if d["preset"] == "quick":
-        assert d["wm_amp"] is None
-        d["wm_amp"] = True
-    return d
+    assert set(d["wm"]) <= {"steps", "holdout_fraction"} and set(d["margin"]) <= {"steps"}
+    assert set(d["value"]) <= {"updates"} and set(d["policy"]) <= {"steps"}
+    assert set(d["value_cond"]) <= {"updates"}
+    old: dict = {}
+    for key, value in d.items():
+        if key == "wm":
+            old |= {"wm_steps": value.get("steps"), "wm_holdout": value.get("holdout_fraction")}
+        elif key in ("margin", "policy"):
+            old[f"{key}_steps"] = value.get("steps")
+        elif key == "value":
+            old["value_updates"] = value.get("updates")
+        elif key != "value_cond":
+            old[key] = value
+    if old["preset"] == "quick":
+        assert old["wm_amp"] is None
+        old["wm_amp"] = True
+    return old
 
 
 # sha256 (first 16 hex digits) of repr(dict) — keys in order, values with their types — as the

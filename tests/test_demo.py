@@ -55,9 +55,12 @@ def _check_work(work):
     json.loads((work / "anysafe" / "calibrate" / "calibration.json").read_text())
     json.loads((work / "latent-cbf" / "filters" / "metrics.json").read_text())
     bench = json.loads((work / "latent-cbf" / "bench" / "filter_speed.json").read_text())
+    from latentshield.precision import native_bfloat16
+
+    precisions = ("float32", "bfloat16") if native_bfloat16("cpu") else ("float32",)
     assert {(r["kind"], r["critic"], r["precision"]) for r in bench["rows"]} == {
         (k, c, p) for k, c in (("model_free", "plain"), ("model_free", "split"),
-                               ("model_based", "plain")) for p in ("float32", "bfloat16")}
+                               ("model_based", "plain")) for p in precisions}
 
 
 def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
@@ -81,7 +84,15 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
         assert set(wm["probe_r2"]) == {"x", "y", "cos", "sin"} and 0 <= wm["recon_mse"] < 1
     assert _stages(metrics, "anysafe") == ANYSAFE_STAGES
     assert _stages(metrics, "latent-cbf") == LATENT_CBF_STAGES
-    assert metrics["latent_cbf"]["bench"]["model_free/split/bfloat16_ms"] > 0
+    from latentshield.precision import native_bfloat16
+
+    bench = metrics["latent_cbf"]["bench"]
+    assert bench["model_free/split/float32_ms"] > 0
+    if native_bfloat16("cpu"):  # bfloat16 rows only where the CPU runs it natively
+        assert bench["precisions"] == "both" and bench["model_free/split/bfloat16_ms"] > 0
+    else:
+        assert bench["precisions"] == "float32" and not any("bfloat16" in k for k in bench)
+    assert metrics["wm_precision"] == "float32"  # the tiny preset's wm_amp is False
     assert (out / "filter_latency.png").read_bytes()[:8] == PNG
     assert "## Filter latency" in (out / "report.md").read_text()
 
@@ -189,13 +200,13 @@ def test_changed_stage_reruns_it_and_everything_downstream_only(tmp_path):
         run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1), ("anysafe",),
                  bench=tmp_path / "bad.json")
     # an upstream parameter: that stage and everything below it
-    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin_steps=30),
+    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin={"steps": 30}),
                  ("anysafe",))
     assert {r["stage"] for r in m["stages"] if not r["cached"]} == {
         "proj", "calibrate", "value-cond", "value-fixed", "closed-loop"}
     # a killed stage (no record) re-runs; the stages after it are still valid
     (work / "anysafe" / "value-cond" / STAGE_FILE).unlink()
-    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin_steps=30),
+    m = run_demo(out, work, DemoConfig.preset_named("tiny", calib_alpha=0.1, margin={"steps": 30}),
                  ("anysafe",))
     assert {r["stage"] for r in m["stages"] if not r["cached"]} == {"value-cond"}
 
@@ -258,7 +269,7 @@ def test_demo_presets():
         "paper"}
     # the quick diffusion policy's own 6,000 steps: 2,000 reached the goal in 48 % of episodes
     quick = DemoConfig.quick()
-    assert quick.policy_steps is None
+    assert dict(quick.policy) == {} and dict(quick.value_cond) == {"updates": 12000}
     from latentshield.policies.diffusion import DiffusionPolicyConfig
 
     assert DiffusionPolicyConfig.quick().steps == 6000
@@ -305,7 +316,7 @@ def test_experiment_processes_do_not_outlive_a_killed_demo(tmp_path):
         "import sys\n"
         "from latentshield.demo import DemoConfig, run_demo\n"
         "run_demo(sys.argv[1] + '/report', sys.argv[1] + '/work',\n"
-        "         DemoConfig.preset_named('tiny', wm_steps=100000), jobs=2)\n")
+        "         DemoConfig.preset_named('tiny', wm={'steps': 100000}), jobs=2)\n")
     parent = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)])
     try:
         deadline = time.monotonic() + 120

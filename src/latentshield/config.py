@@ -9,7 +9,9 @@ is refused when the config is built, with a `ValueError` naming the field and th
 bool, a float for a count). `to_dict` writes the fields in order, tuples as lists; `from_dict`
 refuses unknown keys and gives missing ones their defaults (records written before a field
 existed still load); `replace` refuses unknown field names and checks the result;
-`preset_named(name)` calls the classmethod `name`, one of `PRESETS`.
+`preset_named(name)` calls the classmethod `name`, one of `PRESETS`. A config that composes
+another declares a field ``overrides_of(OtherConfig)``: a mapping of the other's field names to
+values, checked by the other's declared checks when the composing config is built.
 
 Imports nothing from the rest of the package (numpy only, for its bools).
 """
@@ -19,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, ClassVar, Self
 
 import numpy as np
@@ -242,6 +244,71 @@ def field_of(load: Callable[[], type], name: str) -> Check:
                  lambda value: check_of(load(), name).test(value))
 
 
+class FrozenMapping(Mapping):
+    """A read-only, hashable mapping (a dataclass default may be one; a dict may not)."""
+
+    __slots__ = ("_items",)
+
+    def __init__(self, items: Mapping[str, Any] | Iterable[tuple[str, Any]] = ()) -> None:
+        self._items = dict(items)
+
+    def __getitem__(self, key: str) -> Any:
+        return self._items[key]
+
+    def __iter__(self):
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __hash__(self) -> int:
+        return hash(tuple(self._items.items()))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Mapping) and self._items == dict(other.items())
+
+    def __repr__(self) -> str:
+        return repr(self._items)
+
+
+def overrides_of(load: Callable[[], type | tuple[type, ...]]) -> Check:
+    """A mapping {field name: value} over the config class ``load()`` (or over every class of a
+    tuple: names they all declare), each value checked by the field's declared check; stored as
+    a read-only mapping in the first class's field order. For a config that composes another:
+    its changes to a preset of the other (`DemoConfig.wm` over `RSSMConfig`), checked when it
+    is built, not when the other is."""
+    def classes() -> tuple[type, ...]:
+        loaded = load()
+        return loaded if isinstance(loaded, tuple) else (loaded,)
+
+    def names() -> list[str]:
+        first, *rest = classes()
+        shared = [f.name for f in dataclasses.fields(first)]
+        for cls in rest:
+            own = {f.name for f in dataclasses.fields(cls)}
+            shared = [n for n in shared if n in own]
+        return shared
+
+    def what() -> str:
+        return f"a mapping of {' / '.join(c.__name__ for c in classes())} field names to values"
+
+    def test(value: Any) -> FrozenMapping:
+        if not isinstance(value, Mapping):
+            raise _WrongType
+        valid = names()
+        unknown = sorted(str(k) for k in value if k not in valid)
+        if unknown:
+            raise ConfigTypeError(f"unknown field(s) {unknown}; valid fields are "
+                                  f"{sorted(valid)}")
+        out = {}
+        for name in (n for n in valid if n in value):
+            for cls in classes():
+                out[name] = check_of(cls, name)(name, value[name])
+        return FrozenMapping(out)
+
+    return Check(what, test)
+
+
 def preset_of(load: Callable[[], type]) -> Check:
     """The name of one of the presets of the config class ``load()`` (imported when used)."""
     return Check(lambda: f"one of {list(load().PRESETS)}",
@@ -269,12 +336,16 @@ class Config:
         """The constraints between fields, after each field's own; none by default."""
 
     def to_dict(self) -> dict[str, Any]:
-        """The fields in order, JSON-ready: tuples become lists."""
-        out = {}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
-        return out
+        """The fields in order, JSON-ready: tuples become lists, mappings dicts."""
+        def plain(value: Any) -> Any:
+            if isinstance(value, tuple):
+                return list(value)
+            if isinstance(value, Mapping):
+                return {k: plain(v) for k, v in value.items()}
+            return value
+
+        return {f.name: plain(getattr(self, f.name))
+                for f in dataclasses.fields(self)}  # type: ignore[arg-type]
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Self:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import MISSING, dataclass
 from typing import Any
 
@@ -11,10 +12,12 @@ from latentshield.config import (
     POSITIVE_INT,
     Check,
     Config,
+    FrozenMapping,
     checked,
     field_of,
     one_of,
     optional,
+    overrides_of,
     preset_of,
     probability,
     real,
@@ -26,24 +29,36 @@ from latentshield.config import (
 EXPERIMENTS = {"latent-cbf": "dubins-gap", "anysafe": "dubins-anysafe"}
 
 
-def _stages() -> dict[str, type]:
+def _stages() -> dict[str, type | tuple[type, ...]]:
     """The stage configs by field prefix, imported when a DemoConfig is first built (they import
-    torch; this module does not). The three margin kinds share their presets and `steps`."""
-    from latentshield.margins.config import ClassifierConfig
+    torch; this module does not). The three margin kinds share their presets, and the demo's
+    margin overrides are of the fields all three declare."""
+    from latentshield.margins.config import ClassifierConfig, ProjectorConfig, SmoothConfig
     from latentshield.policies.diffusion.config import DiffusionPolicyConfig
     from latentshield.reach.config import ValueConfig
     from latentshield.worldmodels.rssm.config import RSSMConfig
 
-    return {"wm": RSSMConfig, "margin": ClassifierConfig, "value": ValueConfig,
-            "policy": DiffusionPolicyConfig}
+    return {"wm": RSSMConfig, "margin": (ClassifierConfig, SmoothConfig, ProjectorConfig),
+            "value": ValueConfig, "policy": DiffusionPolicyConfig}
+
+
+def _first(prefix: str) -> type:
+    stage = _stages()[prefix]
+    return stage[0] if isinstance(stage, tuple) else stage
 
 
 def _stage(prefix: str, name: str | None = None) -> Check:
     """The check of stage config `prefix`'s field `name`, or of its preset names."""
-    def load() -> type:
-        return _stages()[prefix]
+    return (preset_of(lambda: _first(prefix)) if name is None
+            else field_of(lambda: _first(prefix), name))
 
-    return preset_of(load) if name is None else field_of(load, name)
+
+def _overrides(prefix: str) -> Check:
+    """A mapping of stage config `prefix`'s fields to values (`config.overrides_of`)."""
+    return overrides_of(lambda: _stages()[prefix])
+
+
+_NONE = FrozenMapping()
 
 
 def _alpha(value: Any) -> float:
@@ -70,13 +85,12 @@ class DemoConfig(Config):
 
     Presets: `DemoConfig.tiny()` (tests, seconds), `DemoConfig.quick()` (the CPU demo),
     `DemoConfig.paper()` (the papers' sizes, for a GPU: ``latentshield reproduce``).
-    ``*_preset`` name the presets of the library's stage configs (world model, margins, value,
-    diffusion policy); ``*_steps`` / ``value_updates`` / ``wm_holdout`` / ``wm_amp`` override
-    fields of them and are checked by those fields' own declarations, when the config is built.
-
-    The stage configs are not held here: the stages build them from these names and overrides
-    and from the collected data's sizes (demo/stages/training.py), and this config's flat
-    `to_dict` is what the report (metrics.json) records.
+    The demo composes the library's stage configs: ``*_preset`` name their presets (world
+    model, margins, value, diffusion policy) and ``wm`` / ``margin`` / ``value`` /
+    ``value_cond`` / ``policy`` map any of their fields to a value, e.g. ``wm={"steps": 3000}``,
+    checked by those fields' own declarations when this config is built. The stages build the
+    stage configs from these and from the collected data's sizes (demo/stages/training.py);
+    this config's `to_dict` is what the report (metrics.json) records.
     """
 
     LABEL = "demo"
@@ -88,8 +102,8 @@ class DemoConfig(Config):
     grid: int = checked(MISSING, POSITIVE_INT)
     gamma: float = checked(MISSING, probability(low_open=True))
     wm_preset: str = checked("quick", _stage("wm"))
-    wm_steps: int | None = checked(None, optional(_stage("wm", "steps")))
-    wm_holdout: float | None = checked(None, optional(_stage("wm", "holdout_fraction")))
+    #: `RSSMConfig` fields over `wm_preset`'s (not `OWN_FIELDS`: sizes and seed are the demo's)
+    wm: Mapping[str, Any] = checked(_NONE, _overrides("wm"))
     #: bfloat16 autocast for the world models; None: where the device runs bfloat16 natively
     #: (CPUs with AMX / AVX512-BF16, CUDA; `latentshield.precision.native_bfloat16`)
     wm_amp: bool | None = checked(False, optional(_stage("wm", "amp")))
@@ -99,15 +113,18 @@ class DemoConfig(Config):
     #: without it the small car is found late or never (docs/pipeline.md, "world model")
     wm_aux_state: bool = checked(False, FLAG)
     margin_preset: str = checked("quick", _stage("margin"))
-    margin_steps: int | None = checked(None, optional(_stage("margin", "steps")))
+    #: fields of every margin kind (classifier, smooth, projector) over `margin_preset`'s
+    margin: Mapping[str, Any] = checked(_NONE, _overrides("margin"))
     value_preset: str = checked("quick", _stage("value"))
-    value_updates: int | None = checked(None, optional(_stage("value", "updates")))
-    #: updates of anysafe's constraint-conditioned value (None: as the other values); the
-    #: quick demo doubles them (closed loop kept 0.96 / 0.88 / 0.76 against 0.81 / 0.76 / 0.63
-    #: with 6,000, docs/safe-and-successful.md), off the critical path
-    cond_value_updates: int | None = checked(None, optional(_stage("value", "updates")))
+    #: `ValueConfig` fields over `value_preset`'s, for every value stage
+    value: Mapping[str, Any] = checked(_NONE, _overrides("value"))
+    #: and over those, for anysafe's constraint-conditioned value only; the quick demo doubles
+    #: its updates (closed loop kept 0.96 / 0.88 / 0.76 against 0.81 / 0.76 / 0.63 with 6,000,
+    #: docs/safe-and-successful.md), off the critical path
+    value_cond: Mapping[str, Any] = checked(_NONE, _overrides("value"))
     policy_preset: str = checked("quick", _stage("policy"))
-    policy_steps: int | None = checked(None, optional(_stage("policy", "steps")))
+    #: `DiffusionPolicyConfig` fields over `policy_preset`'s (the data's sizes are the demo's)
+    policy: Mapping[str, Any] = checked(_NONE, _overrides("policy"))
     demo_episodes: int = checked(200, POSITIVE_INT)
     rollout_episodes: int = checked(50, POSITIVE_INT)
     nominal_episodes: int = checked(100, POSITIVE_INT)
@@ -169,13 +186,24 @@ class DemoConfig(Config):
     hj_check: bool = checked(True, FLAG)
     device: str = checked("cpu", text(nonempty=True))
 
+    #: stage fields the demo sets itself (from its seed, image size and the collected data)
+    OWN_FIELDS = ("preset", "seed", "image_size", "proprio_dim", "action_dim")
+
+    def _cross_check(self) -> None:
+        for name in ("wm", "margin", "value", "value_cond", "policy"):
+            own = sorted(set(getattr(self, name)) & set(self.OWN_FIELDS))
+            if own:
+                raise ValueError(f"DemoConfig.{name} cannot set {own}: the demo sets them (its "
+                                 "seed, image size and the collected data's sizes; the "
+                                 f"preset is {name.split('_')[0]}_preset)")
+
     @classmethod
     def tiny(cls, **overrides: Any) -> DemoConfig:
         """Every stage at the library's tiny presets, a few episodes and tiny grids."""
         return cls("tiny", episodes=24, max_steps=30, image_size=16, grid=21, gamma=0.9999,
-                   wm_preset="tiny", wm_holdout=0.34, wm_aux_state=True, margin_preset="tiny",
-                   value_preset="tiny",
-                   policy_preset="tiny", policy_steps=None, demo_episodes=4,
+                   wm_preset="tiny", wm={"holdout_fraction": 0.34}, wm_aux_state=True,
+                   margin_preset="tiny", value_preset="tiny", policy_preset="tiny",
+                   demo_episodes=4,
                    rollout_episodes=2, nominal_episodes=3, calib_alpha=0.05, calib_frames=200,
                    eval_grid=7, eval_headings=2, eval_constraints=2, eval_starts=6,
                    eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False,
@@ -192,7 +220,7 @@ class DemoConfig(Config):
         the conditioned anysafe value."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
                    wm_amp=None, wm_aux_state=True,
-                   cond_value_updates=12000).replace(**overrides)
+                   value_cond={"updates": 12000}).replace(**overrides)
 
     @classmethod
     def paper(cls, device: str = "cuda", **overrides: Any) -> DemoConfig:
@@ -200,6 +228,6 @@ class DemoConfig(Config):
         checkpoints × 190 rollouts (3800, latent-cbf §9.2) and every stage's paper preset."""
         return cls("paper", episodes=4000, max_steps=100, image_size=128, grid=61,
                    gamma=0.9999, wm_preset="paper", margin_preset="paper",
-                   value_preset="paper", policy_preset="paper", policy_steps=None,
+                   value_preset="paper", policy_preset="paper",
                    demo_episodes=200, rollout_episodes=190, nominal_episodes=100,
                    workers=8, device=device).replace(**overrides)

@@ -50,12 +50,8 @@ def wm_amp(cfg: DemoConfig) -> bool:
 def wm_config(cfg: DemoConfig, store: Path):
     from latentshield.worldmodels.rssm import RSSMConfig
 
-    overrides: dict[str, Any] = {**_store_sizes(store), "image_size": cfg.image_size,
+    overrides: dict[str, Any] = {**cfg.wm, **_store_sizes(store), "image_size": cfg.image_size,
                                  "seed": cfg.seed}
-    if cfg.wm_steps is not None:
-        overrides["steps"] = cfg.wm_steps
-    if cfg.wm_holdout is not None:
-        overrides["holdout_fraction"] = cfg.wm_holdout
     if wm_amp(cfg):
         overrides["amp"] = True
     if cfg.wm_aux_state:  # the simulator's (x, y, θ), a training-only target
@@ -98,10 +94,7 @@ def wm_stage(cfg: DemoConfig, store: Path, progress: Callable[[int], None]
 def margin_config(cfg: DemoConfig, kind: str):
     from latentshield.margins.config import config_for
 
-    overrides: dict[str, Any] = {"seed": cfg.seed}
-    if cfg.margin_steps is not None:
-        overrides["steps"] = cfg.margin_steps
-    return config_for(kind, cfg.margin_preset, **overrides)
+    return config_for(kind, cfg.margin_preset, **{**cfg.margin, "seed": cfg.seed})
 
 
 def margin_stage(cfg: DemoConfig, kind: str, wm_run: Path, progress: Callable[[int], None],
@@ -179,12 +172,9 @@ def calibrated_delta(calibration: Path, radius: float) -> float | None:
 def value_config(cfg: DemoConfig, seed: int | None = None, conditioned: bool = False):
     from latentshield.reach.config import ValueConfig
 
-    overrides: dict[str, Any] = {"seed": cfg.seed if seed is None else seed}
-    if cfg.value_updates is not None:
-        overrides["updates"] = cfg.value_updates
-    if conditioned and cfg.cond_value_updates is not None:
-        overrides["updates"] = cfg.cond_value_updates
-    return ValueConfig.preset_named(cfg.value_preset, **overrides)
+    return ValueConfig.preset_named(cfg.value_preset, **{
+        **cfg.value, **(cfg.value_cond if conditioned else {}),
+        "seed": cfg.seed if seed is None else seed})
 
 
 def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
@@ -216,10 +206,8 @@ def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
 def policy_config(cfg: DemoConfig, store: Path):
     from latentshield.policies.diffusion import DiffusionPolicyConfig
 
-    overrides: dict[str, Any] = {**_store_sizes(store), "seed": cfg.seed}
-    if cfg.policy_steps is not None:
-        overrides["steps"] = cfg.policy_steps
-    return DiffusionPolicyConfig.preset_named(cfg.policy_preset, **overrides)
+    return DiffusionPolicyConfig.preset_named(cfg.policy_preset, **{
+        **cfg.policy, **_store_sizes(store), "seed": cfg.seed})
 
 
 def policy_stage(cfg: DemoConfig, demos: Path, progress: Callable[[int], None]
