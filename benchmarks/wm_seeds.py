@@ -12,8 +12,8 @@ checkpoint is scored on fixed held-out windows. Per seed:
   *empty-arena plateau*, the MSE of drawing every held-out frame as the per-pixel median frame
   of the held-out windows (a decoder that draws the arena and no car); null if never;
 * the held-out reconstruction MSE after each chunk (``curve``);
-* at the end, `evaluate_world_model` as the demo's wm stage calls it: the held-out probe R² of
-  x and y, recon MSE, open-loop MSE at 1 / 8 / 16 steps;
+* at the end, `evaluate_world_model` as the demo's wm stage calls it (`wm_eval_settings`): the
+  held-out probe R² of x and y, recon MSE, open-loop MSE at 1 / 8 / 16 steps (1 / 4 in tiny);
 * the wall time of training (evaluations excluded) and of the whole row, and the commit.
 
     python benchmarks/wm_seeds.py --data runs/demo/anysafe/collect/store --seeds 0,1,2 \\
@@ -34,7 +34,7 @@ import torch
 from latentshield.data import EpisodeStore
 from latentshield.data.split import DataSplit
 from latentshield.demo import DemoConfig
-from latentshield.demo.stages.training import wm_config
+from latentshield.demo.stages.training import wm_config, wm_eval_settings
 from latentshield.worldmodels.evaluate import _windows, evaluate_world_model, posterior_features
 from latentshield.worldmodels.registry import load_world_model
 from latentshield.worldmodels.train import train_world_model
@@ -77,8 +77,7 @@ def one_seed(store_path: Path, out: Path, cfg: DemoConfig, seed: int, every: int
         split = DataSplit.of(len(store), config.holdout_fraction)
         metrics = evaluate_world_model(
             load_world_model(out, cfg.device), store, train_episodes=split.train,
-            heldout_episodes=split.heldout, context=5, horizons=(1, 8, 16), n_windows=64,
-            probe_windows=256, probe_length=16, seed=cfg.seed)
+            heldout_episodes=split.heldout, seed=cfg.seed, **wm_eval_settings(cfg))
     r2 = metrics["probe_r2"]
     return {"seed": seed, "escape_step": escape_step,
             "probe_r2_x": r2["x"], "probe_r2_y": r2["y"], "recon_mse": metrics["recon_mse"],
@@ -107,8 +106,9 @@ def main() -> None:
     with EpisodeStore.open(args.data) as store:
         config = wm_config(cfg, args.data)
         split = DataSplit.of(len(store), config.holdout_fraction)
-        windows = _windows(store, split.heldout, 64, 16, 0, ("image", "proprio", "action",
-                                                               "is_first", "state"))
+        ev = wm_eval_settings(cfg)
+        windows = _windows(store, split.heldout, ev["n_windows"], ev["probe_length"], 0,
+                           ("image", "proprio", "action", "is_first", "state"))
     frames = windows["image"].astype(np.float32) / 255.0
     plateau = float(((frames - np.median(frames.reshape(-1, *frames.shape[2:]), 0)) ** 2)
                     .mean())

@@ -59,6 +59,15 @@ def wm_config(cfg: DemoConfig, store: Path):
     return RSSMConfig.preset_named(cfg.wm_preset, **overrides)
 
 
+def wm_eval_settings(cfg: DemoConfig) -> dict[str, Any]:
+    """`evaluate_world_model`'s window sizes as the wm stage uses them (smaller for tiny)."""
+    if cfg.wm_preset == "tiny":
+        return {"context": 3, "horizons": (1, 4), "n_windows": 8, "probe_windows": 32,
+                "probe_length": 8}
+    return {"context": 5, "horizons": (1, 8, 16), "n_windows": 64, "probe_windows": 256,
+            "probe_length": 16}
+
+
 def wm_stage(cfg: DemoConfig, store: Path, progress: Callable[[int], None]
              ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
@@ -75,13 +84,10 @@ def wm_stage(cfg: DemoConfig, store: Path, progress: Callable[[int], None]
         train_seconds = time.perf_counter() - start
         data = EpisodeStore.open(store)
         split = DataSplit.of(len(data), wm_cfg.holdout_fraction)
-        small = cfg.wm_preset == "tiny"
         metrics = evaluate_world_model(
             load_world_model(run_dir, cfg.device), data, train_episodes=split.train,
-            heldout_episodes=split.heldout, context=3 if small else 5,
-            horizons=(1, 4) if small else (1, 8, 16), n_windows=8 if small else 64,
-            probe_windows=32 if small else 256, probe_length=8 if small else 16,
-            seed=cfg.seed, figure=folder / "open_loop.png")
+            heldout_episodes=split.heldout, seed=cfg.seed, figure=folder / "open_loop.png",
+            **wm_eval_settings(cfg))
         (run_dir / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2,
                                                          sort_keys=True))
         return {**metrics, "train_seconds": train_seconds, "steps": wm_cfg.steps,
