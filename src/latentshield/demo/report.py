@@ -313,5 +313,16 @@ def _closed_loop_section(cl: dict[str, Any] | None) -> list[str]:
               "nominal, and is given one of the constraint images (drawn from dataset frames). "
               f"The value learned with δ_train = {fmt(cl.get('train_delta'))}; the filter "
               "keeps the nominal while the imagined V exceeds (δ − δ_train) + "
-              f"{fmt(cl.get('margin'))}."]
+              f"{fmt(cl.get('margin'))}; {_FALLBACK_TEXT.get(cl.get('fallback', 'actor'), '')}"
+              .format(horizon=cl.get("horizon"))]
     return lines
+
+
+_FALLBACK_TEXT = {
+    "actor": "a refused nominal is replaced by the safety policy's action (anysafe's).",
+    "best": "a refused nominal is replaced by the best of 25 grid actions and the safety "
+            "policy's by the same one-step score.",
+    "lookahead": "a refused nominal is replaced by the best of 25 grid actions and the safety "
+                 "policy's, each held for {horizon} imagined steps and scored by its worst "
+                 "margin and terminal value (`filters.lookahead.HeldActionLookahead`).",
+}

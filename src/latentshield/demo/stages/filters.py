@@ -38,7 +38,8 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
                                             progress=progress)
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
         return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "train_delta",
-                                       "margin", "episodes", "reference") if k in result}
+                                       "margin", "fallback", "horizon", "episodes",
+                                       "reference") if k in result}
 
     return run
 
