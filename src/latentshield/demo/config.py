@@ -169,8 +169,10 @@ class DemoConfig(Config):
     #: imagined V ≥ (δ − δ_train) + margin (`filters.admissibility.value_threshold`)
     closed_loop_margin: float = checked(0.1, real(as_float=True))
     #: what replaces a refused nominal in that filter ("actor": π_safe, anysafe's; "best",
-    #: "lookahead": `filters.evaluate_constraints.FALLBACKS`) and the look-ahead's horizon
-    closed_loop_fallback: str = checked("actor", one_of("actor", "best", "lookahead"))
+    #: "lookahead": `filters.evaluate_constraints.FALLBACKS`) and the look-ahead's horizon.
+    #: "lookahead" keeps as many episodes as π_safe and reaches 0.14–0.19 of the goals
+    #: against 0.02–0.05 (docs/safe-and-successful.md, "Fallbacks for a refused nominal")
+    closed_loop_fallback: str = checked("lookahead", one_of("actor", "best", "lookahead"))
     closed_loop_horizon: int = checked(16, POSITIVE_INT)
     #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
     #: timed calls per cell and network sizes (the paper's by default)
