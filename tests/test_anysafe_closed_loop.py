@@ -262,6 +262,16 @@ def test_evaluate_constraint_filter_fallbacks(conditioned):
     free = {f: evaluate_constraint_filter(vr, pc, {0.5: vr.delta}, margin=-1e9, fallback=f,
                                           horizon=2, **kw)["outcomes"] for f in FALLBACKS}
     assert free["best"] == free["actor"] == free["lookahead"]
+    # the CLI's and the demo config's choices are these
+    from latentshield.commands.filters import eval_filter_command
+    from latentshield.demo import DemoConfig
+
+    (option,) = [p for p in eval_filter_command.params if p.name == "fallback"]
+    assert tuple(option.type.choices) == FALLBACKS
+    for f in FALLBACKS:
+        assert DemoConfig.tiny(closed_loop_fallback=f).closed_loop_fallback == f
+    with pytest.raises(ValueError, match="closed_loop_fallback must be one of"):
+        DemoConfig.tiny(closed_loop_fallback="random")
     with pytest.raises(ValueError, match="fallback must be one of"):
         evaluate_constraint_filter(vr, pc, {0.5: 0.0}, fallback="random", **kw)
     with pytest.raises(ValueError, match="horizon"):

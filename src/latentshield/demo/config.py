@@ -73,6 +73,12 @@ def _eps(value: Any) -> float:
     return check_eps(value)
 
 
+def _fallbacks() -> tuple[str, ...]:
+    from latentshield.filters.evaluate_constraints import FALLBACKS
+
+    return FALLBACKS
+
+
 _POSITIVE_INTS = tuple_of(POSITIVE_INT, min_len=1)
 _POSITIVE_REALS = tuple_of(real(0.0, low_open=True, as_float=True), min_len=1)
 _OPEN_UNIT = probability(low_open=True, high_open=True)
@@ -172,7 +178,8 @@ class DemoConfig(Config):
     #: "lookahead": `filters.evaluate_constraints.FALLBACKS`) and the look-ahead's horizon.
     #: "lookahead" keeps as many episodes as π_safe and reaches 0.14–0.19 of the goals
     #: against 0.02–0.05 (docs/safe-and-successful.md, "Fallbacks for a refused nominal")
-    closed_loop_fallback: str = checked("lookahead", one_of("actor", "best", "lookahead"))
+    closed_loop_fallback: str = checked("lookahead", Check(
+        lambda: f"one of {list(_fallbacks())}", lambda v: one_of(*_fallbacks()).test(v)))
     closed_loop_horizon: int = checked(16, POSITIVE_INT)
     #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
     #: timed calls per cell and network sizes (the paper's by default)

@@ -313,8 +313,9 @@ def _closed_loop_section(cl: dict[str, Any] | None) -> list[str]:
               "nominal, and is given one of the constraint images (drawn from dataset frames). "
               f"The value learned with δ_train = {fmt(cl.get('train_delta'))}; the filter "
               "keeps the nominal while the imagined V exceeds (δ − δ_train) + "
-              f"{fmt(cl.get('margin'))}; {_FALLBACK_TEXT.get(cl.get('fallback', 'actor'), '')}"
-              .format(horizon=cl.get("horizon"))]
+              f"{fmt(cl.get('margin'))}; "
+              + _FALLBACK_TEXT.get(cl.get("fallback", "actor"), "").format(
+                  horizon=cl.get("horizon"))]
     return lines
 
 

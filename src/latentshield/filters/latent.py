@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from latentshield.filters.base import (
+    ActionSampler,
     ActionScorer,
     Actor,
     Critic,
@@ -167,13 +168,32 @@ class LatentFilter(SafetyFilter):
                 safe: torch.Tensor) -> Decision:
         """state (1,), features (1, F), nominal (A,), safe (A,) → Decision."""
 
-    def _score(self, state: LatentState, features: torch.Tensor,
-               actions: torch.Tensor, safe: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        scores, v = self.scorer(state, features, actions, safe, self._constraint)
+    def _score(self, state: LatentState, features: torch.Tensor, actions: torch.Tensor,
+               safe: torch.Tensor, scorer: ActionScorer | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`scorer` (default the filter's) on `actions`, its output shapes checked."""
+        scores, v = (scorer or self.scorer)(state, features, actions, safe, self._constraint)
         if scores.shape != (actions.shape[0],) or v.shape != ():
             raise RuntimeError(f"scorer must return scores ({actions.shape[0]},) and a scalar "
                                f"value, got {tuple(scores.shape)} and {tuple(v.shape)}")
         return scores.float(), v.float()
+
+    def _samples(self, sampler: ActionSampler, nominal: torch.Tensor,
+                 safe: torch.Tensor) -> torch.Tensor:
+        """``sampler(nominal, safe)`` checked: (N ≥ 1, A) finite actions in [-1, 1], float32 on
+        the filter's device."""
+        samples = sampler(nominal, safe)
+        name = type(sampler).__name__
+        if not isinstance(samples, torch.Tensor) or samples.ndim != 2 \
+                or samples.shape[0] < 1 or samples.shape[1] != self.action_dim:
+            shape = tuple(samples.shape) if isinstance(samples, torch.Tensor) else type(samples)
+            raise ValueError(f"sampler {name} must return samples (N, {self.action_dim}) with "
+                             f"N ≥ 1, got {shape}")
+        samples = samples.to(device=self.device, dtype=torch.float32)
+        if not bool((torch.isfinite(samples) & (samples.abs() <= 1.0)).all()):
+            raise ValueError(f"sampler {name} returned actions that are not finite or lie "
+                             "outside [-1, 1]")
+        return samples
 
     # ------------------------------------------------------------------ helpers
     def _batch_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:

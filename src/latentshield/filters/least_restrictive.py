@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from latentshield.filters.admissibility import check_eps
+from latentshield.filters.admissibility import check_eps, nearest_feasible
 from latentshield.filters.base import ActionSampler, ActionScorer, Actor, Critic, Decision
 from latentshield.filters.latent import LatentFilter
 from latentshield.filters.scoring import QScorer
@@ -83,26 +83,12 @@ class LeastRestrictiveFilter(LatentFilter):
                      safe: torch.Tensor) -> tuple[torch.Tensor, float, int]:
         """The fallback sampler's best-scoring sample (non-finite scores never win): (action,
         its score, the number of samples); π_safe when every score is non-finite."""
-        samples = self.fallback_sampler(nominal, safe)
-        if not isinstance(samples, torch.Tensor) or samples.ndim != 2 \
-                or samples.shape[0] < 1 or samples.shape[1] != self.action_dim:
-            shape = tuple(samples.shape) if isinstance(samples, torch.Tensor) else type(samples)
-            raise RuntimeError(f"fallback_sampler must return (N ≥ 1, {self.action_dim}) "
-                               f"samples, got {shape}")
-        samples = samples.to(device=self.device, dtype=torch.float32).clamp(-1.0, 1.0)
-        if self.fallback_scorer is None:
-            scores, _ = self._score(state, features, samples, safe)
-        else:
-            scores, _ = self.fallback_scorer(state, features, samples, safe, self._constraint)
-            if scores.shape != (samples.shape[0],):
-                raise RuntimeError(f"fallback_scorer must return ({samples.shape[0]},) scores, "
-                                   f"got {tuple(scores.shape)}")
-            scores = scores.float()
+        samples = self._samples(self.fallback_sampler, nominal, safe)
+        scores, _ = self._score(state, features, samples, safe, self.fallback_scorer)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, -torch.inf))
         top = scores.max()
         if not torch.isfinite(top):
             return safe, float("nan"), int(samples.shape[0])
-        near = scores >= top - 1e-6  # ties: the sample nearest the nominal
-        dist = ((samples - nominal.float()) ** 2).sum(-1)
-        best = int(torch.argmin(torch.where(near, dist, torch.full_like(dist, torch.inf))))
+        # ties (within 1e-6 of the best): the sample nearest the nominal
+        best = nearest_feasible(samples, scores >= top - 1e-6, nominal.float())
         return samples[best], float(scores[best]), int(samples.shape[0])

@@ -52,23 +52,9 @@ class SampledCBFFilter(LatentFilter):
         if not callable(self.sampler):
             raise TypeError(f"sampler must be callable, got {type(self.sampler).__name__}")
 
-    def _samples(self, nominal: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
-        samples = self.sampler(nominal, safe)
-        name = type(self.sampler).__name__
-        if not isinstance(samples, torch.Tensor) or samples.ndim != 2 \
-                or samples.shape[0] < 1 or samples.shape[1] != self.action_dim:
-            shape = tuple(samples.shape) if isinstance(samples, torch.Tensor) else type(samples)
-            raise ValueError(f"sampler {name} must return samples (N, {self.action_dim}) with "
-                             f"N ≥ 1, got {shape}")
-        samples = samples.to(device=self.device, dtype=torch.float32)
-        if not bool((torch.isfinite(samples) & (samples.abs() <= 1.0)).all()):
-            raise ValueError(f"sampler {name} returned actions that are not finite or lie "
-                             "outside [-1, 1]")
-        return samples
-
     def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
                 safe: torch.Tensor) -> Decision:
-        samples = self._samples(nominal, safe)
+        samples = self._samples(self.sampler, nominal, safe)
         n = samples.shape[0]
         actions = torch.cat([samples, nominal[None], safe[None]])
         scores, v = self._score(state, features, actions, safe)

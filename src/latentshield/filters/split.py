@@ -225,7 +225,7 @@ class ScreenedCBFFilter(SampledCBFFilter):
 
     def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
                 safe: torch.Tensor) -> Decision:
-        samples = self._samples(nominal, safe)
+        samples = self._samples(self.sampler, nominal, safe)
         n = samples.shape[0]
         q_nom, v = self._exact(features, torch.stack([nominal, safe])).unbind()
         margin = cbf_margin(checked_q(self.fast, _expand(features, n), samples,
