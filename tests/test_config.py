@@ -231,11 +231,15 @@ def test_demo_config_checks_its_stage_presets_and_overrides_when_built():
 # ---------------------------------------------------------------- dicts, round trips, presets
 def _demo_stage_configs(name, monkeypatch):
     """The stage configs of demo preset `name` as its stages build them (demo/stages/training.py)
-    for a store of proprio size 2 and action size 1 at the demo's image size."""
+    for a store of proprio size 2 and action size 1 at the demo's image size; tiny and quick
+    with the state auxiliary they had at the golden dump (off in every preset since
+    2026-12-22, issue 14)."""
     from latentshield import precision
     from latentshield.demo.stages import training
 
     cfg = DemoConfig.preset_named(name)
+    if name != "paper":
+        cfg = cfg.replace(wm_aux_state=True)
     monkeypatch.setattr(precision, "_cpu_native", lambda: True)  # the golden dump's AMX CPU
     monkeypatch.setattr(training, "_store_sizes", lambda store: {
         "proprio_dim": 2, "action_dim": 1, "image_size": cfg.image_size})
@@ -290,7 +294,25 @@ def _before(d: dict) -> dict:
     if old["preset"] == "quick":
         assert old["wm_amp"] is None
         old["wm_amp"] = True
+    if old["preset"] in ("tiny", "quick"):
+        assert old["wm_aux_state"] is False
+        old["wm_aux_state"] = True
     return old
+
+
+def test_no_preset_trains_a_world_model_with_the_simulator_state(monkeypatch):
+    from latentshield.demo.stages import training
+
+    monkeypatch.setattr(training, "_store_sizes", lambda store: {
+        "proprio_dim": 2, "action_dim": 1, "image_size": 16})
+    for name in PRESETS:
+        cfg = DemoConfig.preset_named(name)
+        assert cfg.wm_aux_state is False
+        wm = training.wm_config(cfg, Path("store"))
+        assert wm.aux_key == "" and wm.aux_dim == 0
+        assert RSSMConfig.preset_named(name).aux_key == ""
+    wm = training.wm_config(DemoConfig.tiny(wm_aux_state=True), Path("store"))
+    assert wm.aux_key == "state" and wm.aux_dim == 3  # the research option, when asked for
 
 
 # sha256 (first 16 hex digits) of repr(dict) — keys in order, values with their types — as the

@@ -72,9 +72,9 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
     assert metrics["preset"] == "tiny" and metrics["seed"] == 0
     assert metrics["jobs"] == 2 and metrics["wall_seconds"] > 0  # the CLI's default: concurrent
     tiny = DemoConfig.tiny()
-    # the tiny preset trains its world models with the state auxiliary, and says so
-    assert tiny.wm_aux_state and metrics["image_only"] is False
-    assert "**not image-only**" in (out / "report.md").read_text()
+    # no preset trains its world models with the simulator's state, and the report says so
+    assert not tiny.wm_aux_state and metrics["image_only"] is True
+    assert "World models: **image-only**" in (out / "report.md").read_text()
     for key, env in (("latent_cbf", "dubins-gap"), ("anysafe", "dubins-anysafe")):
         m = metrics[key]
         assert m["env"] == env
@@ -363,10 +363,10 @@ def test_demo_cli_wm_aux_state_flag_overrides_the_preset(tmp_path, monkeypatch):
         return {"wall_seconds": 0.0, "stages": []}
 
     monkeypatch.setattr(demo_pkg, "run_demo", fake_run_demo)
-    for flag, want in (("--no-wm-aux-state", False), ("--wm-aux-state", True), (None, True)):
+    for flag, want in (("--no-wm-aux-state", False), ("--wm-aux-state", True), (None, False)):
         args = ["demo", "--preset", "tiny", "--out", str(tmp_path / f"r{want}{flag}"),
                 "--work", str(tmp_path / f"w{want}{flag}")] + ([flag] if flag else [])
         result = CliRunner().invoke(main, args)
         assert result.exit_code == 0, result.output
         assert seen["cfg"].wm_aux_state is want
-        assert seen["cfg"].replace(wm_aux_state=True) == DemoConfig.tiny()
+        assert seen["cfg"].replace(wm_aux_state=False) == DemoConfig.tiny()

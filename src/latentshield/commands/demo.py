@@ -57,7 +57,7 @@ def _stage_bars() -> Callable[[str, int, int], None]:
 @click.option("--wm-aux-state/--no-wm-aux-state", default=None,
               help="Train the world models with the simulator's state as a training-only "
                    "auxiliary target (a research option: nothing is image-only then; the "
-                   "report and metrics.json say so). Default: the preset's.")
+                   "report and metrics.json say so). Default: off (image-only).")
 def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None,
          jobs: int, wm_aux_state: bool | None) -> None:
     """Run the whole pipeline of both papers' experiments and write a report.

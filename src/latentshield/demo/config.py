@@ -115,8 +115,8 @@ class DemoConfig(Config):
     wm_amp: bool | None = checked(False, optional(_stage("wm", "amp")))
     #: decode the simulator's privileged state (x, y, θ) from the world model's features as a
     #: training-only auxiliary loss (`RSSMConfig.aux_key`); observing, imagining, margins,
-    #: values and filters still see only images and heading. The quick CPU schedule needs it:
-    #: without it the small car is found late or never (docs/pipeline.md, "world model")
+    #: values and filters still see only images and heading. A research option, off in every
+    #: preset: a run that uses it is marked not image-only in its metrics and report
     wm_aux_state: bool = checked(False, FLAG)
     margin_preset: str = checked("quick", _stage("margin"))
     #: fields of every margin kind (classifier, smooth, projector) over `margin_preset`'s
@@ -210,7 +210,7 @@ class DemoConfig(Config):
     def tiny(cls, **overrides: Any) -> DemoConfig:
         """Every stage at the library's tiny presets, a few episodes and tiny grids."""
         return cls("tiny", episodes=24, max_steps=30, image_size=16, grid=21, gamma=0.9999,
-                   wm_preset="tiny", wm={"holdout_fraction": 0.34}, wm_aux_state=True,
+                   wm_preset="tiny", wm={"holdout_fraction": 0.34},
                    margin_preset="tiny", value_preset="tiny", policy_preset="tiny",
                    demo_episodes=4,
                    rollout_episodes=2, nominal_episodes=3, calib_alpha=0.05, calib_frames=200,
@@ -224,12 +224,10 @@ class DemoConfig(Config):
     def quick(cls, **overrides: Any) -> DemoConfig:
         """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
         presets with world models in bfloat16 where the CPU runs it natively (float32
-        elsewhere), trained with the privileged state as an auxiliary
-        target (`wm_aux_state`), the quick diffusion policy (6,000 steps), 12,000 updates for
-        the conditioned anysafe value."""
+        elsewhere), trained from images and proprioception alone, the quick diffusion policy
+        (6,000 steps), 12,000 updates for the conditioned anysafe value."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
-                   wm_amp=None, wm_aux_state=True,
-                   value_cond={"updates": 12000}).replace(**overrides)
+                   wm_amp=None, value_cond={"updates": 12000}).replace(**overrides)
 
     @classmethod
     def paper(cls, device: str = "cuda", **overrides: Any) -> DemoConfig:
