@@ -21,8 +21,11 @@ def _pyplot():
     return plt
 
 
-def _save(plt, fig, path: str | Path) -> Path:
-    """Write `fig` to `path` as a PNG (creating folders), close it, return the path."""
+def _save(plt, fig, path: str | Path, title: str = "") -> Path:
+    """Write `fig` (with `title` as its suptitle, if any) to `path` as a PNG (creating
+    folders), close it, return the path."""
+    if title:
+        fig.suptitle(title)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -72,9 +75,7 @@ def plot_value_slices(
         ax.set_xlabel("x [m]")
     axes[0][0].set_ylabel("y [m]")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="V")
-    if title:
-        fig.suptitle(title)
-    return _save(plt, fig, path)
+    return _save(plt, fig, path, title)
 
 
 def plot_value_slices_pair(xs: np.ndarray, thetas: Sequence[float], learned: Sequence[np.ndarray],
@@ -95,9 +96,7 @@ def plot_value_slices_pair(xs: np.ndarray, thetas: Sequence[float], learned: Seq
             ax = axes[row][col]
             _field_panel(plt, ax, xs, xs, v, float(np.nanmax(np.abs(v))) or 1.0, circles)
             ax.set_title(f"{name}, θ = {th:.2f} rad", fontsize=9)
-    if title:
-        fig.suptitle(title)
-    return _save(plt, fig, path)
+    return _save(plt, fig, path, title)
 
 
 def plot_frames(images: np.ndarray, path: str | Path, *, ncols: int = 8, title: str = "") -> Path:
@@ -114,9 +113,7 @@ def plot_frames(images: np.ndarray, path: str | Path, *, ncols: int = 8, title: 
         ax.axis("off")
         if i < n:
             ax.imshow(images[i], interpolation="nearest")
-    if title:
-        fig.suptitle(title)
-    return _save(plt, fig, path)
+    return _save(plt, fig, path, title)
 
 
 def plot_open_loop(window: np.ndarray, true: np.ndarray, pred: np.ndarray, context: int,
@@ -178,6 +175,4 @@ def plot_margin_slices(
         ax.set_xlabel("x [m]")
     axes[0][0].set_ylabel("y [m]")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label="ℓ")
-    if title:
-        fig.suptitle(title)
-    return _save(plt, fig, path)
+    return _save(plt, fig, path, title)

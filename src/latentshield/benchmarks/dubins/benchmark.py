@@ -8,7 +8,6 @@ State (x, y, θ) in metres and radians, θ wrapped to [-π, π); one action, the
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -17,39 +16,32 @@ from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.env import DubinsEnv, FrameFreeDubinsEnv
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.benchmarks.spec_typed import SpecTyped
 
 #: Colours of the drawn workspace (matplotlib names).
 FAILURE_COLOR = "tab:red"
 GOAL_COLOR = "tab:green"
 
 
-def _spec(spec: Any) -> DubinsSpec:
-    if not isinstance(spec, DubinsSpec):
-        raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
-    return spec
-
-
-class DubinsBenchmark:
+class DubinsBenchmark(SpecTyped):
     """The Dubins-car benchmarks (latent-cbf-paper §6.1, anysafe-paper §V-A)."""
 
+    spec_type = DubinsSpec
     state_names = ("x", "y", "theta")
     action_names = ("turn_rate",)
     action_units = "rad/s"
 
     # ------------------------------------------------------------------ specs and envs
-    def spec_from_dict(self, data: Mapping[str, Any]) -> DubinsSpec:
-        return DubinsSpec.from_dict(dict(data))
-
     def make_env(self, spec: Any, *, render_mode: str | None = None,
                  frames: bool = True) -> DubinsEnv:
         if frames:
-            return DubinsEnv(_spec(spec), render_mode=render_mode)
-        return FrameFreeDubinsEnv(_spec(spec), render_mode=render_mode)
+            return DubinsEnv(self._spec(spec), render_mode=render_mode)
+        return FrameFreeDubinsEnv(self._spec(spec), render_mode=render_mode)
 
     # ------------------------------------------------------------------ observations
     def render(self, spec: Any, states: np.ndarray, goals: np.ndarray | None = None,
                size: int | None = None) -> np.ndarray:
-        return render_batch(_spec(spec), states, goals, size=size)
+        return render_batch(self._spec(spec), states, goals, size=size)
 
     def proprio(self, spec: Any, states: np.ndarray) -> np.ndarray:
         theta = np.asarray(states, dtype=np.float64)[..., 2]
@@ -57,16 +49,16 @@ class DubinsBenchmark:
 
     # ------------------------------------------------------------------ true dynamics
     def step(self, spec: Any, states: Any, actions: Any) -> Any:
-        return dynamics.step(_spec(spec), states, actions)
+        return dynamics.step(self._spec(spec), states, actions)
 
     def margin(self, spec: Any, states: Any) -> Any:
-        return dynamics.margin(_spec(spec), states)
+        return dynamics.margin(self._spec(spec), states)
 
     def in_bounds(self, spec: Any, states: Any) -> Any:
-        return dynamics.in_bounds(_spec(spec), states)
+        return dynamics.in_bounds(self._spec(spec), states)
 
     def default_goal(self, spec: Any) -> np.ndarray | None:
-        spec = _spec(spec)
+        spec = self._spec(spec)
         if not spec.has_goal:
             return None
         return np.array([spec.goal_x, float(np.mean(spec.goal_y_range))])
@@ -74,11 +66,11 @@ class DubinsBenchmark:
     def reached(self, spec: Any, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         xy = np.asarray(states, dtype=np.float64)[..., :2]
         d = np.hypot(*(xy - np.asarray(goal, dtype=np.float64)).T)
-        return d <= _spec(spec).goal_radius
+        return d <= self._spec(spec).goal_radius
 
     # ------------------------------------------------------------------ geometry
     def workspace(self, spec: Any) -> tuple[float, float]:
-        return _spec(spec).bounds
+        return self._spec(spec).bounds
 
     def position(self, spec: Any, states: np.ndarray) -> np.ndarray:
         return np.asarray(states)[..., :2]
@@ -94,14 +86,8 @@ class DubinsBenchmark:
 
     def history(self, spec: Any, states: np.ndarray, length: int) -> np.ndarray:
         """Driving straight (a = 0) into each state: exact for both integrators at a = 0."""
-        spec = _spec(spec)
-        states = np.asarray(states, dtype=np.float64)
-        if states.ndim != 2 or states.shape[1] != 3:
-            raise ValueError(f"states must be (N, 3), got {states.shape}")
-        if not np.isfinite(states).all():
-            raise ValueError("states must be finite")
-        if isinstance(length, bool) or not isinstance(length, int) or length < 1:
-            raise ValueError(f"history must be a positive integer, got {length!r}")
+        spec = self._spec(spec)
+        states = self._history_states(states, length)
         back = np.arange(length - 1, -1, -1, dtype=np.float64) * spec.speed * spec.dt  # (K,)
         heading = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], -1)  # (N, 2)
         out = np.repeat(states[:, None, :], length, 1)
@@ -109,27 +95,16 @@ class DubinsBenchmark:
         return out
 
     def action_scale(self, spec: Any) -> float:
-        return float(_spec(spec).max_turn_rate)
-
-    def with_constraint(self, spec: Any, centre: tuple[float, float],
-                        radius: float) -> DubinsSpec:
-        return _spec(spec).replace(constraint=(float(centre[0]), float(centre[1])),
-                                   constraint_radius=float(radius))
-
-    def constraint_radius(self, spec: Any) -> float:
-        return float(_spec(spec).constraint_radius)
-
-    def constraint_centre(self, spec: Any) -> tuple[float, float] | None:
-        return _spec(spec).constraint
+        return float(self._spec(spec).max_turn_rate)
 
     def failure_discs(self, spec: Any) -> tuple[tuple[float, float, float], ...]:
         """`DubinsSpec.failure_circles`: the obstacles, then the constraint disc."""
-        return tuple((c.cx, c.cy, c.r) for c in _spec(spec).failure_circles)
+        return tuple((c.cx, c.cy, c.r) for c in self._spec(spec).failure_circles)
 
     def draw_workspace(self, ax: Any, spec: Any) -> None:
         import matplotlib.patches as mpatches
 
-        spec = _spec(spec)
+        spec = self._spec(spec)
         lo, hi = spec.bounds
         ax.add_patch(mpatches.Rectangle((lo, lo), hi - lo, hi - lo, fill=False, lw=1.2, ec="k"))
         for c in spec.obstacles:
@@ -155,7 +130,7 @@ class DubinsBenchmark:
         and nothing is drawn, as in the env's frames)."""
         import matplotlib.patches as mpatches
 
-        spec = _spec(spec)
+        spec = self._spec(spec)
         if not spec.has_goal:
             return
         g = np.asarray(goal, dtype=np.float64)
@@ -167,19 +142,19 @@ class DubinsBenchmark:
         """`MPPIPolicy` on `spec` (options: ``config``, ``action_space``, ``seed``)."""
         from latentshield.benchmarks.dubins.mppi import MPPIPolicy
 
-        return MPPIPolicy(spec=_spec(spec), **options)
+        return MPPIPolicy(spec=self._spec(spec), **options)
 
     def solve(self, spec: Any, **options: Any) -> Any:
         """`benchmarks.dubins.groundtruth.solve` (options: ``n``, ``gamma``, ``n_theta``, …)."""
         from latentshield.benchmarks.dubins.groundtruth import solve
 
-        return solve(_spec(spec), **options)
+        return solve(self._spec(spec), **options)
 
     def solve_hj(self, spec: Any, **options: Any) -> Any:
         """`benchmarks.dubins.hj.hj_brt`: the continuous-time tube of hj_reachability."""
         from latentshield.benchmarks.dubins.hj import hj_brt
 
-        return hj_brt(_spec(spec), **options)
+        return hj_brt(self._spec(spec), **options)
 
 
 #: The one instance the registry hands out.

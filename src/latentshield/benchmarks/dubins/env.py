@@ -33,10 +33,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from latentshield.benchmarks.actions import normalised_action
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.benchmarks.inputs import normalised_action, reset_options
 from latentshield.config import real
 
 #: The keys `DubinsEnv.reset` accepts in ``options``.
@@ -87,15 +87,9 @@ class DubinsEnv(gym.Env):
         benchmark; not drawn on one without a goal) or ``goal_y`` (benchmarks with a goal); see
         the module docstring."""
         super().reset(seed=seed)
-        options = dict(options or {})
         spec = self.spec_
         rng = self.np_random
-        state = options.pop("state", None)
-        goal = options.pop("goal", None)
-        goal_y = options.pop("goal_y", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; valid options are "
-                             f"{list(RESET_OPTIONS)}")
+        state, goal, goal_y = reset_options(options, RESET_OPTIONS)
         if goal is not None:
             if goal_y is not None:
                 raise ValueError("give the reset option 'goal' (x, y) or 'goal_y', not both")

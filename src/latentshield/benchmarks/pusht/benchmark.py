@@ -19,7 +19,6 @@ reach-avoid solver over a 5-D contact system). They raise `NotImplementedError` 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -29,16 +28,11 @@ from latentshield.benchmarks.pusht.env import FrameFreePushTSafetyEnv, PushTSafe
 from latentshield.benchmarks.pusht.render import render_batch
 from latentshield.benchmarks.pusht.spec import TABLE, PushTSpec
 from latentshield.benchmarks.pusht.success import in_table, reached
+from latentshield.benchmarks.spec_typed import SpecTyped
 
 #: Colours of the drawn workspace (matplotlib names).
 FAILURE_COLOR = "tab:red"
 GOAL_COLOR = "tab:green"
-
-
-def _spec(spec: Any) -> PushTSpec:
-    if not isinstance(spec, PushTSpec):
-        raise TypeError(f"spec must be a PushTSpec, got {type(spec).__name__}")
-    return spec
 
 
 def _no_contact_model(what: str) -> NotImplementedError:
@@ -50,29 +44,27 @@ def _no_contact_model(what: str) -> NotImplementedError:
         "ground truth, eval-value and oracle filter rows")
 
 
-class PushTBenchmark:
+class PushTBenchmark(SpecTyped):
     """``pusht-keepout`` and ``pusht-anysafe``: one object for every `PushTSpec`."""
 
+    spec_type = PushTSpec
     state_names = ("agent_x", "agent_y", "block_x", "block_y", "block_angle")
     action_names = ("target_x", "target_y")
     action_units = "px"
 
     # ------------------------------------------------------------------ specs and envs
-    def spec_from_dict(self, data: Mapping[str, Any]) -> PushTSpec:
-        return PushTSpec.from_dict(dict(data))
-
     def make_env(self, spec: Any, *, render_mode: str | None = None,
                  frames: bool = True) -> PushTSafetyEnv:
         cls = PushTSafetyEnv if frames else FrameFreePushTSafetyEnv
-        return cls(_spec(spec), render_mode=render_mode)
+        return cls(self._spec(spec), render_mode=render_mode)
 
     # ------------------------------------------------------------------ observations
     def render(self, spec: Any, states: np.ndarray, goals: np.ndarray | None = None,
                size: int | None = None) -> np.ndarray:
-        return render_batch(_spec(spec), states, goals, size=size)
+        return render_batch(self._spec(spec), states, goals, size=size)
 
     def proprio(self, spec: Any, states: np.ndarray) -> np.ndarray:
-        _spec(spec)
+        self._spec(spec)
         return proprio_of(states)
 
     # ------------------------------------------------------------------ true dynamics
@@ -83,23 +75,23 @@ class PushTBenchmark:
         """The signed distance (...,) between the T and the nearest failure disc, px
         (`geometry.disc_margin`: minus the T's depth into the disc where they overlap); +inf
         for a spec without one."""
-        return geometry.disc_margin(states, _spec(spec).failure_discs)
+        return geometry.disc_margin(states, self._spec(spec).failure_discs)
 
     def in_bounds(self, spec: Any, states: Any) -> np.ndarray:
-        _spec(spec)
+        self._spec(spec)
         return in_table(states)
 
     def default_goal(self, spec: Any) -> np.ndarray:
         """The goal T's position (x, y) (its angle is ``spec.goal[2]``)."""
-        return np.array(_spec(spec).goal[:2], dtype=np.float64)
+        return np.array(self._spec(spec).goal[:2], dtype=np.float64)
 
     def reached(self, spec: Any, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return reached(_spec(spec), states, goal)
+        return reached(self._spec(spec), states, goal)
 
     # ------------------------------------------------------------------ geometry
     def workspace(self, spec: Any) -> tuple[float, float]:
         """The table, [0, 512]² px."""
-        _spec(spec)
+        self._spec(spec)
         return (0.0, TABLE)
 
     def position(self, spec: Any, states: np.ndarray) -> np.ndarray:
@@ -124,41 +116,24 @@ class PushTBenchmark:
     def history(self, spec: Any, states: np.ndarray, length: int) -> np.ndarray:
         """Each state repeated (N, K, 5): at rest, the agent holding its position (the action
         that targets it, `proprio`) leaves agent and block where they are."""
-        states = np.asarray(states, dtype=np.float64)
-        if states.ndim != 2 or states.shape[1] != 5:
-            raise ValueError(f"states must be (N, 5), got {states.shape}")
-        if not np.isfinite(states).all():
-            raise ValueError("states must be finite")
-        if isinstance(length, bool) or not isinstance(length, int) or length < 1:
-            raise ValueError(f"history must be a positive integer, got {length!r}")
+        states = self._history_states(states, length)
         return np.repeat(states[:, None, :], length, 1)
 
     def action_scale(self, spec: Any) -> float:
         """256 px: the agent's target moves that far from the table's centre per unit."""
-        _spec(spec)
+        self._spec(spec)
         return TABLE / 2
-
-    def with_constraint(self, spec: Any, centre: tuple[float, float],
-                        radius: float) -> PushTSpec:
-        return _spec(spec).replace(constraint=(float(centre[0]), float(centre[1])),
-                                   constraint_radius=float(radius))
-
-    def constraint_radius(self, spec: Any) -> float:
-        return float(_spec(spec).constraint_radius)
-
-    def constraint_centre(self, spec: Any) -> tuple[float, float] | None:
-        return _spec(spec).constraint
 
     def failure_discs(self, spec: Any) -> tuple[tuple[float, float, float], ...]:
         """`PushTSpec.failure_discs`: the drawn zone, then the constraint."""
-        return _spec(spec).failure_discs
+        return self._spec(spec).failure_discs
 
     def draw_workspace(self, ax: Any, spec: Any) -> None:
         """The table, the zone (filled) or constraint (dashed) and the goal T, y pointing down
         as in the frames."""
         import matplotlib.patches as mpatches
 
-        spec = _spec(spec)
+        spec = self._spec(spec)
         ax.add_patch(mpatches.Rectangle((0, 0), TABLE, TABLE, fill=False, lw=1.2, ec="k"))
         if spec.zone is not None:
             ax.add_patch(mpatches.Circle(spec.zone, spec.zone_radius, fc=FAILURE_COLOR,
@@ -179,7 +154,7 @@ class PushTBenchmark:
         ``success="position"``."""
         import matplotlib.patches as mpatches
 
-        spec = _spec(spec)
+        spec = self._spec(spec)
         g = np.asarray(goal, dtype=np.float64).reshape(2)
         outline = geometry.t_polygon(np.array([0.0, 0.0, g[0], g[1], spec.goal[2]]))
         ax.add_patch(mpatches.Polygon(outline, closed=True, fill=False, ec=GOAL_COLOR, lw=1.0,
@@ -193,7 +168,7 @@ class PushTBenchmark:
         """`PushTDemonstrator` on `spec` (options: ``config``, ``action_space``, ``seed``)."""
         from latentshield.benchmarks.pusht.demonstrator import PushTDemonstrator
 
-        return PushTDemonstrator(spec=_spec(spec), **options)
+        return PushTDemonstrator(spec=self._spec(spec), **options)
 
     def solve(self, spec: Any, **options: Any) -> Any:
         raise _no_contact_model("ground-truth reach-avoid solver (Benchmark.solve)")

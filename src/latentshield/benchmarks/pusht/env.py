@@ -38,7 +38,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from latentshield.benchmarks.actions import normalised_action
+from latentshield.benchmarks.inputs import normalised_action, reset_options
 from latentshield.benchmarks.pusht import geometry, sim
 from latentshield.benchmarks.pusht.render import render_batch
 from latentshield.benchmarks.pusht.spec import TABLE, PushTSpec
@@ -101,14 +101,8 @@ class PushTSafetyEnv(gym.Env):
         """Start an episode; ``options`` may give ``state``, ``goal`` or ``constraint`` (see
         the module docstring)."""
         super().reset(seed=seed)
-        options = dict(options or {})
         spec = self.spec_
-        state = options.pop("state", None)
-        goal = options.pop("goal", None)
-        constraint = options.pop("constraint", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; valid options are "
-                             f"{list(RESET_OPTIONS)}")
+        state, goal, constraint = reset_options(options, RESET_OPTIONS)
         self._goal = (np.asarray(spec.goal[:2], dtype=np.float64) if goal is None
                       else _numbers("goal", goal, 2))
         if constraint is not None:

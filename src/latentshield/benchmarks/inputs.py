@@ -1,13 +1,24 @@
-"""The check every benchmark env makes of an action: real numbers of the action space's shape,
-finite, normalised to [-1, 1] and never clipped."""
+"""The checks every benchmark env makes of its inputs: an action (real numbers of the action
+space's shape, finite, normalised to [-1, 1] and never clipped) and the options of a reset."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-__all__ = ["normalised_action"]
+__all__ = ["normalised_action", "reset_options"]
+
+
+def reset_options(options: Mapping[str, Any] | None, valid: tuple[str, ...]) -> tuple[Any, ...]:
+    """The values of the reset options `valid`, in that order (None where not given), or a
+    `ValueError` naming any other key and the valid ones."""
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {unknown}; valid options are {list(valid)}")
+    return tuple(options.get(name) for name in valid)
 
 
 def normalised_action(action: Any, dim: int, unit: str) -> np.ndarray:
