@@ -306,6 +306,35 @@ def test_geometry_members_and_the_ones_a_contact_system_lacks():
             getattr(bench, op)(spec, *args)
 
 
+def test_probe_targets_by_hand():
+    spec = benchmarks.spec("pusht-keepout")
+    states = np.array([[10.0, 20.0, 300.0, 400.0, math.pi / 2]])
+    got = benchmarks.get(spec).probe_targets(spec, states)
+    assert list(got) == ["agent_x", "agent_y", "block_x", "block_y", "block_cos", "block_sin"]
+    np.testing.assert_allclose(np.stack(list(got.values()), -1),
+                               [[10.0, 20.0, 300.0, 400.0, 0.0, 1.0]], atol=1e-12)
+    dubins = benchmarks.spec("dubins-gap")
+    got = benchmarks.get(dubins).probe_targets(dubins, np.array([[0.5, -0.25, math.pi]]))
+    assert list(got) == ["x", "y", "cos", "sin"]
+    np.testing.assert_allclose(np.stack(list(got.values()), -1), [[0.5, -0.25, -1.0, 0.0]],
+                               atol=1e-12)
+    with pytest.raises(TypeError, match="DubinsSpec"):
+        benchmarks.get(dubins).probe_targets(spec, states)
+
+
+def test_world_model_probe_names_come_from_the_store_s_benchmark(pusht, tmp_path):
+    from latentshield.data import EpisodeStore, collect
+    from latentshield.worldmodels.evaluate import probe_targets
+
+    collect("pusht-keepout", "random", episodes=1, out=tmp_path / "s",
+            env_overrides={"image_size": 16, "max_steps": 4})
+    with EpisodeStore.open(tmp_path / "s") as store:
+        states = store.episode(0, ["state"])["state"]
+        got = probe_targets(store, states)
+        assert list(got)[:2] == ["agent_x", "agent_y"]
+        np.testing.assert_array_equal(got["block_x"], states[:, 2])
+
+
 def test_draw_workspace_and_goal():
     import matplotlib
 

@@ -224,6 +224,17 @@ def test_r2_score_by_hand():
     np.testing.assert_allclose(r2_score(y, np.full_like(y, 2.0)), [0.0, -1.5])
 
 
+def test_probe_targets_of_a_store_without_a_spec_are_its_state_components():
+    from types import SimpleNamespace
+
+    from latentshield.worldmodels.evaluate import probe_targets
+
+    states = np.arange(6.0).reshape(3, 2)  # e.g. an imported LeRobot dataset's state
+    got = probe_targets(SimpleNamespace(spec=None), states)
+    assert list(got) == ["state_0", "state_1"]
+    np.testing.assert_array_equal(got["state_1"], [1.0, 3.0, 5.0])
+
+
 def test_evaluation_metrics_and_figure(store_path, tmp_path):
     run = train_world_model(store_path, tmp_path / "run", RSSMConfig.tiny())
     store = EpisodeStore.open(store_path)

@@ -114,6 +114,12 @@ class Benchmark(Protocol):
         before it is asked about a state it never visited."""
         ...
 
+    def probe_targets(self, spec: Any, states: np.ndarray) -> dict[str, np.ndarray]:
+        """What a world model's state probe regresses from its features, by name, each
+        (...,) from states (..., D): the state's components, angles as cos and sin
+        (continuous where the angle wraps). `worldmodels.evaluate` reports R² per name."""
+        ...
+
     def action_scale(self, spec: Any) -> float:
         """What the normalised action 1.0 is, in ``action_units``."""
         ...

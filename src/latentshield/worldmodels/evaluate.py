@@ -5,8 +5,10 @@ Metrics (images compared in [0, 1], mean over pixels and channels):
 * ``recon_mse`` — decoding the posterior features of held-out windows;
 * ``open_loop_mse`` {"1", "8", "16"} — posterior over a context of ``context`` frames, then
   prior (imagined) steps under the true actions; the MSE of the frame predicted k steps ahead;
-* ``probe_r2`` {"x", "y", "cos", "sin"} — a small MLP trained on frozen posterior features of
-  training episodes to predict the privileged state, R² on held-out episodes.
+* ``probe_r2`` — a small MLP trained on frozen posterior features of training episodes to
+  predict the privileged state, R² on held-out episodes, per target: the store's benchmark's
+  `probe_targets` (Dubins: "x", "y", "cos", "sin"; PushT: the agent's and block's positions
+  and the block's angle), or each state component ("state_0", …) of a store without a spec.
 
 Works with any `WorldModel` that has ``decode``.
 """
@@ -23,8 +25,6 @@ from torch import nn
 
 from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.worldmodels.base import index_state
-
-PROBE_TARGETS = ("x", "y", "cos", "sin")
 
 
 def _windows(store: EpisodeStore, episodes: np.ndarray, n: int, length: int, seed: int,
@@ -75,10 +75,20 @@ def posterior_features(model, arrays: dict[str, np.ndarray], batch: int = 64) ->
     return torch.cat(out)
 
 
-def state_targets(states: np.ndarray) -> np.ndarray:
-    """(…, 3) privileged states → (…, 4) probe targets x, y, cos θ, sin θ."""
-    return np.stack([states[..., 0], states[..., 1], np.cos(states[..., 2]),
-                     np.sin(states[..., 2])], -1).astype(np.float32)
+def probe_targets(store: EpisodeStore, states: np.ndarray) -> dict[str, np.ndarray]:
+    """The probe's targets by name, each (…,), from privileged states (…, D) of `store`: its
+    benchmark's `probe_targets`, or the raw components of a store without a spec."""
+    if store.spec is None:
+        return {f"state_{i}": states[..., i] for i in range(states.shape[-1])}
+    from latentshield import benchmarks
+
+    spec = benchmarks.spec_from_dict(store.spec)
+    return benchmarks.get(spec).probe_targets(spec, states)
+
+
+def _stacked(targets: dict[str, np.ndarray]) -> np.ndarray:
+    return np.stack(list(targets.values()), -1).astype(np.float32).reshape(
+        -1, len(targets))
 
 
 def r2_score(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
@@ -139,15 +149,17 @@ def evaluate_world_model(model, store: EpisodeStore, *, train_episodes: np.ndarr
                   keys)
     f_tr = posterior_features(model, tr).reshape(-1, model.feature_dim)
     f_te = posterior_features(model, te).reshape(-1, model.feature_dim)
-    y_tr = torch.from_numpy(state_targets(tr["state"]).reshape(-1, 4))
-    y_te = state_targets(te["state"]).reshape(-1, 4)
+    targets = probe_targets(store, tr["state"])
+    names = list(targets)
+    y_tr = torch.from_numpy(_stacked(targets))
+    y_te = _stacked(probe_targets(store, te["state"]))
     probe = fit_probe(f_tr, y_tr, seed=seed)
     with torch.no_grad():
         r2 = r2_score(y_te, probe(f_te).numpy())
     metrics = {
         "recon_mse": recon_mse,
         "open_loop_mse": open_loop_mse,
-        "probe_r2": {k: float(v) for k, v in zip(PROBE_TARGETS, r2, strict=True)},
+        "probe_r2": {k: float(v) for k, v in zip(names, r2, strict=True)},
         "context": context,
         "n_windows": int(len(held["image"])),
         "probe_points": {"train": int(len(f_tr)), "heldout": int(len(f_te))},

@@ -94,6 +94,13 @@ class DubinsBenchmark(SpecTyped):
         out[:, :, :2] -= back[None, :, None] * heading[:, None, :]
         return out
 
+    def probe_targets(self, spec: Any, states: np.ndarray) -> dict[str, np.ndarray]:
+        """x, y and the heading as cos θ, sin θ."""
+        self._spec(spec)
+        s = np.asarray(states, dtype=np.float64)
+        return {"x": s[..., 0], "y": s[..., 1], "cos": np.cos(s[..., 2]),
+                "sin": np.sin(s[..., 2])}
+
     def action_scale(self, spec: Any) -> float:
         return float(self._spec(spec).max_turn_rate)
 

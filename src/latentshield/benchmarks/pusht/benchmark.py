@@ -119,6 +119,14 @@ class PushTBenchmark(SpecTyped):
         states = self._history_states(states, length)
         return np.repeat(states[:, None, :], length, 1)
 
+    def probe_targets(self, spec: Any, states: np.ndarray) -> dict[str, np.ndarray]:
+        """The agent's and the block's positions (px) and the block's angle as cos, sin."""
+        self._spec(spec)
+        s = np.asarray(states, dtype=np.float64)
+        return {"agent_x": s[..., 0], "agent_y": s[..., 1], "block_x": s[..., 2],
+                "block_y": s[..., 3], "block_cos": np.cos(s[..., 4]),
+                "block_sin": np.sin(s[..., 4])}
+
     def action_scale(self, spec: Any) -> float:
         """256 px: the agent's target moves that far from the table's centre per unit."""
         self._spec(spec)
