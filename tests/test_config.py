@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from latentshield import benchmarks
 from latentshield import config as c
 from latentshield.benchmarks.dubins.spec import SpecTypeError
 from latentshield.config import ConfigTypeError
@@ -243,6 +244,7 @@ def _demo_stage_configs(name, monkeypatch):
     monkeypatch.setattr(precision, "_cpu_native", lambda: True)  # the golden dump's AMX CPU
     monkeypatch.setattr(training, "_store_sizes", lambda store: {
         "proprio_dim": 2, "action_dim": 1, "image_size": cfg.image_size})
+    monkeypatch.setattr(training, "_store_benchmark", lambda store: benchmarks.get("dubins-gap"))
     return {"wm": training.wm_config(cfg, Path("store")),
             "value-s1": training.value_config(cfg, seed=1),
             "policy": training.policy_config(cfg, Path("store"))}
@@ -305,6 +307,7 @@ def test_no_preset_trains_a_world_model_with_the_simulator_state(monkeypatch):
 
     monkeypatch.setattr(training, "_store_sizes", lambda store: {
         "proprio_dim": 2, "action_dim": 1, "image_size": 16})
+    monkeypatch.setattr(training, "_store_benchmark", lambda store: benchmarks.get("dubins-gap"))
     for name in PRESETS:
         cfg = DemoConfig.preset_named(name)
         assert cfg.wm_aux_state is False

@@ -333,6 +333,10 @@ def test_world_model_probe_names_come_from_the_store_s_benchmark(pusht, tmp_path
         got = probe_targets(store, states)
         assert list(got)[:2] == ["agent_x", "agent_y"]
         np.testing.assert_array_equal(got["block_x"], states[:, 2])
+    from latentshield.demo.stages.training import _state_aux  # the research option's target
+
+    assert _state_aux(tmp_path / "s") == {"aux_key": "state", "aux_dim": 5,
+                                          "aux_angle_dims": (4,)}
 
 
 def test_draw_workspace_and_goal():

@@ -43,6 +43,8 @@ class Benchmark(Protocol):
 
     #: names of the state's components, e.g. ("x", "y", "theta"), in order: D = len.
     state_names: tuple[str, ...]
+    #: the indices of the state's components that are angles (they wrap at ±π).
+    angle_dims: tuple[int, ...]
     #: names of the action's components and the physical unit of ``action_scale``.
     action_names: tuple[str, ...]
     action_units: str

@@ -28,6 +28,7 @@ class DubinsBenchmark(SpecTyped):
 
     spec_type = DubinsSpec
     state_names = ("x", "y", "theta")
+    angle_dims = (2,)
     action_names = ("turn_rate",)
     action_units = "rad/s"
 

@@ -49,6 +49,7 @@ class PushTBenchmark(SpecTyped):
 
     spec_type = PushTSpec
     state_names = ("agent_x", "agent_y", "block_x", "block_y", "block_angle")
+    angle_dims = (4,)
     action_names = ("target_x", "target_y")
     action_units = "px"
 

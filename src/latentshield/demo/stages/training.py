@@ -38,6 +38,22 @@ def _store_sizes(store: Path) -> dict[str, int]:
                 "image_size": data.image_size}
 
 
+def _store_benchmark(store: Path) -> Any:
+    """The `Benchmark` whose spec the episodes in `store` were recorded with."""
+    from latentshield import benchmarks
+    from latentshield.data import EpisodeStore
+
+    with EpisodeStore.open(store) as data:
+        return benchmarks.get(benchmarks.spec_from_dict(data.spec))
+
+
+def _state_aux(store: Path) -> dict[str, Any]:
+    """The `RSSMConfig` fields that decode the privileged state of `store`'s benchmark."""
+    bench = _store_benchmark(store)
+    return {"aux_key": "state", "aux_dim": len(bench.state_names),
+            "aux_angle_dims": bench.angle_dims}
+
+
 def wm_amp(cfg: DemoConfig) -> bool:
     """`DemoConfig.wm_amp`, with None resolved for the demo's device (bfloat16 where native)."""
     if cfg.wm_amp is not None:
@@ -54,8 +70,8 @@ def wm_config(cfg: DemoConfig, store: Path):
                                  "seed": cfg.seed}
     if wm_amp(cfg):
         overrides["amp"] = True
-    if cfg.wm_aux_state:  # the simulator's (x, y, θ), a training-only target
-        overrides |= {"aux_key": "state", "aux_dim": 3, "aux_angle_dims": (2,)}
+    if cfg.wm_aux_state:  # the simulator's state, a training-only target
+        overrides |= _state_aux(store)
     return RSSMConfig.preset_named(cfg.wm_preset, **overrides)
 
 
