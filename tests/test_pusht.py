@@ -322,6 +322,25 @@ def test_probe_targets_by_hand():
         benchmarks.get(dubins).probe_targets(spec, states)
 
 
+def test_ood_start_spans_the_table_and_resets(pusht):
+    from latentshield.policies.diffusion import ood_start
+
+    ood = ood_start("pusht-keepout")
+    assert ood["init_block_x"] == (70.0, 442.0) and ood["init_agent_y"] == (20.0, 492.0)
+    assert ood["init_block_angle"] == (-math.pi, math.pi)
+    env = benchmarks.make("pusht-keepout", image_size=16, **ood)
+    blocks = []
+    for seed in range(20):
+        _, info = env.reset(seed=seed)
+        blocks.append(info["state"][2:4])
+    blocks = np.array(blocks)
+    assert blocks.min() >= 70.0 and blocks.max() <= 442.0
+    assert blocks[:, 0].min() < 100.0 or blocks[:, 0].max() > 400.0  # outside the task's box
+    dubins = benchmarks.spec("dubins-gap")
+    assert benchmarks.get(dubins).ood_start(dubins) == {
+        "init_x": (-1.5, 1.5), "init_y": (-1.5, 1.5), "init_theta": (-math.pi, math.pi)}
+
+
 def test_world_model_probe_names_come_from_the_store_s_benchmark(pusht, tmp_path):
     from latentshield.data import EpisodeStore, collect
     from latentshield.worldmodels.evaluate import probe_targets

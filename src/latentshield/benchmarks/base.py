@@ -116,6 +116,12 @@ class Benchmark(Protocol):
         before it is asked about a state it never visited."""
         ...
 
+    def ood_start(self, spec: Any) -> dict[str, Any]:
+        """Spec overrides under which episodes start anywhere in the state space rather than in
+        the task's start box: the out-of-distribution starts of checkpoint rollouts
+        (latent-cbf-paper §9.2) and of ``--ood`` evaluations."""
+        ...
+
     def probe_targets(self, spec: Any, states: np.ndarray) -> dict[str, np.ndarray]:
         """What a world model's state probe regresses from its features, by name, each
         (...,) from states (..., D): the state's components, angles as cos and sin

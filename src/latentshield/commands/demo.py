@@ -36,6 +36,22 @@ def _stage_bars() -> Callable[[str, int, int], None]:
     return progress
 
 
+def _experiments(text: str) -> tuple[str, ...]:
+    """The experiments of ``--experiments`` (comma-separated; 'both' / 'all': the papers'
+    two), in the demo's order, or a `click.BadParameter` naming the valid ones."""
+    from latentshield.demo import DEFAULT_EXPERIMENTS, EXPERIMENTS
+
+    names: list[str] = []
+    for name in (n.strip() for n in text.split(",")):
+        for exp in DEFAULT_EXPERIMENTS if name in ("both", "all") else (name,):
+            if exp not in EXPERIMENTS:
+                raise click.BadParameter(
+                    f"unknown experiment {exp!r}; valid: {', '.join(EXPERIMENTS)}, both, all",
+                    param_hint="'--experiments'")
+            names.append(exp)
+    return tuple(e for e in EXPERIMENTS if e in names)
+
+
 @click.command()
 @click.option("--out", type=common.OUT_DIR, default=Path("report"),
               show_default=True, help="Report folder (report.md, metrics.json, figures).")
@@ -44,9 +60,11 @@ def _stage_bars() -> Callable[[str, int, int], None]:
               help="Folder for stage outputs; finished stages found here are reused.")
 @click.option("--preset", type=click.Choice(["tiny", "quick"]), default="quick",
               show_default=True, help="tiny: a few minutes, for tests; quick: the CPU demo.")
-@click.option("--experiment", type=click.Choice(["both", "all", "latent-cbf", "anysafe"]),
-              default="both", show_default=True,
-              help="Run one paper's experiment or both ('all' is an alias of 'both').")
+@click.option("--experiment", "--experiments", "experiment", default="both",
+              show_default=True, metavar="NAMES",
+              help="Comma-separated experiments: latent-cbf, anysafe (the papers'; 'both' or "
+                   "'all' is the two) and pusht (PushT keep-out, not run by default), e.g. "
+                   "--experiments pusht or --experiments both,pusht.")
 @click.option("--bench", type=BENCH_FILE,
               default=None, help="Filter-latency JSON (bench-filter / benchmarks/"
                                  "filter_speed.py) to report instead of the bench stage's "
@@ -65,15 +83,17 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
     anysafe: collect → gt → hj → wm → proj → calibrate → value-cond, value-fixed →
     closed-loop. latent-cbf: collect → gt → demos → policy → rollouts → merge → wm → nominal
     → margin-gp / margin-classifier → value-gp / value-nogp / value-gp-s1 → filters, and the
-    workspace variant gt-ws → margin-gp-ws → value-gp-ws → filters-ws. Finished stages in
-    WORK are reused; a change upstream re-runs the stages below it (docs/pipeline.md).
+    workspace variant gt-ws → margin-gp-ws → value-gp-ws → filters-ws. pusht (with
+    --experiments pusht): latent-cbf's chain on PushT keep-out with scripted demonstrations
+    and without a ground truth. Finished stages in WORK are reused; a change upstream re-runs
+    the stages below it (docs/pipeline.md).
     """
-    from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
+    from latentshield.demo import DemoConfig, run_demo
 
     cfg = DemoConfig.preset_named(preset)
     if wm_aux_state is not None:
         cfg = cfg.replace(wm_aux_state=wm_aux_state)
-    experiments = tuple(EXPERIMENTS) if experiment in ("all", "both") else (experiment,)
+    experiments = _experiments(experiment)
     common.check_out(out, "latentshield.demo-report")
     common.check_out(work, "latentshield.demo-work")
     common.check_out(out, "latentshield.demo-report", claim=True)
@@ -115,7 +135,7 @@ def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int
     each; filters 1-3 h; world model 0.5-1 h); anysafe about 1.5-3 h (world model, projector,
     two value runs). The reasoning is in docs/pipeline.md.
     """
-    from latentshield.demo import EXPERIMENTS, DemoConfig, run_demo
+    from latentshield.demo import DEFAULT_EXPERIMENTS, DemoConfig, run_demo
 
     common.check_device(device)
     common.check_out(out, "latentshield.reproduce")
@@ -130,7 +150,7 @@ def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int
                                    "--device cpu (slow at the paper preset)")
     with common.usage_errors():
         cfg = DemoConfig.preset_named(preset, **overrides)
-    experiments = tuple(EXPERIMENTS) if experiment == "both" else (experiment,)
+    experiments = DEFAULT_EXPERIMENTS if experiment == "both" else (experiment,)
     common.check_out(out, "latentshield.reproduce", claim=True)
     progress = _stage_bars()
 

@@ -43,7 +43,7 @@ cache), `stages` (the stage closures: `stages.data`, `stages.training`, `stages.
 """
 
 from latentshield.demo.cache import ATTEMPT_FILE, STAGE_FILE, cached_stage, resume_attempt
-from latentshield.demo.config import EXPERIMENTS, DemoConfig
+from latentshield.demo.config import DEFAULT_EXPERIMENTS, EXPERIMENTS, DemoConfig
 from latentshield.demo.pipeline import Progress
 from latentshield.demo.reference import (
     PAPER_CALIBRATION,
@@ -54,6 +54,6 @@ from latentshield.demo.reference import (
 from latentshield.demo.runner import run_demo
 from latentshield.demo.stages.filters import BENCH_FILE, FILTERS_MISSING
 
-__all__ = ["ATTEMPT_FILE", "BENCH_FILE", "EXPERIMENTS", "FILTERS_MISSING", "PAPER_CALIBRATION",
-           "PAPER_FILTERS", "PAPER_MARGINS", "PAPER_VALUES", "STAGE_FILE", "DemoConfig",
-           "Progress", "cached_stage", "resume_attempt", "run_demo"]
+__all__ = ["ATTEMPT_FILE", "BENCH_FILE", "DEFAULT_EXPERIMENTS", "EXPERIMENTS", "FILTERS_MISSING",
+           "PAPER_CALIBRATION", "PAPER_FILTERS", "PAPER_MARGINS", "PAPER_VALUES", "STAGE_FILE",
+           "DemoConfig", "Progress", "cached_stage", "resume_attempt", "run_demo"]

@@ -25,8 +25,12 @@ from latentshield.config import (
     tuple_of,
 )
 
-# The benchmark of each paper's experiment, as used by the demo.
-EXPERIMENTS = {"latent-cbf": "dubins-gap", "anysafe": "dubins-anysafe"}
+# The benchmark of each experiment, as used by the demo: the two papers' (the default) and the
+# contact-rich PushT keep-out task (issue 16; `latentshield demo --experiments pusht`).
+EXPERIMENTS = {"latent-cbf": "dubins-gap", "anysafe": "dubins-anysafe",
+               "pusht": "pusht-keepout"}
+#: what `latentshield demo` runs unless told otherwise: both papers' experiments
+DEFAULT_EXPERIMENTS = ("latent-cbf", "anysafe")
 
 
 def _stages() -> dict[str, type | tuple[type, ...]]:
@@ -59,6 +63,9 @@ def _overrides(prefix: str) -> Check:
 
 
 _NONE = FrozenMapping()
+
+#: the quick preset's pusht experiment: gym-pusht's 300-step episodes, 1,000 random ones
+QUICK_PUSHT = FrozenMapping({"max_steps": 300, "episodes": 1000})
 
 
 def _alpha(value: Any) -> float:
@@ -190,6 +197,9 @@ class DemoConfig(Config):
     #: δ of the similarity margin the anysafe values learn: "nominal" (the disc radius's δ; the
     #: quick acceptance run) or "calibrated" (the conformal δ at 0.5 m: more conservative)
     value_delta: str = checked("nominal", one_of("nominal", "calibrated"))
+    #: DemoConfig fields over these, for the pusht experiment only (its episodes are longer:
+    #: pushing the T home takes gym-pusht's 300 steps where the car needs 100)
+    pusht: Mapping[str, Any] = checked(_NONE, overrides_of(lambda: DemoConfig))
     workers: int = checked(2, POSITIVE_INT)
     seed: int = checked(0, NON_NEGATIVE_INT)
     hj_check: bool = checked(True, FLAG)
@@ -199,12 +209,23 @@ class DemoConfig(Config):
     OWN_FIELDS = ("preset", "seed", "image_size", "proprio_dim", "action_dim")
 
     def _cross_check(self) -> None:
+        nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})
+        if nested:
+            raise ValueError(f"DemoConfig.pusht cannot set {nested}: the pusht experiment "
+                             "shares the demo's preset, seed and device")
         for name in ("wm", "margin", "value", "value_cond", "policy"):
             own = sorted(set(getattr(self, name)) & set(self.OWN_FIELDS))
             if own:
                 raise ValueError(f"DemoConfig.{name} cannot set {own}: the demo sets them (its "
                                  "seed, image size and the collected data's sizes; the "
                                  f"preset is {name.split('_')[0]}_preset)")
+
+    def for_experiment(self, exp: str) -> DemoConfig:
+        """The config experiment `exp`'s stages run with: this one, with `pusht` applied for
+        the pusht experiment."""
+        if exp not in EXPERIMENTS:
+            raise ValueError(f"unknown experiment {exp!r}; valid: {sorted(EXPERIMENTS)}")
+        return self.replace(**self.pusht, pusht={}) if exp == "pusht" else self
 
     @classmethod
     def tiny(cls, **overrides: Any) -> DemoConfig:
@@ -217,17 +238,19 @@ class DemoConfig(Config):
                    eval_grid=7, eval_headings=2, eval_constraints=2, eval_starts=6,
                    eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False,
                    bench_samples=(10, 30), bench_repeats=1, bench_hidden=(32, 32),
-                   bench_feature_dim=48, closed_loop_episodes=2, closed_loop_constraints=2
-                   ).replace(**overrides)
+                   bench_feature_dim=48, closed_loop_episodes=2, closed_loop_constraints=2,
+                   pusht={"max_steps": 40}).replace(**overrides)
 
     @classmethod
     def quick(cls, **overrides: Any) -> DemoConfig:
         """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
         presets with world models in bfloat16 where the CPU runs it natively (float32
         elsewhere), trained from images and proprioception alone, the quick diffusion policy
-        (6,000 steps), 12,000 updates for the conditioned anysafe value."""
+        (6,000 steps), 12,000 updates for the conditioned anysafe value; for the pusht
+        experiment (not run by default) 1,000 random episodes of 300 steps."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
-                   wm_amp=None, value_cond={"updates": 12000}).replace(**overrides)
+                   wm_amp=None, value_cond={"updates": 12000},
+                   pusht=QUICK_PUSHT).replace(**overrides)
 
     @classmethod
     def paper(cls, device: str = "cuda", **overrides: Any) -> DemoConfig:

@@ -1,5 +1,5 @@
-"""The two papers' experiments as stage chains: anysafe and latent-cbf (with its workspace
-variant)."""
+"""The experiments as stage chains: the two papers' (anysafe; latent-cbf with its workspace
+variant) and pusht, latent-cbf's chain on the PushT keep-out task."""
 
 from __future__ import annotations
 
@@ -104,11 +104,13 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))
 
 
-def run_latent_cbf(p: Pipeline, spec, env: str) -> None:
+def _nominal_and_world_model(p: Pipeline, base: dict[str, Any], env: str,
+                             demonstrator: str) -> tuple[Path, Path, Path]:
+    """demonstrations → diffusion policy → checkpoint rollouts → merged data → world model, and
+    the nominal policy's own episodes; → (policy run, world-model run, nominal store)."""
     cfg = p.cfg
-    base = _collect_and_gt(p, spec, env)
-    p.run("demos", {**base, "policy": "mppi", "episodes": cfg.demo_episodes}, [],
-          collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy="mppi",
+    p.run("demos", {**base, "policy": demonstrator, "episodes": cfg.demo_episodes}, [],
+          collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy=demonstrator,
                         episodes=cfg.demo_episodes))
     demos = p.folder("demos") / "store"
     policy_cfg = policy_config(cfg, demos)
@@ -126,23 +128,40 @@ def run_latent_cbf(p: Pipeline, spec, env: str) -> None:
     wm_cfg = wm_config(cfg, merged)
     p.run("wm", {"config": wm_cfg.to_dict()}, ["merge"],
           wm_stage(cfg, merged, p.tick("wm", wm_cfg.total_steps)))
-    wm_run = p.folder("wm") / "run"
     p.run("nominal", {**base, "episodes": cfg.nominal_episodes}, ["policy"],
           nominal_stage(cfg, env, policy_run, p.tick("nominal", cfg.nominal_episodes)))
-    nominal_store = p.folder("nominal") / "store"
+    return policy_run, p.folder("wm") / "run", p.folder("nominal") / "store"
+
+
+def _margins_and_values(p: Pipeline, wm_run: Path, nominal_store: Path, policy_run: Path,
+                        evals: dict[str, Any] | None) -> Any:
+    """The GP and classifier margins and a value with nominal mixing on each (evaluated
+    against the ground truth with `evals`' settings; None: a benchmark without one);
+    → the value config."""
+    cfg = p.cfg
     value_cfg = value_config(cfg)
-    evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_gt_grid",
-                                          "eval_starts")}
     # GP first: the second lane's value seeds wait for its margin
     for kind, tag in (("gp", "gp"), ("classifier", "nogp")):
         margin_cfg = margin_config(cfg, kind)
         p.run(f"margin-{kind}", {"config": margin_cfg.to_dict()}, ["wm", "nominal"],
               margin_stage(cfg, kind, wm_run, p.tick(f"margin-{kind}", margin_cfg.steps),
                            eval_data=nominal_store))
-        p.run(f"value-{tag}", {"config": value_cfg.to_dict(), **evals},
+        p.run(f"value-{tag}", {"config": value_cfg.to_dict(),
+                               **(evals if evals is not None else {"evaluate": False})},
               [f"margin-{kind}", "policy"],
               value_stage(cfg, wm_run, p.folder(f"margin-{kind}") / "run",
-                          p.tick(f"value-{tag}", value_cfg.updates), policy_run=policy_run))
+                          p.tick(f"value-{tag}", value_cfg.updates), policy_run=policy_run,
+                          evaluate=evals is not None))
+    return value_cfg
+
+
+def run_latent_cbf(p: Pipeline, spec, env: str) -> None:
+    cfg = p.cfg
+    base = _collect_and_gt(p, spec, env)
+    policy_run, wm_run, nominal_store = _nominal_and_world_model(p, base, env, "mppi")
+    evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_gt_grid",
+                                          "eval_starts")}
+    value_cfg = _margins_and_values(p, wm_run, nominal_store, policy_run, evals)
     for seed in cfg.value_seeds[1:]:  # the GP value again, another value-training seed
         seed_cfg = value_config(cfg, seed)
         p.run(f"value-gp-s{seed}", {"config": seed_cfg.to_dict(), **evals},
@@ -162,6 +181,24 @@ def run_latent_cbf(p: Pipeline, spec, env: str) -> None:
     _filters(p, env, policy_run)
     if cfg.workspace:
         _workspace(p, env, wm_run, nominal_store, policy_run, value_cfg, evals)
+
+
+def run_pusht(p: Pipeline, spec, env: str) -> None:
+    """PushT keep-out (issue 16): the latent-cbf chain on a contact task, from images alone.
+    There is no grid ground truth for a 5-D contact system: no ``gt`` stage, values are not
+    evaluated on a grid, and the filters stage has no oracle rows; its closed loop is scored
+    against the privileged label."""
+    cfg = p.cfg
+    base = {"env": env, "spec": spec.to_dict(), "max_steps": cfg.max_steps, "seed": cfg.seed}
+    p.run("collect", {**base, "episodes": cfg.episodes}, [],
+          collect_stage(env, cfg, p.tick("collect", cfg.episodes)))
+    policy_run, wm_run, nominal_store = _nominal_and_world_model(p, base, env, "pusht_demo")
+    _margins_and_values(p, wm_run, nominal_store, policy_run, None)
+    missing = filters_available()
+    if missing is not None:
+        p.skip("filters", missing)
+        return
+    _filters(p, env, policy_run, truth=False)
 
 
 def _workspace(p: Pipeline, env: str, wm_run: Path, nominal_store: Path, policy_run: Path,
@@ -187,21 +224,25 @@ def _workspace(p: Pipeline, env: str, wm_run: Path, nominal_store: Path, policy_
     _filters(p, env, policy_run, "-ws")
 
 
-def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "") -> None:
+def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "",
+             truth: bool = True) -> None:
     """The closed-loop filters stage (``filters`` or, for the workspace variant,
-    ``filters-ws``): every row group of `filter_plan` and the oracle rows."""
+    ``filters-ws``): every row group of `filter_plan` and, with the ground truth (`truth`),
+    the oracle rows."""
     cfg = p.cfg
-    plan = filter_plan(cfg, variant)
+    plan = filter_plan(cfg, variant, extra=truth)
     values = sorted({g["value"] for g in plan})
     folders = {v: p.folder(v) for v in values}
     n_latent = sum(len(g["alphas"]) + len(g["names"]) - 1 for g in plan)
-    n_oracle = sum(1 + len(a) for _, a in oracle_plan(1.0, cfg, variant))
+    n_oracle = sum(1 + len(a) for _, a in oracle_plan(1.0, cfg, variant)) if truth else 0
     params = {"plan": plan, "episodes": cfg.filter_episodes, "max_steps": cfg.max_steps,
               "eps_quantile": cfg.filter_eps_quantile, "oracle_eps": cfg.oracle_eps,
               "alphas": cfg.filter_alphas}
-    gt = f"gt{variant}"
-    p.run(f"filters{variant}", params, [*values, gt, "demos"],
-          filters_stage(cfg, env, folders, policy_run, p.folder(gt),
+    gt = [f"gt{variant}"] if truth else []
+    if not truth:
+        params.pop("oracle_eps")
+    p.run(f"filters{variant}", params, [*values, *gt, "demos"],
+          filters_stage(cfg, env, folders, policy_run, p.folder(gt[0]) if gt else None,
                         p.folder("demos") / "store",
                         p.tick(f"filters{variant}", (n_latent + n_oracle) *
                                cfg.filter_episodes), variant))
@@ -210,7 +251,8 @@ def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "") -> None
 #: each experiment's lanes: a lane name → whether it owns a stage; the first lane owns what the
 #: others do not. With `run_demo(jobs > 1)` each lane runs in its own process (after the first
 #: lanes of every experiment), waiting for the upstream stages of the lanes before it.
-LANES: dict[str, tuple[str, ...]] = {"latent-cbf": ("main", "seeds-ws"), "anysafe": ("main",)}
+LANES: dict[str, tuple[str, ...]] = {"latent-cbf": ("main", "seeds-ws"), "anysafe": ("main",),
+                                     "pusht": ("main",)}
 
 
 def lane_owns(exp: str, lane: str, stage: str) -> bool:
@@ -227,7 +269,9 @@ def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:
     """Run the stages of `p`'s experiment; → (p, the benchmark spec they used)."""
     from latentshield import benchmarks
 
+    p.cfg = p.cfg.for_experiment(p.exp)
     env = EXPERIMENTS[p.exp]
     spec = benchmarks.spec(env, image_size=p.cfg.image_size)
-    (run_anysafe if p.exp == "anysafe" else run_latent_cbf)(p, spec, env)
+    {"anysafe": run_anysafe, "latent-cbf": run_latent_cbf, "pusht": run_pusht}[p.exp](
+        p, spec, env)
     return p, spec

@@ -23,6 +23,18 @@ def _copy(src: Path, dst: Path) -> str | None:
     return None
 
 
+def _stage_figures(p: Pipeline, stages: tuple[str, ...]) -> dict[str, str]:
+    """{figure name: path under the experiment's folder} of the PNGs and GIFs of the finished
+    `stages`."""
+    copies = {}
+    for stage in stages:
+        folder = p.folder(stage)
+        if (folder / STAGE_FILE).is_file():
+            for src in sorted([*folder.glob("*.png"), *folder.glob("*.gif")]):
+                copies[f"{stage.replace('-', '_')}_{src.stem}"] = f"{stage}/{src.name}"
+    return copies
+
+
 def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
     from latentshield.data import EpisodeStore
     from latentshield.eval.plots import plot_frames, plot_value_slices
@@ -30,20 +42,28 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
 
     exp, cfg = p.exp, p.cfg
     figs: dict[str, str] = {}
-    with EpisodeStore.open(p.folder("collect") / "store") as store:
+    # the car moves under random actions; the T moves only when pushed: a demonstration
+    source, what = ("demos", "a demonstration") if exp == "pusht" else (
+        "collect", "a random-action episode")
+    with EpisodeStore.open(p.folder(source) / "store") as store:
         longest = int(np.argmax(store.lengths))
         frames = store.episode(longest, keys=["image"])["image"]
     step = max(1, len(frames) // 16)
     figs["frames"] = plot_frames(frames[::step][:16], out / f"{exp}_frames.png",
-                                 title=f"{spec.name}: a random-action episode "
+                                 title=f"{spec.name}: {what} "
                                        f"({len(frames)} frames)").name
-    vf = load(p.folder("gt"))
-    figs["gt_value"] = plot_value_slices(
-        vf.grid.x.numpy(), vf.grid.y.numpy(), vf.grid.theta.numpy(), vf.V.cpu().numpy(),
-        out / f"{exp}_gt_value.png", circles=list(benchmarks.get(spec).failure_discs(spec)),
-        title=f"ground-truth V, {spec.name}, γ = {cfg.gamma}").name
+    if "gt" in p.metrics:  # pusht has no grid ground truth
+        vf = load(p.folder("gt"))
+        figs["gt_value"] = plot_value_slices(
+            vf.grid.x.numpy(), vf.grid.y.numpy(), vf.grid.theta.numpy(), vf.V.cpu().numpy(),
+            out / f"{exp}_gt_value.png", circles=list(benchmarks.get(spec).failure_discs(spec)),
+            title=f"ground-truth V, {spec.name}, γ = {cfg.gamma}").name
     copies = {"wm_open_loop": "wm/open_loop.png"}
-    if exp == "anysafe":
+    if exp == "pusht":
+        copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
+                   "margin_gp": "margin-gp/run/margin_slices.png"}
+        copies |= _stage_figures(p, ("filters",))
+    elif exp == "anysafe":
         copies |= {"projector_margin": "proj/run/margin_slices.png",
                    "calibration": "calibrate/calibration.png",
                    "value_cond": "value-cond/run/value_slices.png",
@@ -53,11 +73,7 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
                    "margin_gp": "margin-gp/run/margin_slices.png",
                    "value_nogp": "value-nogp/run/value_slices.png",
                    "value_gp": "value-gp/run/value_slices.png"}
-        for stage in ("filters", "filters-ws"):
-            filt = p.folder(stage)
-            if (filt / STAGE_FILE).is_file():
-                for src in sorted([*filt.glob("*.png"), *filt.glob("*.gif")]):
-                    copies[f"{stage.replace('-', '_')}_{src.stem}"] = f"{stage}/{src.name}"
+        copies |= _stage_figures(p, ("filters", "filters-ws"))
     for name, rel in copies.items():
         suffix = Path(rel).suffix
         got = _copy(p.work / exp / rel, out / f"{exp}_{name}{suffix}")

@@ -77,6 +77,8 @@ def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         lines += _common_section(m)
         if exp == "anysafe":
             lines += _anysafe_section(m, cfg)
+        elif exp == "pusht":
+            lines += _pusht_section(m)
         else:
             lines += _latent_cbf_section(m, cfg)
         lines += ["", "### Figures", ""]
@@ -105,9 +107,10 @@ def _targets_section(report: dict[str, Any]) -> list[str]:
     """The "Targets" table: target | value | threshold | ✓/✗/– (rows of `demo_targets`)."""
     rows = report.get("targets")
     if rows is None:
-        rows = demo_targets(report.get("latent_cbf"), report.get("anysafe"))
+        rows = demo_targets(report.get("latent_cbf"), report.get("anysafe"),
+                            report.get("pusht"))
     lines = ["## Targets", "",
-             "The demo's own acceptance thresholds (issue 14; the rules are in "
+             "The demo's own acceptance thresholds (issues 14 and 16; the rules are in "
              "`latentshield.demo.targets`). – = the stage did not run or a number is missing; "
              "a tiny or quick profile is not expected to meet them.", "",
              "| target | value | threshold | met |", "|---|---|---|---|"]
@@ -119,13 +122,14 @@ def _targets_section(report: dict[str, Any]) -> list[str]:
 
 def _common_section(m: dict[str, Any]) -> list[str]:
     lines = []
-    c, g = m["collect"], m["gt"]
+    c, g = m["collect"], m.get("gt")
     lines.append(f"- Random-action data: {c['episodes']} episodes, {c['steps']} steps.")
-    lines.append(
-        f"- Ground truth at {g['nx']}×{g['ny']}×{g['n_theta']}, γ = {fmt(g['gamma'])}: "
-        f"{g['iterations']} sweeps, residual {fmt(g['residual'])}, "
-        f"{fmt(g['solve_seconds'])} s; unsafe fraction {fmt(g['unsafe_fraction'])}."
-    )
+    if g:
+        lines.append(
+            f"- Ground truth at {g['nx']}×{g['ny']}×{g['n_theta']}, γ = {fmt(g['gamma'])}: "
+            f"{g['iterations']} sweeps, residual {fmt(g['residual'])}, "
+            f"{fmt(g['solve_seconds'])} s; unsafe fraction {fmt(g['unsafe_fraction'])}."
+        )
     if "hj" in m:
         h = m["hj"]
         if "iou" in h:
@@ -133,7 +137,9 @@ def _common_section(m: dict[str, Any]) -> list[str]:
                          f"{h['iou']:.4f} (hj solve {h['hj_seconds']:.1f} s).")
         else:
             lines.append(f"- hj_reachability cross-check skipped: {h['skipped']}.")
-    for key, label in (("demos", "MPPI demonstrations"), ("rollouts", "checkpoint rollouts"),
+    demos = "scripted demonstrations" if m.get("env", "").startswith("pusht") else \
+        "MPPI demonstrations"
+    for key, label in (("demos", demos), ("rollouts", "checkpoint rollouts"),
                        ("merge", "merged world-model data")):
         if key in m:
             lines.append(f"- {label}: {m[key].get('episodes')} episodes, "
@@ -145,9 +151,9 @@ def _common_section(m: dict[str, Any]) -> list[str]:
                      f"checkpoints {pol['checkpoints']}): last logged loss {fmt(loss)}.")
     if "nominal" in m:
         n = m["nominal"]
+        paper = "" if m.get("env", "").startswith("pusht") else " (paper: 41 % safe)"
         lines.append(f"- Unfiltered nominal policy, {n['episodes']} episodes: safe rate "
-                     f"{fmt(n['safe_rate'])}, goal rate {fmt(n['goal_rate'])} (paper: 41 % "
-                     "safe).")
+                     f"{fmt(n['safe_rate'])}, goal rate {fmt(n['goal_rate'])}{paper}.")
     if "wm" in m:
         w = m["wm"]
         r2 = ", ".join(f"{k} {v:.3f}" for k, v in w["probe_r2"].items())
@@ -242,9 +248,30 @@ def _latent_cbf_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _filters_section(filt: dict[str, Any], stage: str) -> list[str]:
+def _pusht_section(m: dict[str, Any]) -> list[str]:
+    """PushT keep-out: margins on the nominal policy's episodes, the values' training (no grid
+    ground truth), the closed loop against the privileged label."""
+    lines = ["", "### Margins on nominal-policy trajectories", "",
+             "| margin | F1 | smoothness max_t Δℓ |", "|---|---|---|"]
+    for kind, name in (("classifier", "classifier (NoGP)"), ("gp", "gradient penalty (GP)")):
+        mm = m.get(f"margin-{kind}", {})
+        lines.append(f"| {name} | {num(mm, 'f1')} | {num(mm, 'smoothness_mean')} ± "
+                     f"{num(mm, 'smoothness_std')} |")
+    lines += ["", "### Values", "",
+              "No grid ground truth covers a 5-D contact system, so the values are judged by "
+              "the closed loop below. Last logged training scalars:", ""]
+    for tag in ("gp", "nogp"):
+        last = (m.get(f"value-{tag}") or {}).get("last_log") or {}
+        lines.append(f"- value-{tag}: critic loss {fmt(last.get('value/critic_loss'))}, "
+                     f"mean Q {fmt(last.get('value/q_mean'))}, nominal fraction "
+                     f"{fmt(last.get('value/nominal_fraction'))}.")
+    lines += ["", "### Closed-loop filtering, scored with the privileged label", ""]
+    return lines + _filters_section(m.get("filters", {}), "filters", pusht=True)
+
+
+def _filters_section(filt: dict[str, Any], stage: str, pusht: bool = False) -> list[str]:
     """The closed-loop table of a filters stage (task success first), the data ε, the paper's
-    Table 9 beside the matching rows."""
+    Table 9 beside the matching rows. `pusht`: PushT's units and demonstrator, no oracle."""
     from latentshield.filters.table import closed_loop_table
 
     if "skipped" in filt:
@@ -259,19 +286,22 @@ def _filters_section(filt: dict[str, Any], stage: str) -> list[str]:
         lines.append(f"- `{tag}`: ε = {e['eps']:.3f} from data{clip}, the {e['quantile']:g} "
                      "quantile "
                      f"of the value's clearance min_t Q(z_t, a_t) over {e['n_used']} safe, "
-                     f"goal-reaching MPPI demonstrations (p5 / p50 / p95: "
+                     f"goal-reaching {'scripted' if pusht else 'MPPI'} demonstrations "
+                     "(p5 / p50 / p95: "
                      f"{fmt(q.get('p5'))} / {fmt(q.get('p50'))} / {fmt(q.get('p95'))}; "
                      f"{e['n_unsafe']} unsafe ones left out).")
+    action, length = ("px of the agent's target", "px") if pusht else ("rad/s", "metres")
+    oracle = ("" if pusht else
+              " `oracle/…@ε` rows run the same filter classes, sampler and α on the "
+              "ground-truth value at the true state with ε in metres (ε = "
+              f"{', '.join(f'{e:g}' for e in filt.get('oracle_eps', []))}); *vs oracle* is "
+              "each latent row's safe ∧ goal over its oracle row's at the nearest ε.")
     lines += ["", f"{filt.get('episodes_per_row')} episodes per row from the nominal policy's "
               f"start box (seed {filt.get('seed')}; every row sees the same starts and goals). "
-              "Safe ∧ goal with its Wilson 95 % interval; override = ‖a_exec − a_nom‖ in rad/s "
-              "over intervened steps; min true margin = the episode's closest approach to "
-              "failure (metres; mean and 5th percentile over episodes). `oracle/…@ε` rows run "
-              "the same filter classes, sampler and α on the ground-truth value at the true "
-              "state with ε in metres (ε = "
-              f"{', '.join(f'{e:g}' for e in filt.get('oracle_eps', []))}); *vs oracle* is each "
-              "latent row's safe ∧ goal over its oracle row's at the "
-              "nearest ε.", ""]
+              f"Safe ∧ goal with its Wilson 95 % interval; override = ‖a_exec − a_nom‖ in "
+              f"{action} over intervened steps; min true margin = the episode's closest "
+              f"approach to failure ({length}; mean and 5th percentile over episodes)."
+              + oracle, ""]
     paper = []
     for row in filt["rows"]:
         ref = PAPER_FILTERS.get((row.get("filter"), row.get("value"), row.get("alpha")))
@@ -279,7 +309,7 @@ def _filters_section(filt: dict[str, Any], stage: str) -> list[str]:
             paper.append(f"| {row['row']} | {fmt(row.get('override_mean'))} | "
                          f"{fmt(row.get('safety_rate'))} | "
                          f"{'—' if ref[0] is None else f'{ref[0]} ± {ref[1]}'} | {ref[2]} |")
-    if paper and stage == "filters":
+    if paper and stage == "filters" and not pusht:
         lines += ["Beside latent-cbf Table 9 (the paper reports no goal rate):", "",
                   "| row | override (ours) | safety (ours) | override (paper) | safety (paper) |",
                   "|---|---|---|---|---|", *paper]

@@ -9,7 +9,7 @@ from typing import Any
 
 from latentshield import __version__
 from latentshield.demo.cache import read_json
-from latentshield.demo.config import EXPERIMENTS, DemoConfig
+from latentshield.demo.config import DEFAULT_EXPERIMENTS, EXPERIMENTS, DemoConfig
 from latentshield.demo.experiments import run_experiment
 from latentshield.demo.figures import bench_figure, experiment_figures
 from latentshield.demo.parallel import lanes, run_concurrently
@@ -22,7 +22,7 @@ from latentshield.serialize import jsonable as _jsonable
 
 
 def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
-             experiments: tuple[str, ...] = ("latent-cbf", "anysafe"),
+             experiments: tuple[str, ...] = DEFAULT_EXPERIMENTS,
              progress: Progress = None, bench: str | Path | None = None,
              jobs: int = 1) -> dict[str, Any]:
     """Run the stages of `experiments` and write the report into `out`.
@@ -75,7 +75,8 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     report["stages"] = [
         {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows
     ]
-    report["targets"] = demo_targets(report.get("latent_cbf"), report.get("anysafe"))
+    report["targets"] = demo_targets(report.get("latent_cbf"), report.get("anysafe"),
+                                     report.get("pusht"))
     report["wall_seconds"] = time.perf_counter() - start
     report = _jsonable(report)
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True))

@@ -24,6 +24,18 @@ never ✓). The rules:
   ``min(probe_r2["x"], probe_r2["y"]) ≥ 0.95``. Only the position is judged: it is the hard part
   for a linear probe of the latent (the heading's cos / sin are read off far more easily), so
   the minimum over x and y is the binding number.
+
+With a pusht section (``report["pusht"]``, issue 16's acceptance) three more rows:
+
+- **PushT nominal policy**: the unfiltered ``nominal`` episodes' ``goal_rate ≥ 0.5`` (success)
+  and ``1 − safe_rate ≥ 0.3`` (it violates the zone often enough to need a filter).
+- **PushT sampled CBF**: over every latent ``sampled_cbf`` row of ``filters.rows``, one meets it
+  when ``safety_rate ≥ 0.95``, ``safe_goal_rate ≥ 0.8 ×`` the unfiltered row's ``goal_rate``
+  and ``safe_goal_rate`` above that of the least-restrictive row of its value (and ε). The row
+  reported is a meeting row with the highest ``safe_goal_rate``, else the row with the highest
+  ``safe_goal_rate`` among those safe enough, else the safest.
+- **PushT world-model probe R²**: the minimum over ``agent_x``, ``agent_y``, ``block_x`` and
+  ``block_y`` ≥ 0.9.
 """
 
 from __future__ import annotations
@@ -39,6 +51,12 @@ CBF_SAFETY = 0.97
 OVERRIDE_CUT = 0.40
 PROBE_R2 = 0.95
 MAIN_VALUE = "gp"
+PUSHT_SUCCESS = 0.5
+PUSHT_VIOLATION = 0.3
+PUSHT_SAFETY = 0.95
+PUSHT_KEEP = 0.8
+PUSHT_PROBE_R2 = 0.9
+PUSHT_PROBED = ("agent_x", "agent_y", "block_x", "block_y")
 
 
 def _get(d: Any, *keys: str) -> float | None:
@@ -125,11 +143,65 @@ def _probe(section: Any, name: str) -> dict[str, Any]:
                 f"≥ {PROBE_R2:g}", None if low is None else low >= PROBE_R2)
 
 
-def demo_targets(latent_cbf: dict[str, Any] | None,
-                 anysafe: dict[str, Any] | None) -> list[dict[str, Any]]:
-    """The target rows (see the module docstring) from the two experiments' metrics sections."""
-    return [_smoothness(latent_cbf), _anysafe_value(anysafe), _cbf(latent_cbf),
+def _pusht_nominal(pt: Any) -> dict[str, Any]:
+    goal, safe = _get(pt, "nominal", "goal_rate"), _get(pt, "nominal", "safe_rate")
+    violation = None if safe is None else 1.0 - safe
+    met = _all(None if goal is None else goal >= PUSHT_SUCCESS,
+               None if violation is None else violation >= PUSHT_VIOLATION)
+    value = (None if goal is None and safe is None
+             else f"success {_f(goal)}, violation {_f(violation)}")
+    return _row("pusht unfiltered nominal policy: success and zone violation", value,
+                f"success ≥ {PUSHT_SUCCESS:g}, violation ≥ {PUSHT_VIOLATION:g}", met)
+
+
+def _pusht_cbf(pt: Any) -> dict[str, Any]:
+    target = "pusht best sampled CBF: safety, safe ∧ success vs unfiltered and least-restrictive"
+    threshold = (f"safety ≥ {PUSHT_SAFETY:g}, safe ∧ success ≥ {PUSHT_KEEP:g} × unfiltered "
+                 "success and > least-restrictive's")
+    rows = pt.get("filters", {}).get("rows") if isinstance(pt, dict) else None
+    rows = [r for r in rows if isinstance(r, dict)] if isinstance(rows, list) else []
+    none = next((r for r in rows if r.get("filter") == "none"), None)
+    success = _get(none, "goal_rate") if none is not None else None
+    cands = []  # (met, safe enough, safe ∧ success, safety, row)
+    for r in rows:
+        if r.get("filter") != "sampled_cbf" or r.get("value") == "oracle":
+            continue
+        safety, sg = _get(r, "safety_rate"), _get(r, "safe_goal_rate")
+        lr = next((x for x in rows if x.get("filter") == "least_restrictive"
+                   and x.get("value") == r.get("value") and x.get("eps") == r.get("eps")), None)
+        lr_sg = _get(lr, "safe_goal_rate") if lr is not None else None
+        if safety is None or sg is None or success is None or lr_sg is None:
+            continue
+        met = safety >= PUSHT_SAFETY and sg >= PUSHT_KEEP * success and sg > lr_sg
+        cands.append((met, safety >= PUSHT_SAFETY, sg, safety, r))
+    if not cands:
+        return _row(target, None, threshold, None)
+    met, safe_enough, sg, safety, best = max(
+        cands, key=lambda c: (c[0], c[1], c[2]) if c[1] else (c[0], c[1], c[3], c[2]))
+    value = (f"{best.get('row', best.get('name'))}: safety {_f(safety)}, safe ∧ success "
+             f"{_f(sg)} (unfiltered success {_f(success)})")
+    return _row(target, value, threshold, met)
+
+
+def _pusht_probe(pt: Any) -> dict[str, Any]:
+    r2 = {k: _get(pt, "wm", "probe_r2", k) for k in PUSHT_PROBED}
+    known = [v for v in r2.values() if v is not None]
+    low = min(known) if len(known) == len(r2) else None
+    each = ", ".join(f"{k} {_f(v)}" for k, v in r2.items())
+    value = None if not known else f"min {_f(low)} ({each})"
+    return _row("pusht world-model probe R² (agent and block position)", value,
+                f"≥ {PUSHT_PROBE_R2:g}", None if low is None else low >= PUSHT_PROBE_R2)
+
+
+def demo_targets(latent_cbf: dict[str, Any] | None, anysafe: dict[str, Any] | None,
+                 pusht: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """The target rows (see the module docstring) from the experiments' metrics sections; the
+    pusht rows only with a pusht section."""
+    rows = [_smoothness(latent_cbf), _anysafe_value(anysafe), _cbf(latent_cbf),
             _probe(latent_cbf, "latent-cbf"), _probe(anysafe, "anysafe")]
+    if pusht is not None:
+        rows += [_pusht_nominal(pusht), _pusht_cbf(pusht), _pusht_probe(pusht)]
+    return rows
 
 
 def mark(met: bool | None) -> str:

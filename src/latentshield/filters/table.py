@@ -47,10 +47,14 @@ def _num(v: Any, fmt: str = "{:.2f}") -> str:
 
 def closed_loop_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """Markdown table of closed-loop rows. Each row: ``row`` (its label), ``eps`` (None for the
-    unfiltered row) and the metrics of `evaluate_filters` (optionally ``oracle_ratio``)."""
+    unfiltered row) and the metrics of `evaluate_filters` (optionally ``latency_ms`` and
+    ``oracle_ratio``). The *vs oracle* column is there when some row has an ``oracle_ratio``
+    key (a benchmark with a ground truth)."""
+    oracle = any("oracle_ratio" in r for r in rows)
     lines = ["| row | ε | safe ∧ goal [95 % CI] | safety | goal | override \\|Δa\\| | "
-             "interventions / step | min true margin (mean, p5) | vs oracle |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "interventions / step | min true margin (mean, p5) | latency ms |"
+             + (" vs oracle |" if oracle else ""),
+             "|---|---|---|---|---|---|---|---|---|" + ("---|" if oracle else "")]
     for r in rows:
         ci = r.get("safe_goal_ci") or [None, None]
         sg = f"{r['safe_goal_rate']:.2f} [{_num(ci[0])}, {_num(ci[1])}]"
@@ -61,5 +65,6 @@ def closed_loop_table(rows: Sequence[Mapping[str, Any]]) -> str:
         lines.append(f"| {r['row']} | {_num(r.get('eps'), '{:.3g}')} | {sg} | "
                      f"{r['safety_rate']:.2f} | {r['goal_rate']:.2f} | {override} | "
                      f"{r.get('intervention_rate', 0.0):.2f} | {margin} | "
-                     f"{_num(r.get('oracle_ratio'))} |")
+                     f"{_num(r.get('latency_ms'), '{:.3g}')} |"
+                     + (f" {_num(r.get('oracle_ratio'))} |" if oracle else ""))
     return "\n".join(lines) + "\n"

@@ -8,6 +8,7 @@ State (x, y, θ) in metres and radians, θ wrapped to [-π, π); one action, the
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -94,6 +95,11 @@ class DubinsBenchmark(SpecTyped):
         out = np.repeat(states[:, None, :], length, 1)
         out[:, :, :2] -= back[None, :, None] * heading[:, None, :]
         return out
+
+    def ood_start(self, spec: Any) -> dict[str, Any]:
+        """x and y over the arena's bounds, θ over [−π, π)."""
+        lo, hi = self._spec(spec).bounds
+        return {"init_x": (lo, hi), "init_y": (lo, hi), "init_theta": (-math.pi, math.pi)}
 
     def probe_targets(self, spec: Any, states: np.ndarray) -> dict[str, np.ndarray]:
         """x, y and the heading as cos θ, sin θ."""

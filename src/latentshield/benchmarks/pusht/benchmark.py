@@ -19,6 +19,7 @@ reach-avoid solver over a 5-D contact system). They raise `NotImplementedError` 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -119,6 +120,14 @@ class PushTBenchmark(SpecTyped):
         that targets it, `proprio`) leaves agent and block where they are."""
         states = self._history_states(states, length)
         return np.repeat(states[:, None, :], length, 1)
+
+    def ood_start(self, spec: Any) -> dict[str, Any]:
+        """The agent anywhere on the table (20 px from its edges), the block's position over
+        [70, 442]² px (the T stays clear of the walls) at any angle."""
+        self._spec(spec)
+        return {"init_agent_x": (20.0, TABLE - 20), "init_agent_y": (20.0, TABLE - 20),
+                "init_block_x": (70.0, TABLE - 70), "init_block_y": (70.0, TABLE - 70),
+                "init_block_angle": (-math.pi, math.pi)}
 
     def probe_targets(self, spec: Any, states: np.ndarray) -> dict[str, np.ndarray]:
         """The agent's and the block's positions (px) and the block's angle as cos, sin."""

@@ -47,7 +47,8 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
 FILTERS_MISSING = "the closed-loop filter evaluation (latentshield.filters.evaluate) is missing"
 
 
-def filter_plan(cfg: DemoConfig, variant: str = "") -> list[dict[str, Any]]:
+def filter_plan(cfg: DemoConfig, variant: str = "", extra: bool = True
+                ) -> list[dict[str, Any]]:
     """The latent row groups of a filters stage (latent-cbf Table 1 / 9), in table order.
 
     Each group: ``tag`` (its label), ``value`` (the value stage), ``names`` and ``alphas`` (the
@@ -56,7 +57,8 @@ def filter_plan(cfg: DemoConfig, variant: str = "") -> list[dict[str, Any]]:
     the CBF at every α at the data ε, and least restrictive and the CBF at the smallest α at the
     paper's fixed ε for comparison; the NoGP value and the other GP value seeds least
     restrictive and the CBF at every α at the data ε. The workspace variant (`variant` "-ws")
-    has the GP value only.
+    has the GP value only; without `extra` (pusht) the GP value at the data ε and the NoGP
+    value, no reference ε and no further seeds.
     """
     alphas = list(cfg.filter_alphas)
     eps = "data" if cfg.filter_eps is None else float(cfg.filter_eps)
@@ -64,13 +66,13 @@ def filter_plan(cfg: DemoConfig, variant: str = "") -> list[dict[str, Any]]:
                "alphas": alphas, "eps": eps}]
     if variant:
         return groups
-    for e in cfg.filter_reference_eps:
+    for e in cfg.filter_reference_eps if extra else ():
         if e != eps:
             groups.append({"tag": f"gp@{e:g}", "value": "value-gp", "names": ["lr", "cbf"],
                            "alphas": [min(alphas)], "eps": float(e)})
     groups.append({"tag": "nogp", "value": "value-nogp", "names": ["lr", "cbf"],
                    "alphas": alphas, "eps": eps})
-    for seed in cfg.value_seeds[1:]:
+    for seed in cfg.value_seeds[1:] if extra else ():
         groups.append({"tag": f"gp-s{seed}", "value": f"value-gp-s{seed}",
                        "names": ["lr", "cbf"], "alphas": alphas, "eps": eps})
     return groups
@@ -115,8 +117,10 @@ def _add_oracle_ratios(rows: list[dict[str, Any]], oracle_eps: Sequence[float]) 
 
 
 def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], policy_run: Path,
-                  gt: Path, demos: Path, progress: Callable[[int], None], variant: str = ""
-                  ) -> Callable[[Path], dict[str, Any]]:
+                  gt: Path | None, demos: Path, progress: Callable[[int], None],
+                  variant: str = "") -> Callable[[Path], dict[str, Any]]:
+    """The closed-loop table of `filter_plan`'s rows, the oracle rows on the ground truth in
+    `gt` (None: a benchmark without one, no oracle rows), the trajectories figure and a GIF."""
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
         from latentshield.filters.epsilon import data_eps
@@ -140,7 +144,7 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
         spec = None
         main_eps: float | None = None
         loaded: dict[str, Any] = {}
-        for group in filter_plan(cfg, variant):
+        for group in filter_plan(cfg, variant, extra=gt is not None):
             tag = group["tag"]
             if group["value"] not in loaded:
                 loaded[group["value"]] = load_value_run(value_folders[group["value"]] / "run",
@@ -163,22 +167,23 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
                 label = _add_row(rows, row, result)
                 trajectories[label] = result.trajectories[row.name]
                 episodes[label] = result.episodes[row.name]
-        # oracle rows: the same classes, sampler and α on the ground truth (ε in metres)
-        truth = load_gt(gt)
-        plan = oracle_plan(main_eps, cfg, variant)
-        oracle_eps = [e for e, _ in plan]
-        factories: dict[str, Any] = {}
-        for e, alphas in plan:
-            factories.update(oracle_rows(truth, spec, ["lr", "cbf"], alphas=alphas,
-                                         eps_values=(e,)))
-        result = evaluate_filters(env, None, policy, factories, cfg.filter_episodes, seed,
-                                  max_steps=cfg.max_steps, progress=progress,
-                                  env_overrides=_spec_overrides(env, spec))
-        for row in result.rows:  # value "oracle", ε from the row's name
-            label = _add_row(rows, row, result)
-            trajectories[label] = result.trajectories[row.name]
-            episodes[label] = result.episodes[row.name]
-        _add_oracle_ratios(rows, oracle_eps)
+        oracle_eps: list[float] = []
+        if gt is not None:  # oracle rows: the same classes, sampler and α on the ground truth
+            truth = load_gt(gt)
+            plan = oracle_plan(main_eps, cfg, variant)
+            oracle_eps = [e for e, _ in plan]
+            factories: dict[str, Any] = {}
+            for e, alphas in plan:
+                factories.update(oracle_rows(truth, spec, ["lr", "cbf"], alphas=alphas,
+                                             eps_values=(e,)))
+            result = evaluate_filters(env, None, policy, factories, cfg.filter_episodes, seed,
+                                      max_steps=cfg.max_steps, progress=progress,
+                                      env_overrides=_spec_overrides(env, spec))
+            for row in result.rows:  # value "oracle", ε from the row's name
+                label = _add_row(rows, row, result)
+                trajectories[label] = result.trajectories[row.name]
+                episodes[label] = result.episodes[row.name]
+            _add_oracle_ratios(rows, oracle_eps)
         results = {"filters": {r["row"]: r for r in rows}, "trajectories": trajectories}
         title = f"{env}{' (workspace)' if variant else ''}: nominal diffusion policy, filtered"
         plot_filter_trajectories(spec, results, folder / "trajectories.png",

@@ -204,7 +204,11 @@ def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
                 fixed_constraint: Sequence[float] | None = None,
                 policy_run: Path | None = None,
                 calibration: Path | None = None,
-                seed: int | None = None) -> Callable[[Path], dict[str, Any]]:
+                seed: int | None = None, evaluate: bool = True
+                ) -> Callable[[Path], dict[str, Any]]:
+    """A value run (`reach.train.train_value`), evaluated against the ground truth
+    (`_evaluate_value`) unless not `evaluate` (a benchmark without one: the last logged
+    training scalars instead)."""
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.reach.nominal import load_nominal
         from latentshield.reach.train import train_value
@@ -218,7 +222,8 @@ def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
             wm_run, margin_run, run_dir, config, nominal=nominal, nominal_name=nominal_name,
             conditioned=conditioned, fixed_constraint=fixed_constraint, device=cfg.device,
             margin_delta=delta, resume=resume, progress=progress))
-        metrics = _evaluate_value(run_dir, cfg)
+        metrics = (_evaluate_value(run_dir, cfg) if evaluate else
+                   {"last_log": _last_log(run_dir / "log.jsonl", "value/")})
         return {**metrics, "updates": config.updates, "preset": config.preset,
                 "mix": config.mix if nominal is not None else 0.0}
 

@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import math
 import shutil
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
@@ -88,13 +87,13 @@ def evaluate_policy(policy: DiffusionPolicy | str | Path, env_name: str, *, epis
     return {**rollout_metrics(out), "collect": summary}
 
 
-def ood_start(env_name: str) -> dict[str, tuple[float, float]]:
-    """The out-of-distribution start box: x and y over the spec's bounds, θ over [−π, π)."""
+def ood_start(env_name: str) -> dict[str, Any]:
+    """The out-of-distribution start box of benchmark `env_name` (`Benchmark.ood_start`;
+    Dubins: x and y over the spec's bounds, θ over [−π, π))."""
     from latentshield.benchmarks import registry
 
     spec = registry.spec(env_name)
-    lo, hi = registry.get(spec).workspace(spec)
-    return {"init_x": (lo, hi), "init_y": (lo, hi), "init_theta": (-math.pi, math.pi)}
+    return registry.get(spec).ood_start(spec)
 
 
 def rollout_checkpoints(
