@@ -1,5 +1,6 @@
-"""The checks every benchmark env makes of its inputs: an action (real numbers of the action
-space's shape, finite, normalised to [-1, 1] and never clipped) and the options of a reset."""
+"""The checks a benchmark makes of its inputs: an env's action (real numbers of the action
+space's shape, finite, normalised to [-1, 1] and never clipped) and reset options, and the
+format tag of a recorded spec."""
 
 from __future__ import annotations
 
@@ -8,7 +9,17 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["normalised_action", "reset_options"]
+__all__ = ["normalised_action", "reset_options", "spec_record"]
+
+
+def spec_record(data: Mapping[str, Any], fmt: str, what: str) -> dict[str, Any]:
+    """A copy of the recorded spec `data` without its ``format`` tag, or a `ValueError` when
+    the tag is not `fmt` (`what` names the expected kind, e.g. "Dubins spec")."""
+    data = dict(data)
+    got = data.pop("format", None)
+    if got != fmt:
+        raise ValueError(f"not a {what}: format is {got!r}, expected {fmt!r}")
+    return data
 
 
 def reset_options(options: Mapping[str, Any] | None, valid: tuple[str, ...]) -> tuple[Any, ...]:

@@ -36,6 +36,7 @@ from gymnasium import spaces
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
+from latentshield.benchmarks.episode import step_outcome
 from latentshield.benchmarks.inputs import normalised_action, reset_options
 from latentshield.config import real
 
@@ -123,13 +124,7 @@ class DubinsEnv(gym.Env):
         self._state = dynamics.step(self.spec_, self._state, action[0])
         self._t += 1
         info = self._info()
-        terminated = bool(
-            info["out_of_bounds"]
-            or info["goal_reached"]
-            or (self.spec_.terminate_on_failure and info["failure"])
-        )
-        truncated = (not terminated) and self._t >= self.spec_.max_steps
-        reward = float(info["goal_reached"]) - float(info["failure"])
+        reward, terminated, truncated = step_outcome(info, self._t, self.spec_)
         return self._observation(), reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from latentshield.benchmarks.inputs import spec_record
 from latentshield.config import FLAG, ConfigTypeError, integer, one_of, optional, real, text
 
 SPEC_FORMAT = "latentshield.dubins-spec"
@@ -171,10 +172,7 @@ class DubinsSpec:
     def from_dict(cls, data: dict[str, Any]) -> DubinsSpec:
         """Inverse of `to_dict`; rejects other formats and unknown keys; missing keys take
         their defaults."""
-        data = dict(data)
-        fmt = data.pop("format", None)
-        if fmt != SPEC_FORMAT:
-            raise ValueError(f"not a Dubins spec: format is {fmt!r}, expected {SPEC_FORMAT!r}")
+        data = spec_record(data, SPEC_FORMAT, "Dubins spec")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:

@@ -38,6 +38,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from latentshield.benchmarks.episode import step_outcome
 from latentshield.benchmarks.inputs import normalised_action, reset_options
 from latentshield.benchmarks.pusht import geometry, sim
 from latentshield.benchmarks.pusht.render import render_batch
@@ -127,10 +128,7 @@ class PushTSafetyEnv(gym.Env):
         self._state = sim.read_state(self._sim)
         self._t += 1
         info = self._info()
-        terminated = bool(info["goal_reached"] or info["out_of_bounds"]
-                          or (self.spec_.terminate_on_failure and info["failure"]))
-        truncated = (not terminated) and self._t >= self.spec_.max_steps
-        reward = float(info["goal_reached"]) - float(info["failure"])
+        reward, terminated, truncated = step_outcome(info, self._t, self.spec_)
         return self._observation(), reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:

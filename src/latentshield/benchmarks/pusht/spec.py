@@ -33,6 +33,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
+from latentshield.benchmarks.inputs import spec_record
 from latentshield.config import (
     FLAG,
     Config,
@@ -125,11 +126,7 @@ class PushTSpec(Config):
     def from_dict(cls, data: dict[str, Any]) -> PushTSpec:
         """Inverse of `to_dict`; rejects other formats and unknown keys; missing keys take
         their defaults."""
-        data = dict(data)
-        fmt = data.pop("format", None)
-        if fmt != SPEC_FORMAT:
-            raise ValueError(f"not a PushT spec: format is {fmt!r}, expected {SPEC_FORMAT!r}")
-        return super().from_dict(data)
+        return super().from_dict(spec_record(data, SPEC_FORMAT, "PushT spec"))
 
     def replace(self, **overrides: Any) -> PushTSpec:
         """A copy with some fields changed, checked again; an unknown field name is a
