@@ -141,6 +141,46 @@ def test_similarity_target_by_hand():
     r = 0.5
     assert nominal_delta(r) == pytest.approx(-float(similarity_target(torch.zeros(2),
                                                                       torch.tensor([r, 0.0]))))
+    # in another benchmark's units: PushT's zone of 40 px, 512 / 3 px to the unit
+    unit = 512 / 3
+    assert nominal_delta(40.0, unit) == pytest.approx((40 / unit) ** 2 / math.sqrt(2) - 1)
+    assert nominal_delta(r * unit, unit) == pytest.approx(nominal_delta(r))
+    with pytest.raises(ValueError, match="unit must be positive"):
+        nominal_delta(r, 0.0)
+
+
+def test_similarity_units_come_from_the_benchmark_and_scale_pair_mse():
+    from types import SimpleNamespace
+
+    from latentshield import benchmarks
+    from latentshield.margins.evaluate import pair_mse, workspace_point
+
+    dubins, pusht = benchmarks.spec("dubins-anysafe"), benchmarks.spec("pusht-anysafe")
+    assert benchmarks.get(dubins).similarity_unit(dubins) == 1.0
+    assert benchmarks.get(pusht).similarity_unit(pusht) == pytest.approx(512 / 3)
+    bench = benchmarks.get(dubins)
+    assert workspace_point(bench, dubins, 0.5, 0.5) == (0.0, 0.0)
+    assert workspace_point(bench, dubins, 0.75, 0.3) == pytest.approx((0.75, -0.6))
+    assert workspace_point(benchmarks.get(pusht), pusht, 0.5, 0.5) == (256.0, 256.0)
+
+    class Half:  # a "projector" whose similarity is 0.5 for every pair
+        device = torch.device("cpu")
+        projector = SimpleNamespace(similarity=lambda a, b: torch.full((len(a),), 0.5))
+
+    pos = np.random.default_rng(0).uniform(-1, 1, (50, 2))
+    base = pair_mse(Half(), _Sized(SimpleNamespace(positions=pos, features=torch.zeros(50, 3))),
+                    n_pairs=256)
+    scaled = _Sized(SimpleNamespace(positions=pos * 170.0, features=torch.zeros(50, 3)))
+    assert pair_mse(Half(), scaled, n_pairs=256, unit=170.0) == pytest.approx(base)
+    assert pair_mse(Half(), scaled, n_pairs=256) != pytest.approx(base)  # px read as metres
+
+
+class _Sized:
+    def __init__(self, data):
+        self.positions, self.features = data.positions, data.features
+
+    def __len__(self):
+        return len(self.positions)
 
 
 # ---------------------------------------------------------------- conformal calibration

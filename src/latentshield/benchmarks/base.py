@@ -116,6 +116,12 @@ class Benchmark(Protocol):
         before it is asked about a state it never visited."""
         ...
 
+    def similarity_unit(self, spec: Any) -> float:
+        """The length, in the units of `position`, that counts as 1 in the failure projector's
+        similarity target max(1 − ‖Δp‖²/√2, −1) and its nominal δ (anysafe-paper §V-A, whose
+        Dubins arena is 3 m wide and whose unit is the metre)."""
+        ...
+
     def ood_start(self, spec: Any) -> dict[str, Any]:
         """Spec overrides under which episodes start anywhere in the state space rather than in
         the task's start box: the out-of-distribution starts of checkpoint rollouts

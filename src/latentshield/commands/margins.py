@@ -187,7 +187,8 @@ def _point(text: str) -> tuple[float, float]:
               help="Grid points per axis.")
 @click.option("--constraint", "constraints", multiple=True,
               help="Constraint position 'x,y' for projector runs; repeat for several panels "
-                   "(default: the benchmark's constraint and (0.75, -0.6)).")
+                   "(default: the benchmark's constraint and the point at 75 % / 30 % of the "
+                   "workspace, (0.75, -0.6) on the Dubins benchmarks).")
 @click.option("--delta", type=float, default=None,
               help="Threshold δ of projector runs (default: the nominal δ of the benchmark's "
                    "constraint radius).")
@@ -203,7 +204,7 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
     from latentshield.data import EpisodeStore
     from latentshield.eval.plots import plot_margin_slices
     from latentshield.margins.encode import encode_states
-    from latentshield.margins.evaluate import margin_slice
+    from latentshield.margins.evaluate import margin_slice, workspace_point
     from latentshield.margins.projector import SimilarityMargin, nominal_delta
     from latentshield.margins.run import load_margin, read_margin_config
     from latentshield.margins.train import store_spec, world_model_store
@@ -234,9 +235,9 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
         margin = load_margin(run, device, world_model_run=wm_run)
         if isinstance(margin, SimilarityMargin):
             radius = bench.constraint_radius(spec)
-            d = nominal_delta(radius) if delta is None else delta
-            centre = bench.constraint_centre(spec) or (0.0, 0.0)
-            for cx, cy in points or [centre, (0.75, -0.6)]:
+            d = nominal_delta(radius, bench.similarity_unit(spec)) if delta is None else delta
+            centre = bench.constraint_centre(spec) or workspace_point(bench, spec, 0.5, 0.5)
+            for cx, cy in points or [centre, workspace_point(bench, spec, 0.75, 0.3)]:
                 zc = encode_states(wm, spec, bench.states_at(spec, [[cx, cy]]),
                                    history=history)[0]
                 x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, constraint=zc,

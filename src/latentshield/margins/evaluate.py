@@ -53,7 +53,15 @@ def disc_constraints(wm, spec, *, history: int = 4, theta: float = 0.0
         raise ValueError(f"benchmark {spec.name!r} has no failure discs to condition on")
     states = bench.states_at(spec, np.array([[cx, cy] for cx, cy, _ in circles]), theta)
     feats = encode_states(wm, spec, states, history=history)
-    return feats, [nominal_delta(r) for _, _, r in circles], circles
+    unit = bench.similarity_unit(spec)
+    return feats, [nominal_delta(r, unit) for _, _, r in circles], circles
+
+
+def workspace_point(bench: Any, spec: Any, fx: float, fy: float) -> tuple[float, float]:
+    """The point at fractions (fx, fy) of the square workspace (``Benchmark.workspace``), e.g.
+    (0.5, 0.5) its centre: a benchmark-free place for a figure's constraint."""
+    lo, hi = bench.workspace(spec)
+    return (lo + fx * (hi - lo), lo + fy * (hi - lo))
 
 
 def union_values(margin: SimilarityMargin, features: torch.Tensor, constraints: torch.Tensor,
@@ -86,13 +94,14 @@ def evaluate_margin(margin: Margin, data: FeatureSet, *, wm=None, spec=None,
 
 @torch.no_grad()
 def pair_mse(margin: SimilarityMargin, data: FeatureSet, *, n_pairs: int = 4096,
-             seed: int = 0) -> float:
-    """MSE of cos(Ẽ(z₁), Ẽ(z₂)) against `similarity_target` on `n_pairs` uniform random pairs."""
+             seed: int = 0, unit: float = 1.0) -> float:
+    """MSE of cos(Ẽ(z₁), Ẽ(z₂)) against `similarity_target` on `n_pairs` uniform random pairs,
+    positions measured in `unit` (``Benchmark.similarity_unit``)."""
     gen = torch.Generator().manual_seed(seed)
     n = len(data)
     i = torch.randint(n, (n_pairs,), generator=gen)
     j = torch.randint(n, (n_pairs,), generator=gen)
-    pos = torch.from_numpy(data.positions).float()
+    pos = torch.from_numpy(data.positions / unit).float()
     target = similarity_target(pos[i], pos[j])
     dev = margin.device
     sim = margin.projector.similarity(data.features[i].to(dev), data.features[j].to(dev)).cpu()

@@ -46,12 +46,17 @@ def similarity_target(p1: torch.Tensor, p2: torch.Tensor) -> torch.Tensor:
     return (1.0 - d2 / math.sqrt(2.0)).clamp(min=-1.0)
 
 
-def nominal_delta(radius: float) -> float:
+def nominal_delta(radius: float, unit: float = 1.0) -> float:
     """The δ at which a perfect projector's failure set is the disc of `radius` around the
-    constraint: cos = s(r) on the boundary, so δ = −s(r) = r²/√2 − 1 (clipped to ≤ 1)."""
+    constraint: cos = s(r) on the boundary, so δ = −s(r) = r²/√2 − 1 (clipped to ≤ 1), with r
+    measured in `unit` (``Benchmark.similarity_unit``; positions are divided by it before
+    `similarity_target`)."""
     if not radius > 0:
         raise ValueError(f"radius must be positive, got {radius}")
-    return min(radius**2 / math.sqrt(2.0) - 1.0, 1.0)
+    if not unit > 0:
+        raise ValueError(f"unit must be positive, got {unit}")
+    r = radius / unit
+    return min(r**2 / math.sqrt(2.0) - 1.0, 1.0)
 
 
 class FailureProjector(nn.Module):

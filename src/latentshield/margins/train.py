@@ -168,6 +168,11 @@ def world_model_store(wm_run: Path) -> tuple[Path, float]:
     return Path(data["path"]), float(cfg["config"].get("holdout_fraction", 0.1))
 
 
+def _similarity_unit(spec: Any) -> float:
+    """`Benchmark.similarity_unit` of `spec` (1.0, the metre, for a store without one)."""
+    return 1.0 if spec is None else float(benchmarks.get(spec).similarity_unit(spec))
+
+
 def store_spec(store) -> Any:
     """The benchmark spec recorded in a store's manifest (`benchmarks.spec_from_dict`), or None
     when it has none or one no registered benchmark reads."""
@@ -301,8 +306,9 @@ def train_margin(
     if tensorboard:
         loggers.append(TensorBoardLogger(out / "tensorboard"))
     logger = MultiLogger(*loggers, borrowed=extra_loggers)
+    unit = _similarity_unit(store_spec(store))
     try:
-        margin = fit_margin(config, feats.features, feats.failure, feats.positions,
+        margin = fit_margin(config, feats.features, feats.failure, feats.positions / unit,
                             device=device, progress=progress, logger=logger)
     finally:
         logger.close()
@@ -325,8 +331,8 @@ def train_margin(
     discs = _failure_discs(spec)
     metrics: dict[str, Any] = {"kind": config.kind, "preset": config.preset}
     if isinstance(margin, SimilarityMargin):
-        metrics["pair_mse"] = pair_mse(margin, held, seed=config.seed)
-        metrics["train_pair_mse"] = pair_mse(margin, feats, seed=config.seed)
+        metrics["pair_mse"] = pair_mse(margin, held, seed=config.seed, unit=unit)
+        metrics["train_pair_mse"] = pair_mse(margin, feats, seed=config.seed, unit=unit)
         if discs:
             metrics.update(evaluate_margin(margin, held, wm=wm, spec=spec, history=history))
     else:
@@ -352,7 +358,7 @@ def write_margin_figure(wm, margin, spec, path: str | Path, *, n: int = 41,
     (``Benchmark.failure_discs``) are outlined."""
     from latentshield.eval.plots import plot_margin_slices
     from latentshield.margins.encode import encode_states
-    from latentshield.margins.evaluate import margin_slice
+    from latentshield.margins.evaluate import margin_slice, workspace_point
     from latentshield.margins.projector import nominal_delta
 
     bench = benchmarks.get(spec)
@@ -360,8 +366,9 @@ def write_margin_figure(wm, margin, spec, path: str | Path, *, n: int = 41,
     panels = []
     if isinstance(margin, SimilarityMargin):
         radius = bench.constraint_radius(spec)
-        delta = nominal_delta(radius)
-        centres = [bench.constraint_centre(spec) or (0.0, 0.0), (0.75, -0.6)]
+        delta = nominal_delta(radius, bench.similarity_unit(spec))
+        centres = [bench.constraint_centre(spec) or workspace_point(bench, spec, 0.5, 0.5),
+                   workspace_point(bench, spec, 0.75, 0.3)]
         for cx, cy in centres:
             at = bench.states_at(spec, np.array([[cx, cy]]), 0.0)  # (1, D)
             zc = encode_states(wm, spec, at, history=history)[0]

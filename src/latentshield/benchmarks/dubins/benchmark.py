@@ -96,6 +96,11 @@ class DubinsBenchmark(SpecTyped):
         out[:, :, :2] -= back[None, :, None] * heading[:, None, :]
         return out
 
+    def similarity_unit(self, spec: Any) -> float:
+        """1 m, anysafe-paper's."""
+        self._spec(spec)
+        return 1.0
+
     def ood_start(self, spec: Any) -> dict[str, Any]:
         """x and y over the arena's bounds, θ over [−π, π)."""
         lo, hi = self._spec(spec).bounds

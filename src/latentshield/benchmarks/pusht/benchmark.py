@@ -121,6 +121,11 @@ class PushTBenchmark(SpecTyped):
         states = self._history_states(states, length)
         return np.repeat(states[:, None, :], length, 1)
 
+    def similarity_unit(self, spec: Any) -> float:
+        """512 / 3 px: the table spans 3 units, as the Dubins arena spans 3 m."""
+        self._spec(spec)
+        return TABLE / 3
+
     def ood_start(self, spec: Any) -> dict[str, Any]:
         """The agent anywhere on the table (20 px from its edges), the block's position over
         [70, 442]² px (the T stays clear of the walls) at any angle."""
