@@ -254,6 +254,10 @@ def test_an_env_only_benchmark_names_what_it_lacks(env_only):
                      ("margin", (np.zeros((1, 3)),)), ("solve", ()), ("demonstrator", ())):
         with pytest.raises(NotImplementedError, match=f"toy-env.*'{op}'"):
             getattr(bench, op)(spec, *args)
+    # what a world model's evaluation and the projector ask of any benchmark
+    got = bench.probe_targets(spec, np.array([[1.0, 2.0, 3.0]]))
+    assert list(got) == ["state_0", "state_1", "state_2"] and got["state_2"] == [3.0]
+    assert bench.similarity_unit(spec) == 1.0 and bench.angle_dims == ()
 
 
 def test_collect_on_an_env_only_benchmark_takes_the_normal_path(env_only, tmp_path):

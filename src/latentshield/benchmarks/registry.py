@@ -48,6 +48,7 @@ class EnvOnlyBenchmark:
     """The `Benchmark` of a name registered without one: specs and envs, nothing else."""
 
     state_names: tuple[str, ...] = ()
+    angle_dims: tuple[int, ...] = ()
     action_names: tuple[str, ...] = ()
     action_units = "normalised"
 
@@ -64,6 +65,14 @@ class EnvOnlyBenchmark:
     def make_env(self, spec: Any, *, render_mode: str | None = None,
                  frames: bool = True) -> gym.Env:
         return self._env_cls(spec, render_mode=render_mode)
+
+    def probe_targets(self, spec: Any, states: Any) -> dict[str, Any]:
+        """The state's raw components, ``state_0`` … (nothing is known of what they mean)."""
+        return {f"state_{i}": states[..., i] for i in range(states.shape[-1])}
+
+    def similarity_unit(self, spec: Any) -> float:
+        """1: positions as the env records them."""
+        return 1.0
 
     def __getattr__(self, attr: str) -> Any:
         if attr.startswith("_"):

@@ -77,12 +77,14 @@ def posterior_features(model, arrays: dict[str, np.ndarray], batch: int = 64) ->
 
 def probe_targets(store: EpisodeStore, states: np.ndarray) -> dict[str, np.ndarray]:
     """The probe's targets by name, each (…,), from privileged states (…, D) of `store`: its
-    benchmark's `probe_targets`, or the raw components of a store without a spec."""
-    if store.spec is None:
-        return {f"state_{i}": states[..., i] for i in range(states.shape[-1])}
+    benchmark's `probe_targets`, or the raw components of a store whose spec no registered
+    benchmark reads (or that has none)."""
     from latentshield import benchmarks
 
-    spec = benchmarks.spec_from_dict(store.spec)
+    try:
+        spec = benchmarks.spec_from_dict(store.spec)
+    except (KeyError, NotImplementedError, TypeError, ValueError):
+        return {f"state_{i}": states[..., i] for i in range(states.shape[-1])}
     return benchmarks.get(spec).probe_targets(spec, states)
 
 
