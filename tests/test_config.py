@@ -269,7 +269,7 @@ def _dicts(monkeypatch):
 
 
 #: DemoConfig fields added after the golden dump (each changes only its own stage's key)
-_ADDED_LATER = ("closed_loop_margin", "closed_loop_fallback", "closed_loop_horizon")
+_ADDED_LATER = ("closed_loop_margin", "closed_loop_fallback", "closed_loop_horizon", "pusht")
 
 
 def _before(d: dict) -> dict:
