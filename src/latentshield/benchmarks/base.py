@@ -183,6 +183,11 @@ class Benchmark(Protocol):
         ...
 
 
+def raw_probe_targets(states: Any) -> dict[str, Any]:
+    """Probe targets of a state nothing is known about: its components, ``state_0`` …"""
+    return {f"state_{i}": states[..., i] for i in range(states.shape[-1])}
+
+
 def failed(benchmark: Benchmark, spec: Any, states: Any) -> Any:
     """(...,) bool: the states in the failure set, ℓ(s) < 0."""
     return benchmark.margin(spec, states) < 0
@@ -195,4 +200,4 @@ def missing(name: str, what: str) -> NotImplementedError:
         f"it: benchmarks.register(name, spec_fn=..., env_cls=..., benchmark=...)")
 
 
-__all__ = ["Benchmark", "failed", "missing"]
+__all__ = ["Benchmark", "failed", "missing", "raw_probe_targets"]

@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import gymnasium.envs.registration as gym_registration
 
-from latentshield.benchmarks.base import Benchmark, missing
+from latentshield.benchmarks.base import Benchmark, missing, raw_probe_targets
 from latentshield.benchmarks.dubins.benchmark import DUBINS
 from latentshield.benchmarks.dubins.env import DubinsEnv
 from latentshield.benchmarks.dubins.spec import (
@@ -67,8 +67,8 @@ class EnvOnlyBenchmark:
         return self._env_cls(spec, render_mode=render_mode)
 
     def probe_targets(self, spec: Any, states: Any) -> dict[str, Any]:
-        """The state's raw components, ``state_0`` … (nothing is known of what they mean)."""
-        return {f"state_{i}": states[..., i] for i in range(states.shape[-1])}
+        """The state's raw components (`base.raw_probe_targets`)."""
+        return raw_probe_targets(states)
 
     def similarity_unit(self, spec: Any) -> float:
         """1: positions as the env records them."""

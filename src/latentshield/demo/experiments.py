@@ -37,13 +37,20 @@ from latentshield.demo.stages.training import (
 )
 
 
-def _collect_and_gt(p: Pipeline, spec, env: str) -> dict[str, Any]:
-    """The stages both experiments begin with: random-action episodes (``collect``) and the
-    ground truth (``gt``). Returns the parameters every collection of `env` shares."""
+def _collect(p: Pipeline, spec, env: str) -> dict[str, Any]:
+    """The stage every experiment begins with: random-action episodes (``collect``). Returns
+    the parameters every collection of `env` shares."""
     cfg = p.cfg
     base = {"env": env, "spec": spec.to_dict(), "max_steps": cfg.max_steps, "seed": cfg.seed}
     p.run("collect", {**base, "episodes": cfg.episodes}, [],
           collect_stage(env, cfg, p.tick("collect", cfg.episodes)))
+    return base
+
+
+def _collect_and_gt(p: Pipeline, spec, env: str) -> dict[str, Any]:
+    """`_collect`, then the ground truth (``gt``): how the Dubins experiments begin."""
+    cfg = p.cfg
+    base = _collect(p, spec, env)
     p.run("gt", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma}, [],
           gt_stage(env, cfg, cfg.gamma))
     return base
@@ -188,10 +195,7 @@ def run_pusht(p: Pipeline, spec, env: str) -> None:
     There is no grid ground truth for a 5-D contact system: no ``gt`` stage, values are not
     evaluated on a grid, and the filters stage has no oracle rows; its closed loop is scored
     against the privileged label."""
-    cfg = p.cfg
-    base = {"env": env, "spec": spec.to_dict(), "max_steps": cfg.max_steps, "seed": cfg.seed}
-    p.run("collect", {**base, "episodes": cfg.episodes}, [],
-          collect_stage(env, cfg, p.tick("collect", cfg.episodes)))
+    base = _collect(p, spec, env)
     policy_run, wm_run, nominal_store = _nominal_and_world_model(p, base, env, "pusht_demo")
     _margins_and_values(p, wm_run, nominal_store, policy_run, None)
     missing = filters_available()

@@ -176,9 +176,9 @@ def train_value(
     spec = store_spec(store)
     if margin_cfg["kind"] == "projector":
         if margin_delta is None:
-            margin_delta = (nominal_delta(0.5) if spec is None else nominal_delta(
-                benchmarks.get(spec).constraint_radius(spec),
-                benchmarks.get(spec).similarity_unit(spec)))
+            bench = None if spec is None else benchmarks.get(spec)
+            margin_delta = (nominal_delta(0.5) if bench is None else nominal_delta(
+                bench.constraint_radius(spec), bench.similarity_unit(spec)))
         if not conditioned and fixed_constraint is None:
             raise ValueError("a similarity (projector) margin needs a constraint: pass "
                              "conditioned=True or a fixed_constraint position")

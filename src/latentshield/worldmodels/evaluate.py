@@ -80,11 +80,12 @@ def probe_targets(store: EpisodeStore, states: np.ndarray) -> dict[str, np.ndarr
     benchmark's `probe_targets`, or the raw components of a store whose spec no registered
     benchmark reads (or that has none)."""
     from latentshield import benchmarks
+    from latentshield.benchmarks.base import raw_probe_targets
 
     try:
         spec = benchmarks.spec_from_dict(store.spec)
     except (KeyError, NotImplementedError, TypeError, ValueError):
-        return {f"state_{i}": states[..., i] for i in range(states.shape[-1])}
+        return raw_probe_targets(states)
     return benchmarks.get(spec).probe_targets(spec, states)
 
 
