@@ -255,7 +255,8 @@ def _dicts(monkeypatch):
     for cls in STAGES:
         out[f"{cls.__name__}.default"] = cls().to_dict()
         for name in PRESETS:
-            out[f"{cls.__name__}.{name}"] = getattr(cls, name)().to_dict()
+            back = _CHANGED_SINCE.get(f"{cls.__name__}.{name}", {})
+            out[f"{cls.__name__}.{name}"] = getattr(cls, name)(**back).to_dict()
     out["DDPGConfig.default"] = dataclasses.asdict(DDPGConfig())
     for name in PRESETS:
         out[f"DDPGConfig.value.{name}"] = dataclasses.asdict(ValueConfig.preset_named(name).ddpg())
@@ -267,6 +268,10 @@ def _dicts(monkeypatch):
         "paper", device="cpu", seed=3, workers=2).to_dict())
     return out
 
+
+#: preset values changed after the golden dump, mapped back to the dump's (the quick GP
+#: margin's flatter gradient target, 2026-12-22: `SmoothConfig.quick`)
+_CHANGED_SINCE = {"SmoothConfig.quick": {"beta": 0.1, "lambda_gp": 10.0}}
 
 #: DemoConfig fields added after the golden dump (each changes only its own stage's key)
 _ADDED_LATER = ("closed_loop_margin", "closed_loop_fallback", "closed_loop_horizon", "pusht")

@@ -279,6 +279,11 @@ def test_configs_validate_and_round_trip():
     assert SmoothConfig.paper().hidden == (512, 512)
     assert (SmoothConfig().lambda_w, SmoothConfig().lambda_sign, SmoothConfig().lambda_gp,
             SmoothConfig().beta) == (0.1, 1.0, 10.0, 0.1)
+    # the quick preset's flatter gradient target; tiny and paper keep §9.2's
+    assert (SmoothConfig.quick().beta, SmoothConfig.quick().lambda_gp) == (0.03, 30.0)
+    assert (SmoothConfig.quick(beta=0.1).beta, SmoothConfig.quick(beta=0.1).lambda_gp) == (0.1, 30.0)
+    for cfg in (SmoothConfig.tiny(), SmoothConfig.paper()):
+        assert (cfg.beta, cfg.lambda_gp) == (0.1, 10.0)
     assert ClassifierConfig().delta == 0.75
     with pytest.raises(ValueError, match="unknown ClassifierConfig key"):
         ClassifierConfig.from_dict({"dleta": 0.5})

@@ -93,6 +93,14 @@ class SmoothConfig(_MLPMarginPresets):
 
     kind: ClassVar[str] = "gp"
 
+    @classmethod
+    def quick(cls, **overrides: Any) -> SmoothConfig:
+        """The quick preset with a flatter gradient target than §9.2's (β 0.03, λ_gp 30): on
+        the quick demo's image-only dubins-gap world model, β 0.1 / λ_gp 10 left the margin's
+        step-to-step jumps at 0.29 of the classifier's (target ≤ 0.25) and β 0.03 / λ_gp 30
+        brought them to 0.17 at GP F1 0.987 (docs/pipeline.md, "GP margin smoothness")."""
+        return super().quick(**{"beta": 0.03, "lambda_gp": 30.0, **overrides})
+
     preset: str = checked("custom", _PRESET)
     hidden: tuple[int, ...] = checked((512, 512), _HIDDEN)
     lambda_w: float = checked(0.1, NON_NEGATIVE_REAL)
