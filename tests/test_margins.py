@@ -281,7 +281,8 @@ def test_configs_validate_and_round_trip():
             SmoothConfig().beta) == (0.1, 1.0, 10.0, 0.1)
     # the quick preset's flatter gradient target; tiny and paper keep §9.2's
     assert (SmoothConfig.quick().beta, SmoothConfig.quick().lambda_gp) == (0.03, 30.0)
-    assert (SmoothConfig.quick(beta=0.1).beta, SmoothConfig.quick(beta=0.1).lambda_gp) == (0.1, 30.0)
+    over = SmoothConfig.quick(beta=0.1)
+    assert (over.beta, over.lambda_gp) == (0.1, 30.0)
     for cfg in (SmoothConfig.tiny(), SmoothConfig.paper()):
         assert (cfg.beta, cfg.lambda_gp) == (0.1, 10.0)
     assert ClassifierConfig().delta == 0.75
