@@ -397,3 +397,33 @@ def test_cli_train_eval_and_rollout(demos, tmp_path):
     res = runner.invoke(group, ["eval-policy", "--policy", str(tmp_path / "none"),
                                 "--out", str(tmp_path / "e2")])
     assert res.exit_code != 0 and "no such diffusion-policy run" in res.output
+
+
+def test_mish_matches_torch_in_value_and_gradient_and_is_a_drop_in():
+    from latentshield.policies.diffusion.mish import Mish, mish
+
+    # hand-worked: mish(0) = 0, mish'(0) = tanh(ln 2) = 0.6; far left → 0, far right → x
+    x = torch.tensor([0.0, -60.0, 60.0, 1.0], requires_grad=True)
+    y = mish(x)
+    (g,) = torch.autograd.grad(y.sum(), x)
+    assert y[0].item() == 0.0 and abs(y[1].item()) < 1e-20 and y[2].item() == 60.0
+    assert g[0].item() == pytest.approx(0.6, abs=1e-7) and g[2].item() == pytest.approx(1.0)
+    assert y[3].item() == pytest.approx(math.tanh(math.log1p(math.e)), abs=1e-6)
+    assert torch.isfinite(g).all()
+    # against torch's own kernel over the range where float32 matters
+    x = torch.linspace(-40.0, 40.0, 40_001, requires_grad=True)
+    y_ref = torch.nn.functional.mish(x)
+    (g_ref,) = torch.autograd.grad(y_ref.sum(), x)
+    y_new = mish(x)
+    (g_new,) = torch.autograd.grad(y_new.sum(), x)
+    assert torch.allclose(y_new, y_ref, atol=2e-6, rtol=1e-6)
+    assert torch.allclose(g_new, g_ref, atol=5e-6, rtol=1e-5)
+    xd = torch.randn(32, dtype=torch.float64, requires_grad=True, generator=torch.Generator()
+                     .manual_seed(0))
+    assert torch.autograd.gradcheck(mish, (xd,))
+    # a layer: no parameters, any shape, so a stock-Mish model's state dict loads unchanged
+    layer = Mish()
+    assert list(layer.state_dict()) == [] and layer(torch.zeros(2, 3, 4, 5)).shape == (2, 3, 4, 5)
+    model = DiffusionPolicyModel(DiffusionPolicyConfig.tiny())
+    assert not any(isinstance(m, torch.nn.Mish) for m in model.modules())
+    assert sum(isinstance(m, Mish) for m in model.modules()) > 0

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
+from latentshield.policies.diffusion.mish import Mish
 from latentshield.policies.diffusion.schedule import noise_scheduler, sample_loop, sampler
 
 __all__ = ["ConditionalUnet1D", "DiffusionPolicyModel", "MLPDenoiser", "ObservationEncoder",
@@ -56,7 +57,7 @@ class ObservationEncoder(nn.Module):
         c_in = 3
         for i in range(config.cnn_stages):
             c_out = config.cnn_depth * 2**i
-            layers += [nn.Conv2d(c_in, c_out, 4, 2, 1), _group_norm(c_out, 8), nn.Mish()]
+            layers += [nn.Conv2d(c_in, c_out, 4, 2, 1), _group_norm(c_out, 8), Mish()]
             c_in = c_out
         self.cnn = nn.Sequential(*layers)
         flat = c_in * config.cnn_minres**2
@@ -76,7 +77,7 @@ class _StepEmbedding(nn.Module):
     def __init__(self, dim: int) -> None:
         super().__init__()
         self.dim = dim
-        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), Mish(), nn.Linear(4 * dim, dim))
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         return self.mlp(sinusoidal_embedding(t, self.dim))
@@ -88,7 +89,7 @@ class _ConvBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
         super().__init__()
         self.net = nn.Sequential(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2),
-                                 _group_norm(c_out, groups), nn.Mish())
+                                 _group_norm(c_out, groups), Mish())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
@@ -101,7 +102,7 @@ class _FiLMResBlock(nn.Module):
         super().__init__()
         self.block1 = _ConvBlock(c_in, c_out, kernel, groups)
         self.block2 = _ConvBlock(c_out, c_out, kernel, groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.film = nn.Sequential(Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -164,7 +165,7 @@ class MLPDenoiser(nn.Module):
         layers: list[nn.Module] = []
         for _ in range(config.mlp_layers):
             layers += [nn.Linear(width, config.mlp_units), nn.LayerNorm(config.mlp_units),
-                       nn.Mish()]
+                       Mish()]
             width = config.mlp_units
         layers.append(nn.Linear(width, n))
         self.net = nn.Sequential(*layers)
