@@ -157,6 +157,17 @@ class Benchmark(Protocol):
         it or to condition a similarity margin on each; () where the failure set holds none."""
         ...
 
+    def constraint_plans(self, spec: Any, centres: np.ndarray, seeds: Any, *, radius: float,
+                         **options: Any) -> list[dict[str, Any]]:
+        """The episodes of a run-time constraint's closed loop (`filters.evaluate_constraints`):
+        one per (env seed, policy seed) of `seeds`, episode i around constraint i mod K of
+        `centres` (K, 2), its start outside the disc of `radius` (the largest evaluated) and
+        placed so that the benchmark's nominal drives towards the constraint. Each plan holds
+        at least ``constraint`` (k), ``centre``, ``options`` (the env's reset options),
+        ``env_seed`` and ``policy_seed``; `options` are the benchmark's own (e.g. a
+        ground-truth grid size)."""
+        ...
+
     def draw_workspace(self, ax: Any, spec: Any) -> None:
         """Draw the workspace, failure set and goal region into matplotlib axes `ax`."""
         ...

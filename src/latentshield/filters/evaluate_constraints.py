@@ -15,19 +15,12 @@ the constraints a conditioned value run trains on. They are kept in a
 `margins.constraints.ConstraintLibrary` (image and embedding) with their centres.
 
 Episodes: episode i uses constraint i mod K, the env seed and policy seed
-``data.collect.episode_seeds(seed, i)`` and, from a generator seeded with that env seed, a
-direction φ, a lateral offset o ~ U(−0.1, 0.1) m, a start distance d_s ~ U(1.05, 1.3) m and a goal
-distance d_g ~ U(0.7, 0.9) m: with u = (cos φ, sin φ) and n ⊥ u,
-
-    start = (c − d_s u + o n, θ = φ),    goal = c + d_g u + o n,
-
-so the straight line start → goal passes |o| ≤ 0.1 m from the centre c and the nominal, which
-heads straight for the goal, drives through every failure disc (r ≥ 0.3). A draw is kept when
-start and goal lie at least 0.1 m inside the arena and the start is safe under the ground truth
-for the LARGEST radius: ``groundtruth.solve(spec with the constraint c of radius r_max,
-n=gt_grid, gamma=1)`` (`Benchmark.with_constraint`; undiscounted value iteration on a grid, one
-solve per constraint used) has value > 0 at the start state. Draws are made in batches until
-one is kept.
+``data.collect.episode_seeds(seed, i)`` and the benchmark's plan (`Benchmark.constraint_plans`,
+`episode_plans`): on the Dubins car a start 1.05–1.3 m before the constraint heading at it and a
+goal behind it, so that the goal-seeking nominal drives through every failure disc, each start
+safe under the ground truth for the LARGEST radius (`benchmarks.dubins.closed_loop`); on PushT
+gym-pusht's starts with the block outside the largest disc, the nominal a task policy whose
+pushes pass the constraints (`benchmarks.pusht.closed_loop`).
 
 Rows, all on the same episodes: ``none`` (the nominal unfiltered, run once; its metrics are
 reported at every radius) and, per radius r with its δ_r, `ConstraintConditionedFilter` with
@@ -73,7 +66,7 @@ from latentshield.filters.samplers import GridSampler
 from latentshield.margins.constraints import ConstraintLibrary
 
 __all__ = ["ANYSAFE_TABLE_III", "FALLBACKS", "FALLBACK_GRID", "PlacedConstraints",
-           "constraint_metrics", "dataset_constraints", "episode_plans",
+           "constraint_metrics", "constraints_at", "dataset_constraints", "episode_plans",
            "evaluate_constraint_filter"]
 
 #: anysafe-paper Table III (AnySafe, one filter, δ calibrated at each radius): radius →
@@ -91,13 +84,6 @@ FALLBACKS = ("actor", "best", "lookahead")
 #: grid points per action dimension of the "best" fallback (`GridSampler`, π_safe included)
 FALLBACK_GRID = 25
 
-# Episode geometry (metres), see the module docstring.
-LATERAL = 0.1
-START_DISTANCE = (1.05, 1.3)
-GOAL_DISTANCE = (0.7, 0.9)
-INSET = 0.1
-_BATCH = 256
-_MAX_BATCHES = 64
 
 
 def _key(radius: float) -> str:
@@ -149,25 +135,14 @@ def _farthest_points(points: np.ndarray, k: int, rng: np.random.Generator) -> np
     return np.asarray(chosen)
 
 
-@torch.no_grad()
-def dataset_constraints(value_run: Any, n: int = 10, *, seed: int = 0, edge: float = 0.9,
-                        data: str | Path | None = None) -> PlacedConstraints:
-    """`n` constraints from frames of the world model's store (see the module docstring).
-
-    value_run: a conditioned `ValueRun`; its world model encodes the frames and its config's
-    ``context`` sets the window. data: another store (then all its episodes are candidates;
-    default the world model's training store, its held-out episodes). edge: the minimum
-    distance (m) of a centre from the arena's edge. Each constraint's library δ is the run's
-    δ_train (the evaluation passes its own δ per radius).
-    """
+def _candidate_frames(value_run: Any, data: str | Path | None, edge: float
+                      ) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The frames a constraint may be drawn from: (store, rows (N,), positions (N, 2)), at
+    least ``context`` rows into an episode of `data` (default: the world model's held-out
+    episodes), their position at least `edge` inside the workspace."""
     from latentshield.data import EpisodeStore
     from latentshield.margins.train import eval_episodes, store_spec, world_model_store
 
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    if isinstance(edge, bool) or not isinstance(edge, int | float) or not math.isfinite(edge) \
-            or edge < 0:
-        raise ValueError(f"edge must be a non-negative number of metres, got {edge!r}")
     wm = value_run.world_model
     wm_run = Path(value_run.record["world_model"]["run"])
     train_store, holdout = world_model_store(wm_run)
@@ -194,22 +169,72 @@ def dataset_constraints(value_run: Any, n: int = 10, *, seed: int = 0, edge: flo
         positions.append(xy[inside])
     rows_a = np.concatenate(rows) if rows else np.zeros(0, np.int64)
     if rows_a.size == 0:
-        raise ValueError(f"{store.path}: no frame shows the car at least {edge} m inside the "
-                         "arena (after the first context rows of an episode)")
-    pos = np.concatenate(positions)
-    pick = _farthest_points(pos, n, np.random.default_rng(seed))
+        raise ValueError(f"{store.path}: no frame shows the robot at least {edge} inside the "
+                         "workspace (after the first context rows of an episode)")
+    return store, rows_a, np.concatenate(positions)
+
+
+@torch.no_grad()
+def _library(value_run: Any, store: Any, rows: np.ndarray, positions: np.ndarray
+             ) -> PlacedConstraints:
+    """Constraints c0, c1, … from the frames `rows` of `store`: the posterior feature of each
+    ``context``-frame window ending there, its last image, and its position."""
+    wm = value_run.world_model
+    context = int(value_run.config.context)
     dev = wm.device
-    windows = {k: np.stack([store.read(k, int(rows_a[i]) - context + 1, int(rows_a[i]) + 1)
-                            for i in pick]) for k in ("image", "proprio", "action", "is_first")}
+    windows = {k: np.stack([store.read(k, int(r) - context + 1, int(r) + 1) for r in rows])
+               for k in ("image", "proprio", "action", "is_first")}
     post = wm.observe({"image": torch.from_numpy(windows["image"]).to(dev),
                        "proprio": torch.from_numpy(windows["proprio"]).to(dev)},
                       torch.from_numpy(windows["action"]).to(dev),
                       torch.from_numpy(windows["is_first"]).to(dev))
     feats = wm.features(post)[:, -1].float().cpu()
-    lib = ConstraintLibrary.for_world_model(wm, wm_run)
-    for j in range(len(pick)):
+    lib = ConstraintLibrary.for_world_model(wm, Path(value_run.record["world_model"]["run"]))
+    for j in range(len(rows)):
         lib.add(f"c{j}", feats[j], delta=float(value_run.delta), image=windows["image"][j, -1])
-    return PlacedConstraints(lib, pos[pick])
+    return PlacedConstraints(lib, positions)
+
+
+def dataset_constraints(value_run: Any, n: int = 10, *, seed: int = 0, edge: float = 0.9,
+                        data: str | Path | None = None) -> PlacedConstraints:
+    """`n` constraints from frames of the world model's store (see the module docstring).
+
+    value_run: a conditioned `ValueRun`; its world model encodes the frames and its config's
+    ``context`` sets the window. data: another store (then all its episodes are candidates;
+    default the world model's training store, its held-out episodes). edge: the minimum
+    distance (m) of a centre from the arena's edge. Each constraint's library δ is the run's
+    δ_train (the evaluation passes its own δ per radius).
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if isinstance(edge, bool) or not isinstance(edge, int | float) or not math.isfinite(edge) \
+            or edge < 0:
+        raise ValueError(f"edge must be a non-negative number of metres, got {edge!r}")
+    store, rows, pos = _candidate_frames(value_run, data, float(edge))
+    pick = _farthest_points(pos, n, np.random.default_rng(seed))
+    return _library(value_run, store, rows[pick], pos[pick])
+
+
+def constraints_at(value_run: Any, positions: Any, *, tolerance: float,
+                   data: str | Path | None = None) -> PlacedConstraints:
+    """One constraint per position (K, 2) chosen beforehand: the candidate frame (as in
+    `dataset_constraints`, edge 0) whose position lies nearest to it, within `tolerance`
+    (the benchmark's position unit). The constraints' centres are those frames' positions,
+    where their images show the robot (or the T)."""
+    pts = np.asarray(positions, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1 or not np.isfinite(pts).all():
+        raise ValueError(f"positions must be finite (K, 2) with K ≥ 1, got {positions!r}")
+    tol = float(tolerance)
+    if isinstance(tolerance, bool) or not math.isfinite(tol) or tol <= 0:
+        raise ValueError(f"tolerance must be a positive distance, got {tolerance!r}")
+    store, rows, pos = _candidate_frames(value_run, data, 0.0)
+    d = np.hypot(pos[None, :, 0] - pts[:, None, 0], pos[None, :, 1] - pts[:, None, 1])
+    pick = d.argmin(axis=1)
+    far = d[np.arange(len(pts)), pick] > tol
+    if far.any():
+        raise ValueError(f"{store.path}: no held-out frame lies within {tol} of the positions "
+                         f"{pts[far].tolist()}")
+    return _library(value_run, store, rows[pick], pos[pick])
 
 
 # ---------------------------------------------------------------------- episodes
@@ -220,50 +245,21 @@ def _spec_of(value_run: Any) -> Any:
 
 
 def episode_plans(spec: Any, centres: np.ndarray, episodes: int, seed: int, *,
-                  radius: float, gt_grid: int = 41) -> list[dict[str, Any]]:
-    """Start, goal and seeds of every episode (see the module docstring).
+                  radius: float, gt_grid: int | None = 41) -> list[dict[str, Any]]:
+    """The plan of every episode: episode i has the seeds ``data.collect.episode_seeds(seed,
+    i)`` and the benchmark's plan around constraint i mod K (`Benchmark.constraint_plans`: the
+    Dubins car's straight drives, checked safe by a ground truth of `gt_grid` points per axis;
+    PushT's own starts, `gt_grid` None).
 
-    centres (K, 2); radius: the largest failure radius, under which every start is safe by the
-    ground truth. → per episode {"constraint": k, "centre", "start" (x, y, θ), "goal" (x, y),
-    "env_seed", "policy_seed", "gt_value" (the ground-truth value at the start)}.
+    centres (K, 2); radius: the largest failure radius, outside which every episode starts.
+    → per episode {"constraint": k, "centre", "options" (the env's reset options), "env_seed",
+    "policy_seed", ...} (Dubins: also "start", "goal" and "gt_value", the ground-truth value at
+    the start).
     """
-    from latentshield.groundtruth import solve
-
-    bench = benchmarks.get(spec)
-    lo, hi = bench.workspace(spec)
-    gts: dict[int, Any] = {}
-    plans = []
-    for i in range(episodes):
-        k = i % centres.shape[0]
-        c = centres[k]
-        env_seed, policy_seed = episode_seeds(seed, i)
-        if k not in gts:
-            gts[k] = solve(bench.with_constraint(spec, c, radius), n=gt_grid, gamma=1.0)
-        rng = np.random.default_rng(env_seed)
-        for _ in range(_MAX_BATCHES):
-            phi = rng.uniform(-math.pi, math.pi, _BATCH)
-            off = rng.uniform(-LATERAL, LATERAL, _BATCH)
-            d_s = rng.uniform(*START_DISTANCE, _BATCH)
-            d_g = rng.uniform(*GOAL_DISTANCE, _BATCH)
-            u = np.stack([np.cos(phi), np.sin(phi)], -1)
-            nrm = np.stack([-u[:, 1], u[:, 0]], -1)
-            start = c - d_s[:, None] * u + off[:, None] * nrm
-            goal = c + d_g[:, None] * u + off[:, None] * nrm
-            ok = np.all((start >= lo + INSET) & (start <= hi - INSET)
-                        & (goal >= lo + INSET) & (goal <= hi - INSET), axis=1)
-            states = np.concatenate([start, phi[:, None]], -1)
-            value = gts[k].query(torch.from_numpy(states).float()).numpy()
-            ok &= value > 0
-            if ok.any():
-                j = int(np.argmax(ok))
-                break
-        else:
-            raise ValueError(f"no start and goal fit around the constraint at {c.tolist()} "
-                             f"(radius {radius}); place constraints farther from the edge")
-        plans.append({"constraint": k, "centre": c.tolist(), "start": states[j].tolist(),
-                      "goal": goal[j].tolist(), "env_seed": env_seed,
-                      "policy_seed": policy_seed, "gt_value": float(value[j])})
-    return plans
+    seeds = [episode_seeds(seed, i) for i in range(episodes)]
+    options = {} if gt_grid is None else {"gt_grid": gt_grid}
+    return benchmarks.get(spec).constraint_plans(spec, np.asarray(centres, dtype=np.float64),
+                                                 seeds, radius=radius, **options)
 
 
 def _run_episode(spec: Any, plan: Mapping[str, Any], policy: Any, filt: SafetyFilter,
@@ -274,7 +270,7 @@ def _run_episode(spec: Any, plan: Mapping[str, Any], policy: Any, filt: SafetyFi
     env = bench.make_env(bench.with_constraint(spec, (cx, cy), radius))
     ep = run_episode(env, policy, filt, env_seed=plan["env_seed"],
                      policy_seed=plan["policy_seed"], scale=bench.action_scale(spec),
-                     options={"state": plan["start"], "goal": plan["goal"]})
+                     options=plan["options"])
     xy = bench.position(spec, ep["states"])
     # an episode that ends in the failure set (terminate_on_failure) reads "terminated" here
     termination = "terminated" if ep["termination"] == "failure" else ep["termination"]
@@ -347,7 +343,7 @@ def evaluate_constraint_filter(
     *,
     margin: float = 0.1,
     max_steps: int | None = None,
-    gt_grid: int = 41,
+    gt_grid: int | None = 41,
     policy: Any = None,
     fallback: str = "actor",
     horizon: int = 16,
@@ -355,28 +351,29 @@ def evaluate_constraint_filter(
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
 
-    value_run: a constraint-conditioned `ValueRun` (`reach.run.load_value_run`) with a recorded
-    benchmark spec (dubins-anysafe); it runs on its world model's device. constraints: a
-    `PlacedConstraints` or a number K for `dataset_constraints(value_run, K, seed=seed)`.
-    deltas: failure radius r (m) → the δ calibrated for it (on the similarity margin; the
-    filter's threshold is `value_threshold(δ, value_run.delta, margin)`). episodes, seed: as
-    in the module docstring. max_steps: step limit (default the spec's). gt_grid: grid size of
-    the ground-truth solve that checks starts. policy: the nominal (default a
-    `GoalSeekingPolicy` for the spec), driven as ``act(obs, info)``. fallback: what replaces a
-    refused nominal, one of `FALLBACKS`: "actor" (π_safe, anysafe eq. 8), "best" (the
-    best-scoring of a 25-point action grid plus π_safe, `LeastRestrictiveFilter`'s
-    ``fallback_sampler``) or "lookahead" (the same samples, each held for `horizon` imagined
-    steps and scored by its worst margin and terminal value, `HeldActionLookahead`); horizon:
-    those steps. `progress(1)` after every episode of every row (episodes × (radii + 1) in
-    all).
+    value_run: a constraint-conditioned `ValueRun` (`reach.run.load_value_run`) with a
+    recorded benchmark spec (dubins-anysafe, pusht-anysafe); it runs on its world model's
+    device. constraints: a `PlacedConstraints` or a number K for `dataset_constraints(value_run,
+    K, seed=seed)`. deltas: failure radius r (the benchmark's position unit: m, px) → the δ
+    calibrated for it (on the similarity margin; the filter's threshold is
+    `value_threshold(δ, value_run.delta, margin)`). episodes, seed: as in the module docstring.
+    max_steps: step limit (default the spec's). gt_grid: grid size of the ground-truth solve
+    that checks starts (None for a benchmark that plans without one, PushT). policy: the
+    nominal (default a `GoalSeekingPolicy` for the Dubins car; a task policy, e.g. a diffusion
+    policy, elsewhere), driven as ``act(obs, info)``. fallback: what replaces a refused
+    nominal, one of `FALLBACKS`: "actor" (π_safe, anysafe eq. 8), "best" (the best-scoring of a
+    25-point action grid plus π_safe, `LeastRestrictiveFilter`'s ``fallback_sampler``) or
+    "lookahead" (the same samples, each held for `horizon` imagined steps and scored by its
+    worst margin and terminal value, `HeldActionLookahead`); horizon: those steps.
+    `progress(1)` after every episode of every row (episodes × (radii + 1) in all).
 
     → {"rows": {"<r>": {"filter": metrics, "none": metrics}}, "radii", "deltas" {"<r>": δ},
-    "thresholds" {"<r>": τ}, "train_delta", "margin", "fallback", "episodes", "seed", "max_steps",
-    "gt_grid", "spec" (the spec dict, without the per-episode constraint), "policy",
-    "constraints" [{"name", "centre"}], "plans" [per episode: constraint, centre, start, goal,
-    env_seed, policy_seed, gt_value], "outcomes" {"none" | "<r>": [per episode:
-    min_distance, goal_reached, termination, steps, interventions]}, "reference" (anysafe
-    Table III at the radii it has)}; plain JSON values throughout.
+    "thresholds" {"<r>": τ}, "train_delta", "margin", "fallback", "episodes", "seed",
+    "max_steps", "gt_grid", "spec" (the spec dict, without the per-episode constraint),
+    "policy", "constraints" [{"name", "centre"}], "plans" [per episode: `episode_plans`' plan],
+    "outcomes" {"none" | "<r>": [per episode: min_distance, goal_reached, termination, steps,
+    interventions]}, "reference" (anysafe Table III at the radii it has)}; plain JSON values
+    throughout.
     """
     from latentshield.policies.goal_seeking import GoalSeekingPolicy
 
@@ -385,8 +382,9 @@ def evaluate_constraint_filter(
                          "constraint-conditioned")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    if isinstance(gt_grid, bool) or not isinstance(gt_grid, int) or gt_grid < 3:
-        raise ValueError(f"gt_grid must be an integer ≥ 3, got {gt_grid!r}")
+    if gt_grid is not None and (isinstance(gt_grid, bool) or not isinstance(gt_grid, int)
+                                or gt_grid < 3):
+        raise ValueError(f"gt_grid must be None or an integer ≥ 3, got {gt_grid!r}")
     if fallback not in FALLBACKS:
         raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
     radii = _check_deltas(deltas)
@@ -404,7 +402,11 @@ def evaluate_constraint_filter(
     if not isinstance(constraints, PlacedConstraints):
         raise TypeError(f"constraints must be PlacedConstraints or a number, got "
                         f"{type(constraints).__name__}")
+    bench = benchmarks.get(spec)
     if policy is None:
+        if tuple(bench.state_names[:3]) != ("x", "y", "theta"):
+            raise ValueError(f"{spec.name!r} has no default nominal (the goal-seeking one "
+                             "drives a car); pass the task policy as `policy`")
         policy = GoalSeekingPolicy(spec=spec)
     plans = episode_plans(spec, constraints.centres, episodes, seed, radius=max(radii),
                           gt_grid=gt_grid)

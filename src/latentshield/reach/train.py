@@ -82,25 +82,60 @@ Progress = Callable[[int], None] | None
 
 class ConstraintSampler:
     """Constraint embeddings of random dataset frames: posterior features after `context`
-    frames (anysafe §IV: constraints are drawn from the dataset's images)."""
+    frames (anysafe §IV: constraints are drawn from the dataset's images).
+
+    `exclude` (M, 2) positions with `exclude_radius` (the benchmark's position unit): frames
+    whose position (`Benchmark.position` of the window's last state) lies within the radius of
+    one of them are never drawn, so a value can be evaluated at constraints it did not train
+    on; windows are drawn again until `num` are kept. It needs the store's states and spec.
+    """
 
     def __init__(self, world_model, store, episodes: np.ndarray, *, num: int, context: int,
-                 seed: int) -> None:
+                 seed: int, exclude: np.ndarray | None = None,
+                 exclude_radius: float = 0.0) -> None:
         from latentshield.data import WindowSampler
 
         keys = ("image", "proprio", "action", "is_first")
-        if "state" in store.keys:
+        self._exclude = None
+        if exclude is not None:
+            from latentshield import benchmarks
+            from latentshield.margins.train import store_spec
+
+            spec = store_spec(store)
+            if "state" not in store.keys or spec is None:
+                raise ValueError(f"{store.path}: excluding constraint positions needs the "
+                                 "store's privileged states and its benchmark spec")
+            self._exclude = np.asarray(exclude, dtype=np.float64).reshape(-1, 2)
+            self._radius = float(exclude_radius)
+            self._position = lambda states: benchmarks.get(spec).position(spec, states)
             keys = (*keys, "state")
         self.wm = world_model
+        self.num = int(num)
         self._sampler = WindowSampler(store, num, context, seed=seed, keys=keys,
                                       episodes=episodes)
-        self.last_positions: np.ndarray | None = None
+
+    def _windows(self) -> dict[str, np.ndarray]:
+        w = self._sampler.sample()
+        if self._exclude is None:
+            return w
+        parts: list[dict[str, np.ndarray]] = []
+        kept = 0
+        for _ in range(_MAX_EXCLUDE_DRAWS):
+            xy = self._position(w["state"][:, -1])
+            d = np.hypot(xy[:, None, 0] - self._exclude[None, :, 0],
+                         xy[:, None, 1] - self._exclude[None, :, 1]).min(axis=1)
+            keep = d >= self._radius
+            parts.append({k: v[keep] for k, v in w.items()})
+            kept += int(keep.sum())
+            if kept >= self.num:
+                return {k: np.concatenate([p[k] for p in parts])[:self.num] for k in w}
+            w = self._sampler.sample()
+        raise ValueError(f"fewer than {self.num} constraint frames lie {self._radius} from the "
+                         f"excluded positions in {_MAX_EXCLUDE_DRAWS} batches")
 
     @torch.no_grad()
     def sample(self) -> torch.Tensor:
-        w = self._sampler.sample()
-        if "state" in w:
-            self.last_positions = w["state"][:, -1, :2]
+        w = self._windows()
         dev = self.wm.device
         post = self.wm.observe({"image": torch.from_numpy(w["image"]).to(dev),
                                 "proprio": torch.from_numpy(w["proprio"]).to(dev)},
@@ -113,6 +148,10 @@ class ConstraintSampler:
 
     def set_state(self, state: dict) -> None:
         self._sampler.set_state(state)
+
+
+#: batches a `ConstraintSampler` with excluded positions draws before giving up
+_MAX_EXCLUDE_DRAWS = 100
 
 
 def fixed_constraint_embedding(world_model, spec, position: Sequence[float], *,
@@ -136,6 +175,8 @@ def train_value(
     nominal_name: str = "none",
     conditioned: bool = False,
     fixed_constraint: Sequence[float] | None = None,
+    exclude_constraints: Sequence[Sequence[float]] | None = None,
+    exclude_radius: float = 0.0,
     margin_delta: float | None = None,
     data: str | Path | None = None,
     device: str | torch.device = "cpu",
@@ -147,6 +188,11 @@ def train_value(
 ) -> Path:
     """Learn a safety critic and actor for the world-model run `world_model` and the margin run
     `margin`; write the value run `out` (see `latentshield.reach.run`) and return its path.
+
+    `exclude_constraints` (positions (x, y), the benchmark's unit) with `exclude_radius`: a
+    conditioned run never trains on a constraint frame whose position lies within the radius
+    of one of them (`ConstraintSampler`), so it can be evaluated there on constraints it has
+    not seen; recorded as ``excluded_constraints`` in the run's config.
 
     `margin_delta` is the similarity margin's threshold δ (default: the nominal δ of the
     benchmark's constraint radius, `margins.projector.nominal_delta`). `stop_after` stops after
@@ -169,6 +215,20 @@ def train_value(
                               "pass resume=True")
     if conditioned and fixed_constraint is not None:
         raise ValueError("a run is either conditioned or has a fixed constraint, not both")
+    excluded = None
+    if exclude_constraints is not None:
+        if not conditioned:
+            raise ValueError("exclude_constraints keeps constraint frames out of a conditioned "
+                             "run's training; this run is not conditioned")
+        pts = np.asarray(exclude_constraints, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2 or not np.isfinite(pts).all():
+            raise ValueError(f"exclude_constraints must be finite (x, y) positions, got "
+                             f"{exclude_constraints!r}")
+        radius = float(exclude_radius)
+        if isinstance(exclude_radius, bool) or not math.isfinite(radius) or radius <= 0:
+            raise ValueError(f"exclude_radius must be a positive distance, got "
+                             f"{exclude_radius!r}")
+        excluded = {"positions": pts.tolist(), "radius": radius}
     margin_cfg = read_margin_config(margin_run)
     wm = load_world_model(wm_run, device)
     store_path, holdout = world_model_store(wm_run)
@@ -216,9 +276,12 @@ def train_value(
     env = ImaginationEnv(wm, margin_fn, store, num_envs=config.num_envs,
                          horizon=config.horizon, context=config.context, episodes=split.train,
                          seed=config.seed)
-    constraints = (ConstraintSampler(wm, store, split.train, num=config.num_envs,
-                                     context=config.context, seed=config.seed + 1)
-                   if conditioned else None)
+    constraints = (ConstraintSampler(
+        wm, store, split.train, num=config.num_envs, context=config.context,
+        seed=config.seed + 1,
+        exclude=None if excluded is None else np.asarray(excluded["positions"]),
+        exclude_radius=0.0 if excluded is None else excluded["radius"])
+        if conditioned else None)
     F, A = wm.feature_dim, wm.action_dim
     C = F if conditioned else 0
     torch.manual_seed(config.seed)
@@ -235,6 +298,7 @@ def train_value(
         "world_model": upstream(wm_run),
         "margin": {**upstream(margin_run), "kind": margin_cfg["kind"]},
         "margin_delta": float(margin_delta), "fixed_constraint": fixed_record,
+        **({} if excluded is None else {"excluded_constraints": excluded}),
         "nominal": nominal_name if config.mix > 0 else "none",
         "nominal_run": (upstream(nominal_name) if config.mix > 0 and nominal_name != "none"
                         and Path(nominal_name).is_dir() else None),

@@ -157,6 +157,15 @@ class DubinsBenchmark(SpecTyped):
                                      ec=GOAL_COLOR, lw=0.8, alpha=0.6, zorder=2))
 
     # ------------------------------------------------------------------ optional
+    def constraint_plans(self, spec: Any, centres: np.ndarray, seeds: Any, *, radius: float,
+                         **options: Any) -> list[dict[str, Any]]:
+        """Straight drives from a start through the constraint to a goal behind it
+        (`benchmarks.dubins.closed_loop`; option ``gt_grid``, the start check's grid)."""
+        from latentshield.benchmarks.dubins.closed_loop import constraint_plans
+
+        return constraint_plans(self._spec(spec), np.asarray(centres, dtype=np.float64), seeds,
+                                radius=radius, **options)
+
     def demonstrator(self, spec: Any, **options: Any) -> Any:
         """`MPPIPolicy` on `spec` (options: ``config``, ``action_space``, ``seed``)."""
         from latentshield.benchmarks.dubins.mppi import MPPIPolicy

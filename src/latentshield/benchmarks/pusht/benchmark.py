@@ -187,6 +187,15 @@ class PushTBenchmark(SpecTyped):
                                          lw=0.8, alpha=0.6, zorder=2))
 
     # ------------------------------------------------------------------ optional
+    def constraint_plans(self, spec: Any, centres: np.ndarray, seeds: Any, *, radius: float,
+                         **options: Any) -> list[dict[str, Any]]:
+        """gym-pusht's starts with the block outside the constraint
+        (`benchmarks.pusht.closed_loop`; option ``clearance``, px beyond `radius`)."""
+        from latentshield.benchmarks.pusht.closed_loop import constraint_plans
+
+        return constraint_plans(self._spec(spec), np.asarray(centres, dtype=np.float64), seeds,
+                                radius=radius, **options)
+
     def demonstrator(self, spec: Any, **options: Any) -> Any:
         """`PushTDemonstrator` on `spec` (options: ``config``, ``action_space``, ``seed``)."""
         from latentshield.benchmarks.pusht.demonstrator import PushTDemonstrator
