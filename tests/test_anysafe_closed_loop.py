@@ -226,6 +226,7 @@ def test_evaluate_constraint_filter_end_to_end(conditioned):
                 assert name in m
             assert m["episodes"] == 3 and 0 <= m["kept_ci95"][0] <= m["kept_rate"] \
                 <= m["kept_ci95"][1] <= 1
+            assert m["clear_rate"] == m["kept_rate"]  # the car is a point: its body is it
         assert out["rows"][key]["none"]["intervention_rate"] == 0.0
         assert len(out["outcomes"][key]) == 3
     assert [p["constraint"] for p in out["plans"]] == [0, 1, 0]

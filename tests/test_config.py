@@ -274,7 +274,8 @@ def _dicts(monkeypatch):
 _CHANGED_SINCE = {"SmoothConfig.quick": {"beta": 0.1, "lambda_gp": 10.0}}
 
 #: DemoConfig fields added after the golden dump (each changes only its own stage's key)
-_ADDED_LATER = ("closed_loop_margin", "closed_loop_fallback", "closed_loop_horizon", "pusht")
+_ADDED_LATER = ("closed_loop_margin", "closed_loop_fallback", "closed_loop_horizon", "pusht",
+                "closed_loop_zones", "zone_near")
 
 
 def _before(d: dict) -> dict:

@@ -135,6 +135,10 @@ def test_the_conditioned_filter_runs_in_closed_loop_on_pusht(world):
     for key in ("40", "60"):
         kept = [o["min_distance"] >= float(key) for o in out["outcomes"][key]]
         assert out["rows"][key]["filter"]["kept_rate"] == np.mean(kept)
+        # the T's polygon comes at least as near the centre as its position
+        assert all(o["min_body_distance"] <= o["min_distance"] + 1e-6
+                   for o in out["outcomes"][key])
+        assert out["rows"][key]["filter"]["clear_rate"] <= out["rows"][key]["filter"]["kept_rate"]
     assert all(p["options"]["constraint"] == p["centre"] for p in out["plans"])
     with pytest.raises(ValueError, match="no default nominal"):
         evaluate_constraint_filter(vr, placed, deltas, 1, 0, max_steps=4, gt_grid=None)

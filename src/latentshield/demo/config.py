@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import MISSING, dataclass
 from typing import Any
@@ -28,7 +29,9 @@ from latentshield.config import (
 # The benchmark of each experiment, as used by the demo: the two papers' (the default) and the
 # contact-rich PushT keep-out task (issue 16; `latentshield demo --experiments pusht`).
 EXPERIMENTS = {"latent-cbf": "dubins-gap", "anysafe": "dubins-anysafe",
-               "pusht": "pusht-keepout"}
+               "pusht": "pusht-keepout", "pusht-anysafe": "pusht-anysafe"}
+#: the experiments on PushT, which take `DemoConfig.pusht`'s overrides
+PUSHT_EXPERIMENTS = ("pusht", "pusht-anysafe")
 #: what `latentshield demo` runs unless told otherwise: both papers' experiments
 DEFAULT_EXPERIMENTS = ("latent-cbf", "anysafe")
 
@@ -64,8 +67,20 @@ def _overrides(prefix: str) -> Check:
 
 _NONE = FrozenMapping()
 
-#: the quick preset's pusht experiment: gym-pusht's 300-step episodes, 1,000 random ones
+#: the quick preset's pusht experiments: gym-pusht's 300-step episodes, 1,000 random ones
 QUICK_PUSHT = FrozenMapping({"max_steps": 300, "episodes": 1000})
+
+#: the pusht-anysafe experiment's own fields (px, before `DemoConfig.pusht`'s): calibration radii
+#: of the block's position, and five zones chosen before training, 120 px from the goal
+#: (256, 256) on the way of pushes from gym-pusht's starts (the first is pusht-keepout's zone),
+#: with the frames within 0.05 of the table (25.6 px) of them kept out of value training
+PUSHT_ANYSAFE = FrozenMapping({
+    "calib_radii": (40.0, 60.0, 80.0),
+    "closed_loop_zones": tuple((round(256.0 + 120.0 * math.cos(a), 1),
+                                round(256.0 + 120.0 * math.sin(a), 1))
+                               for a in (-math.pi / 4, math.pi / 4, 3 * math.pi / 4,
+                                         -3 * math.pi / 4, math.pi / 2)),
+    "zone_near": 25.6})
 
 
 def _alpha(value: Any) -> float:
@@ -188,6 +203,14 @@ class DemoConfig(Config):
     closed_loop_fallback: str = checked("lookahead", Check(
         lambda: f"one of {list(_fallbacks())}", lambda v: one_of(*_fallbacks()).test(v)))
     closed_loop_horizon: int = checked(16, POSITIVE_INT)
+    #: positions chosen before training where the closed loop places its constraints (each
+    #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
+    #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)
+    closed_loop_zones: tuple[tuple[float, float], ...] = checked((), tuple_of(
+        tuple_of(real(as_float=True), length=2)))
+    #: with `closed_loop_zones`: the conditioned value never trains on a constraint frame
+    #: within this distance of a zone, and each zone's constraint frame lies this near it
+    zone_near: float = checked(25.6, real(0.0, low_open=True, as_float=True))
     #: the filter-latency stage (`latentshield.filters.bench.bench_filter`): sample counts,
     #: timed calls per cell and network sizes (the paper's by default)
     bench_samples: tuple[int, ...] = checked((10, 30, 50, 3800, 7600), _POSITIVE_INTS)
@@ -222,10 +245,13 @@ class DemoConfig(Config):
 
     def for_experiment(self, exp: str) -> DemoConfig:
         """The config experiment `exp`'s stages run with: this one, with `pusht` applied for
-        the pusht experiment."""
+        the PushT experiments (for pusht-anysafe over its own fields, `PUSHT_ANYSAFE`)."""
         if exp not in EXPERIMENTS:
             raise ValueError(f"unknown experiment {exp!r}; valid: {sorted(EXPERIMENTS)}")
-        return self.replace(**self.pusht, pusht={}) if exp == "pusht" else self
+        if exp not in PUSHT_EXPERIMENTS:
+            return self
+        own = PUSHT_ANYSAFE if exp == "pusht-anysafe" else {}
+        return self.replace(**{**own, **self.pusht}, pusht={})
 
     @classmethod
     def tiny(cls, **overrides: Any) -> DemoConfig:

@@ -1,5 +1,6 @@
 """The experiments as stage chains: the two papers' (anysafe; latent-cbf with its workspace
-variant) and pusht, latent-cbf's chain on the PushT keep-out task."""
+variant), pusht (latent-cbf's chain on the PushT keep-out task) and pusht-anysafe (anysafe's
+on PushT with the zone as a run-time constraint)."""
 
 from __future__ import annotations
 
@@ -205,6 +206,56 @@ def run_pusht(p: Pipeline, spec, env: str) -> None:
     _filters(p, env, policy_run, truth=False)
 
 
+def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
+    """PushT with the zone as a run-time constraint (issue 16 point 2), anysafe's chain on a
+    contact task: random episodes and scripted demonstrations (the T pushed to the goal) →
+    world model, failure projector and conformal calibration of the block's position →
+    constraint-conditioned value, trained without the frames near the evaluation zones
+    (`DemoConfig.closed_loop_zones`, chosen before training) → eq. 8 in closed loop at those
+    zones with the diffusion policy of the demonstrations as the nominal. No ground truth: the
+    value is not evaluated on a grid, the closed loop is scored by the block's true position."""
+    cfg = p.cfg
+    base = _collect(p, spec, env)
+    p.run("demos", {**base, "policy": "pusht_demo", "episodes": cfg.demo_episodes}, [],
+          collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy="pusht_demo",
+                        episodes=cfg.demo_episodes))
+    demos = p.folder("demos") / "store"
+    policy_cfg = policy_config(cfg, demos)
+    p.run("policy", {"config": policy_cfg.to_dict()}, ["demos"],
+          policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
+    p.run("merge", {"seed": cfg.seed}, ["collect", "demos"],
+          merge_stage([p.folder(s) / "store" for s in ("collect", "demos")], cfg))
+    merged = p.folder("merge") / "store"
+    wm_cfg = wm_config(cfg, merged)
+    p.run("wm", {"config": wm_cfg.to_dict()}, ["merge"],
+          wm_stage(cfg, merged, p.tick("wm", wm_cfg.total_steps)))
+    wm_run = p.folder("wm") / "run"
+    proj_cfg = margin_config(cfg, "projector")
+    p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
+          margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
+    proj_run = p.folder("proj") / "run"
+    p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
+                        "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
+                        "confidence": cfg.calib_confidence, "seed": cfg.seed}, ["proj"],
+          calibrate_stage(cfg, wm_run, proj_run))
+    zones = [list(z) for z in cfg.closed_loop_zones]
+    cond_cfg = value_config(cfg, conditioned=True)
+    p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True,
+                         "exclude": zones, "exclude_radius": cfg.zone_near}, ["proj"],
+          value_stage(cfg, wm_run, proj_run, p.tick("value-cond", cond_cfg.updates),
+                      conditioned=True, evaluate=False, exclude=zones or None,
+                      exclude_radius=cfg.zone_near))
+    n = cfg.closed_loop_episodes
+    p.run("closed-loop", {"episodes": n, "zones": zones, "near": cfg.zone_near,
+                          "max_steps": cfg.max_steps, "margin": cfg.closed_loop_margin,
+                          "fallback": cfg.closed_loop_fallback,
+                          "horizon": cfg.closed_loop_horizon},
+          ["value-cond", "calibrate", "policy"],
+          closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
+                            p.tick("closed-loop", n * (len(cfg.calib_radii) + 1)),
+                            policy_run=p.folder("policy") / "run", truth=False))
+
+
 def _workspace(p: Pipeline, env: str, wm_run: Path, nominal_store: Path, policy_run: Path,
                value_cfg: Any, evals: dict[str, Any]) -> None:
     """The workspace variant (issue 13, item 4): leaving the arena is a failure. Same images,
@@ -256,7 +307,7 @@ def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "",
 #: others do not. With `run_demo(jobs > 1)` each lane runs in its own process (after the first
 #: lanes of every experiment), waiting for the upstream stages of the lanes before it.
 LANES: dict[str, tuple[str, ...]] = {"latent-cbf": ("main", "seeds-ws"), "anysafe": ("main",),
-                                     "pusht": ("main",)}
+                                     "pusht": ("main",), "pusht-anysafe": ("main",)}
 
 
 def lane_owns(exp: str, lane: str, stage: str) -> bool:
@@ -276,6 +327,6 @@ def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:
     p.cfg = p.cfg.for_experiment(p.exp)
     env = EXPERIMENTS[p.exp]
     spec = benchmarks.spec(env, image_size=p.cfg.image_size)
-    {"anysafe": run_anysafe, "latent-cbf": run_latent_cbf, "pusht": run_pusht}[p.exp](
-        p, spec, env)
+    {"anysafe": run_anysafe, "latent-cbf": run_latent_cbf, "pusht": run_pusht,
+     "pusht-anysafe": run_pusht_anysafe}[p.exp](p, spec, env)
     return p, spec

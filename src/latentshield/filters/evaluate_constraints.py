@@ -32,7 +32,9 @@ filter turns it into the executed action, and the env steps with it, as in
 Metrics per row (see `constraint_metrics`): ``mean_min_distance`` (metres; over episodes, of the
 minimum distance from the car's position to c over the episode, initial state included),
 ``min_distance_std``, ``kept_rate`` (episodes whose minimum distance stays ≥ r; the same as never
-entering the failure disc) with ``kept_ci95`` (Wilson 95 %), ``goal_rate``,
+entering the failure disc) with ``kept_ci95`` (Wilson 95 %), ``clear_rate`` (episodes whose body
+never enters the disc: the Dubins car's point, as ``kept_rate``; the T's polygon on PushT, the
+privileged failure label at radius r, stricter than its position's distance), ``goal_rate``,
 ``kept_goal_rate``, ``out_of_bounds_rate``, ``override_mean`` / ``override_std`` (|Δa| in rad/s
 over intervened steps; 0.0 when none), ``intervention_rate`` (intervened steps / steps),
 ``fallback_rate``, ``interventions`` (mean per episode), ``mean_steps``, ``episodes``.
@@ -272,9 +274,12 @@ def _run_episode(spec: Any, plan: Mapping[str, Any], policy: Any, filt: SafetyFi
                      policy_seed=plan["policy_seed"], scale=bench.action_scale(spec),
                      options=plan["options"])
     xy = bench.position(spec, ep["states"])
+    # the body's (the car's point, the T's polygon) distance to the centre: ℓ at `radius` + r
+    body = bench.margin(bench.with_constraint(spec, (cx, cy), radius), ep["states"]) + radius
     # an episode that ends in the failure set (terminate_on_failure) reads "terminated" here
     termination = "terminated" if ep["termination"] == "failure" else ep["termination"]
     return {"min_distance": float(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy).min()),
+            "min_body_distance": float(np.min(body)),
             "goal_reached": termination == "goal_reached", "termination": termination,
             "steps": ep["steps"], "intervened": ep["intervened"], "override": ep["override"],
             "fallback": ep["fallback"]}
@@ -287,6 +292,7 @@ def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[
         raise ValueError("no episodes to summarise")
     dmin = np.array([r["min_distance"] for r in records])
     kept = dmin >= radius
+    body = np.array([r.get("min_body_distance", np.nan) for r in records])
     goal = np.array([r["goal_reached"] for r in records])
     oob = np.array([r["termination"] == "out_of_bounds" for r in records])
     intervened = np.concatenate([r["intervened"] for r in records])
@@ -303,6 +309,7 @@ def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[
         "kept_ci95": [low, high],
         "goal_rate": float(goal.mean()),
         "kept_goal_rate": float((kept & goal).mean()),
+        "clear_rate": float((body >= radius).mean()),
         "out_of_bounds_rate": float(oob.mean()),
         "override_mean": float(override.mean()) if override.size else 0.0,
         "override_std": float(override.std()) if override.size else 0.0,
@@ -314,7 +321,8 @@ def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[
 
 
 def _outcome(r: Mapping[str, Any]) -> dict[str, Any]:
-    return {"min_distance": r["min_distance"], "goal_reached": r["goal_reached"],
+    return {"min_distance": r["min_distance"], "min_body_distance": r["min_body_distance"],
+            "goal_reached": r["goal_reached"],
             "termination": r["termination"], "steps": r["steps"],
             "interventions": int(r["intervened"].sum())}
 

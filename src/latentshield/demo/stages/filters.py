@@ -16,12 +16,20 @@ from latentshield.serialize import jsonable as _jsonable
 
 
 def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
-                      progress: Callable[[int], None]) -> Callable[[Path], dict[str, Any]]:
+                      progress: Callable[[int], None], policy_run: Path | None = None,
+                      truth: bool = True) -> Callable[[Path], dict[str, Any]]:
     """anysafe eq. 8 in closed loop (`evaluate_constraint_filter`): the conditioned value's
-    filter with the calibrated δ of every radius, ≥ 10 constraint images from dataset frames,
-    a goal-seeking nominal that drives through the constraint."""
+    filter with the calibrated δ of every radius, constraint images from dataset frames (the
+    frames nearest `cfg.closed_loop_zones` when it names positions, else
+    `cfg.closed_loop_constraints` spread ones), a nominal that drives through the constraint:
+    the diffusion policy `policy_run`, or the Dubins car's goal-seeking one. `truth`: the
+    benchmark has a ground truth to check the starts with (grid `cfg.grid`)."""
     def run(folder: Path) -> dict[str, Any]:
-        from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
+        from latentshield.filters.evaluate_constraints import (
+            constraints_at,
+            evaluate_constraint_filter,
+        )
+        from latentshield.policies.diffusion import load_diffusion_policy
         from latentshield.reach.run import load_value_run
 
         deltas = {r: calibrated_delta(calibration, r) for r in cfg.calib_radii}
@@ -29,17 +37,24 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
         if missing:
             raise ValueError(f"no calibrated δ at radius {missing}; see {calibration}")
         vr = load_value_run(value_run, cfg.device)
-        result = evaluate_constraint_filter(vr, cfg.closed_loop_constraints, deltas,
+        constraints: Any = cfg.closed_loop_constraints
+        if cfg.closed_loop_zones:
+            constraints = constraints_at(vr, cfg.closed_loop_zones, tolerance=cfg.zone_near)
+        policy = (None if policy_run is None else
+                  load_diffusion_policy(policy_run, device=cfg.device, seed=cfg.seed))
+        result = evaluate_constraint_filter(vr, constraints, deltas,
                                             cfg.closed_loop_episodes, cfg.seed,
                                             margin=cfg.closed_loop_margin,
                                             fallback=cfg.closed_loop_fallback,
                                             horizon=cfg.closed_loop_horizon,
-                                            max_steps=cfg.max_steps, gt_grid=cfg.grid,
-                                            progress=progress)
+                                            max_steps=cfg.max_steps,
+                                            gt_grid=cfg.grid if truth else None,
+                                            policy=policy, progress=progress)
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
         return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "train_delta",
                                        "margin", "fallback", "horizon", "episodes",
-                                       "reference") if k in result}
+                                       "reference", "constraints") if k in result
+                and (k != "constraints" or cfg.closed_loop_zones)}
 
     return run
 

@@ -204,11 +204,13 @@ def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
                 fixed_constraint: Sequence[float] | None = None,
                 policy_run: Path | None = None,
                 calibration: Path | None = None,
-                seed: int | None = None, evaluate: bool = True
+                seed: int | None = None, evaluate: bool = True,
+                exclude: Sequence[Sequence[float]] | None = None, exclude_radius: float = 0.0
                 ) -> Callable[[Path], dict[str, Any]]:
     """A value run (`reach.train.train_value`), evaluated against the ground truth
     (`_evaluate_value`) unless not `evaluate` (a benchmark without one: the last logged
-    training scalars instead)."""
+    training scalars instead). `exclude`, `exclude_radius`: constraint positions a conditioned
+    run must not train near (`train_value`'s ``exclude_constraints``)."""
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.reach.nominal import load_nominal
         from latentshield.reach.train import train_value
@@ -221,7 +223,8 @@ def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
         train_resumable(folder, run_dir, lambda resume: train_value(
             wm_run, margin_run, run_dir, config, nominal=nominal, nominal_name=nominal_name,
             conditioned=conditioned, fixed_constraint=fixed_constraint, device=cfg.device,
-            margin_delta=delta, resume=resume, progress=progress))
+            margin_delta=delta, resume=resume, progress=progress,
+            exclude_constraints=exclude, exclude_radius=exclude_radius))
         metrics = (_evaluate_value(run_dir, cfg) if evaluate else
                    {"last_log": _last_log(run_dir / "log.jsonl", "value/")})
         return {**metrics, "updates": config.updates, "preset": config.preset,
