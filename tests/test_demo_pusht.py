@@ -41,6 +41,7 @@ def test_experiments_option():
     assert _experiments("both") == _experiments("all") == DEFAULT_EXPERIMENTS
     assert DEFAULT_EXPERIMENTS == ("latent-cbf", "anysafe")  # pusht only when asked for
     assert _experiments("pusht") == ("pusht",)
+    assert _experiments("pusht-anysafe, pusht") == ("pusht", "pusht-anysafe")
     assert _experiments("pusht, both") == ("latent-cbf", "anysafe", "pusht")  # the demo's order
     with pytest.raises(click.BadParameter, match="unknown experiment 'pushT'"):
         _experiments("pushT")
@@ -95,6 +96,40 @@ def test_pusht_targets_by_hand():
     assert [r["met"] for r in demo_targets(None, None, {})[5:]] == [None, None, None]
 
 
+def _zones(kept=(0.97, 0.96, 0.95), zones=5) -> dict:
+    rows = {f"{r:g}": {"filter": {"kept_rate": k, "clear_rate": k - 0.1, "kept_ci95": [0.9, 1],
+                                  "goal_rate": 0.5}, "none": {"kept_rate": 0.6}}
+            for r, k in zip((40.0, 60.0, 80.0), kept, strict=True)}
+    cons = [{"name": f"c{j}", "centre": [100.0 + j, 200.0]} for j in range(zones)]
+    per = {k: {k: [{"episodes": 20, "kept_rate": 1.0, "clear_rate": 0.9}] * zones,
+               "none": [{"episodes": 20, "kept_rate": 0.5, "clear_rate": 0.4}] * zones}
+           for k in rows}
+    return {"env": "pusht-anysafe", "collect": {"episodes": 3, "steps": 9},
+            "calibrate": {"alpha": 0.05, "rows": [{"radius": 40.0, "delta": -0.5,
+                                                   "n_calibration_frames": 10, "recall": 0.96,
+                                                   "fpr": 0.2}]},
+            "closed-loop": {"radii": [40.0, 60.0, 80.0], "rows": rows, "constraints": cons,
+                            "by_constraint": per, "episodes": 100, "deltas": {"40": -0.5},
+                            "thresholds": {"40": 0.6}, "train_delta": -0.9, "margin": 0.1,
+                            "fallback": "lookahead", "horizon": 16}}
+
+
+def test_pusht_anysafe_target_and_section_by_hand():
+    from latentshield.demo.report import _pusht_anysafe_section
+
+    assert len(demo_targets(None, None, None, None)) == 5
+    row = demo_targets(None, None, None, _zones())[5]
+    assert row["met"] is True and row["value"].startswith("5 zones; kept 0.97 / 0.96 / 0.95 at "
+                                                          "40 / 60 / 80 px (body clear 0.87")
+    assert demo_targets(None, None, None, _zones(kept=(0.97, 0.94, 0.99)))[5]["met"] is False
+    assert demo_targets(None, None, None, _zones(zones=4))[5]["met"] is False  # too few zones
+    assert demo_targets(None, None, None, {})[5]["met"] is None
+    text = "\n".join(_pusht_anysafe_section(_zones()))
+    assert "ε [px]" in text and "paper" not in text.split("### Constraint")[0]
+    assert "| c4 | (104, 200) | 1 / 0.5 (20) | 1 / 0.5 (20) | 1 / 0.5 (20) |" in text
+    assert "| 40 | -0.5 | 0.6 | 0.97 [0.9, 1] | 0.87 |" in text
+
+
 def test_closed_loop_table_has_latency_and_the_oracle_column_only_with_oracle_rows():
     base = {"safe_goal_ci": [0.1, 0.9], "safety_rate": 1.0, "goal_rate": 0.5,
             "safe_goal_rate": 0.4, "override_mean": 30.0, "override_std": 5.0,
@@ -143,3 +178,26 @@ def test_tiny_pusht_demo_end_to_end(tmp_path):
 
     with EpisodeStore.open(work / "pusht" / "collect" / "store") as store:
         assert store.spec["max_steps"] == DemoConfig.tiny().for_experiment("pusht").max_steps
+
+
+@pytest.mark.slow
+def test_tiny_pusht_anysafe_demo_end_to_end(tmp_path):
+    pytest.importorskip("gym_pusht")
+    out, work = tmp_path / "report", tmp_path / "work"
+    result = CliRunner().invoke(main, ["demo", "--preset", "tiny", "--experiments",
+                                       "pusht-anysafe", "--out", str(out), "--work", str(work)])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    pa = metrics["pusht_anysafe"]
+    assert [r["stage"] for r in metrics["stages"]] == [
+        "collect", "demos", "policy", "merge", "wm", "proj", "calibrate", "value-cond",
+        "closed-loop"]
+    cl = pa["closed-loop"]
+    assert cl["radii"] == [40.0, 60.0, 80.0] and set(cl["rows"]) == {"40", "60", "80"}
+    assert all(0.0 <= r["filter"]["clear_rate"] <= r["filter"]["kept_rate"] <= 1.0
+               for r in cl["rows"].values())
+    assert metrics["targets"][-1]["target"].startswith("pusht-anysafe")
+    report = (out / "report.md").read_text()
+    assert "## pusht-anysafe (pusht-anysafe)" in report and "ε [px]" in report
+    for name in ("pusht-anysafe_frames.png", "pusht-anysafe_calibration.png"):
+        assert (out / name).is_file(), name

@@ -4,6 +4,8 @@ value's training, and the evaluation itself on a tiny pusht-anysafe world."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -103,15 +105,27 @@ def test_excluded_positions_never_become_training_constraints(world):
                     conditioned=True, exclude_constraints=ZONES.tolist(), exclude_radius=0.0)
 
 
-def test_constraints_at_take_the_nearest_held_out_frames(world):
+def test_constraints_at_take_the_nearest_held_out_frames_else_any(world):
+    from latentshield.margins.train import world_model_store
+
     vr = world["value"]
     store = EpisodeStore.open(world["store"])
     states = store.read("state")
-    target = BENCH.position(SPEC, states[store.starts[-1] + 5])[None]  # a held-out frame's
+    _, holdout = world_model_store(Path(vr.record["world_model"]["run"]))
+    split = DataSplit.of(len(store), holdout)
+    held, trained = int(split.heldout[0]), int(split.train[0])
+    target = BENCH.position(SPEC, states[store.starts[held] + 5])[None]  # a held-out frame's
     placed = constraints_at(vr, target, tolerance=1.0)
     assert len(placed) == 1 and np.allclose(placed.centres, target)
     assert placed.embedding(0).shape == (vr.world_model.feature_dim,)
-    with pytest.raises(ValueError, match="no held-out frame lies within"):
+    # a position only a training episode reaches: that frame, after the held-out one
+    only = BENCH.position(SPEC, states[store.starts[trained] + 5])[None]
+    held_xy = BENCH.position(SPEC, states[np.concatenate(
+        [np.arange(store.starts[e], store.starts[e] + store.lengths[e]) for e in split.heldout])])
+    assert np.hypot(*(held_xy - only).T).min() > 1.0  # not also held out
+    both = constraints_at(vr, np.concatenate([target, only]), tolerance=1.0)
+    assert np.allclose(both.centres, np.concatenate([target, only]))
+    with pytest.raises(ValueError, match="no frame lies within"):
         constraints_at(vr, np.array([[5000.0, 5000.0]]), tolerance=1.0)
     with pytest.raises(ValueError, match="tolerance"):
         constraints_at(vr, target, tolerance=0.0)
@@ -139,6 +153,24 @@ def test_the_conditioned_filter_runs_in_closed_loop_on_pusht(world):
         assert all(o["min_body_distance"] <= o["min_distance"] + 1e-6
                    for o in out["outcomes"][key])
         assert out["rows"][key]["filter"]["clear_rate"] <= out["rows"][key]["filter"]["kept_rate"]
+        per = out["by_constraint"][key][key]  # two episodes, one per constraint
+        assert [c["episodes"] for c in per] == [1, 1]
+        assert [c["kept_rate"] for c in per] == [float(k) for k in kept]
     assert all(p["options"]["constraint"] == p["centre"] for p in out["plans"])
     with pytest.raises(ValueError, match="no default nominal"):
         evaluate_constraint_filter(vr, placed, deltas, 1, 0, max_steps=4, gt_grid=None)
+
+
+def test_kept_by_constraint_by_hand():
+    from latentshield.filters.evaluate_constraints import kept_by_constraint
+
+    outcomes = [{"min_distance": 50.0, "min_body_distance": 30.0},   # constraint 0
+                {"min_distance": 35.0, "min_body_distance": 20.0},   # constraint 1
+                {"min_distance": 45.0, "min_body_distance": 41.0},   # constraint 0
+                {"min_distance": 80.0}]                              # constraint 1, no body
+    got = kept_by_constraint(outcomes, [0, 1, 0, 1], 40.0, 3)
+    assert got[0] == {"episodes": 2, "kept_rate": 1.0, "clear_rate": 0.5}
+    assert got[1] == {"episodes": 2, "kept_rate": 0.5, "clear_rate": 0.5}
+    assert got[2] == {"episodes": 0, "kept_rate": None, "clear_rate": None}
+    with pytest.raises(ValueError, match="4 outcomes for 3"):
+        kept_by_constraint(outcomes, [0, 1, 0], 40.0, 3)

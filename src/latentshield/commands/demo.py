@@ -63,8 +63,9 @@ def _experiments(text: str) -> tuple[str, ...]:
 @click.option("--experiment", "--experiments", "experiment", default="both",
               show_default=True, metavar="NAMES",
               help="Comma-separated experiments: latent-cbf, anysafe (the papers'; 'both' or "
-                   "'all' is the two) and pusht (PushT keep-out, not run by default), e.g. "
-                   "--experiments pusht or --experiments both,pusht.")
+                   "'all' is the two), pusht (PushT keep-out) and pusht-anysafe (PushT with "
+                   "run-time constraints); the PushT ones are not run by default, e.g. "
+                   "--experiments pusht,pusht-anysafe or --experiments both,pusht.")
 @click.option("--bench", type=BENCH_FILE,
               default=None, help="Filter-latency JSON (bench-filter / benchmarks/"
                                  "filter_speed.py) to report instead of the bench stage's "
@@ -85,7 +86,9 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
     → margin-gp / margin-classifier → value-gp / value-nogp / value-gp-s1 → filters, and the
     workspace variant gt-ws → margin-gp-ws → value-gp-ws → filters-ws. pusht (with
     --experiments pusht): latent-cbf's chain on PushT keep-out with scripted demonstrations
-    and without a ground truth. Finished stages in WORK are reused; a change upstream re-runs
+    and without a ground truth. pusht-anysafe: collect → demos → policy → merge → wm → proj
+    → calibrate → value-cond (without the frames near the zones chosen before training) →
+    closed-loop at those zones. Finished stages in WORK are reused; a change upstream re-runs
     the stages below it (docs/pipeline.md).
     """
     from latentshield.demo import DemoConfig, run_demo

@@ -265,7 +265,7 @@ class DemoConfig(Config):
                    eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False,
                    bench_samples=(10, 30), bench_repeats=1, bench_hidden=(32, 32),
                    bench_feature_dim=48, closed_loop_episodes=2, closed_loop_constraints=2,
-                   pusht={"max_steps": 40}).replace(**overrides)
+                   pusht={"max_steps": 40, "closed_loop_zones": ()}).replace(**overrides)
 
     @classmethod
     def quick(cls, **overrides: Any) -> DemoConfig:

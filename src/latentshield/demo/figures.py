@@ -11,6 +11,7 @@ import numpy as np
 
 from latentshield import benchmarks
 from latentshield.demo.cache import STAGE_FILE
+from latentshield.demo.config import PUSHT_EXPERIMENTS
 from latentshield.demo.pipeline import Pipeline
 from latentshield.demo.reference import PAPER_CALIBRATION
 from latentshield.demo.report import bench_series, fmt
@@ -43,7 +44,7 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
     exp, cfg = p.exp, p.cfg
     figs: dict[str, str] = {}
     # the car moves under random actions; the T moves only when pushed: a demonstration
-    source, what = ("demos", "a demonstration") if exp == "pusht" else (
+    source, what = ("demos", "a demonstration") if exp in PUSHT_EXPERIMENTS else (
         "collect", "a random-action episode")
     with EpisodeStore.open(p.folder(source) / "store") as store:
         longest = int(np.argmax(store.lengths))
@@ -63,6 +64,13 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
         copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
                    "margin_gp": "margin-gp/run/margin_slices.png"}
         copies |= _stage_figures(p, ("filters",))
+    elif exp == "pusht-anysafe":  # its calibration in px, without the paper's columns
+        copies |= {"projector_margin": "proj/run/margin_slices.png"}
+        cal = p.metrics.get("calibrate") or {}
+        if cal.get("rows"):
+            figs["calibration"] = calibration_figure(
+                cal["rows"], out / f"{exp}_calibration.png", cal.get("alpha", cfg.calib_alpha),
+                unit="px", paper=False).name
     elif exp == "anysafe":
         copies |= {"projector_margin": "proj/run/margin_slices.png",
                    "calibration": "calibrate/calibration.png",
@@ -82,30 +90,34 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
     return figs
 
 
-def calibration_figure(rows: list[dict[str, Any]], path: Path, alpha: float) -> Path:
-    """anysafe Table III as a figure: ours (δ, pairs, recall, FPR) beside the paper's."""
+def calibration_figure(rows: list[dict[str, Any]], path: Path, alpha: float, *,
+                       unit: str = "m", paper: bool = True) -> Path:
+    """anysafe Table III as a figure: ours (δ, pairs, recall, FPR) beside the paper's (without
+    `paper`, ours alone; `unit`: the radius's)."""
     from latentshield.eval.plots import _pyplot, _save
 
     plt = _pyplot()
-    header = ["ε [m]", "δ", "pos. pairs", "recall", "FPR", "paper\nmin dist.",
-              "paper\nsafe rate"]
+    header = [f"ε [{unit}]", "δ", "pos. pairs", "recall", "FPR"]
+    header += ["paper\nmin dist.", "paper\nsafe rate"] if paper else []
     cells = []
     for r in rows:
-        paper = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
+        ref = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
         if "error" in r:
             ours = ["—", "—", "—", "—"]
         else:
             ours = [f"{r['delta']:.4f}", str(r["n_pairs"]), f"{r['recall']:.3f}",
                     f"{r['fpr']:.3f}"]
-        cells.append([f"{r['radius']:.2f}", *ours, fmt(paper.get("min_distance", "—")),
-                      fmt(paper.get("safe_rate", "—"))])
+        tail = [fmt(ref.get("min_distance", "—")), fmt(ref.get("safe_rate", "—"))] if paper \
+            else []
+        cells.append([f"{r['radius']:.2f}", *ours, *tail])
     fig, ax = plt.subplots(figsize=(9, 0.8 + 0.45 * (len(cells) + 1)))
     ax.axis("off")
     table = ax.table(cellText=cells, colLabels=header, loc="center", cellLoc="center")
     table.auto_set_font_size(False)
     table.set_fontsize(9)
     table.scale(1, 1.6)
-    ax.set_title(f"calibration, α = {alpha} (anysafe Table III)", fontsize=10)
+    ax.set_title(f"calibration, α = {alpha}" + (" (anysafe Table III)" if paper else ""),
+                 fontsize=10)
     return _save(plt, fig, path)
 
 

@@ -79,6 +79,8 @@ def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
             lines += _anysafe_section(m, cfg)
         elif exp == "pusht":
             lines += _pusht_section(m)
+        elif exp == "pusht-anysafe":
+            lines += _pusht_anysafe_section(m)
         else:
             lines += _latent_cbf_section(m, cfg)
         lines += ["", "### Figures", ""]
@@ -108,7 +110,7 @@ def _targets_section(report: dict[str, Any]) -> list[str]:
     rows = report.get("targets")
     if rows is None:
         rows = demo_targets(report.get("latent_cbf"), report.get("anysafe"),
-                            report.get("pusht"))
+                            report.get("pusht"), report.get("pusht_anysafe"))
     lines = ["## Targets", "",
              "The demo's own acceptance thresholds (issues 14 and 16; the rules are in "
              "`latentshield.demo.targets`). – = the stage did not run or a number is missing; "
@@ -191,27 +193,36 @@ def _value_table(rows: list[tuple[str, Any, str]]) -> list[str]:
     return lines
 
 
-def _anysafe_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
-    lines = []
+def _projector_line(m: dict[str, Any]) -> str:
     proj = m.get("proj", {})
-    lines.append(f"- Failure projector ({proj.get('preset')} preset, {proj.get('steps')} "
-                 f"steps): held-out pair MSE {num(proj, 'pair_mse')} (train "
-                 f"{num(proj, 'train_pair_mse')}).")
-    cal = m.get("calibrate", {})
-    lines += ["", f"### Calibration (anysafe Table III), α = {cal.get('alpha')}", "",
-              f"| ε [m] | δ | calibration frames | held-out recall, mean over splits (≥ "
-              f"{fmt(1 - float(cal.get('alpha') or 0))}?) | recall p5 | pair FPR | paper min "
-              "distance | paper safe rate |", "|---|---|---|---|---|---|---|---|"]
+    return (f"- Failure projector ({proj.get('preset')} preset, {proj.get('steps')} steps): "
+            f"held-out pair MSE {num(proj, 'pair_mse')} (train {num(proj, 'train_pair_mse')}).")
+
+
+def _calibration_table(cal: dict[str, Any], unit: str, paper: bool) -> list[str]:
+    """Per radius: δ, calibration frames, held-out recall (mean, p5), pair FPR and, with
+    `paper`, anysafe Table III's closed-loop columns."""
+    extra = " paper min distance | paper safe rate |" if paper else ""
+    lines = [f"| ε [{unit}] | δ | calibration frames | held-out recall, mean over splits (≥ "
+             f"{fmt(1 - float(cal.get('alpha') or 0))}?) | recall p5 | pair FPR |{extra}",
+             "|---|---|---|---|---|---|" + ("---|---|" if paper else "")]
     for r in cal.get("rows", []):
-        paper = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
         if "error" in r:
             ours = f"— | — | — | — | — (not calibrated: {r['error']})"
         else:
             ours = (f"{fmt(r['delta'])} | {r.get('n_calibration_frames', '—')} | "
                     f"{fmt(r.get('recall_mean', r.get('recall')))} | "
                     f"{fmt(r.get('recall_p5'))} | {fmt(r['fpr'])}")
-        lines.append(f"| {r['radius']} | {ours} | {fmt(paper.get('min_distance'))} | "
-                     f"{fmt(paper.get('safe_rate'))} |")
+        ref = PAPER_CALIBRATION.get(round(float(r["radius"]), 2), {})
+        tail = f" {fmt(ref.get('min_distance'))} | {fmt(ref.get('safe_rate'))} |" if paper else ""
+        lines.append(f"| {r['radius']} | {ours} |{tail}")
+    return lines
+
+
+def _anysafe_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
+    cal = m.get("calibrate", {})
+    lines = [_projector_line(m), "", f"### Calibration (anysafe Table III), α = "
+             f"{cal.get('alpha')}", "", *_calibration_table(cal, "m", paper=True)]
     splits = next((r.get("splits") for r in cal.get("rows", []) if "splits" in r), None)
     lines += ["", "Split-conformal on exchangeable units: one score per held-out frame (its "
               "worst score over its positive partners, frames of other episodes within ε), δ "
@@ -225,6 +236,61 @@ def _anysafe_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
     lines += _value_table([("conditioned (AnySafe)", m.get("value-cond"), "AnySafe"),
                            ("fixed constraint (0, 0)", m.get("value-fixed"),
                             "latent, fixed classifier")])
+    return lines
+
+
+def _pusht_anysafe_section(m: dict[str, Any]) -> list[str]:
+    """PushT with run-time constraints: calibration of the block's position in px, the eq. 8
+    closed loop per radius and per zone (no ground truth, no paper columns)."""
+    cal = m.get("calibrate", {})
+    lines = [_projector_line(m), "", f"### Calibration of the block's position, α = "
+             f"{cal.get('alpha')}", "", *_calibration_table(cal, "px", paper=False)]
+    cl = m.get("closed-loop")
+    if not cl or "rows" not in cl:
+        return lines
+    lines += ["", "### Constraint-conditioned filter in closed loop (anysafe eq. 8 on PushT)",
+              "", "| radius [px] | δ | threshold on V | kept ≥ radius [95 % CI] | body clear | "
+              "mean min distance [px] | success | override [px] | interventions / step | "
+              "unfiltered: kept, body clear, min distance |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in cl.get("radii", []):
+        key = f"{float(r):g}"
+        row = cl["rows"].get(key) or {}
+        f, n = row.get("filter", {}), row.get("none", {})
+        ci = f.get("kept_ci95") or [None, None]
+        lines.append(
+            f"| {key} | {fmt(cl['deltas'].get(key))} | {fmt(cl['thresholds'].get(key))} | "
+            f"{fmt(f.get('kept_rate'))} [{fmt(ci[0])}, {fmt(ci[1])}] | "
+            f"{fmt(f.get('clear_rate'))} | {fmt(f.get('mean_min_distance'))} | "
+            f"{fmt(f.get('goal_rate'))} | {fmt(f.get('override_mean'))} | "
+            f"{fmt(f.get('intervention_rate'))} | {fmt(n.get('kept_rate'))}, "
+            f"{fmt(n.get('clear_rate'))}, {fmt(n.get('mean_min_distance'))} |")
+    per, zones = cl.get("by_constraint") or {}, cl.get("constraints") or []
+    if per and zones:
+        radii = [f"{float(r):g}" for r in cl.get("radii", [])]
+        lines += ["", "Kept rate per zone (filtered / unfiltered, episodes per zone):", "",
+                  "| zone | frame's block position [px] | " + " | ".join(
+                      f"r = {k} px" for k in radii) + " |", "|---|---|" + "---|" * len(radii)]
+        for j, z in enumerate(zones):
+            cells = []
+            for k in radii:
+                got, base = per[k][k][j], per[k]["none"][j]
+                cells.append(f"{fmt(got['kept_rate'])} / {fmt(base['kept_rate'])} "
+                             f"({got['episodes']})")
+            centre = ", ".join(f"{c:.0f}" for c in z["centre"])
+            lines.append(f"| {z['name']} | ({centre}) | " + " | ".join(cells) + " |")
+    lines += ["", f"{cl.get('episodes')} episodes per radius with the diffusion policy of the "
+              "demonstrations as the nominal (it pushes the T to the goal); each episode is "
+              "one of gym-pusht's starts, redrawn until the block lies outside the largest "
+              "disc, and is given one constraint image: the frame whose block lies nearest a "
+              "zone chosen before training, whose nearby frames the conditioned value never "
+              "trained on. Kept: the block's position stays ≥ the radius from the zone's "
+              "centre (what the calibration's similarity measures); body clear: no point of "
+              "the T's polygon comes within it. The value learned with δ_train = "
+              f"{fmt(cl.get('train_delta'))}; the filter keeps the nominal while the imagined "
+              f"V exceeds (δ − δ_train) + {fmt(cl.get('margin'))}; "
+              + _FALLBACK_TEXT.get(cl.get("fallback", "actor"), "").format(
+                  horizon=cl.get("horizon"))]
     return lines
 
 

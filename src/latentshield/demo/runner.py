@@ -76,7 +76,7 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
         {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows
     ]
     report["targets"] = demo_targets(report.get("latent_cbf"), report.get("anysafe"),
-                                     report.get("pusht"))
+                                     report.get("pusht"), report.get("pusht_anysafe"))
     report["wall_seconds"] = time.perf_counter() - start
     report = _jsonable(report)
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True))

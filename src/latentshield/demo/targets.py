@@ -36,6 +36,13 @@ With a pusht section (``report["pusht"]``, issue 16's acceptance) three more row
   ``safe_goal_rate`` among those safe enough, else the safest.
 - **PushT world-model probe R²**: the minimum over ``agent_x``, ``agent_y``, ``block_x`` and
   ``block_y`` ≥ 0.9.
+
+With a pusht-anysafe section (``report["pusht_anysafe"]``) one more:
+
+- **PushT run-time constraints**: the ``closed-loop`` stage placed its constraints at ≥ 5
+  zones chosen before training (``constraints``) and the conditioned filter's ``kept_rate`` is
+  ≥ 0.95 at every calibrated radius (the block's position stays outside the disc; the body's
+  ``clear_rate`` is reported beside it, not judged).
 """
 
 from __future__ import annotations
@@ -57,6 +64,8 @@ PUSHT_SAFETY = 0.95
 PUSHT_KEEP = 0.8
 PUSHT_PROBE_R2 = 0.9
 PUSHT_PROBED = ("agent_x", "agent_y", "block_x", "block_y")
+PUSHT_KEPT = 0.95
+PUSHT_ZONES = 5
 
 
 def _get(d: Any, *keys: str) -> float | None:
@@ -193,14 +202,37 @@ def _pusht_probe(pt: Any) -> dict[str, Any]:
                 f"≥ {PUSHT_PROBE_R2:g}", None if low is None else low >= PUSHT_PROBE_R2)
 
 
+def _pusht_zones(pa: Any) -> dict[str, Any]:
+    cl = pa.get("closed-loop") if isinstance(pa, dict) else None
+    cl = cl if isinstance(cl, dict) else {}
+    zones = len(cl.get("constraints") or [])
+    kept = {f"{float(r):g}": _get(cl, "rows", f"{float(r):g}", "filter", "kept_rate")
+            for r in cl.get("radii") or []}
+    clear = {k: _get(cl, "rows", k, "filter", "clear_rate") for k in kept}
+    known = [v for v in kept.values() if v is not None]
+    met = None
+    if kept and len(known) == len(kept):
+        met = zones >= PUSHT_ZONES and min(known) >= PUSHT_KEPT
+    value = None if not known else (
+        f"{zones} zones; kept " + " / ".join(_f(v) for v in kept.values()) + " at "
+        + " / ".join(kept) + " px (body clear " + " / ".join(_f(v) for v in clear.values())
+        + ")")
+    return _row("pusht-anysafe conditioned filter: episodes kept out of zones chosen before "
+                "training", value, f"≥ {PUSHT_KEPT:g} at every radius, ≥ {PUSHT_ZONES} zones",
+                met)
+
+
 def demo_targets(latent_cbf: dict[str, Any] | None, anysafe: dict[str, Any] | None,
-                 pusht: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+                 pusht: dict[str, Any] | None = None,
+                 pusht_anysafe: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """The target rows (see the module docstring) from the experiments' metrics sections; the
-    pusht rows only with a pusht section."""
+    pusht rows only with a pusht section, the pusht-anysafe row only with its section."""
     rows = [_smoothness(latent_cbf), _anysafe_value(anysafe), _cbf(latent_cbf),
             _probe(latent_cbf, "latent-cbf"), _probe(anysafe, "anysafe")]
     if pusht is not None:
         rows += [_pusht_nominal(pusht), _pusht_cbf(pusht), _pusht_probe(pusht)]
+    if pusht_anysafe is not None:
+        rows.append(_pusht_zones(pusht_anysafe))
     return rows
 
 

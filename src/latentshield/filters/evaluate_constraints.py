@@ -45,7 +45,7 @@ anysafe Table III reports mean minimum distances 0.377 / 0.477 / 0.569 m and saf
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -137,11 +137,12 @@ def _farthest_points(points: np.ndarray, k: int, rng: np.random.Generator) -> np
     return np.asarray(chosen)
 
 
-def _candidate_frames(value_run: Any, data: str | Path | None, edge: float
-                      ) -> tuple[Any, np.ndarray, np.ndarray]:
+def _candidate_frames(value_run: Any, data: str | Path | None, edge: float,
+                      every_episode: bool = False) -> tuple[Any, np.ndarray, np.ndarray]:
     """The frames a constraint may be drawn from: (store, rows (N,), positions (N, 2)), at
     least ``context`` rows into an episode of `data` (default: the world model's held-out
-    episodes), their position at least `edge` inside the workspace."""
+    episodes, or all of its episodes with `every_episode`), their position at least `edge`
+    inside the workspace."""
     from latentshield.data import EpisodeStore
     from latentshield.margins.train import eval_episodes, store_spec, world_model_store
 
@@ -158,6 +159,8 @@ def _candidate_frames(value_run: Any, data: str | Path | None, edge: float
     spec = store_spec(store) or _spec_of(value_run)
     bench = benchmarks.get(spec)
     episodes, _ = eval_episodes(store_path, train_store, len(store), holdout)
+    if every_episode:
+        episodes = np.arange(len(store))
     context = int(value_run.config.context)
     lo, hi = bench.workspace(spec)
     rows, positions = [], []
@@ -221,22 +224,52 @@ def constraints_at(value_run: Any, positions: Any, *, tolerance: float,
                    data: str | Path | None = None) -> PlacedConstraints:
     """One constraint per position (K, 2) chosen beforehand: the candidate frame (as in
     `dataset_constraints`, edge 0) whose position lies nearest to it, within `tolerance`
-    (the benchmark's position unit). The constraints' centres are those frames' positions,
-    where their images show the robot (or the T)."""
+    (the benchmark's position unit), from the held-out episodes where one lies that near, else
+    from any episode of the store (a position the held-out split never reaches; the value's
+    training keeps such frames out when told to, `train_value(exclude_constraints=...)`). The
+    constraints' centres are those frames' positions, where their images show the robot (or
+    the T)."""
     pts = np.asarray(positions, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1 or not np.isfinite(pts).all():
         raise ValueError(f"positions must be finite (K, 2) with K ≥ 1, got {positions!r}")
     tol = float(tolerance)
     if isinstance(tolerance, bool) or not math.isfinite(tol) or tol <= 0:
         raise ValueError(f"tolerance must be a positive distance, got {tolerance!r}")
-    store, rows, pos = _candidate_frames(value_run, data, 0.0)
-    d = np.hypot(pos[None, :, 0] - pts[:, None, 0], pos[None, :, 1] - pts[:, None, 1])
-    pick = d.argmin(axis=1)
-    far = d[np.arange(len(pts)), pick] > tol
-    if far.any():
-        raise ValueError(f"{store.path}: no held-out frame lies within {tol} of the positions "
-                         f"{pts[far].tolist()}")
-    return _library(value_run, store, rows[pick], pos[pick])
+    picked_rows = np.zeros(len(pts), np.int64)
+    picked_pos = np.zeros((len(pts), 2))
+    todo = np.ones(len(pts), bool)
+    for every in (False, True):
+        store, rows, pos = _candidate_frames(value_run, data, 0.0, every_episode=every)
+        d = np.hypot(pos[None, :, 0] - pts[:, None, 0], pos[None, :, 1] - pts[:, None, 1])
+        pick = d.argmin(axis=1)
+        near = todo & (d[np.arange(len(pts)), pick] <= tol)
+        picked_rows[near], picked_pos[near] = rows[pick[near]], pos[pick[near]]
+        todo &= ~near
+        if not todo.any() or data is not None:
+            break
+    if todo.any():
+        raise ValueError(f"{store.path}: no frame lies within {tol} of the positions "
+                         f"{pts[todo].tolist()}")
+    return _library(value_run, store, picked_rows, picked_pos)
+
+
+def kept_by_constraint(outcomes: Sequence[Mapping[str, Any]], groups: Sequence[int],
+                       radius: float, n: int) -> list[dict[str, Any]]:
+    """Per constraint k < `n`: {"episodes", "kept_rate", "clear_rate"} of the episodes whose
+    plan used it (`groups[i]`, the constraint of episode i); kept: the centre's minimum distance
+    stayed ≥ `radius`, clear: the body's did (episodes without ``min_body_distance`` count by
+    the centre). A constraint no episode used has rates None."""
+    if len(outcomes) != len(groups):
+        raise ValueError(f"{len(outcomes)} outcomes for {len(groups)} episode groups")
+    out = []
+    for k in range(n):
+        mine = [o for o, g in zip(outcomes, groups, strict=True) if g == k]
+        kept = [float(o["min_distance"]) >= radius for o in mine]
+        clear = [float(o.get("min_body_distance", o["min_distance"])) >= radius for o in mine]
+        out.append({"episodes": len(mine),
+                    "kept_rate": float(np.mean(kept)) if mine else None,
+                    "clear_rate": float(np.mean(clear)) if mine else None})
+    return out
 
 
 # ---------------------------------------------------------------------- episodes
@@ -380,8 +413,8 @@ def evaluate_constraint_filter(
     "max_steps", "gt_grid", "spec" (the spec dict, without the per-episode constraint),
     "policy", "constraints" [{"name", "centre"}], "plans" [per episode: `episode_plans`' plan],
     "outcomes" {"none" | "<r>": [per episode: min_distance, goal_reached, termination, steps,
-    interventions]}, "reference" (anysafe Table III at the radii it has)}; plain JSON values
-    throughout.
+    interventions]}, "by_constraint" {"<r>": {"none" | "<r>": `kept_by_constraint`}},
+    "reference" (anysafe Table III at the radii it has)}; plain JSON values throughout.
     """
     from latentshield.policies.goal_seeking import GoalSeekingPolicy
 
@@ -448,6 +481,10 @@ def evaluate_constraint_filter(
                                     "threshold": thresholds[r]},
                          "none": constraint_metrics(none, r)}
         outcomes[_key(r)] = [_outcome(x) for x in records]
+    groups = [int(plan["constraint"]) for plan in plans]
+    by_constraint = {_key(r): {row: kept_by_constraint(outcomes[row], groups, r,
+                                                       len(constraints))
+                               for row in ("none", _key(r))} for r in radii}
     return {
         "rows": rows,
         "radii": list(radii),
@@ -467,6 +504,7 @@ def evaluate_constraint_filter(
                         for k, name in enumerate(constraints.names)],
         "plans": plans,
         "outcomes": outcomes,
+        "by_constraint": by_constraint,
         "reference": {_key(r): dict(ANYSAFE_TABLE_III[r]) for r in radii
                       if r in ANYSAFE_TABLE_III},
     }

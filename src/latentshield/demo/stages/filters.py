@@ -53,8 +53,9 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
         return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "train_delta",
                                        "margin", "fallback", "horizon", "episodes",
-                                       "reference", "constraints") if k in result
-                and (k != "constraints" or cfg.closed_loop_zones)}
+                                       "reference", "constraints", "by_constraint")
+                if k in result and (k not in ("constraints", "by_constraint")
+                                    or cfg.closed_loop_zones)}
 
     return run
 
