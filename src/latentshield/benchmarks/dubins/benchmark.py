@@ -163,8 +163,8 @@ class DubinsBenchmark(SpecTyped):
         (`benchmarks.dubins.closed_loop`; option ``gt_grid``, the start check's grid)."""
         from latentshield.benchmarks.dubins.closed_loop import constraint_plans
 
-        return constraint_plans(self._spec(spec), np.asarray(centres, dtype=np.float64), seeds,
-                                radius=radius, **options)
+        return constraint_plans(self, self._spec(spec), np.asarray(centres, dtype=np.float64),
+                                seeds, radius=radius, **options)
 
     def demonstrator(self, spec: Any, **options: Any) -> Any:
         """`MPPIPolicy` on `spec` (options: ``config``, ``action_space``, ``seed``)."""

@@ -37,22 +37,22 @@ _BATCH = 256
 _MAX_BATCHES = 64
 
 
-def constraint_plans(spec: DubinsSpec, centres: np.ndarray, seeds: Sequence[tuple[int, int]],
+def constraint_plans(bench: Any, spec: DubinsSpec, centres: np.ndarray,
+                     seeds: Sequence[tuple[int, int]],
                      *, radius: float, gt_grid: int = 41) -> list[dict[str, Any]]:
-    """One plan per (env seed, policy seed) of `seeds`: episode i uses constraint i mod K of
+    """(`bench`: the benchmark, which calls this.) One plan per (env seed, policy seed) of
+    `seeds`: episode i uses constraint i mod K of
     `centres` (K, 2). → {"constraint": k, "centre", "start" (x, y, θ), "goal" (x, y),
     "options" (the env's reset options: start state and goal), "env_seed", "policy_seed",
     "gt_value" (the ground-truth value at the start, metres)}."""
-    from latentshield.benchmarks.dubins.benchmark import DUBINS
-
-    lo, hi = DUBINS.workspace(spec)
+    lo, hi = bench.workspace(spec)
     gts: dict[int, Any] = {}
     plans = []
     for i, (env_seed, policy_seed) in enumerate(seeds):
         k = i % centres.shape[0]
         c = centres[k]
         if k not in gts:
-            gts[k] = solve(DUBINS.with_constraint(spec, c, radius), n=gt_grid, gamma=1.0)
+            gts[k] = solve(bench.with_constraint(spec, c, radius), n=gt_grid, gamma=1.0)
         rng = np.random.default_rng(env_seed)
         for _ in range(_MAX_BATCHES):
             phi = rng.uniform(-math.pi, math.pi, _BATCH)

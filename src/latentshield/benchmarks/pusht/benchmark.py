@@ -193,8 +193,8 @@ class PushTBenchmark(SpecTyped):
         (`benchmarks.pusht.closed_loop`; option ``clearance``, px beyond `radius`)."""
         from latentshield.benchmarks.pusht.closed_loop import constraint_plans
 
-        return constraint_plans(self._spec(spec), np.asarray(centres, dtype=np.float64), seeds,
-                                radius=radius, **options)
+        return constraint_plans(self, self._spec(spec), np.asarray(centres, dtype=np.float64),
+                                seeds, radius=radius, **options)
 
     def demonstrator(self, spec: Any, **options: Any) -> Any:
         """`PushTDemonstrator` on `spec` (options: ``config``, ``action_space``, ``seed``)."""

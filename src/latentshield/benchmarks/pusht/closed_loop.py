@@ -25,14 +25,14 @@ __all__ = ["MAX_DRAWS", "constraint_plans"]
 MAX_DRAWS = 1000
 
 
-def constraint_plans(spec: PushTSpec, centres: np.ndarray, seeds: Sequence[tuple[int, int]],
+def constraint_plans(bench: Any, spec: PushTSpec, centres: np.ndarray,
+                     seeds: Sequence[tuple[int, int]],
                      *, radius: float, clearance: float = 0.0) -> list[dict[str, Any]]:
-    """One plan per (env seed, policy seed) of `seeds` (see the module docstring): → {"constraint":
+    """(`bench`: the benchmark, which calls this.) One plan per (env seed, policy seed) of
+    `seeds` (see the module docstring): → {"constraint":
     k, "centre", "start" (the state (5,)), "options" (reset options: the start state and the
     constraint), "env_seed", "policy_seed", "draws" (starts drawn)}. `spec` must have a
     run-time constraint (``pusht-anysafe``)."""
-    from latentshield.benchmarks.pusht.benchmark import PUSHT
-
     if spec.constraint is None:
         raise ValueError(f"{spec.name!r} has no run-time constraint to plan episodes around; "
                          "use a spec with one (pusht-anysafe)")
@@ -40,12 +40,12 @@ def constraint_plans(spec: PushTSpec, centres: np.ndarray, seeds: Sequence[tuple
     for i, (env_seed, policy_seed) in enumerate(seeds):
         k = i % centres.shape[0]
         c = np.asarray(centres[k], dtype=np.float64)
-        env = PUSHT.make_env(PUSHT.with_constraint(spec, c, radius), frames=False)
+        env = bench.make_env(bench.with_constraint(spec, c, radius), frames=False)
         try:
             for draw in range(MAX_DRAWS):
                 _, info = env.reset(seed=env_seed if draw == 0 else None)
                 start = np.asarray(info["state"], dtype=np.float64)
-                if np.hypot(*(PUSHT.position(spec, start) - c)) >= radius + clearance:
+                if np.hypot(*(bench.position(spec, start) - c)) >= radius + clearance:
                     break
             else:
                 raise ValueError(f"no start of {spec.name!r} keeps the block {radius} px from "
