@@ -57,6 +57,26 @@ def _collect_and_gt(p: Pipeline, spec, env: str) -> dict[str, Any]:
     return base
 
 
+def _projector_chain(p: Pipeline, data: str) -> tuple[Path, Path]:
+    """anysafe's world model on the store of stage `data`, its failure projector and the
+    conformal calibration (stages ``wm``, ``proj``, ``calibrate``); → (wm run, projector run)."""
+    cfg = p.cfg
+    store = p.folder(data) / "store"
+    wm_cfg = wm_config(cfg, store)
+    p.run("wm", {"config": wm_cfg.to_dict()}, [data],
+          wm_stage(cfg, store, p.tick("wm", wm_cfg.total_steps)))
+    wm_run = p.folder("wm") / "run"
+    proj_cfg = margin_config(cfg, "projector")
+    p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
+          margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
+    proj_run = p.folder("proj") / "run"
+    p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
+                        "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
+                        "confidence": cfg.calib_confidence, "seed": cfg.seed}, ["proj"],
+          calibrate_stage(cfg, wm_run, proj_run))
+    return wm_run, proj_run
+
+
 def run_anysafe(p: Pipeline, spec, env: str) -> None:
     cfg = p.cfg
     _collect_and_gt(p, spec, env)
@@ -67,20 +87,7 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
             p.skip("hj", "hj_reachability not installed")
         else:
             p.run("hj", {"grid": cfg.grid}, [], hj_stage(cfg))
-    store = p.folder("collect") / "store"
-    wm_cfg = wm_config(cfg, store)
-    p.run("wm", {"config": wm_cfg.to_dict()}, ["collect"],
-          wm_stage(cfg, store, p.tick("wm", wm_cfg.total_steps)))
-    wm_run = p.folder("wm") / "run"
-    proj_cfg = margin_config(cfg, "projector")
-    p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
-          margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
-    proj_run = p.folder("proj") / "run"
-    p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
-                        "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
-                        "confidence": cfg.calib_confidence,
-                        "seed": cfg.seed}, ["proj"],
-          calibrate_stage(cfg, wm_run, proj_run))
+    wm_run, proj_run = _projector_chain(p, "collect")
     value_cfg = value_config(cfg)
     evals = {k: getattr(cfg, k) for k in ("eval_grid", "eval_headings", "eval_constraints",
                                           "eval_starts", "eval_gt_grid")}
@@ -225,19 +232,7 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
           policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
     p.run("merge", {"seed": cfg.seed}, ["collect", "demos"],
           merge_stage([p.folder(s) / "store" for s in ("collect", "demos")], cfg))
-    merged = p.folder("merge") / "store"
-    wm_cfg = wm_config(cfg, merged)
-    p.run("wm", {"config": wm_cfg.to_dict()}, ["merge"],
-          wm_stage(cfg, merged, p.tick("wm", wm_cfg.total_steps)))
-    wm_run = p.folder("wm") / "run"
-    proj_cfg = margin_config(cfg, "projector")
-    p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
-          margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
-    proj_run = p.folder("proj") / "run"
-    p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
-                        "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
-                        "confidence": cfg.calib_confidence, "seed": cfg.seed}, ["proj"],
-          calibrate_stage(cfg, wm_run, proj_run))
+    wm_run, proj_run = _projector_chain(p, "merge")
     zones = [list(z) for z in cfg.closed_loop_zones]
     cond_cfg = value_config(cfg, conditioned=True)
     p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True,

@@ -249,22 +249,7 @@ def _pusht_anysafe_section(m: dict[str, Any]) -> list[str]:
     if not cl or "rows" not in cl:
         return lines
     lines += ["", "### Constraint-conditioned filter in closed loop (anysafe eq. 8 on PushT)",
-              "", "| radius [px] | δ | threshold on V | kept ≥ radius [95 % CI] | body clear | "
-              "mean min distance [px] | success | override [px] | interventions / step | "
-              "unfiltered: kept, body clear, min distance |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in cl.get("radii", []):
-        key = f"{float(r):g}"
-        row = cl["rows"].get(key) or {}
-        f, n = row.get("filter", {}), row.get("none", {})
-        ci = f.get("kept_ci95") or [None, None]
-        lines.append(
-            f"| {key} | {fmt(cl['deltas'].get(key))} | {fmt(cl['thresholds'].get(key))} | "
-            f"{fmt(f.get('kept_rate'))} [{fmt(ci[0])}, {fmt(ci[1])}] | "
-            f"{fmt(f.get('clear_rate'))} | {fmt(f.get('mean_min_distance'))} | "
-            f"{fmt(f.get('goal_rate'))} | {fmt(f.get('override_mean'))} | "
-            f"{fmt(f.get('intervention_rate'))} | {fmt(n.get('kept_rate'))}, "
-            f"{fmt(n.get('clear_rate'))}, {fmt(n.get('mean_min_distance'))} |")
+              "", *_closed_loop_table(cl, pusht=True)]
     per, zones = cl.get("by_constraint") or {}, cl.get("constraints") or []
     if per and zones:
         radii = [f"{float(r):g}" for r in cl.get("radii", [])]
@@ -286,11 +271,7 @@ def _pusht_anysafe_section(m: dict[str, Any]) -> list[str]:
               "zone chosen before training, whose nearby frames the conditioned value never "
               "trained on. Kept: the block's position stays ≥ the radius from the zone's "
               "centre (what the calibration's similarity measures); body clear: no point of "
-              "the T's polygon comes within it. The value learned with δ_train = "
-              f"{fmt(cl.get('train_delta'))}; the filter keeps the nominal while the imagined "
-              f"V exceeds (δ − δ_train) + {fmt(cl.get('margin'))}; "
-              + _FALLBACK_TEXT.get(cl.get("fallback", "actor"), "").format(
-                  horizon=cl.get("horizon"))]
+              "the T's polygon comes within it. " + _filter_rule(cl)]
     return lines
 
 
@@ -382,36 +363,55 @@ def _filters_section(filt: dict[str, Any], stage: str, pusht: bool = False) -> l
     return lines
 
 
-def _closed_loop_section(cl: dict[str, Any] | None) -> list[str]:
-    """anysafe eq. 8 in closed loop, per calibrated radius, beside Table III."""
-    if not cl or "rows" not in cl:
-        return []
-    lines = ["", "### Constraint-conditioned filter in closed loop (anysafe eq. 8, Table III)",
-             "", "| radius [m] | δ | threshold on V | kept ≥ radius [95 % CI] | mean min "
-             "distance [m] | goal rate | override [rad/s] | interventions / step | unfiltered: "
-             "kept, min distance | paper: min distance, safe rate |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+def _closed_loop_table(cl: dict[str, Any], pusht: bool = False) -> list[str]:
+    """The eq. 8 closed loop per calibrated radius: the Dubins car's in metres beside anysafe
+    Table III, or (`pusht`) PushT's in px with the body's clear rate and no paper columns."""
+    unit, action = ("px", "px") if pusht else ("m", "rad/s")
+    head = ["radius [" + unit + "]", "δ", "threshold on V", "kept ≥ radius [95 % CI]",
+            *(["body clear"] if pusht else []), f"mean min distance [{unit}]",
+            "success" if pusht else "goal rate", f"override [{action}]", "interventions / step",
+            "unfiltered: kept, body clear, min distance" if pusht else
+            "unfiltered: kept, min distance", *([] if pusht else ["paper: min distance, safe "
+                                                                  "rate"])]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in cl.get("radii", []):
         key = f"{float(r):g}"
         row = cl["rows"].get(key) or {}
         f, n = row.get("filter", {}), row.get("none", {})
         ci = f.get("kept_ci95") or [None, None]
-        paper = PAPER_CALIBRATION.get(round(float(r), 2), {})
-        lines.append(
-            f"| {key} | {fmt(cl['deltas'].get(key))} | {fmt(cl['thresholds'].get(key))} | "
-            f"{fmt(f.get('kept_rate'))} [{fmt(ci[0])}, {fmt(ci[1])}] | "
-            f"{fmt(f.get('mean_min_distance'))} | {fmt(f.get('goal_rate'))} | "
-            f"{fmt(f.get('override_mean'))} | {fmt(f.get('intervention_rate'))} | "
-            f"{fmt(n.get('kept_rate'))}, {fmt(n.get('mean_min_distance'))} | "
-            f"{fmt(paper.get('min_distance'))}, {fmt(paper.get('safe_rate'))} |")
+        cells = [key, fmt(cl["deltas"].get(key)), fmt(cl["thresholds"].get(key)),
+                 f"{fmt(f.get('kept_rate'))} [{fmt(ci[0])}, {fmt(ci[1])}]"]
+        cells += [fmt(f.get("clear_rate"))] if pusht else []
+        cells += [fmt(f.get(k)) for k in ("mean_min_distance", "goal_rate", "override_mean",
+                                          "intervention_rate")]
+        unfiltered = ("kept_rate", "clear_rate", "mean_min_distance") if pusht else (
+            "kept_rate", "mean_min_distance")
+        cells.append(", ".join(fmt(n.get(k)) for k in unfiltered))
+        if not pusht:
+            paper = PAPER_CALIBRATION.get(round(float(r), 2), {})
+            cells.append(f"{fmt(paper.get('min_distance'))}, {fmt(paper.get('safe_rate'))}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _filter_rule(cl: dict[str, Any]) -> str:
+    """How the closed loop's filter decides: its threshold on V and its fallback."""
+    return (f"The value learned with δ_train = {fmt(cl.get('train_delta'))}; the filter keeps "
+            "the nominal while the imagined V exceeds (δ − δ_train) + "
+            f"{fmt(cl.get('margin'))}; " + _FALLBACK_TEXT.get(
+                cl.get("fallback", "actor"), "").format(horizon=cl.get("horizon")))
+
+
+def _closed_loop_section(cl: dict[str, Any] | None) -> list[str]:
+    """anysafe eq. 8 in closed loop, per calibrated radius, beside Table III."""
+    if not cl or "rows" not in cl:
+        return []
+    lines = ["", "### Constraint-conditioned filter in closed loop (anysafe eq. 8, Table III)",
+             "", *_closed_loop_table(cl)]
     lines += ["", f"{cl.get('episodes')} episodes per radius; each starts ground-truth-safe "
               "for the largest radius, with a goal behind the constraint for a goal-seeking "
               "nominal, and is given one of the constraint images (drawn from dataset frames). "
-              f"The value learned with δ_train = {fmt(cl.get('train_delta'))}; the filter "
-              "keeps the nominal while the imagined V exceeds (δ − δ_train) + "
-              f"{fmt(cl.get('margin'))}; "
-              + _FALLBACK_TEXT.get(cl.get("fallback", "actor"), "").format(
-                  horizon=cl.get("horizon"))]
+              + _filter_rule(cl)]
     return lines
 
 
