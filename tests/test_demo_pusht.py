@@ -124,6 +124,11 @@ def test_pusht_anysafe_target_and_section_by_hand():
     assert demo_targets(None, None, None, _zones(kept=(0.97, 0.94, 0.99)))[5]["met"] is False
     assert demo_targets(None, None, None, _zones(zones=4))[5]["met"] is False  # too few zones
     assert demo_targets(None, None, None, {})[5]["met"] is None
+    never = _zones(kept=(1.0, 1.0, 1.0))
+    never["closed-loop"]["vacuous"] = ["40", "80"]  # kept only by never letting the nominal act
+    row = demo_targets(None, None, None, never)[5]
+    assert row["met"] is False and row["value"].endswith("never keep the nominal at 40 / 80 px")
+    assert "**At 40 / 80 px the threshold on V" in "\n".join(_pusht_anysafe_section(never))
     text = "\n".join(_pusht_anysafe_section(_zones()))
     assert "ε [px]" in text and "paper" not in text.split("### Constraint")[0]
     assert "| c4 | (104, 200) | 1 / 0.5 (20) | 1 / 0.5 (20) | 1 / 0.5 (20) |" in text

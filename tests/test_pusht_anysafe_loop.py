@@ -159,6 +159,13 @@ def test_the_conditioned_filter_runs_in_closed_loop_on_pusht(world):
     assert all(p["options"]["constraint"] == p["centre"] for p in out["plans"])
     with pytest.raises(ValueError, match="no default nominal"):
         evaluate_constraint_filter(vr, placed, deltas, 1, 0, max_steps=4, gt_grid=None)
+    assert out["vacuous"] == []
+    # a δ whose threshold (δ − δ_train) + 0.1 reaches the value's bound 1: flagged and warned
+    loose = {40.0: vr.delta + 0.9, 60.0: deltas[60.0]}
+    with pytest.warns(UserWarning, match=r"at radius \[40.0\] the filter's threshold"):
+        flagged = evaluate_constraint_filter(vr, placed, loose, 1, 0, max_steps=2,
+                                             gt_grid=None, policy=nominal)
+    assert flagged["vacuous"] == ["40"] and flagged["thresholds"]["40"] >= 1.0
 
 
 def test_kept_by_constraint_by_hand():

@@ -272,6 +272,11 @@ def _pusht_anysafe_section(m: dict[str, Any]) -> list[str]:
               "trained on. Kept: the block's position stays ≥ the radius from the zone's "
               "centre (what the calibration's similarity measures); body clear: no point of "
               "the T's polygon comes within it. " + _filter_rule(cl)]
+    if cl.get("vacuous"):
+        lines += ["", f"**At {' / '.join(cl['vacuous'])} px the threshold on V is at or above "
+                  "the value's bound**: the filter refuses the nominal at every step, so its "
+                  "kept rate says nothing about the constraint (a calibrated δ this loose "
+                  "comes from a projector that cannot tell the zone's frames from others)."]
     return lines
 
 

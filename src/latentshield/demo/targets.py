@@ -42,7 +42,9 @@ With a pusht-anysafe section (``report["pusht_anysafe"]``) one more:
 - **PushT run-time constraints**: the ``closed-loop`` stage placed its constraints at ≥ 5
   zones chosen before training (``constraints``) and the conditioned filter's ``kept_rate`` is
   ≥ 0.95 at every calibrated radius (the block's position stays outside the disc; the body's
-  ``clear_rate`` is reported beside it, not judged).
+  ``clear_rate`` is reported beside it, not judged), at no radius ``vacuous`` (a threshold on
+  V at or above the value's bound keeps every episode out only by never letting the nominal
+  act).
 """
 
 from __future__ import annotations
@@ -210,13 +212,15 @@ def _pusht_zones(pa: Any) -> dict[str, Any]:
             for r in cl.get("radii") or []}
     clear = {k: _get(cl, "rows", k, "filter", "clear_rate") for k in kept}
     known = [v for v in kept.values() if v is not None]
+    vacuous = [f"{float(r):g}" for r in cl.get("vacuous") or []]
     met = None
     if kept and len(known) == len(kept):
-        met = zones >= PUSHT_ZONES and min(known) >= PUSHT_KEPT
+        met = zones >= PUSHT_ZONES and min(known) >= PUSHT_KEPT and not vacuous
     value = None if not known else (
         f"{zones} zones; kept " + " / ".join(_f(v) for v in kept.values()) + " at "
         + " / ".join(kept) + " px (body clear " + " / ".join(_f(v) for v in clear.values())
-        + ")")
+        + ")" + (f"; the filter can never keep the nominal at {' / '.join(vacuous)} px"
+                 if vacuous else ""))
     return _row("pusht-anysafe conditioned filter: episodes kept out of zones chosen before "
                 "training", value, f"≥ {PUSHT_KEPT:g} at every radius, ≥ {PUSHT_ZONES} zones",
                 met)

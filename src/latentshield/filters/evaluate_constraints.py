@@ -40,6 +40,7 @@ anysafe Table III reports mean minimum distances 0.377 / 0.477 / 0.569 m and saf
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -63,6 +64,7 @@ from latentshield.filters.placed_constraints import (
     spec_of,
 )
 from latentshield.filters.samplers import GridSampler
+from latentshield.margins.projector import SHIFTED_BOUND
 
 __all__ = ["ANYSAFE_TABLE_III", "FALLBACKS", "FALLBACK_GRID", "PlacedConstraints",
            "constraint_metrics", "constraints_at", "dataset_constraints", "episode_plans",
@@ -239,7 +241,9 @@ def evaluate_constraint_filter(
     `progress(1)` after every episode of every row (episodes × (radii + 1) in all).
 
     → {"rows": {"<r>": {"filter": metrics, "none": metrics}}, "radii", "deltas" {"<r>": δ},
-    "thresholds" {"<r>": τ}, "train_delta", "margin", "fallback", "episodes", "seed",
+    "thresholds" {"<r>": τ}, "vacuous" (the radii whose τ ≥ the value's bound
+    `margins.projector.SHIFTED_BOUND`, where the filter can never keep the nominal; also a
+    warning), "train_delta", "margin", "fallback", "episodes", "seed",
     "max_steps", "gt_grid", "spec" (the spec dict, without the per-episode constraint),
     "policy", "constraints" [{"name", "centre"}], "plans" [per episode: `episode_plans`' plan],
     "outcomes" {"none" | "<r>": [per episode: min_distance, goal_reached, termination, steps,
@@ -260,6 +264,12 @@ def evaluate_constraint_filter(
         raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
     radii = _check_deltas(deltas)
     thresholds = {r: value_threshold(d, value_run.delta, margin) for r, d in radii.items()}
+    vacuous = [r for r, t in thresholds.items() if t >= SHIFTED_BOUND]
+    if vacuous:
+        warnings.warn(f"at radius {vacuous} the filter's threshold on V ((δ − δ_train) + margin "
+                      f"= {[round(thresholds[r], 3) for r in vacuous]}) is not below "
+                      f"{SHIFTED_BOUND}, which the value never exceeds: the filter will refuse "
+                      "the nominal at every step (a loose calibrated δ?)", stacklevel=2)
     spec = spec_of(value_run)
     if max_steps is not None:
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
@@ -320,6 +330,7 @@ def evaluate_constraint_filter(
         "radii": list(radii),
         "deltas": {_key(r): d for r, d in radii.items()},
         "thresholds": {_key(r): t for r, t in thresholds.items()},
+        "vacuous": [_key(r) for r in vacuous],
         "train_delta": float(value_run.delta),
         "margin": float(margin),
         "fallback": fallback,

@@ -46,6 +46,11 @@ def similarity_target(p1: torch.Tensor, p2: torch.Tensor) -> torch.Tensor:
     return (1.0 - d2 / math.sqrt(2.0)).clamp(min=-1.0)
 
 
+#: the shifted similarity margin ℓ̃ − δ lies in [−SHIFTED_BOUND, SHIFTED_BOUND], so a value
+#: learned on it (targets (1 − γ)ℓ + γ min(ℓ, V′)) never exceeds SHIFTED_BOUND either
+SHIFTED_BOUND = 1.0
+
+
 def nominal_delta(radius: float, unit: float = 1.0) -> float:
     """The δ at which a perfect projector's failure set is the disc of `radius` around the
     constraint: cos = s(r) on the boundary, so δ = −s(r) = r²/√2 − 1 (clipped to ≤ 1), with r
@@ -125,4 +130,4 @@ class SimilarityMargin(Margin):
             if d.ndim not in (0, 1) or (d.ndim == 1 and d.shape[0] not in (1, sim.shape[0])):
                 raise ValueError(f"delta must be a scalar or ({sim.shape[0]},), got "
                                  f"{tuple(d.shape)}")
-        return (-sim - d).clamp(-1.0, 1.0)
+        return (-sim - d).clamp(-SHIFTED_BOUND, SHIFTED_BOUND)

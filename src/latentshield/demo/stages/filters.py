@@ -51,7 +51,8 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
                                             gt_grid=cfg.grid if truth else None,
                                             policy=policy, progress=progress)
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
-        return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "train_delta",
+        return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "vacuous",
+                                       "train_delta",
                                        "margin", "fallback", "horizon", "episodes",
                                        "reference", "constraints", "by_constraint")
                 if k in result and (k not in ("constraints", "by_constraint")
