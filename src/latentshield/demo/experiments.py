@@ -57,9 +57,11 @@ def _collect_and_gt(p: Pipeline, spec, env: str) -> dict[str, Any]:
     return base
 
 
-def _projector_chain(p: Pipeline, data: str) -> tuple[Path, Path]:
+def _projector_chain(p: Pipeline, data: str, unit: str = "m",
+                     paper: bool = True) -> tuple[Path, Path]:
     """anysafe's world model on the store of stage `data`, its failure projector and the
-    conformal calibration (stages ``wm``, ``proj``, ``calibrate``); → (wm run, projector run)."""
+    conformal calibration (stages ``wm``, ``proj``, ``calibrate``; its figure in `unit`, with
+    the paper's columns if `paper`); → (wm run, projector run)."""
     cfg = p.cfg
     store = p.folder(data) / "store"
     wm_cfg = wm_config(cfg, store)
@@ -73,7 +75,7 @@ def _projector_chain(p: Pipeline, data: str) -> tuple[Path, Path]:
     p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
                         "frames": cfg.calib_frames, "splits": cfg.calib_splits, "unit": "frame",
                         "confidence": cfg.calib_confidence, "seed": cfg.seed}, ["proj"],
-          calibrate_stage(cfg, wm_run, proj_run))
+          calibrate_stage(cfg, wm_run, proj_run, unit=unit, paper=paper))
     return wm_run, proj_run
 
 
@@ -232,7 +234,7 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
           policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
     p.run("merge", {"seed": cfg.seed}, ["collect", "demos"],
           merge_stage([p.folder(s) / "store" for s in ("collect", "demos")], cfg))
-    wm_run, proj_run = _projector_chain(p, "merge")
+    wm_run, proj_run = _projector_chain(p, "merge", unit="px", paper=False)
     zones = [list(z) for z in cfg.closed_loop_zones]
     cond_cfg = value_config(cfg, conditioned=True)
     p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True,

@@ -64,13 +64,9 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
         copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
                    "margin_gp": "margin-gp/run/margin_slices.png"}
         copies |= _stage_figures(p, ("filters",))
-    elif exp == "pusht-anysafe":  # its calibration in px, without the paper's columns
-        copies |= {"projector_margin": "proj/run/margin_slices.png"}
-        cal = p.metrics.get("calibrate") or {}
-        if cal.get("rows"):
-            figs["calibration"] = calibration_figure(
-                cal["rows"], out / f"{exp}_calibration.png", cal.get("alpha", cfg.calib_alpha),
-                unit="px", paper=False).name
+    elif exp == "pusht-anysafe":
+        copies |= {"projector_margin": "proj/run/margin_slices.png",
+                   "calibration": "calibrate/calibration.png"}
     elif exp == "anysafe":
         copies |= {"projector_margin": "proj/run/margin_slices.png",
                    "calibration": "calibrate/calibration.png",

@@ -134,8 +134,10 @@ def margin_stage(cfg: DemoConfig, kind: str, wm_run: Path, progress: Callable[[i
     return run
 
 
-def calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
-                    ) -> Callable[[Path], dict[str, Any]]:
+def calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path, *, unit: str = "m",
+                    paper: bool = True) -> Callable[[Path], dict[str, Any]]:
+    """Conformal calibration of the projector at every `cfg.calib_radii`; its figure gives the
+    radii in `unit` and, with `paper`, anysafe Table III's columns beside ours."""
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.data import EpisodeStore
         from latentshield.margins.calibrate import calibrate_projector
@@ -163,7 +165,8 @@ def calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path
                   "rows": rows, "projector_digest": run_digest(proj_run),
                   "world_model_digest": run_digest(wm_run)}
         (folder / "calibration.json").write_text(json.dumps(_jsonable(result), indent=2))
-        calibration_figure(rows, folder / "calibration.png", cfg.calib_alpha)
+        calibration_figure(rows, folder / "calibration.png", cfg.calib_alpha, unit=unit,
+                           paper=paper)
         return result
 
     return run
