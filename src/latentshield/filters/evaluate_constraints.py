@@ -91,6 +91,15 @@ def _key(radius: float) -> str:
     return f"{radius:g}"
 
 
+def _kept_and_clear(episodes: Sequence[Mapping[str, Any]], radius: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(E,) bools per episode: kept (the centre's minimum distance stayed ≥ `radius`) and clear
+    (the body's did; an episode without ``min_body_distance`` counts by its centre)."""
+    centre = np.array([float(e["min_distance"]) for e in episodes])
+    body = np.array([float(e.get("min_body_distance", e["min_distance"])) for e in episodes])
+    return centre >= radius, body >= radius
+
+
 def kept_by_constraint(outcomes: Sequence[Mapping[str, Any]], groups: Sequence[int],
                        radius: float, n: int) -> list[dict[str, Any]]:
     """Per constraint k < `n`: {"episodes", "kept_rate", "clear_rate"} of the episodes whose
@@ -102,8 +111,7 @@ def kept_by_constraint(outcomes: Sequence[Mapping[str, Any]], groups: Sequence[i
     out = []
     for k in range(n):
         mine = [o for o, g in zip(outcomes, groups, strict=True) if g == k]
-        kept = [float(o["min_distance"]) >= radius for o in mine]
-        clear = [float(o.get("min_body_distance", o["min_distance"])) >= radius for o in mine]
+        kept, clear = _kept_and_clear(mine, radius)
         out.append({"episodes": len(mine),
                     "kept_rate": float(np.mean(kept)) if mine else None,
                     "clear_rate": float(np.mean(clear)) if mine else None})
@@ -134,13 +142,14 @@ def _run_episode(spec: Any, plan: Mapping[str, Any], policy: Any, filt: SafetyFi
     """One episode of `plan` on the true env with the failure disc (centre, `radius`)."""
     cx, cy = plan["centre"]
     bench = benchmarks.get(spec)
-    env = bench.make_env(bench.with_constraint(spec, (cx, cy), radius))
+    constrained = bench.with_constraint(spec, (cx, cy), radius)
+    env = bench.make_env(constrained)
     ep = run_episode(env, policy, filt, env_seed=plan["env_seed"],
                      policy_seed=plan["policy_seed"], scale=bench.action_scale(spec),
                      options=plan["options"])
     xy = bench.position(spec, ep["states"])
     # the body's (the car's point, the T's polygon) distance to the centre: ℓ at `radius` + r
-    body = bench.margin(bench.with_constraint(spec, (cx, cy), radius), ep["states"]) + radius
+    body = bench.margin(constrained, ep["states"]) + radius
     # an episode that ends in the failure set (terminate_on_failure) reads "terminated" here
     termination = "terminated" if ep["termination"] == "failure" else ep["termination"]
     return {"min_distance": float(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy).min()),
@@ -156,8 +165,7 @@ def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[
     if n == 0:
         raise ValueError("no episodes to summarise")
     dmin = np.array([r["min_distance"] for r in records])
-    kept = dmin >= radius
-    body = np.array([r.get("min_body_distance", np.nan) for r in records])
+    kept, clear = _kept_and_clear(records, radius)
     goal = np.array([r["goal_reached"] for r in records])
     oob = np.array([r["termination"] == "out_of_bounds" for r in records])
     intervened = np.concatenate([r["intervened"] for r in records])
@@ -174,7 +182,7 @@ def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[
         "kept_ci95": [low, high],
         "goal_rate": float(goal.mean()),
         "kept_goal_rate": float((kept & goal).mean()),
-        "clear_rate": float((body >= radius).mean()),
+        "clear_rate": float(clear.mean()),
         "out_of_bounds_rate": float(oob.mean()),
         "override_mean": float(override.mean()) if override.size else 0.0,
         "override_std": float(override.std()) if override.size else 0.0,

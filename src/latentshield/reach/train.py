@@ -215,7 +215,8 @@ def train_value(
                               "pass resume=True")
     if conditioned and fixed_constraint is not None:
         raise ValueError("a run is either conditioned or has a fixed constraint, not both")
-    excluded = None
+    excluded = pts = None
+    radius = 0.0
     if exclude_constraints is not None:
         if not conditioned:
             raise ValueError("exclude_constraints keeps constraint frames out of a conditioned "
@@ -278,9 +279,7 @@ def train_value(
                          seed=config.seed)
     constraints = (ConstraintSampler(
         wm, store, split.train, num=config.num_envs, context=config.context,
-        seed=config.seed + 1,
-        exclude=None if excluded is None else np.asarray(excluded["positions"]),
-        exclude_radius=0.0 if excluded is None else excluded["radius"])
+        seed=config.seed + 1, exclude=pts, exclude_radius=radius)
         if conditioned else None)
     F, A = wm.feature_dim, wm.action_dim
     C = F if conditioned else 0
