@@ -46,6 +46,11 @@ steps_option = click.option("--steps", type=click.IntRange(min=1), default=None,
                             help="Override the preset's number of training steps.")
 overwrite_option = click.option("--overwrite", is_flag=True,
                                 help="Replace an existing store at --out.")
+batch_option = click.option(
+    "--batch", type=click.IntRange(min=1), default=1, show_default=True,
+    help="Episodes stepped together, the policy acting for all of them at once (a diffusion "
+         "policy: on PushT a chunk costs 5 ms an episode in a batch of 50, 73 ms alone); equal "
+         "to one at a time up to float rounding.")
 
 
 def option_set(*options: Callable[[F], F]) -> Callable[[F], F]:

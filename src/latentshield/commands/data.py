@@ -71,12 +71,13 @@ def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float
 @click.option("--size", type=click.IntRange(min=8), default=None,
               help="Image side in pixels (default: the spec's).")
 @common.constraint_option
+@common.batch_option
 @common.overwrite_option
 @click.option("--resume", is_flag=True,
               help="Extend an interrupted collection at --out (same env, policy and seed).")
 @common.maps_errors(TypeError, key_hint="--env/--policy")
 def collect(env_name: str, policy: str, episodes: int, max_steps: int | None, out: Path,
-            seed: int, workers: int, size: int | None, constraint: str | None,
+            seed: int, workers: int, size: int | None, constraint: str | None, batch: int,
             overwrite: bool, resume: bool) -> None:
     """Collect episodes of a benchmark into a chunked, compressed episode store."""
     import os
@@ -99,7 +100,7 @@ def collect(env_name: str, policy: str, episodes: int, max_steps: int | None, ou
         summary = collect_episodes(
             env_name, policy, episodes=episodes, out=out, max_steps=max_steps, seed=seed,
             workers=workers, env_overrides=overrides, progress=update, overwrite=overwrite,
-            resume=resume,
+            resume=resume, batch=batch,
         )
     common.echo_json(summary)
 

@@ -90,10 +90,11 @@ def train_policy(data: Path, out: Path, preset: str, steps: int | None, batch_si
 @click.option("--ood", is_flag=True,
               help="Start anywhere in the state space instead of the demonstrations' box.")
 @click.option("--device", default="cpu", show_default=True)
+@common.batch_option
 @click.option("--overwrite", is_flag=True, help="Replace an existing OUT/rollouts store.")
 @common.maps_errors(TypeError, key_hint="--env")
 def eval_policy(policy_path: str, env_name: str, episodes: int, out: Path, seed: int,
-                workers: int, max_steps: int | None, ood: bool, device: str,
+                workers: int, max_steps: int | None, ood: bool, device: str, batch: int,
                 overwrite: bool) -> None:
     """Roll a trained policy out unfiltered; report its safe and goal rates."""
     from latentshield.policies.diffusion import evaluate_policy, load_diffusion_policy, ood_start
@@ -106,7 +107,8 @@ def eval_policy(policy_path: str, env_name: str, episodes: int, out: Path, seed:
     with common.progress_bar(episodes, "eval-policy", "episode") as bar:
         metrics = evaluate_policy(policy, env_name, episodes=episodes, out=out / "rollouts",
                                   seed=seed, workers=workers, max_steps=max_steps,
-                                  env_overrides=overrides, overwrite=overwrite, progress=bar)
+                                  env_overrides=overrides, overwrite=overwrite, progress=bar,
+                                  batch=batch)
     metrics["policy"] = policy_path
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     common.echo_json({k: v for k, v in metrics.items() if k != "collect"} | {"out": str(out)})
@@ -125,11 +127,12 @@ def eval_policy(policy_path: str, env_name: str, episodes: int, out: Path, seed:
 @common.seed_option()
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True)
 @common.max_steps_option
+@common.batch_option
 @common.overwrite_option
 @common.maps_errors(TypeError, key_hint="--env")
 def rollout_checkpoints_cmd(run: Path, env_name: str, episodes: int, out: Path,
                             step_list: str | None, seed: int, workers: int,
-                            max_steps: int | None, overwrite: bool) -> None:
+                            max_steps: int | None, batch: int, overwrite: bool) -> None:
     """Roll out a run's intermediate checkpoints from out-of-distribution starts (§9.2)."""
     from latentshield.outputs import STORE
     from latentshield.policies.diffusion import rollout_checkpoints
@@ -147,7 +150,7 @@ def rollout_checkpoints_cmd(run: Path, env_name: str, episodes: int, out: Path,
     with common.progress_bar(n * episodes, "rollout-checkpoints", "episode") as bar:
         summary = rollout_checkpoints(run, env_name, episodes, out, steps=steps, seed=seed,
                                       workers=workers, max_steps=max_steps,
-                                      overwrite=overwrite, progress=bar)
+                                      overwrite=overwrite, progress=bar, batch=batch)
     common.echo_json(summary)
 
 

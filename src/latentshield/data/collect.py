@@ -2,10 +2,12 @@
 
 Episode i is run with seeds derived only from (seed, i) (`episode_seeds`), so a store's content
 does not depend on the number of workers and an interrupted collection resumed with
-``resume=True`` equals an uninterrupted one. ``workers − 1`` spawned helper processes and the
-calling process simulate; the calling process is the single writer and appends episodes in
-index order, committing every ``commit_steps`` steps or
-``commit_seconds`` seconds, whichever comes first (a killed collection loses at most that much).
+``resume=True`` equals an uninterrupted one. With ``batch > 1`` (episodes stepped together,
+`latentshield.data.lockstep`) that holds up to the float rounding of the policy's batched
+network, which depends on which episodes share a batch. ``workers − 1`` spawned helper
+processes and the calling process simulate; the calling process is the single writer and
+appends episodes in index order, committing every ``commit_steps`` steps or ``commit_seconds``
+seconds, whichever comes first (a killed collection loses at most that much).
 
 Each episode: ``obs, info = env.reset(seed=env_seed)`` gives row 0 (o_0, a_{−1} = 0,
 is_first); every ``env.step(a_t)`` gives the next row (o_{t+1}, a_t, r_t and the labels of
@@ -32,7 +34,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -41,10 +43,11 @@ import numpy as np
 
 from latentshield import benchmarks
 from latentshield.config import POSITIVE_INT, integer
+from latentshield.data.lockstep import batch_of, run_lockstep
 from latentshield.data.policies import Policy, make_policy
 from latentshield.data.store import EpisodeStore, StoreError
 
-__all__ = ["collect", "episode_seeds", "run_episode", "termination"]
+__all__ = ["collect", "episode_seeds", "run_episode", "run_episodes", "termination"]
 
 #: Renders an episode's frames: states (T, D) float64 and goals (T, 2) float64 or None →
 #: images (T, S, S, 3) uint8 (`Benchmark.render` with the spec bound).
@@ -75,6 +78,88 @@ def _jsonable(value: Any) -> Any:
     return np.asarray(value, dtype=np.float64).tolist()
 
 
+class _Recording:
+    """A `lockstep.Stepper` that records one episode as `run_episode` returns it."""
+
+    def __init__(self, env_seed: int, policy_seed: int, max_steps: int, action_shape) -> None:
+        self.env_seed, self.policy_seed = env_seed, policy_seed
+        self.max_steps, self.action_shape = max_steps, tuple(action_shape)
+        self.steps = 0
+
+    def start(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> None:
+        self.images, self.proprio = [obs["image"]], [obs["proprio"]]
+        self.actions: list[np.ndarray] = []
+        self.states, self.failure = [info["state"]], [info["failure"]]
+        self.margin, self.reward = [info["margin"]], [0.0]
+        self.goal, self.initial_state = info.get("goal"), info["state"]
+        self.terminated = self.truncated = False
+        self.info = info
+
+    def action(self, obs: Mapping[str, Any], info: Mapping[str, Any],
+               nominal: np.ndarray) -> np.ndarray:
+        return np.asarray(nominal, dtype=np.float32).reshape(self.action_shape)
+
+    def record(self, action: np.ndarray, obs: Mapping[str, Any], reward: float,
+               terminated: bool, truncated: bool, info: Mapping[str, Any]) -> bool:
+        self.steps += 1
+        self.images.append(obs["image"])
+        self.proprio.append(obs["proprio"])
+        self.actions.append(action)
+        self.states.append(info["state"])
+        self.failure.append(info["failure"])
+        self.margin.append(info["margin"])
+        self.reward.append(reward)
+        self.terminated, self.truncated, self.info = terminated, truncated, info
+        return terminated or truncated or self.steps >= self.max_steps
+
+    def result(self, render: Render | None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        n = self.steps + 1
+        state_arr = np.asarray(self.states, dtype=np.float64)
+        if render is not None:
+            goals = (None if self.goal is None
+                     else np.repeat(np.asarray(self.goal, np.float64)[None], n, 0))
+            image_arr = render(state_arr, goals)
+        else:
+            image_arr = np.stack(self.images)
+        action_arr = np.zeros((n, *self.action_shape), dtype=np.float32)
+        if self.steps:
+            action_arr[1:] = np.stack(self.actions)
+        is_terminal = np.zeros(n, dtype=bool)
+        is_terminal[-1] = bool(self.terminated)
+        episode = {
+            "image": image_arr,
+            "proprio": np.asarray(self.proprio, dtype=np.float32),
+            "action": action_arr,
+            "state": state_arr,
+            "failure": np.asarray(self.failure, dtype=bool),
+            "margin": np.asarray(self.margin, dtype=np.float32),
+            "reward": np.asarray(self.reward, dtype=np.float32),
+            "is_terminal": is_terminal,
+        }
+        meta = {
+            "env_seed": self.env_seed,
+            "policy_seed": self.policy_seed,
+            "steps": self.steps,
+            "termination": termination(self.terminated, self.truncated, self.info),
+            "initial_state": _jsonable(self.initial_state),
+            "goal": _jsonable(self.goal),
+        }
+        return episode, meta
+
+
+def run_episodes(envs: Sequence[Any], policy: Any, seeds: Sequence[tuple[int, int]], *,
+                 max_steps: int, render: Render | None = None
+                 ) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
+    """Run ``len(seeds)`` episodes together (`latentshield.data.lockstep`), episode i on
+    ``envs[i]`` with seeds ``seeds[i]`` = (env seed, policy seed), the policy stepping them as
+    one batch (``batch_of(policy, len(seeds))``); → each episode as `run_episode` returns it."""
+    batch = batch_of(policy, len(seeds))
+    records = [_Recording(int(e), int(p), max_steps, env.action_space.shape)
+               for (e, p), env in zip(seeds, envs, strict=True)]
+    run_lockstep(envs, batch, seeds, records)
+    return [r.result(render) for r in records]
+
+
 def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_steps: int,
                 render: Render | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Run one episode; → (episode arrays for `EpisodeStore.append`, metadata).
@@ -86,60 +171,8 @@ def run_episode(env, policy: Policy, *, env_seed: int, policy_seed: int, max_ste
     A policy with ``needs_info = True`` is called as ``policy.act(obs, info)`` with the env's
     ``info`` of the same step (see `latentshield.policies.base.PrivilegedPolicy`).
     """
-    act = policy.act if getattr(policy, "needs_info", False) else None
-    policy.reset(policy_seed)
-    obs, info = env.reset(seed=env_seed)
-    action_shape = env.action_space.shape
-    action_dtype = np.float32
-    images, proprio, actions, states = [obs["image"]], [obs["proprio"]], [], [info["state"]]
-    failure, margin, reward = [info["failure"]], [info["margin"]], [0.0]
-    goal = info.get("goal")
-    initial_state = info["state"]
-    terminated = truncated = False
-    steps = 0
-    while not (terminated or truncated) and steps < max_steps:
-        raw = policy(obs) if act is None else act(obs, info)
-        action = np.asarray(raw, dtype=action_dtype).reshape(action_shape)
-        obs, r, terminated, truncated, info = env.step(action)
-        steps += 1
-        images.append(obs["image"])
-        proprio.append(obs["proprio"])
-        actions.append(action)
-        states.append(info["state"])
-        failure.append(info["failure"])
-        margin.append(info["margin"])
-        reward.append(r)
-    n = steps + 1
-    state_arr = np.asarray(states, dtype=np.float64)
-    if render is not None:
-        goals = None if goal is None else np.repeat(np.asarray(goal, np.float64)[None], n, 0)
-        image_arr = render(state_arr, goals)
-    else:
-        image_arr = np.stack(images)
-    action_arr = np.zeros((n, *action_shape), dtype=action_dtype)
-    if steps:
-        action_arr[1:] = np.stack(actions)
-    is_terminal = np.zeros(n, dtype=bool)
-    is_terminal[-1] = bool(terminated)
-    episode = {
-        "image": image_arr,
-        "proprio": np.asarray(proprio, dtype=np.float32),
-        "action": action_arr,
-        "state": state_arr,
-        "failure": np.asarray(failure, dtype=bool),
-        "margin": np.asarray(margin, dtype=np.float32),
-        "reward": np.asarray(reward, dtype=np.float32),
-        "is_terminal": is_terminal,
-    }
-    meta = {
-        "env_seed": env_seed,
-        "policy_seed": policy_seed,
-        "steps": steps,
-        "termination": termination(bool(terminated), bool(truncated), info),
-        "initial_state": _jsonable(initial_state),
-        "goal": _jsonable(goal),
-    }
-    return episode, meta
+    return run_episodes([env], policy, [(env_seed, policy_seed)], max_steps=max_steps,
+                        render=render)[0]
 
 
 # ---------------------------------------------------------------------- env construction
@@ -169,23 +202,32 @@ def _make_env(env_name: str, overrides: Mapping[str, Any], fast: bool
 
 
 class _Runner:
-    """Runs episodes by index; one per process."""
+    """Runs episodes by index; one per process. With ``batch > 1`` a list of indices runs as
+    one lockstep batch (`run_episodes`), each slot on its own env."""
 
     def __init__(self, env_name: str, overrides: Mapping[str, Any], policy: Policy | str,
-                 fast: bool, seed: int, max_steps: int) -> None:
-        self.env, self.render = _make_env(env_name, overrides, fast)
+                 fast: bool, seed: int, max_steps: int, batch: int = 1) -> None:
+        self.envs = [_make_env(env_name, overrides, fast)]
+        self.render = self.envs[0][1]
+        self.env_name, self.overrides, self.fast = env_name, dict(overrides), fast
         if isinstance(policy, str):
-            policy = make_policy(policy, self.env.action_space)
+            policy = make_policy(policy, self.envs[0][0].action_space)
         self.policy = policy
-        self.seed, self.max_steps = seed, max_steps
+        self.seed, self.max_steps, self.batch = seed, max_steps, batch
         self.meta_common = {"env": env_name, "policy": _policy_name(policy), "seed": seed}
 
-    def __call__(self, index: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        env_seed, policy_seed = episode_seeds(self.seed, index)
-        episode, meta = run_episode(self.env, self.policy, env_seed=env_seed,
-                                    policy_seed=policy_seed, max_steps=self.max_steps,
-                                    render=self.render)
-        return episode, {**self.meta_common, "episode_index": index, **meta}
+    def __call__(self, indices: list[int]) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
+        return [out for k in range(0, len(indices), self.batch)
+                for out in self._run(indices[k:k + self.batch])]
+
+    def _run(self, indices: list[int]) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
+        while len(self.envs) < len(indices):
+            self.envs.append(_make_env(self.env_name, self.overrides, self.fast))
+        seeds = [episode_seeds(self.seed, i) for i in indices]
+        results = run_episodes([env for env, _ in self.envs[:len(indices)]], self.policy,
+                               seeds, max_steps=self.max_steps, render=self.render)
+        return [(episode, {**self.meta_common, "episode_index": i, **meta})
+                for i, (episode, meta) in zip(indices, results, strict=True)]
 
 
 _WORKER_RUNNER: _Runner | None = None
@@ -198,7 +240,7 @@ def _worker_init(*args: Any) -> None:
 
 def _worker_run(indices: list[int]):
     assert _WORKER_RUNNER is not None
-    return [_WORKER_RUNNER(i) for i in indices]
+    return _WORKER_RUNNER(indices)
 
 
 def _policy_name(policy: Policy | str) -> str:
@@ -207,26 +249,27 @@ def _policy_name(policy: Policy | str) -> str:
     return str(getattr(policy, "name", type(policy).__name__))
 
 
-def _ordered_results(runner_args: tuple, indices: range, workers: int,
+def _ordered_results(runner_args: tuple, indices: range, workers: int, batch: int = 1,
                      ) -> Iterator[tuple[dict[str, np.ndarray], dict[str, Any]]]:
     """Episodes for `indices`, in order, simulated by `workers` processes: this one and
     ``workers − 1`` helpers. This process (also the writer) simulates tasks itself while the
-    oldest helper task is unfinished, so no core idles and none is oversubscribed."""
+    oldest helper task is unfinished, so no core idles and none is oversubscribed. With
+    ``batch > 1`` a task is one lockstep batch of `batch` consecutive indices."""
     if len(indices) == 0:
         return
-    local = _Runner(*runner_args)
+    local = _Runner(*runner_args, batch)
     if workers == 1:
-        for i in indices:
-            yield local(i)
+        for k in range(0, len(indices), batch):
+            yield from local(list(indices[k:k + batch]))
         return
     helpers = workers - 1
     # Tasks of a few episodes amortise inter-process overhead.
-    size = max(1, min(_TASK_EPISODES, len(indices) // (4 * workers)))
+    size = batch if batch > 1 else max(1, min(_TASK_EPISODES, len(indices) // (4 * workers)))
     tasks = iter([list(indices[i:i + size]) for i in range(0, len(indices), size)])
     # spawn, not fork: forking under zarr's and torch's threads is unsafe. Unlike
     # multiprocessing.Pool, the executor fails (BrokenProcessPool) when a worker dies.
     with ProcessPoolExecutor(helpers, mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init, initargs=runner_args) as pool:
+                             initializer=_worker_init, initargs=(*runner_args, batch)) as pool:
         slots: collections.deque = collections.deque()  # futures and finished lists, in order
 
         def submit() -> None:
@@ -243,7 +286,7 @@ def _ordered_results(runner_args: tuple, indices: range, workers: int,
                     if not head.done():
                         task = next(tasks, None)
                         if task is not None:
-                            slots.append([local(i) for i in task])
+                            slots.append(local(task))
                             continue
                     results = head.result()
                     slots.popleft()
@@ -277,6 +320,7 @@ def collect(
     fast: bool | None = None,
     commit_steps: int = 2048,
     commit_seconds: float = 1.0,
+    batch: int = 1,
 ) -> dict[str, Any]:
     """Collect `episodes` episodes of benchmark `env_name` driven by `policy` into store `out`.
 
@@ -288,14 +332,18 @@ def collect(
     which also writes, and ``workers − 1`` spawned helpers. With `resume`,
     an existing store made by the same (env, spec, policy, seed) is extended up to `episodes`;
     `overwrite` replaces an existing store. `fast` (default: when possible) renders each
-    episode's frames in one batch, see the module docstring. `progress(n)` is called with the
-    number of episodes just committed.
+    episode's frames in one batch, see the module docstring. `batch` > 1 steps that many
+    consecutive episodes together, the policy acting for all of them at once (a policy with
+    ``batched(n)``, such as the diffusion policy; `latentshield.data.lockstep`): much faster
+    for a policy that runs a network, and equal to one-at-a-time collection up to float
+    rounding. `progress(n)` is called with the number of episodes just committed.
 
     Returns a JSON-able summary: out, env, policy, seed, workers, fast, episodes (in the store),
     new_episodes, steps (new rows), total_steps, seconds, steps_per_second, terminations.
     """
     for name, value, low in (("episodes", episodes, 1), ("workers", workers, 1),
-                             ("seed", seed, 0), ("commit_steps", commit_steps, 1)):
+                             ("seed", seed, 0), ("commit_steps", commit_steps, 1),
+                             ("batch", batch, 1)):
         integer(low, what=f"an integer ≥ {low}")(name, value)
     overrides = dict(env_overrides or {})
     if max_steps is not None:
@@ -310,6 +358,8 @@ def collect(
     elif not (callable(policy) and hasattr(policy, "reset")):
         raise TypeError(f"policy must be a policy name or a Policy (reset + __call__), got "
                         f"{policy!r}")
+    if batch > 1:
+        batch_of(policy, batch)  # a ValueError now for a policy that cannot
     defaults = dict(getattr(policy, "default_env_overrides", None) or {})
     if defaults:  # the policy's preferred spec fields, e.g. its start distribution
         overrides = {**defaults, **overrides}
@@ -370,7 +420,8 @@ def collect(
                 progress(n)
 
         try:
-            for episode, meta in _ordered_results(runner_args, range(first, episodes), workers):
+            for episode, meta in _ordered_results(runner_args, range(first, episodes), workers,
+                                                  batch):
                 buffer.append((episode, meta))
                 buffered_steps += len(episode["image"])
                 terminations[meta["termination"]] += 1

@@ -29,7 +29,13 @@ from torch import nn
 
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
 from latentshield.policies.diffusion.mish import Mish
-from latentshield.policies.diffusion.schedule import noise_scheduler, sample_loop, sampler
+from latentshield.policies.diffusion.schedule import (
+    Generators,
+    noise_scheduler,
+    sample_loop,
+    sampler,
+)
+from latentshield.policies.diffusion.schedule import noise as draw_noise
 
 __all__ = ["ConditionalUnet1D", "DiffusionPolicyModel", "MLPDenoiser", "ObservationEncoder",
            "sinusoidal_embedding"]
@@ -230,14 +236,16 @@ class DiffusionPolicyModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, images: torch.Tensor, proprio: torch.Tensor, *,
-               generator: torch.Generator | None = None, inference_steps: int | None = None,
+               generator: Generators = None, inference_steps: int | None = None,
                eta: float | None = None, clip_sample: bool | None = None,
                spacing: str | None = None) -> torch.Tensor:
         """DDIM (or, with η = 1 over all levels, DDPM) samples of action chunks → (B, H_a, A)
         float32.
 
         Noise is drawn on the CPU from `generator` (so a seed gives the same chunk on any
-        device): the initial x_{T'}, then one tensor per stochastic step. `inference_steps`,
+        device): the initial x_{T'}, then one tensor per stochastic step. A sequence of B
+        generators draws row b's noise from the b-th (`schedule.noise`), so a chunk sampled in
+        a batch uses the numbers it would use alone. `inference_steps`,
         `eta`, `clip_sample` (clip each step's x̂_0 to [−1, 1]) and `spacing` default to the
         config's. The returned chunk itself is not clipped.
         """
@@ -254,6 +262,6 @@ class DiffusionPolicyModel(nn.Module):
                                                       clip_sample=key[2], spacing=key[3])
         cond = self.encode(images, proprio)
         shape = (cond.shape[0], cfg.action_horizon, cfg.action_dim)
-        x = torch.randn(shape, generator=generator).to(cond.device)
+        x = draw_noise(shape, generator).to(cond.device)
         return sample_loop(scheduler, lambda x, t: self.denoiser(x, t, cond), x, eta=key[1],
                            generator=generator)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import collections
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +31,8 @@ from latentshield.policies.diffusion.config import DiffusionPolicyConfig
 from latentshield.policies.diffusion.model import DiffusionPolicyModel
 from latentshield.policies.diffusion.run import is_policy_path, read_run_config, resolve_weights
 
-__all__ = ["DiffusionPolicy", "load_diffusion_model", "load_diffusion_policy",
-           "policy_from_name"]
+__all__ = ["DiffusionPolicy", "DiffusionPolicyBatch", "load_diffusion_model",
+           "load_diffusion_policy", "policy_from_name"]
 
 
 class DiffusionPolicy:
@@ -76,64 +76,43 @@ class DiffusionPolicy:
     def reset(self, seed: int | None = None) -> None:
         """Start an episode: empty history and action queue, sampling noise seeded by `seed`
         (None: fresh entropy)."""
-        if seed is None:
-            seed = int(np.random.SeedSequence().generate_state(1, np.uint64)[0] >> 1)
-        self._generator = torch.Generator().manual_seed(int(seed))
-        self._images: collections.deque = collections.deque(maxlen=self.config.obs_horizon)
-        self._proprio: collections.deque = collections.deque(maxlen=self.config.obs_horizon)
-        self._queue: collections.deque = collections.deque()
+        self._slot = _Slot(self.config.obs_horizon, seed)
 
     def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
         """→ (A,) float32 action in [−1, 1]: the next action of the current chunk."""
-        self._observe(obs)
-        if not self._queue:
-            self._queue.extend(self._sample()[: self.n_action_steps])
-        return self._queue.popleft().copy()
+        self._slot.observe(*_checked_obs(obs, self.config))
+        if not self._slot.queue:
+            self._slot.queue.extend(self._sample([self._slot])[0][: self.n_action_steps])
+        return self._slot.queue.popleft().copy()
 
     def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
         """→ (H_a, A) float32 chunk in [−1, 1] sampled for the history ending at `obs`."""
-        self._observe(obs)
-        return self._sample()
+        self._slot.observe(*_checked_obs(obs, self.config))
+        return self._sample([self._slot])[0]
+
+    def batched(self, n: int) -> DiffusionPolicyBatch:
+        """`n` episodes of this policy stepped together, each chunk sampled in one batch
+        (`DiffusionPolicyBatch`); the model is shared."""
+        return DiffusionPolicyBatch(self, n)
 
     # ------------------------------------------------------------------ internals
-    def _observe(self, obs: Mapping[str, Any]) -> None:
-        cfg = self.config
-        if not isinstance(obs, Mapping) or "image" not in obs or "proprio" not in obs:
-            raise ValueError("DiffusionPolicy needs observations {'image', 'proprio'}")
-        if obs["image"] is None:
-            raise ValueError("DiffusionPolicy needs images (needs_observation = True), got "
-                             "obs['image'] = None")
-        image = np.asarray(obs["image"])
-        want = (cfg.image_size, cfg.image_size, 3)
-        if image.shape != want or image.dtype != np.uint8:
-            raise ValueError(f"DiffusionPolicy was trained on {cfg.image_size}² uint8 images, "
-                             f"got shape {image.shape} dtype {image.dtype} (collect with "
-                             f"--size {cfg.image_size})")
-        proprio = np.asarray(obs["proprio"], dtype=np.float32).reshape(-1)
-        if proprio.shape != (cfg.proprio_dim,) or not np.isfinite(proprio).all():
-            raise ValueError(f"obs['proprio'] must be {cfg.proprio_dim} finite numbers, got "
-                             f"{obs['proprio']!r}")
-        if not self._images:  # episode start: repeat the first observation
-            for _ in range(cfg.obs_horizon - 1):
-                self._images.append(image)
-                self._proprio.append(proprio)
-        self._images.append(image)
-        self._proprio.append(proprio)
-
-    def _sample(self) -> np.ndarray:
-        if not self._images:
+    def _sample(self, slots: list[_Slot]) -> np.ndarray:
+        """One chunk per slot, (k, H_a, A) float32 clipped to [−1, 1], sampled in one batch;
+        each slot's noise comes from its own generator."""
+        if any(not slot.images for slot in slots):
             raise RuntimeError("DiffusionPolicy: no observation yet")
         device = self.device
-        images = torch.from_numpy(np.stack(self._images)[None]).to(device)
-        proprio = torch.from_numpy(np.stack(self._proprio)[None]).to(device)
-        chunk = self.model.sample(images, proprio, generator=self._generator,
+        images = torch.from_numpy(np.stack([np.stack(s.images) for s in slots])).to(device)
+        proprio = torch.from_numpy(np.stack([np.stack(s.proprio) for s in slots])).to(device)
+        generator = slots[0].generator if len(slots) == 1 else [s.generator for s in slots]
+        chunk = self.model.sample(images, proprio, generator=generator,
                                   inference_steps=self.inference_steps, eta=self.eta)
-        return np.clip(chunk[0].float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
+        return np.clip(chunk.float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
 
     # ------------------------------------------------------------------ pickling (workers)
     def __getstate__(self) -> dict[str, Any]:
         state = {k: v for k, v in self.__dict__.items()
-                 if k not in ("model", "_generator", "_images", "_proprio", "_queue")}
+                 if k not in ("model", "_slot")}
         state["_weights"] = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
         state["config"] = self.config.to_dict()
         return state
@@ -146,6 +125,95 @@ class DiffusionPolicy:
         self.model.load_state_dict(weights)
         self.model.eval()
         self.reset(None)
+
+
+class _Slot:
+    """One episode's run-time state: its noise generator, the last ``obs_horizon`` images and
+    proprio, and the planned actions not yet executed."""
+
+    def __init__(self, horizon: int, seed: int | None) -> None:
+        if seed is None:
+            seed = int(np.random.SeedSequence().generate_state(1, np.uint64)[0] >> 1)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.images: collections.deque = collections.deque(maxlen=horizon)
+        self.proprio: collections.deque = collections.deque(maxlen=horizon)
+        self.queue: collections.deque = collections.deque()
+
+    def observe(self, image: np.ndarray, proprio: np.ndarray) -> None:
+        if not self.images:  # episode start: repeat the first observation
+            for _ in range(self.images.maxlen - 1):
+                self.images.append(image)
+                self.proprio.append(proprio)
+        self.images.append(image)
+        self.proprio.append(proprio)
+
+
+def _checked_obs(obs: Mapping[str, Any], cfg: DiffusionPolicyConfig
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(image uint8 (S, S, 3), proprio float32 (P,)) of one observation, or a ValueError
+    saying what is wrong with it."""
+    if not isinstance(obs, Mapping) or "image" not in obs or "proprio" not in obs:
+        raise ValueError("DiffusionPolicy needs observations {'image', 'proprio'}")
+    if obs["image"] is None:
+        raise ValueError("DiffusionPolicy needs images (needs_observation = True), got "
+                         "obs['image'] = None")
+    image = np.asarray(obs["image"])
+    want = (cfg.image_size, cfg.image_size, 3)
+    if image.shape != want or image.dtype != np.uint8:
+        raise ValueError(f"DiffusionPolicy was trained on {cfg.image_size}² uint8 images, "
+                         f"got shape {image.shape} dtype {image.dtype} (collect with "
+                         f"--size {cfg.image_size})")
+    proprio = np.asarray(obs["proprio"], dtype=np.float32).reshape(-1)
+    if proprio.shape != (cfg.proprio_dim,) or not np.isfinite(proprio).all():
+        raise ValueError(f"obs['proprio'] must be {cfg.proprio_dim} finite numbers, got "
+                         f"{obs['proprio']!r}")
+    return image, proprio
+
+
+class DiffusionPolicyBatch:
+    """`n` episodes of one `DiffusionPolicy` stepped together (`latentshield.data.lockstep`).
+
+    ``reset(seeds)`` starts slot i's episode with ``seeds[i]`` (as ``policy.reset``);
+    ``act(obs, slots)`` takes the observations of the running `slots` (slot indices, in the
+    same order) and returns their actions (k, A); it is a `latentshield.data.lockstep.
+    BatchPolicy`. The slots whose chunk is used up sample their
+    next chunks in one batch of the model, each from its own generator, so an episode's actions
+    are those it would take alone up to float rounding (a batch's network evaluations round
+    differently from a single one's, by about 1e-6).
+    """
+
+    needs_observation = True
+    needs_info = False
+
+    def __init__(self, policy: DiffusionPolicy, n: int) -> None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"a batch needs a positive number of slots, got {n!r}")
+        self.policy = policy
+        self.n = n
+        self.name = policy.name
+        self.default_env_overrides = dict(policy.default_env_overrides)
+        self._slots = [_Slot(policy.config.obs_horizon, None) for _ in range(n)]
+
+    def reset(self, seeds: Sequence[int | None]) -> None:
+        if len(seeds) != self.n:
+            raise ValueError(f"reset needs {self.n} seeds, one per slot, got {len(seeds)}")
+        self._slots = [_Slot(self.policy.config.obs_horizon, s) for s in seeds]
+
+    def act(self, obs: Sequence[Mapping[str, Any]], slots: Sequence[int],
+            infos: Sequence[Mapping[str, Any]] | None = None) -> np.ndarray:
+        if len(obs) != len(slots) or len(set(slots)) != len(slots) \
+                or any(not 0 <= i < self.n for i in slots):
+            raise ValueError(f"give one observation per distinct slot in [0, {self.n}), got "
+                             f"{len(obs)} observations for slots {list(slots)}")
+        chosen = [self._slots[i] for i in slots]
+        for slot, o in zip(chosen, obs, strict=True):
+            slot.observe(*_checked_obs(o, self.policy.config))
+        empty = [slot for slot in chosen if not slot.queue]
+        if empty:
+            chunks = self.policy._sample(empty)
+            for slot, chunk in zip(empty, chunks, strict=True):
+                slot.queue.extend(chunk[: self.policy.n_action_steps])
+        return np.stack([slot.queue.popleft().copy() for slot in chosen])
 
 
 def load_diffusion_model(path: str | Path, device: str | torch.device = "cpu"

@@ -72,18 +72,18 @@ def evaluate_policy(policy: DiffusionPolicy | str | Path, env_name: str, *, epis
                     out: str | Path, seed: int = EVAL_SEED, workers: int = 1,
                     max_steps: int | None = None, env_overrides: Mapping[str, Any] | None = None,
                     overwrite: bool = False, progress: Callable[[int], None] | None = None,
-                    ) -> dict[str, Any]:
+                    batch: int = 1) -> dict[str, Any]:
     """Roll `policy` (a policy, or a run / checkpoint path) out unfiltered for `episodes`
     episodes into the store `out`; → `rollout_metrics` plus ``collect`` (collect's summary).
 
     Starts come from the policy's ``default_env_overrides`` (its demonstrations' start box)
-    unless `env_overrides` says otherwise.
+    unless `env_overrides` says otherwise. `batch` episodes run together (`collect`'s).
     """
     if not isinstance(policy, DiffusionPolicy):
         policy = load_diffusion_policy(policy)
     summary = collect(env_name, policy, episodes=episodes, out=out, seed=seed, workers=workers,
                       max_steps=max_steps, env_overrides=env_overrides, overwrite=overwrite,
-                      progress=progress)
+                      progress=progress, batch=batch)
     return {**rollout_metrics(out), "collect": summary}
 
 
@@ -110,6 +110,7 @@ def rollout_checkpoints(
     env_overrides: Mapping[str, Any] | None = None,
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
+    batch: int = 1,
 ) -> dict[str, Any]:
     """Roll out every checkpoint of diffusion-policy run `run` (or those whose step is in
     `steps`) for `episodes_per_checkpoint` episodes from `start` (default `ood_start`) into one
@@ -118,7 +119,8 @@ def rollout_checkpoints(
     Checkpoint k (0-based, oldest first) is collected with seed ``seed · 1000 + k`` so that
     checkpoints see different starts; `env_overrides` (e.g. ``image_size``) apply on top of
     `start`. Episodes keep collect's metadata, plus ``checkpoint_step``; ``episode_index``
-    numbers them across the whole store. `progress(n)` counts episodes. → a summary: out, run,
+    numbers them across the whole store. `batch` episodes run together (`collect`'s).
+    `progress(n)` counts episodes. → a summary: out, run,
     checkpoints (steps), episodes, steps (rows), terminations, metrics (`rollout_metrics`).
     """
     run, out = Path(run), Path(out)
@@ -152,7 +154,7 @@ def rollout_checkpoints(
             part = parts / ckpt.name
             summary = collect(env_name, policy, episodes=episodes_per_checkpoint, out=part,
                               seed=int(seed) * 1000 + k, workers=workers, max_steps=max_steps,
-                              env_overrides=overrides, progress=progress)
+                              env_overrides=overrides, progress=progress, batch=batch)
             for key, count in summary["terminations"].items():
                 terminations[key] = terminations.get(key, 0) + count
             with EpisodeStore.open(part) as src:

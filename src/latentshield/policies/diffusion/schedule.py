@@ -33,7 +33,8 @@ diffusers is imported when a schedule is first built (it loads torch's compiler 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import torch
 
@@ -42,7 +43,26 @@ from latentshield.policies.diffusion.config import DiffusionPolicyConfig
 if TYPE_CHECKING:
     from diffusers import DDIMScheduler, DDPMScheduler
 
-__all__ = ["noise_scheduler", "sample_loop", "sampler", "scheduler_kwargs"]
+__all__ = ["Generators", "noise", "noise_scheduler", "sample_loop", "sampler",
+           "scheduler_kwargs"]
+
+#: Where sampling noise comes from: one CPU generator for the whole batch, one per batch row
+#: (row b's noise then depends on its own generator only, so a chunk sampled in a batch uses
+#: the numbers it would use sampled alone), or None (torch's global generator).
+Generators: TypeAlias = "torch.Generator | Sequence[torch.Generator] | None"
+
+
+def noise(shape: tuple[int, ...], generator: Generators, dtype: torch.dtype = torch.float32
+          ) -> torch.Tensor:
+    """Standard normal noise of `shape` (B, …) on the CPU from `generator` (`Generators`): a
+    sequence draws row b from its b-th generator (its length must be B)."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(shape, generator=generator, dtype=dtype)
+    gens = list(generator)
+    if len(gens) != shape[0]:
+        raise ValueError(f"give one generator per batch row: {shape[0]} rows, {len(gens)} "
+                         "generators")
+    return torch.stack([torch.randn(shape[1:], generator=g, dtype=dtype) for g in gens])
 
 _SCHEDULES = {"squaredcos": "squaredcos_cap_v2", "linear": "linear"}
 
@@ -89,13 +109,13 @@ def sampler(config: DiffusionPolicyConfig, *, inference_steps: int, eta: float,
 
 
 def sample_loop(scheduler: DDPMScheduler | DDIMScheduler, denoise, x: torch.Tensor, *,
-                eta: float, generator: torch.Generator | None) -> torch.Tensor:
+                eta: float, generator: Generators) -> torch.Tensor:
     """Run the reverse process from x = x_{T'} (B, …): ``denoise(x, t (B,) long) → ε̂``.
 
-    The noise z of each stochastic step is drawn on the CPU from `generator` after the
-    network's evaluation, one tensor of x's shape per step that has σ > 0 (none for the last
-    step to the clean level, none at all for η = 0), so a seed gives the same samples on any
-    device.
+    The noise z of each stochastic step is drawn on the CPU from `generator` (`Generators`)
+    after the network's evaluation, one tensor of x's shape per step that has σ > 0 (none for
+    the last step to the clean level, none at all for η = 0), so a seed gives the same samples
+    on any device.
     """
     from diffusers import DDPMScheduler
 
@@ -105,11 +125,14 @@ def sample_loop(scheduler: DDPMScheduler | DDIMScheduler, denoise, x: torch.Tens
     for i, t in enumerate(levels):
         eps = denoise(x, torch.full((b,), t, device=device, dtype=torch.long))
         if isinstance(scheduler, DDPMScheduler):  # draws z from `generator` when t > 0
-            x = scheduler.step(eps, t, x, generator=generator, return_dict=False)[0]
+            # (diffusers draws a list of generators' noise row by row, as `noise` does)
+            gen = generator if generator is None or isinstance(generator, torch.Generator) \
+                else list(generator)
+            x = scheduler.step(eps, t, x, generator=gen, return_dict=False)[0]
             continue
         z = None
         if eta > 0:  # σ = 0 on the last step: pass zeros rather than draw
-            z = (torch.randn(x.shape, generator=generator, dtype=x.dtype).to(device)
+            z = (noise(tuple(x.shape), generator, x.dtype).to(device)
                  if i + 1 < len(levels) else torch.zeros_like(x))
         x = scheduler.step(eps, t, x, eta=eta, use_clipped_model_output=clip,
                            variance_noise=z, return_dict=False)[0]
