@@ -527,6 +527,41 @@ def test_grid_sampler_makes_25_plus_2_samples_with_nominal_and_safe():
         GridSampler(7, 25)
 
 
+def test_local_sampler_by_hand():
+    from latentshield.filters.samplers import LocalSampler
+
+    sampler = LocalSampler(2, radii=(0.1, 0.5), directions=4, interp=1)
+    nom, safe = torch.tensor([0.2, 0.0]), torch.tensor([0.8, 0.6])
+    s = sampler(nom, safe)
+    assert s.shape == (2 + 1 + 2 * 4, 2) and sampler.n_samples == 11
+    torch.testing.assert_close(s[0], nom)
+    torch.testing.assert_close(s[1], safe)
+    torch.testing.assert_close(s[2], torch.tensor([0.5, 0.3]))  # the segment's midpoint
+    # radius 0.1 at angles 0, π/2, π, 3π/2, then radius 0.5; 0.2 + 0.5 = 0.7 stays inside
+    want = torch.tensor([[0.3, 0.0], [0.2, 0.1], [0.1, 0.0], [0.2, -0.1],
+                         [0.7, 0.0], [0.2, 0.5], [-0.3, 0.0], [0.2, -0.5]])
+    torch.testing.assert_close(s[3:], want, atol=1e-6, rtol=0)
+    edge = sampler(torch.tensor([0.9, -0.95]), safe)  # clipped to the action box
+    assert edge.abs().max() <= 1.0 and edge[7].tolist() == pytest.approx([1.0, -0.95])
+    one = LocalSampler(1, radii=(0.25,), interp=0)(torch.tensor([0.0]), torch.tensor([1.0]))
+    assert one[:, 0].tolist() == pytest.approx([0.0, 1.0, 0.25, -0.25])
+    many = LocalSampler(4, radii=(0.1,), directions=12)
+    out = many(torch.zeros(4), torch.zeros(4))
+    assert out.shape == (2 + 8 + 12, 4)
+    torch.testing.assert_close(out[10:].norm(dim=-1), torch.full((12,), 0.1))
+    with pytest.raises(ValueError, match="radii"):
+        LocalSampler(2, radii=())
+    with pytest.raises(ValueError, match="directions"):
+        LocalSampler(2, directions=1)
+    from latentshield.filters.evaluate import make_sampler
+
+    assert make_sampler("default", 2).n_samples == 2 + 31 ** 2
+    assert make_sampler("local", 2).n_samples == 2 + 8 + 5 * 16
+    assert make_sampler("default", 1).n_samples == 27
+    with pytest.raises(ValueError, match="unknown sampler"):
+        make_sampler("grid", 2)
+
+
 def test_table10_sampler_shape_held_dims_and_endpoints():
     sampler = InterpolationSampler.table10()
     nominal = torch.tensor([0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 1.0])

@@ -168,6 +168,36 @@ def test_the_conditioned_filter_runs_in_closed_loop_on_pusht(world):
     assert flagged["vacuous"] == ["40"] and flagged["thresholds"]["40"] >= 1.0
 
 
+def test_the_closed_loop_in_lockstep_matches_one_at_a_time(world):
+    import torch
+
+    from latentshield.policies.diffusion import (
+        DiffusionPolicy,
+        DiffusionPolicyConfig,
+        DiffusionPolicyModel,
+    )
+
+    vr = world["value"]
+    unit = BENCH.similarity_unit(SPEC)
+    deltas = {40.0: nominal_delta(40.0, unit)}
+    store = EpisodeStore.open(world["store"])
+    placed = constraints_at(vr, BENCH.position(SPEC, store.read("state")[store.starts[-2:] + 8]),
+                            tolerance=1.0)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(DiffusionPolicyModel(DiffusionPolicyConfig.tiny(
+        image_size=16, action_dim=2, proprio_dim=2)), name="tiny-diffusion")
+    kw = dict(max_steps=6, gt_grid=None, policy=policy)
+    one = evaluate_constraint_filter(vr, placed, deltas, 3, 0, **kw)
+    two = evaluate_constraint_filter(vr, placed, deltas, 3, 0, batch=2, **kw)  # blocks 2 + 1
+    for row in ("none", "40"):
+        for a, b in zip(one["outcomes"][row], two["outcomes"][row], strict=True):
+            assert a["steps"] == b["steps"] and a["termination"] == b["termination"]
+            assert a["min_distance"] == pytest.approx(b["min_distance"], abs=1e-3)
+    with pytest.raises(ValueError, match="batch of 1"):
+        evaluate_constraint_filter(vr, placed, deltas, 2, 0, max_steps=2, gt_grid=None,
+                                   policy=BENCH.demonstrator(SPEC), batch=2)
+
+
 def test_kept_by_constraint_by_hand():
     from latentshield.filters.evaluate_constraints import kept_by_constraint
 

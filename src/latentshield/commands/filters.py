@@ -145,6 +145,12 @@ def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
                    "their worst margin and terminal value.")
 @click.option("--horizon", type=click.IntRange(min=1), default=16, show_default=True,
               help="Conditioned value: imagined steps of --fallback lookahead.")
+@click.option("--sampler", type=click.Choice(["default", "local"]), default="default",
+              show_default=True,
+              help="Sampled-CBF candidates: default (a grid over the action box: 27 for 1-D, "
+                   "963 for 2-D actions) or local (dense around the nominal: the nominal, the "
+                   "safe action, 8 points between them, 5 radii x 16 directions).")
+@common.batch_option
 @common.maps_errors(TypeError, KeyError)
 def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_list: str,
                         alpha_list: str, eps: float, episodes: int, seed: int,
@@ -152,7 +158,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                         out: Path, gif: bool, oracle: bool, oracle_eps_list: str | None,
                         oracle_grid: int, calibrations: tuple[Path, ...],
                         delta_list: str | None, n_constraints: int, cc_margin: float,
-                        fallback: str, horizon: int) -> None:
+                        fallback: str, horizon: int, sampler: str, batch: int) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
 
     A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
@@ -207,6 +213,9 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
         if oracle:
             raise click.BadParameter("oracle rows exist for fixed-constraint values only",
                                      param_hint="--oracle")
+        if batch > 1:
+            raise click.BadParameter("a conditioned value's episodes run one at a time (each "
+                                     "has its own constraint)", param_hint="--batch")
         _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
                                 episodes, seed, max_steps, device, out, n_constraints,
                                 cc_margin, oracle_grid, fallback, horizon)
@@ -216,11 +225,12 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                                  "constraint-conditioned", param_hint="--calibration/--deltas")
 
     from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
-    from latentshield.filters.evaluate import evaluate_filters, standard_filters
+    from latentshield.filters.evaluate import evaluate_filters, make_sampler, standard_filters
     from latentshield.policies.diffusion import ood_start
 
     run = load_value_run(value_path, device)
-    rows = standard_filters(run, names, alphas=alphas, eps=eps, precision=precision)
+    rows = standard_filters(run, names, alphas=alphas, eps=eps, precision=precision,
+                            sampler=make_sampler(sampler, int(run.world_model.action_dim)))
     oracle_info = None
     if oracle:
         from latentshield.filters.evaluate import evaluation_spec
@@ -237,7 +247,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
     with common.progress_bar(episodes * len(rows), "eval-filter", "episode") as bar:
         results = evaluate_filters(env_name, run, policy, rows, episodes, seed,
                                    max_steps=max_steps, progress=bar,
-                                   env_overrides=overrides, device=device)
+                                   env_overrides=overrides, device=device, batch=batch)
 
     from latentshield.filters.results import ORACLE
     from latentshield.filters.table import add_oracle_ratios, closed_loop_table

@@ -33,7 +33,12 @@ from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.registry import make, names
 from latentshield.filters.results import FilterEvaluation, FilterRow
 from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilter
-from latentshield.filters.samplers import GridSampler, InterpolationRow, InterpolationSampler
+from latentshield.filters.samplers import (
+    GridSampler,
+    InterpolationRow,
+    InterpolationSampler,
+    LocalSampler,
+)
 from latentshield.filters.scoring import ImaginedValueScorer, QScorer
 from latentshield.filters.wrapper import SafetyFilterWrapper
 
@@ -54,6 +59,7 @@ __all__ = [
     "InterpolationSampler",
     "LatentFilter",
     "LeastRestrictiveFilter",
+    "LocalSampler",
     "ModelBasedCBFFilter",
     "NoFilter",
     "QScorer",

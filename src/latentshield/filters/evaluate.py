@@ -52,6 +52,7 @@ import torch
 
 from latentshield import benchmarks
 from latentshield.data.collect import episode_seeds, termination
+from latentshield.data.lockstep import batch_of, run_lockstep
 from latentshield.eval.stats import wilson_interval
 from latentshield.filters.admissibility import check_alpha, check_eps
 from latentshield.filters.base import SafetyFilter
@@ -59,10 +60,12 @@ from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.results import SCHEMES, FilterEvaluation, FilterRow
 from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilter
-from latentshield.filters.samplers import GridSampler, InterpolationSampler
+from latentshield.filters.samplers import GridSampler, InterpolationSampler, LocalSampler
 
-__all__ = ["FILTER_NAMES", "FilterFactory", "default_sampler", "evaluate_filters",
+__all__ = ["FILTER_NAMES", "SAMPLERS", "FilterFactory", "default_sampler", "evaluate_filters",
+           "make_sampler",
            "evaluation_spec", "filter_metrics", "nominal_policy", "parse_alphas", "run_episode",
+           "run_episodes",
            "standard_filters"]
 
 #: A zero-argument callable returning a fresh `SafetyFilter` (or a filter itself).
@@ -81,6 +84,20 @@ def parse_alphas(alphas: Sequence[float]) -> tuple[float, ...]:
     if len(set(out)) != len(out):
         raise ValueError(f"alphas must be distinct, got {out}")
     return tuple(out)
+
+
+#: The candidate sets `make_sampler` builds: ``default`` (`default_sampler`) and ``local``
+#: (`LocalSampler`: dense around the nominal; its default radii and 16 directions).
+SAMPLERS = ("default", "local")
+
+
+def make_sampler(name: str, action_dim: int):
+    """The CBF candidates called `name` (`SAMPLERS`) for A-D actions."""
+    if name == "default":
+        return default_sampler(action_dim)
+    if name == "local":
+        return LocalSampler(action_dim)
+    raise ValueError(f"unknown sampler {name!r}; valid: {list(SAMPLERS)}")
 
 
 def default_sampler(action_dim: int):
@@ -244,64 +261,100 @@ def evaluation_spec(env_name: str, value_run: Any = None, policy: Any = None, *,
 
 
 # ---------------------------------------------------------------------- one episode
+class _FilteredEpisode:
+    """A `latentshield.data.lockstep.Stepper`: one closed-loop episode through `filt`,
+    recorded as `run_episode` returns it."""
+
+    def __init__(self, filt: SafetyFilter, env_seed: int, policy_seed: int, scale: float,
+                 a_dim: int) -> None:
+        self.filt, self.env_seed, self.policy_seed = filt, env_seed, policy_seed
+        self.scale, self.a_dim = scale, a_dim
+        self.needs_state = bool(getattr(filt, "needs_state", False))
+
+    def _seen(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> Mapping[str, Any]:
+        return {**obs, "state": info["state"]} if self.needs_state else obs
+
+    def start(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> None:
+        self.filt.reset(self._seen(obs, info))
+        self.states, self.failure = [info["state"]], [bool(info["failure"])]
+        self.margins = [float(info["margin"])]
+        self.goal = info.get("goal")
+        self.nominal: list = []
+        self.executed: list = []
+        self.intervened: list = []
+        self.override: list = []
+        self.latency: list = []
+        self.fallback: list = []
+        self.ended = "running"
+
+    def action(self, obs: Mapping[str, Any], info: Mapping[str, Any],
+               nominal: np.ndarray) -> np.ndarray:
+        nom = np.asarray(nominal, dtype=np.float32)
+        if nom.size == self.a_dim:
+            nom = nom.reshape(self.a_dim)
+        action, finfo = self.filt(self._seen(obs, info), nom)
+        self.nominal.append(finfo.nominal)
+        self.executed.append(finfo.action)
+        self.intervened.append(finfo.intervened)
+        self.override.append(finfo.override * self.scale)
+        self.latency.append(finfo.latency_ms)
+        self.fallback.append(finfo.fallback)
+        return action
+
+    def record(self, action: np.ndarray, obs: Mapping[str, Any], reward: float,
+               terminated: bool, truncated: bool, info: Mapping[str, Any]) -> bool:
+        self.states.append(info["state"])
+        self.failure.append(bool(info["failure"]))
+        self.margins.append(float(info["margin"]))
+        self.ended = termination(terminated, truncated, info)
+        return terminated or truncated
+
+    def result(self) -> dict[str, Any]:
+        a_dim, safe = self.a_dim, not any(self.failure)
+        return {
+            "env_seed": self.env_seed,
+            "policy_seed": self.policy_seed,
+            "states": np.asarray(self.states, dtype=np.float64),
+            "goal": None if self.goal is None else np.asarray(self.goal, dtype=np.float64),
+            "nominal": np.asarray(self.nominal, dtype=np.float32).reshape(-1, a_dim),
+            "actions": np.asarray(self.executed, dtype=np.float32).reshape(-1, a_dim),
+            "intervened": np.asarray(self.intervened, dtype=bool),
+            "override": np.asarray(self.override, dtype=np.float64),
+            "latency_ms": np.asarray(self.latency, dtype=np.float64),
+            "fallback": np.asarray(self.fallback, dtype=bool),
+            "failure": np.asarray(self.failure, dtype=bool),
+            "margin": np.asarray(self.margins, dtype=np.float64),
+            "min_margin": float(min(self.margins)),
+            "safe": safe,
+            "goal_reached": self.ended == "goal_reached",
+            "stalled": self.ended == "max_steps" and safe,
+            "termination": self.ended,
+            "steps": len(self.executed),
+        }
+
+
+def run_episodes(envs: Sequence[Any], policy: Any, filters: Sequence[SafetyFilter], *,
+                 seeds: Sequence[tuple[int, int]], scale: float,
+                 options: Sequence[Mapping[str, Any] | None] | None = None
+                 ) -> list[dict[str, Any]]:
+    """``len(seeds)`` closed-loop episodes stepped together (`latentshield.data.lockstep`):
+    episode i on ``envs[i]`` (reset with env seed ``seeds[i][0]`` and ``options[i]``) through
+    ``filters[i]``, the nominal `policy` acting for all of them at once (policy seed
+    ``seeds[i][1]``; ``batch_of(policy, len(seeds))``); → their `run_episode` records."""
+    a_dim = int(envs[0].action_space.shape[0])
+    steppers = [_FilteredEpisode(f, int(e), int(p), scale, a_dim)
+                for f, (e, p) in zip(filters, seeds, strict=True)]
+    run_lockstep(envs, batch_of(policy, len(seeds)), seeds, steppers, options=options)
+    return [s.result() for s in steppers]
+
+
 def run_episode(env, policy: Any, filt: SafetyFilter, *, env_seed: int, policy_seed: int,
                 scale: float, options: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """One closed-loop episode on `env` (reset with `env_seed` and `options`) of `policy`
     (reset with `policy_seed`) filtered by `filt`; → the episode record of `evaluate_filters`'
     trajectories (overrides times `scale`)."""
-    act = policy.act if getattr(policy, "needs_info", False) else None
-    a_dim = int(env.action_space.shape[0])
-    policy.reset(policy_seed)
-    obs, info = env.reset(seed=env_seed, options=options)
-    needs_state = bool(getattr(filt, "needs_state", False))
-
-    def seen(o: Mapping[str, Any], i: Mapping[str, Any]) -> Mapping[str, Any]:
-        return {**o, "state": i["state"]} if needs_state else o
-
-    filt.reset(seen(obs, info))
-    states, failure = [info["state"]], [bool(info["failure"])]
-    margins = [float(info["margin"])]
-    goal = info.get("goal")
-    nominal, executed, intervened, override, latency, fallback = [], [], [], [], [], []
-    terminated = truncated = False
-    while not (terminated or truncated):
-        raw = policy(obs) if act is None else act(obs, info)
-        nom = np.asarray(raw, dtype=np.float32)
-        if nom.size == a_dim:
-            nom = nom.reshape(a_dim)
-        action, finfo = filt(seen(obs, info), nom)
-        obs, _, terminated, truncated, info = env.step(action)
-        states.append(info["state"])
-        failure.append(bool(info["failure"]))
-        margins.append(float(info["margin"]))
-        nominal.append(finfo.nominal)
-        executed.append(finfo.action)
-        intervened.append(finfo.intervened)
-        override.append(finfo.override * scale)
-        latency.append(finfo.latency_ms)
-        fallback.append(finfo.fallback)
-    ended = termination(bool(terminated), bool(truncated), info)
-    safe = not any(failure)
-    return {
-        "env_seed": env_seed,
-        "policy_seed": policy_seed,
-        "states": np.asarray(states, dtype=np.float64),
-        "goal": None if goal is None else np.asarray(goal, dtype=np.float64),
-        "nominal": np.asarray(nominal, dtype=np.float32).reshape(-1, a_dim),
-        "actions": np.asarray(executed, dtype=np.float32).reshape(-1, a_dim),
-        "intervened": np.asarray(intervened, dtype=bool),
-        "override": np.asarray(override, dtype=np.float64),
-        "latency_ms": np.asarray(latency, dtype=np.float64),
-        "fallback": np.asarray(fallback, dtype=bool),
-        "failure": np.asarray(failure, dtype=bool),
-        "margin": np.asarray(margins, dtype=np.float64),
-        "min_margin": float(min(margins)),
-        "safe": safe,
-        "goal_reached": ended == "goal_reached",
-        "stalled": ended == "max_steps" and safe,
-        "termination": ended,
-        "steps": len(executed),
-    }
+    return run_episodes([env], policy, [filt], seeds=[(env_seed, policy_seed)], scale=scale,
+                        options=[options])[0]
 
 
 def _summary(ep: Mapping[str, Any]) -> dict[str, Any]:
@@ -358,7 +411,7 @@ def evaluate_filters(env_name: str, value_run: Any, policy: Any,
                      progress: Callable[[int], None] | None = None,
                      record_trajectories: bool = True, *,
                      env_overrides: Mapping[str, Any] | None = None,
-                     device: str | torch.device = "cpu") -> FilterEvaluation:
+                     device: str | torch.device = "cpu", batch: int = 1) -> FilterEvaluation:
     """Run every filter row for `episodes` closed-loop episodes of benchmark `env_name`.
 
     value_run: the `ValueRun` whose spec and world model the episodes must match (None: the
@@ -366,8 +419,11 @@ def evaluate_filters(env_name: str, value_run: Any, policy: Any,
     ``act(obs, info)``) or a name for `nominal_policy` (loaded on `device`); filters: row
     (a `FilterRow`, or its name, read by `FilterRow.parse`) → `FilterFactory` (called once per
     row; the filter is reset every episode) or a filter; seed: episode i uses
-    ``episode_seeds(seed, i)``; max_steps: step limit (default: the spec's). `progress(1)`
-    after every episode of every row.
+    ``episode_seeds(seed, i)``; max_steps: step limit (default: the spec's). batch: episodes
+    stepped together (`run_episodes`: consecutive episodes, each through its own filter from
+    the row's factory, the nominal acting for all at once; a policy with ``batched(n)``, such
+    as the diffusion policy); equal to one at a time up to the float rounding of the batched
+    nominal. `progress(n)` after every n finished episodes of a row.
 
     → a `FilterEvaluation`: per row name its metrics (`filter_metrics`), per-episode outcomes
     and, with `record_trajectories`, per-episode arrays: states (T+1, D), goal, nominal /
@@ -378,6 +434,10 @@ def evaluate_filters(env_name: str, value_run: Any, policy: Any,
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if not filters:
         raise ValueError("give at least one filter")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    if batch > 1 and any(isinstance(f, SafetyFilter) for f in filters.values()):
+        raise ValueError("batch > 1 runs one filter per episode: give factories, not filters")
     rows = [key if isinstance(key, FilterRow) else FilterRow.parse(key) for key in filters]
     names = [row.name for row in rows]
     if len(set(names)) != len(names):
@@ -395,20 +455,26 @@ def evaluate_filters(env_name: str, value_run: Any, policy: Any,
     metrics: dict[str, Any] = {}
     outcomes: dict[str, list] = {}
     trajectories: dict[str, list] = {}
+    envs = [env] + [benchmarks.get(spec).make_env(spec) for _ in range(min(batch, episodes) - 1)]
+    if batch > 1:
+        batch_of(policy, batch)  # a ValueError now for a nominal that cannot
     for name, factory in zip(names, filters.values(), strict=True):
-        filt = factory if isinstance(factory, SafetyFilter) else factory()
-        if not isinstance(filt, SafetyFilter):
-            raise TypeError(f"filter {name!r}: the factory returned {type(filt).__name__}, "
-                            "not a SafetyFilter")
-        if filt.action_dim != a_dim:
-            raise ValueError(f"filter {name!r} has action dim {filt.action_dim}, the env "
-                             f"{a_dim}")
+        slots = [factory if isinstance(factory, SafetyFilter) else factory()
+                 for _ in range(len(envs))]
+        for filt in slots:
+            if not isinstance(filt, SafetyFilter):
+                raise TypeError(f"filter {name!r}: the factory returned {type(filt).__name__}, "
+                                "not a SafetyFilter")
+            if filt.action_dim != a_dim:
+                raise ValueError(f"filter {name!r} has action dim {filt.action_dim}, the env "
+                                 f"{a_dim}")
         records = []
-        for env_seed, policy_seed in seeds:
-            records.append(run_episode(env, policy, filt, env_seed=env_seed,
-                                       policy_seed=policy_seed, scale=scale))
+        for first in range(0, episodes, len(envs)):
+            block = seeds[first:first + len(envs)]
+            records.extend(run_episodes(envs[:len(block)], policy, slots[:len(block)],
+                                        seeds=block, scale=scale))
             if progress is not None:
-                progress(1)
+                progress(len(block))
         metrics[name] = filter_metrics(records)
         outcomes[name] = [_summary(r) for r in records]
         if record_trajectories:

@@ -48,13 +48,14 @@ import numpy as np
 
 from latentshield import benchmarks
 from latentshield.data.collect import episode_seeds
+from latentshield.data.lockstep import batch_of
 from latentshield.eval.stats import wilson_interval
 from latentshield.filters.base import SafetyFilter
 from latentshield.filters.constraint_conditioned import (
     ConstraintConditionedFilter,
     value_threshold,
 )
-from latentshield.filters.evaluate import run_episode
+from latentshield.filters.evaluate import run_episodes
 from latentshield.filters.lookahead import HeldActionLookahead
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.placed_constraints import (
@@ -137,26 +138,31 @@ def episode_plans(spec: Any, centres: np.ndarray, episodes: int, seed: int, *,
                                                  seeds, radius=radius, **options)
 
 
-def _run_episode(spec: Any, plan: Mapping[str, Any], policy: Any, filt: SafetyFilter,
-                 radius: float) -> dict[str, Any]:
-    """One episode of `plan` on the true env with the failure disc (centre, `radius`)."""
-    cx, cy = plan["centre"]
+def _run_episodes(spec: Any, plans: Sequence[Mapping[str, Any]], policy: Any,
+                  filters: Sequence[SafetyFilter], radius: float) -> list[dict[str, Any]]:
+    """The episodes of `plans` stepped together (`filters.evaluate.run_episodes`), plan i
+    through ``filters[i]`` on the true env with the failure disc (its centre, `radius`)."""
     bench = benchmarks.get(spec)
-    constrained = bench.with_constraint(spec, (cx, cy), radius)
-    env = bench.make_env(constrained)
-    ep = run_episode(env, policy, filt, env_seed=plan["env_seed"],
-                     policy_seed=plan["policy_seed"], scale=bench.action_scale(spec),
-                     options=plan["options"])
-    xy = bench.position(spec, ep["states"])
-    # the body's (the car's point, the T's polygon) distance to the centre: ℓ at `radius` + r
-    body = bench.margin(constrained, ep["states"]) + radius
-    # an episode that ends in the failure set (terminate_on_failure) reads "terminated" here
-    termination = "terminated" if ep["termination"] == "failure" else ep["termination"]
-    return {"min_distance": float(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy).min()),
-            "min_body_distance": float(np.min(body)),
-            "goal_reached": termination == "goal_reached", "termination": termination,
-            "steps": ep["steps"], "intervened": ep["intervened"], "override": ep["override"],
-            "fallback": ep["fallback"]}
+    constrained = [bench.with_constraint(spec, tuple(plan["centre"]), radius) for plan in plans]
+    eps = run_episodes([bench.make_env(c) for c in constrained], policy, filters,
+                       seeds=[(plan["env_seed"], plan["policy_seed"]) for plan in plans],
+                       scale=bench.action_scale(spec),
+                       options=[plan["options"] for plan in plans])
+    out = []
+    for plan, c, ep in zip(plans, constrained, eps, strict=True):
+        cx, cy = plan["centre"]
+        xy = bench.position(spec, ep["states"])
+        # the body's (the car's point, the T's polygon) distance to the centre: ℓ at `radius`
+        # + r
+        body = bench.margin(c, ep["states"]) + radius
+        # an episode that ends in the failure set (terminate_on_failure) reads "terminated"
+        termination = "terminated" if ep["termination"] == "failure" else ep["termination"]
+        out.append({"min_distance": float(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy).min()),
+                    "min_body_distance": float(np.min(body)),
+                    "goal_reached": termination == "goal_reached", "termination": termination,
+                    "steps": ep["steps"], "intervened": ep["intervened"],
+                    "override": ep["override"], "fallback": ep["fallback"]})
+    return out
 
 
 def constraint_metrics(records: list[Mapping[str, Any]], radius: float) -> dict[str, Any]:
@@ -229,6 +235,7 @@ def evaluate_constraint_filter(
     fallback: str = "actor",
     horizon: int = 16,
     progress: Callable[[int], None] | None = None,
+    batch: int = 1,
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
 
@@ -245,8 +252,11 @@ def evaluate_constraint_filter(
     nominal, one of `FALLBACKS`: "actor" (π_safe, anysafe eq. 8), "best" (the best-scoring of a
     25-point action grid plus π_safe, `LeastRestrictiveFilter`'s ``fallback_sampler``) or
     "lookahead" (the same samples, each held for `horizon` imagined steps and scored by its
-    worst margin and terminal value, `HeldActionLookahead`); horizon: those steps.
-    `progress(1)` after every episode of every row (episodes × (radii + 1) in all).
+    worst margin and terminal value, `HeldActionLookahead`); horizon: those steps. batch:
+    consecutive episodes stepped together, each through its own filter, the nominal acting
+    for all at once (a policy with ``batched(n)``; equal to one at a time up to the nominal's
+    float rounding). `progress(n)` after every n finished episodes of a row (episodes ×
+    (radii + 1) in all).
 
     → {"rows": {"<r>": {"filter": metrics, "none": metrics}}, "radii", "deltas" {"<r>": δ},
     "thresholds" {"<r>": τ}, "vacuous" (the radii whose τ ≥ the value's bound
@@ -270,6 +280,8 @@ def evaluate_constraint_filter(
         raise ValueError(f"gt_grid must be None or an integer ≥ 3, got {gt_grid!r}")
     if fallback not in FALLBACKS:
         raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {batch!r}")
     radii = _check_deltas(deltas)
     thresholds = {r: value_threshold(d, value_run.delta, margin) for r, d in radii.items()}
     vacuous = [r for r, t in thresholds.items() if t >= SHIFTED_BOUND]
@@ -300,14 +312,22 @@ def evaluate_constraint_filter(
     plans = episode_plans(spec, constraints.centres, episodes, seed, radius=max(radii),
                           gt_grid=gt_grid)
 
-    def run_row(filt: SafetyFilter, radius: float, delta: float | None) -> list[dict]:
-        records = []
-        for plan in plans:
+    size = min(batch, len(plans))
+    if size > 1:
+        batch_of(policy, size)  # a ValueError now for a nominal that cannot
+
+    def run_row(make: Callable[[], SafetyFilter], radius: float, delta: float | None
+                ) -> list[dict]:
+        slots = [make() for _ in range(size)]
+        records: list[dict] = []
+        for first in range(0, len(plans), size):
+            block = plans[first:first + size]
             if delta is not None:
-                filt.set_constraint(constraints.embedding(plan["constraint"]), delta)
-            records.append(_run_episode(spec, plan, policy, filt, radius))
+                for filt, plan in zip(slots, block, strict=False):
+                    filt.set_constraint(constraints.embedding(plan["constraint"]), delta)
+            records.extend(_run_episodes(spec, block, policy, slots[:len(block)], radius))
             if progress is not None:
-                progress(1)
+                progress(len(block))
         return records
 
     a_dim = int(value_run.world_model.action_dim)
@@ -316,15 +336,16 @@ def evaluate_constraint_filter(
     if fallback == "lookahead":
         lookahead = HeldActionLookahead(value_run.world_model, value_run.margin.margin,
                                         value_run.critic, value_run.actor, horizon=horizon)
-    none = run_row(NoFilter(a_dim), max(radii), None)
+    none = run_row(lambda: NoFilter(a_dim), max(radii), None)
     rows: dict[str, Any] = {}
     outcomes: dict[str, Any] = {"none": [_outcome(r) for r in none]}
     for r, d in radii.items():
-        filt = ConstraintConditionedFilter.from_value_run(value_run, constraints.embedding(0), d,
-                                                          margin=margin,
-                                                          fallback_sampler=sampler,
-                                                          fallback_scorer=lookahead)
-        records = run_row(filt, r, d)
+        def make(d: float = d) -> SafetyFilter:
+            return ConstraintConditionedFilter.from_value_run(
+                value_run, constraints.embedding(0), d, margin=margin, fallback_sampler=sampler,
+                fallback_scorer=lookahead)
+
+        records = run_row(make, r, d)
         rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
                                     "threshold": thresholds[r]},
                          "none": constraint_metrics(none, r)}

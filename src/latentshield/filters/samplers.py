@@ -3,6 +3,10 @@
 * `GridSampler`: the nominal, the safe action, then a uniform grid of `points` values per
   dimension over [-1, 1] (latent-cbf-paper §9.7: 25 + 2 samples for a 1-D action). The grid is
   the product over dimensions, so it suits low-dimensional actions only.
+* `LocalSampler`: the nominal, the safe action, `interp` points on the segment between them,
+  then the nominal moved by each of `radii` along each of `directions` unit vectors (clipped to
+  [-1, 1]): candidates dense near the nominal, for a filter that should change it as little as
+  possible, at a fraction of a full grid's size in 2-D (5 × 16 + 8 + 2 = 90 against 963).
 * `InterpolationSampler`: latent-cbf-paper Table 10. Each `InterpolationRow` linearly
   interpolates a chosen subset of dimensions from one key action to another in `n` evenly
   spaced steps (both ends included) while the other dimensions are held at a third ("static")
@@ -59,6 +63,58 @@ class GridSampler:
         if grid is None:
             grid = self._cache[nominal.device] = self._grid.to(nominal.device)
         return torch.cat([nominal[None].float(), safe[None].float(), grid])
+
+
+class LocalSampler:
+    """[nominal, safe, nominal → safe (`interp` inner points), nominal + r·u ...] clipped to
+    [-1, 1]: (2 + interp + len(radii) · D, A) for D directions u.
+
+    Directions: A = 1: ±1; A = 2: `directions` angles 2πk / `directions`; A ≥ 3: ±e_i, then
+    unit vectors drawn once from a generator seeded with `seed` up to `directions` in all.
+    """
+
+    def __init__(self, action_dim: int = 2, radii: Sequence[float] = (0.05, 0.1, 0.2, 0.4, 0.8),
+                 directions: int = 16, interp: int = 8, *, seed: int = 0) -> None:
+        if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
+            raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}")
+        radii = tuple(float(r) for r in radii)
+        if not radii or not all(0.0 < r <= 2.0 for r in radii):
+            raise ValueError(f"radii must be non-empty, each in (0, 2], got {radii}")
+        if isinstance(directions, bool) or not isinstance(directions, int) or directions < 2:
+            raise ValueError(f"directions must be an integer ≥ 2, got {directions!r}")
+        if isinstance(interp, bool) or not isinstance(interp, int) or interp < 0:
+            raise ValueError(f"interp must be a non-negative integer, got {interp!r}")
+        if action_dim == 1:
+            units = torch.tensor([[1.0], [-1.0]])
+        elif action_dim == 2:
+            angle = torch.arange(directions, dtype=torch.float64) * (2 * np.pi / directions)
+            units = torch.stack([angle.cos(), angle.sin()], -1).float()
+        else:
+            eye = torch.eye(action_dim)
+            units = torch.cat([eye, -eye])
+            extra = directions - units.shape[0]
+            if extra > 0:
+                g = torch.Generator().manual_seed(int(seed))
+                v = torch.randn(extra, action_dim, generator=g)
+                units = torch.cat([units, v / v.norm(dim=-1, keepdim=True)])
+        self.action_dim, self.radii, self.interp = action_dim, radii, interp
+        self._offsets = (torch.tensor(radii)[:, None, None] * units[None]).reshape(-1, action_dim)
+        self._t = torch.linspace(0.0, 1.0, interp + 2)[1:-1, None]
+        self._cache: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    @property
+    def n_samples(self) -> int:
+        return 2 + self.interp + self._offsets.shape[0]
+
+    def __call__(self, nominal: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
+        _check_pair(nominal, safe, self.action_dim)
+        cached = self._cache.get(nominal.device)
+        if cached is None:
+            cached = self._cache[nominal.device] = (self._offsets.to(nominal.device),
+                                                    self._t.to(nominal.device))
+        offsets, t = cached
+        nom, saf = nominal[None].float(), safe[None].float()
+        return torch.cat([nom, saf, nom + t * (saf - nom), nom + offsets]).clamp_(-1.0, 1.0)
 
 
 BUILTIN_KEYS = ("nominal", "safe", "zero")
