@@ -273,9 +273,11 @@ def _dicts(monkeypatch):
 #: margin's flatter gradient target, 2026-12-22: `SmoothConfig.quick`)
 _CHANGED_SINCE = {"SmoothConfig.quick": {"beta": 0.1, "lambda_gp": 10.0}}
 
-#: DemoConfig fields added after the golden dump (each changes only its own stage's key)
+#: DemoConfig fields added after the golden dump (each changes only its own stage's key, and
+#: only where set: wm_probe_windows, rollout_batch and filter_sampler, 2026-12-22)
 _ADDED_LATER = ("closed_loop_margin", "closed_loop_fallback", "closed_loop_horizon", "pusht",
-                "closed_loop_zones", "zone_near")
+                "closed_loop_zones", "zone_near", "wm_probe_windows", "rollout_batch",
+                "filter_sampler")
 
 
 def _before(d: dict) -> dict:

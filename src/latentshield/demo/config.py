@@ -67,8 +67,16 @@ def _overrides(prefix: str) -> Check:
 
 _NONE = FrozenMapping()
 
-#: the quick preset's pusht experiments: gym-pusht's 300-step episodes, 1,000 random ones
-QUICK_PUSHT = FrozenMapping({"max_steps": 300, "episodes": 1000})
+#: the quick preset's pusht experiments: gym-pusht's 300-step episodes, 1,000 random ones. The
+#: world model weighs its 2 proprio dims (the agent's position) 100× against the image's 12,288
+#: pixels, and the probe trains on 2,048 windows: with the defaults the probe's agent-position
+#: R² was 0.66 / 0.83 (docs/pusht.md, "The first quick run"). The diffusion policy's
+#: episodes run 50 at a time (`rollout_batch`), and the sampled CBF scores the 90 candidates of
+#: `LocalSampler` around the nominal rather than a 963-point grid (23–29 ms a step)
+QUICK_PUSHT = FrozenMapping({"max_steps": 300, "episodes": 1000,
+                             "wm": FrozenMapping({"proprio_scale": 100.0}),
+                             "wm_probe_windows": 2048, "rollout_batch": 50,
+                             "filter_sampler": "local"})
 
 #: the pusht-anysafe experiment's own fields (px, before `DemoConfig.pusht`'s): calibration radii
 #: of the block's position, and five zones chosen before training, 120 px from the goal
@@ -93,6 +101,12 @@ def _eps(value: Any) -> float:
     from latentshield.filters.admissibility import check_eps
 
     return check_eps(value)
+
+
+def _samplers() -> tuple[str, ...]:
+    from latentshield.filters.evaluate import SAMPLERS
+
+    return SAMPLERS
 
 
 def _fallbacks() -> tuple[str, ...]:
@@ -140,6 +154,10 @@ class DemoConfig(Config):
     #: values and filters still see only images and heading. A research option, off in every
     #: preset: a run that uses it is marked not image-only in its metrics and report
     wm_aux_state: bool = checked(False, FLAG)
+    #: windows of `probe_length` steps the wm stage's state probe trains on (a quarter as
+    #: many held out); None: the preset's (32 tiny, 256 otherwise). Set only where it differs,
+    #: since it then enters the wm stage's key
+    wm_probe_windows: int | None = checked(None, optional(POSITIVE_INT))
     margin_preset: str = checked("quick", _stage("margin"))
     #: fields of every margin kind (classifier, smooth, projector) over `margin_preset`'s
     margin: Mapping[str, Any] = checked(_NONE, _overrides("margin"))
@@ -156,6 +174,11 @@ class DemoConfig(Config):
     demo_episodes: int = checked(200, POSITIVE_INT)
     rollout_episodes: int = checked(50, POSITIVE_INT)
     nominal_episodes: int = checked(100, POSITIVE_INT)
+    #: episodes of the diffusion policy the rollouts, nominal, filters and (with a diffusion
+    #: nominal) closed-loop stages step together
+    #: (`latentshield.data.lockstep`; equal to one at a time up to float rounding). Above 1 it
+    #: enters those stages' keys
+    rollout_batch: int = checked(1, POSITIVE_INT)
     calib_radii: tuple[float, ...] = checked((0.3, 0.4, 0.5), _POSITIVE_REALS)
     calib_alpha: float = checked(0.005, _OPEN_UNIT)
     calib_frames: int = checked(3000, POSITIVE_INT)
@@ -177,6 +200,11 @@ class DemoConfig(Config):
     #: demonstrations); a number fixes it. Each ε is checked by `admissibility.check_eps`
     filter_eps: float | None = checked(None, optional(_EPS))
     filter_eps_quantile: float = checked(0.25, probability())
+    #: the sampled-CBF rows' candidates (`filters.evaluate.SAMPLERS`): "default" (a grid over
+    #: the action box; 963 for 2-D actions) or "local" (dense around the nominal, 90 in 2-D).
+    #: Other than "default" it enters the filters stage's key
+    filter_sampler: str = checked("default", Check(
+        lambda: f"one of {list(_samplers())}", lambda v: one_of(*_samplers()).test(v)))
     #: fixed ε of extra GP rows, for comparison (the paper's 0.2)
     filter_reference_eps: tuple[float, ...] = checked((0.2,), tuple_of(_EPS))
     #: ε (metres) of the oracle rows besides the latent GP rows' ε

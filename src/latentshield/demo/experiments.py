@@ -7,9 +7,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from latentshield import benchmarks
 from latentshield.demo.config import EXPERIMENTS
 from latentshield.demo.pipeline import Pipeline
 from latentshield.demo.stages.data import (
+    batch_key,
     collect_stage,
     gt_stage,
     hj_stage,
@@ -35,6 +37,7 @@ from latentshield.demo.stages.training import (
     value_stage,
     wm_config,
     wm_stage,
+    wm_stage_key,
 )
 
 
@@ -57,19 +60,24 @@ def _collect_and_gt(p: Pipeline, spec, env: str) -> dict[str, Any]:
     return base
 
 
-def _projector_chain(p: Pipeline, data: str, unit: str = "m",
-                     paper: bool = True) -> tuple[Path, Path]:
+def _projector_chain(p: Pipeline, data: str, unit: str = "m", paper: bool = True,
+                     similarity_unit: float = 1.0) -> tuple[Path, Path]:
     """anysafe's world model on the store of stage `data`, its failure projector and the
     conformal calibration (stages ``wm``, ``proj``, ``calibrate``; its figure in `unit`, with
     the paper's columns if `paper`); → (wm run, projector run)."""
     cfg = p.cfg
     store = p.folder(data) / "store"
     wm_cfg = wm_config(cfg, store)
-    p.run("wm", {"config": wm_cfg.to_dict()}, [data],
+    p.run("wm", wm_stage_key(cfg, wm_cfg), [data],
           wm_stage(cfg, store, p.tick("wm", wm_cfg.total_steps)))
     wm_run = p.folder("wm") / "run"
     proj_cfg = margin_config(cfg, "projector")
-    p.run("proj", {"config": proj_cfg.to_dict()}, ["wm"],
+    # the benchmark's similarity unit shapes the projector's targets: in the key where it is
+    # not the metre (so that the Dubins keys stay as they were)
+    proj_key: dict[str, Any] = {"config": proj_cfg.to_dict()}
+    if similarity_unit != 1.0:
+        proj_key["similarity_unit"] = similarity_unit
+    p.run("proj", proj_key, ["wm"],
           margin_stage(cfg, "projector", wm_run, p.tick("proj", proj_cfg.steps)))
     proj_run = p.folder("proj") / "run"
     p.run("calibrate", {"radii": cfg.calib_radii, "alpha": cfg.calib_alpha,
@@ -135,7 +143,8 @@ def _nominal_and_world_model(p: Pipeline, base: dict[str, Any], env: str,
           policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
     policy_run = p.folder("policy") / "run"
     n_ckpt = len(p.metrics["policy"].get("checkpoints") or []) or 1
-    p.run("rollouts", {**base, "episodes_per_checkpoint": cfg.rollout_episodes}, ["policy"],
+    p.run("rollouts", {**base, "episodes_per_checkpoint": cfg.rollout_episodes,
+                       **batch_key(cfg)}, ["policy"],
           rollouts_stage(cfg, env, policy_run,
                          p.tick("rollouts", n_ckpt * cfg.rollout_episodes)))
     sources = [p.folder(s) / "store" for s in ("collect", "demos", "rollouts")]
@@ -143,9 +152,9 @@ def _nominal_and_world_model(p: Pipeline, base: dict[str, Any], env: str,
           merge_stage(sources, cfg))
     merged = p.folder("merge") / "store"
     wm_cfg = wm_config(cfg, merged)
-    p.run("wm", {"config": wm_cfg.to_dict()}, ["merge"],
+    p.run("wm", wm_stage_key(cfg, wm_cfg), ["merge"],
           wm_stage(cfg, merged, p.tick("wm", wm_cfg.total_steps)))
-    p.run("nominal", {**base, "episodes": cfg.nominal_episodes}, ["policy"],
+    p.run("nominal", {**base, "episodes": cfg.nominal_episodes, **batch_key(cfg)}, ["policy"],
           nominal_stage(cfg, env, policy_run, p.tick("nominal", cfg.nominal_episodes)))
     return policy_run, p.folder("wm") / "run", p.folder("nominal") / "store"
 
@@ -234,7 +243,9 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
           policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
     p.run("merge", {"seed": cfg.seed}, ["collect", "demos"],
           merge_stage([p.folder(s) / "store" for s in ("collect", "demos")], cfg))
-    wm_run, proj_run = _projector_chain(p, "merge", unit="px", paper=False)
+    wm_run, proj_run = _projector_chain(
+        p, "merge", unit="px", paper=False,
+        similarity_unit=float(benchmarks.get(spec).similarity_unit(spec)))
     zones = [list(z) for z in cfg.closed_loop_zones]
     cond_cfg = value_config(cfg, conditioned=True)
     p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True,
@@ -246,7 +257,7 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
     p.run("closed-loop", {"episodes": n, "zones": zones, "near": cfg.zone_near,
                           "max_steps": cfg.max_steps, "margin": cfg.closed_loop_margin,
                           "fallback": cfg.closed_loop_fallback,
-                          "horizon": cfg.closed_loop_horizon},
+                          "horizon": cfg.closed_loop_horizon, **batch_key(cfg)},
           ["value-cond", "calibrate", "policy"],
           closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1)),
@@ -289,7 +300,8 @@ def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "",
     n_oracle = sum(1 + len(a) for _, a in oracle_plan(1.0, cfg, variant)) if truth else 0
     params = {"plan": plan, "episodes": cfg.filter_episodes, "max_steps": cfg.max_steps,
               "eps_quantile": cfg.filter_eps_quantile, "oracle_eps": cfg.oracle_eps,
-              "alphas": cfg.filter_alphas}
+              "alphas": cfg.filter_alphas, **batch_key(cfg),
+              **({} if cfg.filter_sampler == "default" else {"sampler": cfg.filter_sampler})}
     gt = [f"gt{variant}"] if truth else []
     if not truth:
         params.pop("oracle_eps")

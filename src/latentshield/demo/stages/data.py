@@ -65,12 +65,19 @@ def rollouts_stage(cfg: DemoConfig, env: str, policy_run: Path,
                                       seed=cfg.seed, workers=cfg.workers,
                                       max_steps=cfg.max_steps,
                                       env_overrides={"image_size": cfg.image_size},
-                                      overwrite=True, progress=progress)
+                                      overwrite=True, progress=progress,
+                                      batch=cfg.rollout_batch)
         summary.pop("out", None)
         summary.pop("run", None)
         return summary
 
     return run
+
+
+def batch_key(cfg: DemoConfig) -> dict[str, Any]:
+    """What the stages that step the diffusion policy add to their keys: ``batch`` where
+    `DemoConfig.rollout_batch` is above 1 (keys of one-at-a-time runs stay as they were)."""
+    return {"batch": cfg.rollout_batch} if cfg.rollout_batch > 1 else {}
 
 
 def merge_stage(sources: list[Path], cfg: DemoConfig) -> Callable[[Path], dict[str, Any]]:
@@ -98,7 +105,7 @@ def nominal_stage(cfg: DemoConfig, env: str, policy_run: Path,
         summary = collect(env, policy, episodes=cfg.nominal_episodes, out=folder / "store",
                           max_steps=cfg.max_steps, seed=EVAL_SEED + cfg.seed, workers=workers,
                           env_overrides={"image_size": cfg.image_size}, overwrite=True,
-                          progress=progress)
+                          progress=progress, batch=cfg.rollout_batch)
         return {**rollout_metrics(folder / "store"), "seconds": summary.get("seconds"),
                 "terminations": summary.get("terminations")}
 

@@ -49,7 +49,8 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
                                             horizon=cfg.closed_loop_horizon,
                                             max_steps=cfg.max_steps,
                                             gt_grid=cfg.grid if truth else None,
-                                            policy=policy, progress=progress)
+                                            policy=policy, progress=progress,
+                                            batch=1 if policy is None else cfg.rollout_batch)
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
         return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "vacuous",
                                        "train_delta",
@@ -141,7 +142,11 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.eval.trajectories import plot_filter_trajectories, write_filter_gif
         from latentshield.filters.epsilon import data_eps
-        from latentshield.filters.evaluate import evaluate_filters, standard_filters
+        from latentshield.filters.evaluate import (
+            evaluate_filters,
+            make_sampler,
+            standard_filters,
+        )
         from latentshield.filters.oracle import oracle_rows
         from latentshield.filters.table import closed_loop_table
         from latentshield.groundtruth import load as load_gt
@@ -174,10 +179,13 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
                 eps = found["eps"]
             if tag == "gp":
                 main_eps = float(eps)
-            factories = standard_filters(vr, group["names"], alphas=group["alphas"], eps=eps)
+            factories = standard_filters(
+                vr, group["names"], alphas=group["alphas"], eps=eps,
+                sampler=make_sampler(cfg.filter_sampler, int(vr.world_model.action_dim)))
             result = evaluate_filters(env, vr, policy, factories, cfg.filter_episodes, seed,
                                       max_steps=cfg.max_steps, progress=progress,
-                                      env_overrides=overrides, device=cfg.device)
+                                      env_overrides=overrides, device=cfg.device,
+                                      batch=cfg.rollout_batch)
             spec = result.spec
             for row in result.rows:
                 row = dataclasses.replace(row, value=tag, eps=None if row.kind == "none" else eps)
@@ -195,7 +203,8 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
                                              eps_values=(e,)))
             result = evaluate_filters(env, None, policy, factories, cfg.filter_episodes, seed,
                                       max_steps=cfg.max_steps, progress=progress,
-                                      env_overrides=_spec_overrides(env, spec))
+                                      env_overrides=_spec_overrides(env, spec),
+                                      batch=cfg.rollout_batch)
             for row in result.rows:  # value "oracle", ε from the row's name
                 label = _add_row(rows, row, result)
                 trajectories[label] = result.trajectories[row.name]

@@ -76,12 +76,26 @@ def wm_config(cfg: DemoConfig, store: Path):
 
 
 def wm_eval_settings(cfg: DemoConfig) -> dict[str, Any]:
-    """`evaluate_world_model`'s window sizes as the wm stage uses them (smaller for tiny)."""
+    """`evaluate_world_model`'s window sizes as the wm stage uses them (smaller for tiny;
+    `DemoConfig.wm_probe_windows` over the preset's probe windows)."""
     if cfg.wm_preset == "tiny":
-        return {"context": 3, "horizons": (1, 4), "n_windows": 8, "probe_windows": 32,
-                "probe_length": 8}
-    return {"context": 5, "horizons": (1, 8, 16), "n_windows": 64, "probe_windows": 256,
-            "probe_length": 16}
+        out = {"context": 3, "horizons": (1, 4), "n_windows": 8, "probe_windows": 32,
+               "probe_length": 8}
+    else:
+        out = {"context": 5, "horizons": (1, 8, 16), "n_windows": 64, "probe_windows": 256,
+               "probe_length": 16}
+    if cfg.wm_probe_windows is not None:
+        out["probe_windows"] = cfg.wm_probe_windows
+    return out
+
+
+def wm_stage_key(cfg: DemoConfig, wm_cfg: Any) -> dict[str, Any]:
+    """The wm stage's cache key: the world model's config, and the probe's windows where
+    `DemoConfig.wm_probe_windows` sets them (so that older keys stay valid)."""
+    key: dict[str, Any] = {"config": wm_cfg.to_dict()}
+    if cfg.wm_probe_windows is not None:
+        key["probe_windows"] = cfg.wm_probe_windows
+    return key
 
 
 def wm_stage(cfg: DemoConfig, store: Path, progress: Callable[[int], None]
