@@ -328,6 +328,35 @@ def test_rollout_checkpoints_writes_one_store(run, tmp_path):
         rollout_checkpoints(run, "dubins-gap", 1, tmp_path / "x", steps=[4])
 
 
+def test_rollout_checkpoints_side_by_side_equal_one_worker(run, tmp_path):
+    # one lockstep batch per checkpoint and 2 workers: the checkpoints run in two processes
+    # (helpers from the first, this one from the last); the store is the one-worker store
+    one, two = tmp_path / "one", tmp_path / "two"
+    rollout_checkpoints(run, "dubins-gap", 2, one, max_steps=5, batch=2)
+    ticks: list[int] = []
+    summary = rollout_checkpoints(run, "dubins-gap", 2, two, max_steps=5, batch=2, workers=2,
+                                  progress=ticks.append)
+    assert sum(ticks) == 4 and summary["episodes"] == 4
+    with EpisodeStore.open(one) as a, EpisodeStore.open(two) as b:
+        assert [b.metadata(i)["checkpoint_step"] for i in range(4)] == [3, 3, 6, 6]
+        for i in range(4):
+            ea, eb = a.episode(i), b.episode(i)
+            assert ea.keys() == eb.keys()
+            for key in ea:
+                np.testing.assert_array_equal(ea[key], eb[key], err_msg=key)
+            assert a.metadata(i) == b.metadata(i)
+
+
+def test_checkpoint_claims_meet_in_the_middle():
+    import multiprocessing as mp
+
+    from latentshield.policies.diffusion.rollouts import _claim
+
+    claims = mp.get_context("spawn").Array("i", [0, 5])
+    order = [_claim(claims, front=f) for f in (True, False, True, False, True, False, True)]
+    assert order == [0, 4, 1, 3, 2, None, None]  # each checkpoint claimed once
+
+
 # ---------------------------------------------------------------------- bad inputs
 def test_bad_inputs_give_clear_errors(demos, run, tmp_path):
     with pytest.raises(DataMismatchError, match="image size 16 in the store vs 64"):

@@ -14,13 +14,16 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import shutil
 import tempfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from latentshield.data.collect import collect
 from latentshield.data.store import EpisodeStore
@@ -148,13 +151,11 @@ def rollout_checkpoints(
     parts = Path(tempfile.mkdtemp(prefix=f".{out.name}.parts.", dir=out.parent))
     store = None
     terminations: dict[str, int] = {}
+    jobs = [(env_name, str(ckpt), episodes_per_checkpoint, str(parts / ckpt.name),
+             int(seed) * 1000 + k, max_steps, overrides, batch) for k, ckpt in enumerate(chosen)]
     try:
-        for k, ckpt in enumerate(chosen):
-            policy = load_diffusion_policy(ckpt)
-            part = parts / ckpt.name
-            summary = collect(env_name, policy, episodes=episodes_per_checkpoint, out=part,
-                              seed=int(seed) * 1000 + k, workers=workers, max_steps=max_steps,
-                              env_overrides=overrides, progress=progress, batch=batch)
+        for ckpt, (part, summary) in zip(chosen, _collect_parts(jobs, workers, progress),
+                                         strict=True):
             for key, count in summary["terminations"].items():
                 terminations[key] = terminations.get(key, 0) + count
             with EpisodeStore.open(part) as src:
@@ -184,6 +185,91 @@ def rollout_checkpoints(
             "start": {k: list(v) for k, v in overrides.items() if k.startswith("init_")},
             "terminations": dict(sorted(terminations.items())),
             "metrics": rollout_metrics(out)}
+
+
+def _collect_part(env_name: str, ckpt: str, episodes: int, part: str, seed: int,
+                  max_steps: int | None, overrides: Mapping[str, Any], batch: int,
+                  workers: int = 1, progress: Callable[[int], None] | None = None
+                  ) -> dict[str, Any]:
+    return collect(env_name, load_diffusion_policy(ckpt), episodes=episodes, out=part,
+                   seed=seed, workers=workers, max_steps=max_steps, env_overrides=overrides,
+                   progress=progress, batch=batch)
+
+
+def _collect_parts(jobs: list[tuple], workers: int, progress: Callable[[int], None] | None
+                   ) -> Iterator[tuple[Path, dict[str, Any]]]:
+    """Each checkpoint's episodes into its part store, in checkpoint order; → (part, collect's
+    summary). A checkpoint's collection is split over the `workers` when it has a task for each
+    (one task is one lockstep batch of `batch` episodes, or a few episodes); when it has fewer
+    (say one batch of 50 with 2 workers), whole checkpoints run side by side instead, the
+    helper processes claiming them from the first on and this one from the last, so that no
+    worker idles. Either way each part equals ``collect(..., workers=1)``'s."""
+    episodes, batch = jobs[0][2], jobs[0][7]
+    if workers == 1 or len(jobs) == 1 or batch == 1 or -(-episodes // batch) >= workers:
+        for job in jobs:
+            yield Path(job[3]), _collect_part(*job, workers=workers, progress=progress)
+        return
+    ctx = mp.get_context("spawn")  # as collect's helpers: forking under zarr's threads is unsafe
+    claims = ctx.Array("i", [0, len(jobs)])  # [next from the front, end of the unclaimed]
+    done = ctx.Value("i", 0)  # episodes the helpers have finished
+    seen = 0
+
+    def tick(n: int) -> None:
+        nonlocal seen
+        if progress is not None:
+            with done.get_lock():
+                helped, seen = done.value - seen, done.value
+            progress(n + helped)
+
+    helpers = min(workers - 1, len(jobs) - 1)
+    with ProcessPoolExecutor(helpers, mp_context=ctx, initializer=_claimer_init,
+                             initargs=(claims, done, torch.get_num_threads())) as pool:
+        futures = [pool.submit(_claim_and_collect, jobs) for _ in range(helpers)]
+        summaries: dict[int, dict[str, Any]] = {}
+        try:
+            while (k := _claim(claims, front=False)) is not None:
+                summaries[k] = _collect_part(*jobs[k], progress=tick)
+            for future in futures:
+                summaries.update(future.result())
+        except BaseException:  # an error, or the caller stopped: nothing more is claimed
+            with claims.get_lock():
+                claims[0] = claims[1]
+            raise
+    tick(0)
+    for k, job in enumerate(jobs):
+        yield Path(job[3]), summaries[k]
+
+
+_CLAIMS: Any = None
+_DONE: Any = None
+
+
+def _claimer_init(claims: Any, done: Any, threads: int) -> None:
+    global _CLAIMS, _DONE
+    _CLAIMS, _DONE = claims, done
+    torch.set_num_threads(threads)  # the parent's share (a demo lane's), not every core
+
+
+def _claim(claims: Any, *, front: bool) -> int | None:
+    with claims.get_lock():
+        if claims[0] >= claims[1]:
+            return None
+        if front:
+            claims[0] += 1
+            return claims[0] - 1
+        claims[1] -= 1
+        return claims[1]
+
+
+def _claim_and_collect(jobs: list[tuple]) -> dict[int, dict[str, Any]]:
+    def tick(n: int) -> None:
+        with _DONE.get_lock():
+            _DONE.value += n
+
+    out = {}
+    while (k := _claim(_CLAIMS, front=True)) is not None:
+        out[k] = _collect_part(*jobs[k], progress=tick)
+    return out
 
 
 def _copy_episodes(src: EpisodeStore, dst: EpisodeStore, step: int, batch: int = 32) -> None:
