@@ -30,7 +30,11 @@ from latentshield.policies.diffusion import (
     rollout_metrics,
     train_diffusion_policy,
 )
-from latentshield.policies.diffusion.data import WindowBatcher, window_rows
+from latentshield.policies.diffusion.data import (
+    WindowBatcher,
+    training_episodes,
+    window_rows,
+)
 from latentshield.policies.diffusion.train import learning_rate
 
 SIZE = 16
@@ -119,6 +123,39 @@ def test_batches_hold_the_future_actions_with_offset_and_padding(tmp_path):
     np.testing.assert_array_equal(got["actions"][0, :, 0], [a[1]] + [a[2]] * (H - 1))
     np.testing.assert_array_equal(got["actions"][1, :, 0], [a[2]] * H)
     assert got["images"].shape == (len(b), 2, SIZE, SIZE, 3)
+
+
+def test_successful_demonstrations_only_train_on_episodes_that_reached_the_goal(tmp_path):
+    rng = np.random.default_rng(1)
+    eps = [{"image": rng.integers(0, 256, (n, SIZE, SIZE, 3), dtype=np.uint8),
+            "proprio": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+            "action": np.full((n, 1), v, np.float32), "state": rng.normal(size=(n, 3)),
+            "failure": np.zeros(n, bool), "margin": np.ones(n, np.float32)}
+           for n, v in ((4, 0.5), (30, -0.5), (6, 0.25))]
+    for ep in eps:
+        ep["action"][0] = 0  # row 0 holds no action
+    ends = ["goal_reached", "max_steps", "goal_reached"]
+    with EpisodeStore.create(tmp_path / "s", image_size=SIZE, proprio_dim=2,
+                             action_dim=1) as store:
+        store.append_many(eps, [{"termination": e} for e in ends])
+    with EpisodeStore.open(tmp_path / "s") as store:
+        assert training_episodes(store).tolist() == [0, 1, 2]
+        ok = training_episodes(store, "successful")
+        assert ok.tolist() == [0, 2]
+        b = WindowBatcher(store, 2, H, episodes=ok)
+        assert len(b) == 3 + 5  # rows − 1 of each goal episode
+        assert set(np.unique(b.batch(np.arange(len(b)))["actions"])) == {0.5, 0.25}
+    out = train_diffusion_policy(tmp_path / "s", tmp_path / "run", DiffusionPolicyConfig.tiny(
+        demonstrations="successful", steps=2, checkpoint_every=2))
+    data = json.loads((out / "config.json").read_text())["data"]
+    assert data["training_episodes"] == 2 and data["episodes"] == 3 and data["examples"] == 8
+    with EpisodeStore.create(tmp_path / "f", image_size=SIZE, proprio_dim=2,
+                             action_dim=1) as store:
+        store.append_many(eps[1:2], [{"termination": "max_steps"}])
+        with pytest.raises(ValueError, match="no episode reached the goal"):
+            training_episodes(store, "successful")
+    with pytest.raises(ValueError, match="demonstrations must be one of"):
+        DiffusionPolicyConfig.tiny(demonstrations="best")
 
 
 def test_random_shift_moves_both_frames_together(tmp_path):

@@ -33,12 +33,16 @@ POLICY_HELP = ("A trained diffusion policy: its run folder, or one of its checkp
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=None,
               help="Steps between checkpoints (default: the preset's); the checkpoints are "
                    "what rollout-checkpoints rolls out.")
+@click.option("--demonstrations", type=click.Choice(["all", "successful"]), default=None,
+              help="Train on every episode of DATA (default) or only on those that reached "
+                   "the goal (termination goal_reached), dropping a demonstrator's timed-out "
+                   "episodes.")
 @common.training_run_options
 @common.maps_errors(TypeError)
 def train_policy(data: Path, out: Path, preset: str, steps: int | None, batch_size: int | None,
                  lr: float | None, denoiser: str | None, checkpoint_every: int | None,
-                 seed: int, device: str, resume: bool, tensorboard: bool,
-                 wandb_project: str | None) -> None:
+                 demonstrations: str | None, seed: int, device: str, resume: bool,
+                 tensorboard: bool, wandb_project: str | None) -> None:
     """Train the diffusion nominal policy on demonstrations in an episode store."""
     from latentshield.data import EpisodeStore
     from latentshield.policies.diffusion import DiffusionPolicyConfig, train_diffusion_policy
@@ -57,7 +61,8 @@ def train_policy(data: Path, out: Path, preset: str, steps: int | None, batch_si
         if preset == "tiny":
             overrides["image_size"] = store.image_size
         for key, value in (("steps", steps), ("batch_size", batch_size), ("lr", lr),
-                           ("denoiser", denoiser), ("checkpoint_every", checkpoint_every)):
+                           ("denoiser", denoiser), ("checkpoint_every", checkpoint_every),
+                           ("demonstrations", demonstrations)):
             if value is not None:
                 overrides[key] = value
         with common.usage_errors():

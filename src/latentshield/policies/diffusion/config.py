@@ -43,6 +43,8 @@ from latentshield.config import (
 )
 
 DENOISERS = ("unet", "mlp")
+#: which episodes of the store train the policy: every one, or those that reached the goal
+DEMONSTRATIONS = ("all", "successful")
 BETA_SCHEDULES = ("squaredcos", "linear")
 SPACINGS = ("trailing", "leading")
 _POSITIVE_FLOAT = real(0.0, low_open=True, as_float=True)
@@ -60,6 +62,9 @@ class DiffusionPolicyConfig(Config):
 
     preset: str = checked("custom", text())
     # data interface
+    #: "successful": only the store's episodes whose termination is ``goal_reached`` (a
+    #: scripted demonstrator's timed-out episodes teach the policy to dither; docs/pusht.md)
+    demonstrations: str = checked("all", one_of(*DEMONSTRATIONS))
     image_size: int = checked(64, POSITIVE_INT)
     proprio_dim: int = checked(2, POSITIVE_INT)
     action_dim: int = checked(1, POSITIVE_INT)

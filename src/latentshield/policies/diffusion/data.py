@@ -19,7 +19,7 @@ import numpy as np
 
 from latentshield.data.store import EpisodeStore
 
-__all__ = ["WindowBatcher", "window_rows"]
+__all__ = ["WindowBatcher", "training_episodes", "window_rows"]
 
 
 def window_rows(starts: np.ndarray, lengths: np.ndarray, obs_horizon: int,
@@ -43,6 +43,24 @@ def window_rows(starts: np.ndarray, lengths: np.ndarray, obs_horizon: int,
     obs = first + np.clip(t[:, None] + np.arange(-obs_horizon + 1, 1)[None], 0, None)
     act = np.minimum(first + t[:, None] + np.arange(1, action_horizon + 1)[None], last)
     return obs.astype(np.int64), act.astype(np.int64)
+
+
+def training_episodes(store: EpisodeStore, demonstrations: str = "all") -> np.ndarray:
+    """Indices of the episodes of `store` that train the policy (`DiffusionPolicyConfig.
+    demonstrations`): all, or those whose metadata ``termination`` is ``goal_reached``.
+    Raises ValueError when none is left."""
+    every = np.arange(len(store), dtype=np.int64)
+    if demonstrations == "all":
+        return every
+    if demonstrations != "successful":
+        raise ValueError(f"demonstrations must be 'all' or 'successful', got {demonstrations!r}")
+    ok = np.array([store.metadata(i).get("termination") == "goal_reached" for i in every],
+                  dtype=bool)
+    if not ok.any():
+        raise ValueError(f"{store.path}: no episode reached the goal (metadata termination "
+                         f"'goal_reached') among {len(store)}; train on all of them "
+                         "(demonstrations='all') or collect more demonstrations")
+    return every[ok]
 
 
 class WindowBatcher:

@@ -29,7 +29,7 @@ from latentshield.data.compat import DataMismatchError, check_store_matches
 from latentshield.data.store import EpisodeStore
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
-from latentshield.policies.diffusion.data import WindowBatcher
+from latentshield.policies.diffusion.data import WindowBatcher, training_episodes
 from latentshield.policies.diffusion.model import DiffusionPolicyModel
 from latentshield.policies.diffusion.run import checkpoints, read_run_config, run_config
 
@@ -154,9 +154,11 @@ def train_diffusion_policy(
     store, opened = _open_store(store)
     try:
         check_store_matches(store, config)
+        chosen = training_episodes(store, config.demonstrations)
         batcher = WindowBatcher(store, config.obs_horizon, config.action_horizon,
-                                seed=config.seed, random_shift=config.random_shift)
-        data_info = _data_info(store, len(batcher))
+                                seed=config.seed, random_shift=config.random_shift,
+                                episodes=chosen)
+        data_info = {**_data_info(store, len(batcher)), "training_episodes": int(len(chosen))}
     finally:
         if opened:
             store.close()
