@@ -130,7 +130,9 @@ def eval_policy(policy_path: str, env_name: str, episodes: int, out: Path, seed:
 @click.option("--steps", "step_list", default=None,
               help="Comma-separated checkpoint steps to roll out (default: all).")
 @common.seed_option()
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Simulation processes; where --batch leaves a checkpoint fewer batches "
+                   "than workers, whole checkpoints run side by side (the same store).")
 @common.max_steps_option
 @common.batch_option
 @common.overwrite_option
