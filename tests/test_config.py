@@ -375,6 +375,19 @@ def test_the_dicts_are_the_ones_the_code_before_wrote(monkeypatch):
 
 
 @pytest.mark.parametrize("cls", (*STAGES, DemoConfig))
+def test_fields_added_later_leave_the_records_as_they_were_at_their_default(cls):
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    for name, value in cls.ADDED_LATER.items():
+        assert defaults[name] == value  # from_dict fills the left-out field back in
+    if cls is DiffusionPolicyConfig:
+        assert cls.ADDED_LATER == {"demonstrations": "all"}
+        assert "demonstrations" not in cls.quick().to_dict()
+        chosen = cls.quick(demonstrations="successful")
+        assert chosen.to_dict()["demonstrations"] == "successful"
+        assert cls.from_dict(json.loads(json.dumps(chosen.to_dict()))) == chosen
+
+
+@pytest.mark.parametrize("cls", (*STAGES, DemoConfig))
 def test_round_trip_presets_and_strict_keys(cls):
     for name in PRESETS:
         cfg = getattr(cls, name)()

@@ -322,6 +322,10 @@ class Config:
     PRESETS: ClassVar[tuple[str, ...]] = ("tiny", "quick", "paper")
     #: what the presets are of, for messages ("unknown world-model preset 'huge'")
     LABEL: ClassVar[str] = "config"
+    #: fields added after runs and cache keys were recorded, each with its default (what every
+    #: earlier record meant): `to_dict` leaves such a field out while it holds that value, so
+    #: the records written before it stay equal to the new ones; `from_dict` fills it back in
+    ADDED_LATER: ClassVar[Mapping[str, Any]] = {}
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
@@ -344,8 +348,10 @@ class Config:
                 return {k: plain(v) for k, v in value.items()}
             return value
 
+        later = self.ADDED_LATER
         return {f.name: plain(getattr(self, f.name))
-                for f in dataclasses.fields(self)}  # type: ignore[arg-type]
+                for f in dataclasses.fields(self)  # type: ignore[arg-type]
+                if f.name not in later or getattr(self, f.name) != later[f.name]}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Self:

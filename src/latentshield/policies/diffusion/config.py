@@ -59,6 +59,7 @@ class DiffusionPolicyConfig(Config):
     errors naming the field."""
 
     LABEL = "diffusion-policy"
+    ADDED_LATER = {"demonstrations": "all"}  # 2026-12-22; runs before it trained on all
 
     preset: str = checked("custom", text())
     # data interface

@@ -16,6 +16,7 @@ weights as an uninterrupted run.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -168,7 +169,8 @@ def train_diffusion_policy(
     if resume and cfg_path.exists():
         prev = read_run_config(out)["config"]
         if prev != config:
-            changed = sorted(k for k, v in config.to_dict().items() if prev.to_dict()[k] != v)
+            changed = sorted(f.name for f in dataclasses.fields(config)
+                             if getattr(prev, f.name) != getattr(config, f.name))
             raise ValueError(f"{out}: cannot resume with a different config (fields {changed})")
         resumable = [p for p in checkpoints(out) if (p / "optimizer.safetensors").is_file()]
         ckpt = resumable[-1] if resumable else None
