@@ -70,10 +70,13 @@ _NONE = FrozenMapping()
 #: the quick preset's pusht experiments: gym-pusht's 300-step episodes, 1,000 random ones. The
 #: world model weighs its 2 proprio dims (the agent's position) 100× against the image's 12,288
 #: pixels, and the probe trains on 2,048 windows: with the defaults the probe's agent-position
-#: R² was 0.66 / 0.83 (docs/pusht.md, "The first quick run"). The diffusion policy's
-#: episodes run 50 at a time (`rollout_batch`), and the sampled CBF scores the 90 candidates of
-#: `LocalSampler` around the nominal rather than a 963-point grid (23–29 ms a step)
+#: R² was 0.66 / 0.83 (docs/pusht.md, "The first quick run"). The diffusion policy learns
+#: only from the demonstrations that reached the goal (success 0.44 against 0.32 with the
+#: timed-out ones; docs/pusht.md, session 27), and its episodes run 50 at a time
+#: (`rollout_batch`). The sampled CBF scores the 90 candidates of `LocalSampler` around the
+#: nominal rather than a 963-point grid (23–29 ms a step)
 QUICK_PUSHT = FrozenMapping({"max_steps": 300, "episodes": 1000,
+                             "policy": FrozenMapping({"demonstrations": "successful"}),
                              "wm": FrozenMapping({"proprio_scale": 100.0}),
                              "wm_probe_windows": 2048, "rollout_batch": 50,
                              "filter_sampler": "local"})
