@@ -71,12 +71,14 @@ _NONE = FrozenMapping()
 #: world model weighs its 2 proprio dims (the agent's position) 100× against the image's 12,288
 #: pixels, and the probe trains on 2,048 windows: with the defaults the probe's agent-position
 #: R² was 0.66 / 0.83 (docs/pusht.md, "The first quick run"). The diffusion policy learns
-#: only from the demonstrations that reached the goal (success 0.44 against 0.32 with the
-#: timed-out ones; docs/pusht.md, session 27), and its episodes run 50 at a time
+#: only from the demonstrations that reached the goal, for 12,000 steps (checkpoints every
+#: 1,000, so the rollouts stay 12 × 50): success 0.57 against 0.32 with all demonstrations and
+#: 6,000 steps (docs/pusht.md, session 27), and its episodes run 50 at a time
 #: (`rollout_batch`). The sampled CBF scores the 90 candidates of `LocalSampler` around the
 #: nominal rather than a 963-point grid (23–29 ms a step)
 QUICK_PUSHT = FrozenMapping({"max_steps": 300, "episodes": 1000,
-                             "policy": FrozenMapping({"demonstrations": "successful"}),
+                             "policy": FrozenMapping({"demonstrations": "successful",
+                                                      "steps": 12000, "checkpoint_every": 1000}),
                              "wm": FrozenMapping({"proprio_scale": 100.0}),
                              "wm_probe_windows": 2048, "rollout_batch": 50,
                              "filter_sampler": "local"})
@@ -304,7 +306,8 @@ class DemoConfig(Config):
         presets with world models in bfloat16 where the CPU runs it natively (float32
         elsewhere), trained from images and proprioception alone, the quick diffusion policy
         (6,000 steps), 12,000 updates for the conditioned anysafe value; for the pusht
-        experiment (not run by default) 1,000 random episodes of 300 steps."""
+        experiments (not run by default) 1,000 random episodes of 300 steps and the policy on
+        the successful demonstrations for 12,000 steps (`QUICK_PUSHT`)."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
                    wm_amp=None, value_cond={"updates": 12000},
                    pusht=QUICK_PUSHT).replace(**overrides)
