@@ -20,7 +20,7 @@ import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -151,8 +151,9 @@ def rollout_checkpoints(
     parts = Path(tempfile.mkdtemp(prefix=f".{out.name}.parts.", dir=out.parent))
     store = None
     terminations: dict[str, int] = {}
-    jobs = [(env_name, str(ckpt), episodes_per_checkpoint, str(parts / ckpt.name),
-             int(seed) * 1000 + k, max_steps, overrides, batch) for k, ckpt in enumerate(chosen)]
+    jobs = [_Part(env_name, str(ckpt), episodes_per_checkpoint, str(parts / ckpt.name),
+                  int(seed) * 1000 + k, max_steps, overrides, batch)
+            for k, ckpt in enumerate(chosen)]
     try:
         for ckpt, (part, summary) in zip(chosen, _collect_parts(jobs, workers, progress),
                                          strict=True):
@@ -187,16 +188,27 @@ def rollout_checkpoints(
             "metrics": rollout_metrics(out)}
 
 
-def _collect_part(env_name: str, ckpt: str, episodes: int, part: str, seed: int,
-                  max_steps: int | None, overrides: Mapping[str, Any], batch: int,
-                  workers: int = 1, progress: Callable[[int], None] | None = None
-                  ) -> dict[str, Any]:
-    return collect(env_name, load_diffusion_policy(ckpt), episodes=episodes, out=part,
-                   seed=seed, workers=workers, max_steps=max_steps, env_overrides=overrides,
-                   progress=progress, batch=batch)
+class _Part(NamedTuple):
+    """One checkpoint's collection into its part store (picklable, for the helpers)."""
+
+    env_name: str
+    ckpt: str
+    episodes: int
+    out: str
+    seed: int
+    max_steps: int | None
+    overrides: Mapping[str, Any]
+    batch: int
 
 
-def _collect_parts(jobs: list[tuple], workers: int, progress: Callable[[int], None] | None
+def _collect_part(job: _Part, workers: int = 1,
+                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    return collect(job.env_name, load_diffusion_policy(job.ckpt), episodes=job.episodes,
+                   out=job.out, seed=job.seed, workers=workers, max_steps=job.max_steps,
+                   env_overrides=job.overrides, progress=progress, batch=job.batch)
+
+
+def _collect_parts(jobs: list[_Part], workers: int, progress: Callable[[int], None] | None
                    ) -> Iterator[tuple[Path, dict[str, Any]]]:
     """Each checkpoint's episodes into its part store, in checkpoint order; → (part, collect's
     summary). A checkpoint's collection is split over the `workers` when it has a task for each
@@ -204,10 +216,10 @@ def _collect_parts(jobs: list[tuple], workers: int, progress: Callable[[int], No
     (say one batch of 50 with 2 workers), whole checkpoints run side by side instead, the
     helper processes claiming them from the first on and this one from the last, so that no
     worker idles. Either way each part equals ``collect(..., workers=1)``'s."""
-    episodes, batch = jobs[0][2], jobs[0][7]
+    episodes, batch = jobs[0].episodes, jobs[0].batch
     if workers == 1 or len(jobs) == 1 or batch == 1 or -(-episodes // batch) >= workers:
         for job in jobs:
-            yield Path(job[3]), _collect_part(*job, workers=workers, progress=progress)
+            yield Path(job.out), _collect_part(job, workers=workers, progress=progress)
         return
     ctx = mp.get_context("spawn")  # as collect's helpers: forking under zarr's threads is unsafe
     claims = ctx.Array("i", [0, len(jobs)])  # [next from the front, end of the unclaimed]
@@ -228,7 +240,7 @@ def _collect_parts(jobs: list[tuple], workers: int, progress: Callable[[int], No
         summaries: dict[int, dict[str, Any]] = {}
         try:
             while (k := _claim(claims, front=False)) is not None:
-                summaries[k] = _collect_part(*jobs[k], progress=tick)
+                summaries[k] = _collect_part(jobs[k], progress=tick)
             for future in futures:
                 summaries.update(future.result())
         except BaseException:  # an error, or the caller stopped: nothing more is claimed
@@ -237,7 +249,7 @@ def _collect_parts(jobs: list[tuple], workers: int, progress: Callable[[int], No
             raise
     tick(0)
     for k, job in enumerate(jobs):
-        yield Path(job[3]), summaries[k]
+        yield Path(job.out), summaries[k]
 
 
 _CLAIMS: Any = None
@@ -261,14 +273,14 @@ def _claim(claims: Any, *, front: bool) -> int | None:
         return claims[1]
 
 
-def _claim_and_collect(jobs: list[tuple]) -> dict[int, dict[str, Any]]:
+def _claim_and_collect(jobs: list[_Part]) -> dict[int, dict[str, Any]]:
     def tick(n: int) -> None:
         with _DONE.get_lock():
             _DONE.value += n
 
     out = {}
     while (k := _claim(_CLAIMS, front=True)) is not None:
-        out[k] = _collect_part(*jobs[k], progress=tick)
+        out[k] = _collect_part(jobs[k], progress=tick)
     return out
 
 
