@@ -7,6 +7,7 @@ from click.testing import CliRunner
 
 from latentshield.cli import main
 from latentshield.demo import STAGE_FILE, DemoConfig, cached_stage, resume_attempt, run_demo
+from latentshield.demo.experiments import STAGES
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -84,6 +85,8 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
         assert set(wm["probe_r2"]) == {"x", "y", "cos", "sin"} and 0 <= wm["recon_mse"] < 1
     assert _stages(metrics, "anysafe") == ANYSAFE_STAGES
     assert _stages(metrics, "latent-cbf") == LATENT_CBF_STAGES
+    for exp, ran in (("anysafe", ANYSAFE_STAGES), ("latent-cbf", LATENT_CBF_STAGES)):
+        assert [s for s in STAGES[exp] if s in ran] == ran  # the declared order holds
     from latentshield.precision import native_bfloat16
 
     bench = metrics["latent_cbf"]["bench"]
@@ -174,6 +177,26 @@ def test_tiny_demo_end_to_end_and_cached_rerun(tmp_path):
     rerun = json.loads((out / "metrics.json").read_text())
     assert [r["stage"] for r in rerun["stages"]] == [r["stage"] for r in metrics["stages"]]
     assert all(row["cached"] for row in rerun["stages"])
+
+
+def test_until_stops_after_the_stage_and_the_full_run_reuses_it(tmp_path):
+    out, work = tmp_path / "report", tmp_path / "work"
+    args = ["demo", "--preset", "tiny", "--experiments", "anysafe", "--out", str(out),
+            "--work", str(work)]
+    r = CliRunner().invoke(main, [*args, "--until", "wm"])
+    assert r.exit_code == 0, r.output
+    ran = json.loads(r.output[r.output.index("{"):])
+    assert ran["until"] == "wm" and ran["out"] is None
+    assert [s["stage"] for s in ran["stages"]] == ["collect", "gt", "wm"]
+    assert not (out / "report.md").exists() and not (work / "anysafe" / "proj").exists()
+    full = run_demo(out, work, DemoConfig.tiny(), ("anysafe",))
+    cached = {s["stage"]: s["cached"] for s in full["stages"]}
+    assert cached["collect"] and cached["gt"] and cached["wm"] and not cached["proj"]
+    assert (out / "report.md").is_file()
+    bad = CliRunner().invoke(main, [*args, "--experiments", "both", "--until", "policy"])
+    assert bad.exit_code == 2 and "not a stage of anysafe" in bad.output
+    with pytest.raises(ValueError, match="not a stage of anysafe; stages of every chosen"):
+        run_demo(out, work, DemoConfig.tiny(), ("anysafe",), until="rollouts")
 
 
 def test_changed_stage_reruns_it_and_everything_downstream_only(tmp_path):

@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from latentshield.cli import main
 from latentshield.commands.demo import _experiments
 from latentshield.demo import DEFAULT_EXPERIMENTS, EXPERIMENTS, DemoConfig
+from latentshield.demo.experiments import STAGES
 from latentshield.demo.stages.filters import filter_plan
 from latentshield.demo.targets import demo_targets
 from latentshield.filters.table import closed_loop_table
@@ -164,6 +165,7 @@ def test_tiny_pusht_demo_end_to_end(tmp_path):
     stages = [r["stage"] for r in metrics["stages"]]
     assert stages == ["collect", "demos", "policy", "rollouts", "merge", "wm", "nominal",
                       "margin-gp", "value-gp", "margin-classifier", "value-nogp", "filters"]
+    assert stages == list(STAGES["pusht"])
     assert set(pt["wm"]["probe_r2"]) == {"agent_x", "agent_y", "block_x", "block_y",
                                          "block_cos", "block_sin"}
     assert pt["demos"]["policy"] == "pusht_demo" and pt["collect"]["steps"] > 0
@@ -196,7 +198,7 @@ def test_tiny_pusht_anysafe_demo_end_to_end(tmp_path):
     pa = metrics["pusht_anysafe"]
     assert [r["stage"] for r in metrics["stages"]] == [
         "collect", "demos", "policy", "merge", "wm", "proj", "calibrate", "value-cond",
-        "closed-loop"]
+        "closed-loop"] == list(STAGES["pusht-anysafe"])
     cl = pa["closed-loop"]
     assert cl["radii"] == [40.0, 60.0, 80.0] and set(cl["rows"]) == {"40", "60", "80"}
     assert all(0.0 <= r["filter"]["clear_rate"] <= r["filter"]["kept_rate"] <= 1.0

@@ -77,8 +77,12 @@ def _experiments(text: str) -> tuple[str, ...]:
               help="Train the world models with the simulator's state as a training-only "
                    "auxiliary target (a research option: nothing is image-only then; the "
                    "report and metrics.json say so). Default: off (image-only).")
+@click.option("--until", "until", default=None, metavar="STAGE",
+              help="Run each chosen experiment's chain up to and including STAGE (a stage "
+                   "all of them have, e.g. wm or policy) and stop there, without a report; "
+                   "the stages stay in WORK for a later run to reuse.")
 def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None,
-         jobs: int, wm_aux_state: bool | None) -> None:
+         jobs: int, wm_aux_state: bool | None, until: str | None) -> None:
     """Run the whole pipeline of both papers' experiments and write a report.
 
     anysafe: collect → gt → hj → wm → proj → calibrate → value-cond, value-fixed →
@@ -97,15 +101,22 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
     if wm_aux_state is not None:
         cfg = cfg.replace(wm_aux_state=wm_aux_state)
     experiments = _experiments(experiment)
+    from latentshield.demo.experiments import check_until
+
+    try:
+        check_until(experiments, until)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--until") from None
     common.check_out(out, "latentshield.demo-report")
     common.check_out(work, "latentshield.demo-work")
     common.check_out(out, "latentshield.demo-report", claim=True)
     common.check_out(work, "latentshield.demo-work", claim=True)
     progress = _stage_bars()
 
-    report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench, jobs=jobs)
-    common.echo_json({"out": str(out), "wall_seconds": report["wall_seconds"],
-                      "stages": report["stages"]})
+    report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench, jobs=jobs,
+                      until=until)
+    common.echo_json({"out": None if until else str(out), "until": until,
+                      "wall_seconds": report["wall_seconds"], "stages": report["stages"]})
 
 
 @click.command()

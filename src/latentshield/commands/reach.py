@@ -60,6 +60,10 @@ _eval_options = common.option_set(
 @click.option("--conditioned", is_flag=True,
               help="Condition critic and actor on a constraint embedding (projector margin; "
                    "each episode draws its constraint from dataset images).")
+@click.option("--hindsight", type=click.FloatRange(0, 1), default=None,
+              help="With --conditioned: the share of imagined episodes whose constraint is a "
+                   "later frame of their start's data episode (on the path the data took) "
+                   "instead of a random dataset frame. Default: the preset's (0).")
 @click.option("--constraint", "constraint", default=None,
               help="Fixed constraint position 'x,y' for a projector margin (e.g. 0,0).")
 @click.option("--delta", type=float, default=None,
@@ -87,7 +91,8 @@ _eval_options = common.option_set(
 @_eval_options
 @common.maps_errors(KeyError)
 def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float,
-                        conditioned: bool, constraint: str | None, delta: float | None,
+                        conditioned: bool, hindsight: float | None, constraint: str | None,
+                        delta: float | None,
                         bootstrap: str, preset: str, updates: int | None, seed: int,
                         out: Path, device: str, resume: bool, tensorboard: bool,
                         wandb_project: str | None, do_eval: bool, grid_n: int, headings: int,
@@ -105,7 +110,8 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
     if kind != "projector":
         for option, given in (("--delta", delta is not None),
                               ("--constraint", constraint is not None),
-                              ("--conditioned", conditioned)):
+                              ("--conditioned", conditioned),
+                              ("--hindsight", hindsight is not None)):
             if given:
                 raise click.BadParameter(
                     f"applies to a projector (similarity) margin; {margin_run} is a {kind} "
@@ -113,6 +119,11 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
     overrides: dict = {"mix": mix, "seed": seed, "bootstrap": bootstrap}
     if updates is not None:
         overrides["updates"] = updates
+    if hindsight is not None:
+        if not conditioned:
+            raise click.BadParameter("relabels the constraints of a conditioned value; pass "
+                                     "--conditioned", param_hint="--hindsight")
+        overrides["hindsight"] = hindsight
     config = ValueConfig.preset_named(preset, **overrides)
     policy = load_nominal(nominal, device=device, seed=seed)
     with common.wandb_logger(wandb_project, out, "train-value", config, resume=resume,

@@ -111,6 +111,29 @@ class WindowSampler:
         """One batch: {key: (B, T, ...)} plus ``episode`` (B,) and ``offset`` (B,) int64, the
         episode index and the step within it where each window starts."""
         which, offset = self._draw()
+        return self._read(which, offset)
+
+    def windows_at(self, episodes: np.ndarray, offsets: np.ndarray) -> dict[str, np.ndarray]:
+        """The windows starting at step `offsets` (B,) of store episodes `episodes` (B,), as
+        `sample` returns them; each episode must be one windows are drawn from (`episodes`
+        attribute) and each window must fit in it. Draws nothing from the RNG."""
+        ep = np.asarray(episodes, dtype=np.int64).ravel()
+        offset = np.asarray(offsets, dtype=np.int64).ravel()
+        if ep.shape != offset.shape:
+            raise ValueError(f"episodes and offsets must have the same length, got {ep.size} "
+                             f"and {offset.size}")
+        which = np.searchsorted(self.episodes, ep)
+        known = (which < self.episodes.size) & (
+            self.episodes[np.minimum(which, self.episodes.size - 1)] == ep)
+        if not known.all():
+            raise ValueError(f"episodes {sorted(set(ep[~known].tolist()))[:5]} are not among "
+                             "those this sampler draws from")
+        room = self._cum[which] - self._cum0[which]  # valid start steps per episode
+        if (offset < 0).any() or (offset >= room).any():
+            raise ValueError(f"a window of {self.length} steps does not fit at these offsets")
+        return self._read(which, offset)
+
+    def _read(self, which: np.ndarray, offset: np.ndarray) -> dict[str, np.ndarray]:
         first_rows = self._starts[which] + offset
         rows = first_rows[:, None] + np.arange(self.length)
         out: dict[str, Any] = {}
@@ -121,7 +144,7 @@ class WindowSampler:
             shape, dtype = self.store.shape(k), self.store.dtype(k)
             row_bytes = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
             if row_bytes >= _SLICE_ROW_BYTES:
-                batch = np.empty((self.batch_size, self.length, *shape), dtype=dtype)
+                batch = np.empty((which.size, self.length, *shape), dtype=dtype)
                 for b, r in enumerate(first_rows):
                     batch[b] = self.store.read(k, int(r), int(r) + self.length)
                 out[k] = batch

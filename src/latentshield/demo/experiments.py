@@ -9,7 +9,7 @@ from typing import Any
 
 from latentshield import benchmarks
 from latentshield.demo.config import EXPERIMENTS
-from latentshield.demo.pipeline import Pipeline
+from latentshield.demo.pipeline import ChainStopped, Pipeline
 from latentshield.demo.stages.data import (
     batch_key,
     collect_stage,
@@ -329,13 +329,44 @@ def lane_owns(exp: str, lane: str, stage: str) -> bool:
     return lane == "main"
 
 
+#: each experiment's stages in the order its chain runs them (some only under a config, e.g.
+#: ``hj`` with `DemoConfig.hj_check`, ``value-gp-s<k>`` per further value seed); a test holds
+#: the chains to it, and ``demo --until`` is checked against it
+STAGES: dict[str, tuple[str, ...]] = {
+    "anysafe": ("collect", "gt", "hj", "wm", "proj", "calibrate", "value-cond", "value-fixed",
+                "closed-loop"),
+    "latent-cbf": ("collect", "gt", "demos", "policy", "rollouts", "merge", "wm", "nominal",
+                   "margin-gp", "value-gp", "margin-classifier", "value-nogp", "value-gp-s1",
+                   "bench", "filters", "gt-ws", "margin-gp-ws", "value-gp-ws", "filters-ws"),
+    "pusht": ("collect", "demos", "policy", "rollouts", "merge", "wm", "nominal", "margin-gp",
+              "value-gp", "margin-classifier", "value-nogp", "filters"),
+    "pusht-anysafe": ("collect", "demos", "policy", "merge", "wm", "proj", "calibrate",
+                      "value-cond", "closed-loop"),
+}
+
+
+def check_until(experiments: tuple[str, ...], until: str | None) -> None:
+    """Refuse an `until` that is not a stage of every one of `experiments` (ValueError)."""
+    if until is None:
+        return
+    lacking = [e for e in experiments if until not in STAGES[e]]
+    if lacking:
+        shared = sorted(set.intersection(*(set(STAGES[e]) for e in experiments)))
+        raise ValueError(f"{until!r} is not a stage of {', '.join(lacking)}; stages of every "
+                         f"chosen experiment: {', '.join(shared) or 'none'}")
+
+
 def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:
-    """Run the stages of `p`'s experiment; → (p, the benchmark spec they used)."""
+    """Run the stages of `p`'s experiment; → (p, the benchmark spec they used). With
+    ``p.until`` it returns once that stage is done (``p.stopped`` is then True)."""
     from latentshield import benchmarks
 
     p.cfg = p.cfg.for_experiment(p.exp)
     env = EXPERIMENTS[p.exp]
     spec = benchmarks.spec(env, image_size=p.cfg.image_size)
-    {"anysafe": run_anysafe, "latent-cbf": run_latent_cbf, "pusht": run_pusht,
-     "pusht-anysafe": run_pusht_anysafe}[p.exp](p, spec, env)
+    try:
+        {"anysafe": run_anysafe, "latent-cbf": run_latent_cbf, "pusht": run_pusht,
+         "pusht-anysafe": run_pusht_anysafe}[p.exp](p, spec, env)
+    except ChainStopped:
+        p.stopped = True
     return p, spec

@@ -23,9 +23,11 @@ def lanes(experiments: tuple[str, ...]) -> list[tuple[str, str]]:
 
 
 def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
-                     progress: Progress, jobs: int) -> dict[tuple[str, str], tuple[float, bool]]:
+                     progress: Progress, jobs: int, until: str | None = None
+                     ) -> dict[tuple[str, str], tuple[float, bool]]:
     """Run each experiment lane's stages (but `_ALONE_STAGES`) in a spawned process, `jobs` at
-    a time; forward their progress; return {(experiment, stage): (seconds, cached)}."""
+    a time, each lane up to stage `until` when given; forward their progress; return
+    {(experiment, stage): (seconds, cached)}."""
     import multiprocessing as mp
     import os
     import queue as queue_mod
@@ -54,7 +56,7 @@ def run_concurrently(work: Path, cfg: DemoConfig, experiments: tuple[str, ...],
                 proc = ctx.Process(target=_experiment_process,
                                    name=f"latentshield-{exp.replace(':', '-')}",
                                    args=(str(work), exp, cfg.to_dict(), threads, active,
-                                         messages, os.getpid()))
+                                         messages, os.getpid(), until))
                 with active.get_lock():
                     active.value += 1
                 proc.start()
@@ -105,7 +107,8 @@ def _exit_with_parent(parent: int, period: float = 2.0) -> None:
 
 
 def _experiment_process(work: str, unit: str, cfg_dict: dict[str, Any], threads: int,
-                        active: Any, messages: Any, parent: int) -> None:
+                        active: Any, messages: Any, parent: int,
+                        until: str | None = None) -> None:
     """Body of one `run_concurrently` process: the stages of lane `unit` ("experiment" for its
     first lane, "experiment:lane" for another),
     reported on `messages` as ("progress", unit, label, done, total), then ("done", unit, rows)
@@ -137,7 +140,8 @@ def _experiment_process(work: str, unit: str, cfg_dict: dict[str, Any], threads:
         lane = lane or LANES[exp][0]
         run_experiment(Pipeline(Path(work), exp, cfg, rows, progress,
                                 skip_stages=_ALONE_STAGES, before_stage=before_stage,
-                                owns=lambda stage: lane_owns(exp, lane, stage)))
+                                owns=lambda stage: lane_owns(exp, lane, stage),
+                                until=until))
         messages.put(("done", unit, rows))
     except BaseException:  # noqa: BLE001 — reported to the parent, which raises
         messages.put(("error", unit, traceback.format_exc()))

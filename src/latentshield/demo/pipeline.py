@@ -30,21 +30,32 @@ def ticker(progress: Progress, label: str, total: int | None) -> Callable[[int],
     return tick
 
 
+class ChainStopped(Exception):
+    """Raised by `Pipeline.run` once the stage named by ``until`` is done (see `Pipeline`)."""
+
+
 class Pipeline:
-    """Runs one experiment's stages, chaining each stage's key to its upstream stages' keys."""
+    """Runs one experiment's stages, chaining each stage's key to its upstream stages' keys.
+
+    `until`: the chain ends (`ChainStopped`) once that stage is done, computed or found
+    cached; the stages after it are neither run nor waited for.
+    """
 
     def __init__(self, work: Path, exp: str, cfg: DemoConfig, rows: list, progress: Progress,
                  skip_stages: Sequence[str] = (),
                  before_stage: Callable[[], None] | None = None,
                  owns: Callable[[str], bool] | None = None,
-                 wait: Callable[[Path, str], dict[str, Any]] | None = None) -> None:
+                 wait: Callable[[Path, str], dict[str, Any]] | None = None,
+                 until: str | None = None) -> None:
         self.work, self.exp, self.cfg, self.rows, self.progress = work, exp, cfg, rows, progress
+        self.until = until
         self.skip_stages = tuple(skip_stages)
         self.before_stage = before_stage
         self.owns = owns
         self.wait = wait if wait is not None else wait_for_stage
         self.keys: dict[str, str] = {}
         self.metrics: dict[str, Any] = {}
+        self.stopped = False  #: whether the chain ended at `until` (`run_experiment`)
 
     def folder(self, stage: str) -> Path:
         return self.work / self.exp / stage
@@ -54,6 +65,13 @@ class Pipeline:
 
     def run(self, stage: str, params: dict[str, Any], upstream: Sequence[str],
             fn: Callable[[Path], dict[str, Any]]) -> dict[str, Any]:
+        m = self._run(stage, params, upstream, fn)
+        if stage == self.until:
+            raise ChainStopped(stage)
+        return m
+
+    def _run(self, stage: str, params: dict[str, Any], upstream: Sequence[str],
+             fn: Callable[[Path], dict[str, Any]]) -> dict[str, Any]:
         key = {"stage": stage, "experiment": self.exp, "version": __version__,
                "params": _jsonable(params), "upstream": {u: self.keys[u] for u in upstream}}
         self.keys[stage] = key_digest(key)

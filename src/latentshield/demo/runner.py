@@ -10,7 +10,7 @@ from typing import Any
 from latentshield import __version__
 from latentshield.demo.cache import read_json
 from latentshield.demo.config import DEFAULT_EXPERIMENTS, EXPERIMENTS, DemoConfig
-from latentshield.demo.experiments import run_experiment
+from latentshield.demo.experiments import check_until, run_experiment
 from latentshield.demo.figures import bench_figure, experiment_figures
 from latentshield.demo.parallel import lanes, run_concurrently
 from latentshield.demo.pipeline import Pipeline, Progress
@@ -24,7 +24,7 @@ from latentshield.serialize import jsonable as _jsonable
 def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
              experiments: tuple[str, ...] = DEFAULT_EXPERIMENTS,
              progress: Progress = None, bench: str | Path | None = None,
-             jobs: int = 1) -> dict[str, Any]:
+             jobs: int = 1, until: str | None = None) -> dict[str, Any]:
     """Run the stages of `experiments` and write the report into `out`.
 
     `progress(label, done, total)` is called as stages advance (episodes, training steps).
@@ -39,12 +39,16 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     processes get about 1.3 times the work done of one 2-thread process). The filter-latency
     stage then runs afterwards, alone, with every thread. Returns the report's metrics dict
     (also written to ``out/metrics.json``).
+
+    `until`: a stage of every one of `experiments` (`experiments.STAGES`); each chain ends once
+    that stage is done, and no report is written: → {"until", "stages", "wall_seconds"}.
     """
     unknown = sorted(set(experiments) - set(EXPERIMENTS))
     if unknown:
         raise ValueError(f"unknown experiment(s) {unknown}; valid: {sorted(EXPERIMENTS)}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+    check_until(experiments, until)
     out, work = Path(out), Path(work)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -56,14 +60,18 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
                               "wm_precision": "bfloat16" if wm_amp(cfg) else "float32"}
     concurrent: dict[tuple[str, str], tuple[float, bool]] = {}
     if jobs > 1 and len(lanes(experiments)) > 1:
-        concurrent = run_concurrently(work, cfg, experiments, progress, jobs)
+        concurrent = run_concurrently(work, cfg, experiments, progress, jobs, until=until)
     rows: list[tuple[str, str, float, bool]] = []
     for exp in experiments:
-        p, spec = run_experiment(Pipeline(work, exp, cfg, rows, progress))
-        report[exp.replace("-", "_")] = {"env": EXPERIMENTS[exp], **p.metrics}
-        report.setdefault("figures", {})[exp] = experiment_figures(p, spec, out)
+        p, spec = run_experiment(Pipeline(work, exp, cfg, rows, progress, until=until))
+        if until is None:
+            report[exp.replace("-", "_")] = {"env": EXPERIMENTS[exp], **p.metrics}
+            report.setdefault("figures", {})[exp] = experiment_figures(p, spec, out)
     # Stages the concurrent processes ran are cached above; report how those processes found them.
     rows = [(e, s, *concurrent.get((e, s), (sec, c))) for e, s, sec, c in rows]
+    stages = [{"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows]
+    if until is not None:
+        return {"until": until, "stages": stages, "wall_seconds": time.perf_counter() - start}
     bench_path = Path(bench) if bench is not None else work / "latent-cbf" / "bench" / BENCH_FILE
     if bench_path.is_file():
         bench_data = read_json(bench_path)
@@ -72,9 +80,7 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
                              "bench-filter` / benchmarks/filter_speed.py (no 'rows')")
         bench_figure(bench_data, out / "filter_latency.png")
         report["filter_speed"] = {"source": str(bench_path), **bench_data}
-    report["stages"] = [
-        {"experiment": e, "stage": s, "seconds": sec, "cached": c} for e, s, sec, c in rows
-    ]
+    report["stages"] = stages
     report["targets"] = demo_targets(report.get("latent_cbf"), report.get("anysafe"),
                                      report.get("pusht"), report.get("pusht_anysafe"))
     report["wall_seconds"] = time.perf_counter() - start

@@ -59,6 +59,13 @@ class ValueConfig(Config):
     checkpoint_every: int = checked(2000, POSITIVE_INT)
     log_every: int = checked(100, POSITIVE_INT)
     seed: int = checked(0, NON_NEGATIVE_INT)
+    #: conditioned runs only: the share of imagined episodes whose constraint is a later frame
+    #: (1 to `hindsight_steps` steps on) of the data episode their start comes from instead of
+    #: a random dataset frame (`reach.train.ConstraintSampler`); 0: anysafe eq. 7 as written
+    hindsight: float = checked(0.0, probability())
+    hindsight_steps: int = checked(32, POSITIVE_INT)
+
+    ADDED_LATER = {"hindsight": 0.0, "hindsight_steps": 32}  # 2026-12-22
 
     def ddpg(self) -> DDPGConfig:
         return DDPGConfig(hidden=self.hidden, critic_lr=self.critic_lr, actor_lr=self.actor_lr,

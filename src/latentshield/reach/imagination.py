@@ -23,6 +23,8 @@ from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.worldmodels.base import LatentState, index_state
 
 MarginFn = Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor]
+#: a constraint chosen from the start windows (see `ImaginationEnv.reset`)
+ConstraintFn = Callable[[dict[str, np.ndarray]], torch.Tensor]
 
 
 @dataclass(frozen=True)
@@ -69,15 +71,25 @@ class ImaginationEnv:
             raise RuntimeError("call reset() first")
         return self.wm.features(self._state)
 
+    @property
+    def constraint(self) -> torch.Tensor | None:
+        """The constraint (N, C) of the current episodes (None: unconditioned)."""
+        return self._constraint
+
     @torch.no_grad()
-    def reset(self, constraint: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def reset(self, constraint: torch.Tensor | ConstraintFn | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
         """Start N episodes; returns (features (N, F), margins (N,)) of the start states.
 
-        `constraint` (N, C) conditions the margin for the whole episode (None: unconditioned).
+        `constraint` (N, C) conditions the margin for the whole episode (None: unconditioned);
+        a callable gets the drawn start windows (numpy, with ``episode`` and ``offset``) and
+        returns it, before the starts are encoded.
         """
         dev = self.wm.device
         w = self._sampler.sample()
         self.last_window = w
+        if callable(constraint):
+            constraint = constraint(w)
         obs = {"image": torch.from_numpy(w["image"]).to(dev),
                "proprio": torch.from_numpy(w["proprio"]).to(dev)}
         post = self.wm.observe(obs, torch.from_numpy(w["action"]).to(dev),

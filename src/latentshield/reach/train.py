@@ -63,6 +63,7 @@ from latentshield.checkpoint import (
     remove_partial_checkpoints,
     save_checkpoint,
 )
+from latentshield.config import POSITIVE_INT
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.reach.buffer import ReplayBuffer
 from latentshield.reach.config import ValueConfig
@@ -88,12 +89,30 @@ class ConstraintSampler:
     whose position (`Benchmark.position` of the window's last state) lies within the radius of
     one of them are never drawn, so a value can be evaluated at constraints it did not train
     on; windows are drawn again until `num` are kept. It needs the store's states and spec.
+
+    `hindsight` (a fraction in [0, 1]): given the imagined episodes' start windows
+    (``sample(starts=...)``, the `ImaginationEnv` window with its ``episode`` and ``offset``),
+    that share of the episodes instead get as constraint a later frame of the very episode
+    their start comes from, 1 to `hindsight_steps` steps after the start's last frame (uniform,
+    cut at the episode's end), so the constraint lies where the data went from that start: on
+    the car's path rather than anywhere in the workspace (hindsight relabelling, as of goals in
+    HER). A hindsight frame near an excluded position, or a start at its episode's last window,
+    keeps its random constraint. With 0 (the default) the draws are exactly the random ones.
     """
 
     def __init__(self, world_model, store, episodes: np.ndarray, *, num: int, context: int,
                  seed: int, exclude: np.ndarray | None = None,
-                 exclude_radius: float = 0.0) -> None:
+                 exclude_radius: float = 0.0, hindsight: float = 0.0,
+                 hindsight_steps: int = 32) -> None:
         from latentshield.data import WindowSampler
+
+        if not 0.0 <= float(hindsight) <= 1.0:
+            raise ValueError(f"hindsight must be a fraction in [0, 1], got {hindsight!r}")
+        self.hindsight = float(hindsight)
+        self.hindsight_steps = POSITIVE_INT("hindsight_steps", hindsight_steps)
+        self._hindsight_rng = np.random.default_rng([seed, 7])
+        self.context = int(context)
+        self._lengths = np.asarray(store.lengths, dtype=np.int64)
 
         keys = ("image", "proprio", "action", "is_first")
         self._exclude = None
@@ -121,10 +140,7 @@ class ConstraintSampler:
         parts: list[dict[str, np.ndarray]] = []
         kept = 0
         for _ in range(_MAX_EXCLUDE_DRAWS):
-            xy = self._position(w["state"][:, -1])
-            d = np.hypot(xy[:, None, 0] - self._exclude[None, :, 0],
-                         xy[:, None, 1] - self._exclude[None, :, 1]).min(axis=1)
-            keep = d >= self._radius
+            keep = self._far_from_excluded(w["state"][:, -1])
             parts.append({k: v[keep] for k, v in w.items()})
             kept += int(keep.sum())
             if kept >= self.num:
@@ -133,9 +149,48 @@ class ConstraintSampler:
         raise ValueError(f"fewer than {self.num} constraint frames lie {self._radius} from the "
                          f"excluded positions in {_MAX_EXCLUDE_DRAWS} batches")
 
+    def _far_from_excluded(self, states: np.ndarray) -> np.ndarray:
+        if self._exclude is None:
+            return np.ones(states.shape[0], dtype=bool)
+        xy = self._position(states)
+        return np.hypot(xy[:, None, 0] - self._exclude[None, :, 0],
+                        xy[:, None, 1] - self._exclude[None, :, 1]).min(axis=1) >= self._radius
+
+    def _relabel(self, w: dict[str, np.ndarray], starts: dict[str, np.ndarray]
+                 ) -> dict[str, np.ndarray]:
+        """`w` with the hindsight share of its rows replaced (see the class docstring)."""
+        ep = np.asarray(starts["episode"], dtype=np.int64)
+        off = np.asarray(starts["offset"], dtype=np.int64)
+        if ep.shape != (self.num,) or off.shape != (self.num,):
+            raise ValueError(f"starts must give {self.num} episodes and offsets, got "
+                             f"{ep.shape} and {off.shape}")
+        rng = self._hindsight_rng
+        chosen = rng.random(self.num) < self.hindsight
+        steps = rng.integers(1, self.hindsight_steps + 1, self.num)
+        last = self._lengths[ep] - self.context  # the last window start of each episode
+        later = np.minimum(off + steps, last)
+        chosen &= later > off
+        if not chosen.any():
+            return w
+        h = self._sampler.windows_at(ep[chosen], later[chosen])
+        keep = self._far_from_excluded(h["state"][:, -1]) if self._exclude is not None else (
+            np.ones(int(chosen.sum()), dtype=bool))
+        rows = np.flatnonzero(chosen)[keep]
+        out = {k: v.copy() for k, v in w.items()}
+        for k in out:
+            out[k][rows] = h[k][keep]
+        return out
+
     @torch.no_grad()
-    def sample(self) -> torch.Tensor:
+    def sample(self, starts: dict[str, np.ndarray] | None = None) -> torch.Tensor:
+        """(num, F) constraint features; `starts` (the imagined episodes' start windows, with
+        ``episode`` and ``offset``) is needed for, and only used by, hindsight constraints."""
         w = self._windows()
+        if self.hindsight > 0:
+            if starts is None:
+                raise ValueError("hindsight constraints need the episodes' start windows: "
+                                 "sample(starts=env.last_window)")
+            w = self._relabel(w, starts)
         dev = self.wm.device
         post = self.wm.observe({"image": torch.from_numpy(w["image"]).to(dev),
                                 "proprio": torch.from_numpy(w["proprio"]).to(dev)},
@@ -144,10 +199,17 @@ class ConstraintSampler:
         return self.wm.features(post)[:, -1].float()
 
     def get_state(self) -> dict:
-        return self._sampler.get_state()
+        if self.hindsight == 0:  # as before hindsight existed, so older checkpoints resume
+            return self._sampler.get_state()
+        return {"windows": self._sampler.get_state(),
+                "hindsight": self._hindsight_rng.bit_generator.state}
 
     def set_state(self, state: dict) -> None:
-        self._sampler.set_state(state)
+        if "windows" in state:
+            self._sampler.set_state(state["windows"])
+            self._hindsight_rng.bit_generator.state = state["hindsight"]
+        else:
+            self._sampler.set_state(state)
 
 
 #: batches a `ConstraintSampler` with excluded positions draws before giving up
@@ -215,6 +277,9 @@ def train_value(
                               "pass resume=True")
     if conditioned and fixed_constraint is not None:
         raise ValueError("a run is either conditioned or has a fixed constraint, not both")
+    if config.hindsight > 0 and not conditioned:
+        raise ValueError(f"hindsight={config.hindsight} relabels the constraints of a "
+                         "conditioned run; this run is not conditioned")
     excluded = pts = None
     radius = 0.0
     if exclude_constraints is not None:
@@ -279,7 +344,8 @@ def train_value(
                          seed=config.seed)
     constraints = (ConstraintSampler(
         wm, store, split.train, num=config.num_envs, context=config.context,
-        seed=config.seed + 1, exclude=pts, exclude_radius=radius)
+        seed=config.seed + 1, exclude=pts, exclude_radius=radius,
+        hindsight=config.hindsight, hindsight_steps=config.hindsight_steps)
         if conditioned else None)
     F, A = wm.feature_dim, wm.action_dim
     C = F if conditioned else 0
@@ -360,8 +426,11 @@ def train_value(
             progress(step)
         while step < config.updates:
             ti = time.perf_counter()
-            c = constraints.sample().to(device) if constraints is not None else None
-            feats, margins = env.reset(c)
+            # the constraints are drawn before the start states are encoded (as they always
+            # were), from the start windows where they are hindsight ones
+            feats, margins = env.reset(None if constraints is None else (
+                lambda starts: constraints.sample(starts).to(device)))
+            c = env.constraint
             n = config.num_envs
             use_nom = (mix_rng.random(n) < config.mix) if nominal is not None else np.zeros(n,
                                                                                              bool)
