@@ -60,7 +60,9 @@ def new_store(path: Path, **kw) -> EpisodeStore:
 def filled_store(path: Path, lengths=(5, 20, 1, 33, 12), seed=0):
     rng = np.random.default_rng(seed)
     eps = [synthetic_episode(rng, n) for n in lengths]
-    metas = [{"i": i, "name": f"ep{i}", "nested": {"x": [1.5, None]}} for i in range(len(eps))]
+    metas = [{"i": i, "name": f"ep{i}", "nested": {"x": [1.5, None]},
+              **({"termination": ("goal_reached", "max_steps")[i % 4 // 2]} if i % 2 == 0 else {})}
+             for i in range(len(eps))]
     with new_store(path, spec={"format": "test-spec", "k": 1}, attrs={"who": "test"}) as s:
         s.append(eps[0], metas[0])
         s.append_many(eps[1:], metas[1:])
@@ -145,6 +147,8 @@ def test_append_after_reopen_and_trim(tmp_path):
         assert s.append(extra, {"extra": True}) == 5
     with EpisodeStore.open(tmp_path / "s") as s:
         assert len(s) == 6 and s.metadata(5) == {"extra": True}
+        # episodes 0, 2, 4 were appended with one, the others without
+        assert s.terminations() == ["goal_reached", None, "max_steps", None, "goal_reached", None]
         np.testing.assert_array_equal(s.episode(5)["image"], extra["image"])
         assert zarr.open_array(str(tmp_path / "s" / "image"), mode="r").shape[0] == s.total_steps
 

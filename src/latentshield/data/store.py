@@ -50,10 +50,8 @@ __all__ = [
 
 class EpisodeStore:
     """Episodes of (image, proprio, action, labels) rows on disk; see the module docstring.
-
     Build one with `EpisodeStore.create` or `EpisodeStore.open`; use it as a context manager (or
-    call `close`) so a writer releases its lock and trims spare capacity.
-    """
+    call `close`) so a writer releases its lock and trims spare capacity."""
 
     def __init__(self, path: Path, mode: str, _token: object = None) -> None:
         if _token is not _TOKEN:
@@ -318,8 +316,7 @@ class EpisodeStore:
     @property
     def spec(self) -> dict[str, Any] | None:
         """The benchmark spec dict given at creation (a copy), or None."""
-        spec = self._manifest.get("spec")
-        return None if spec is None else json.loads(json.dumps(spec))
+        return json.loads(json.dumps(self._manifest.get("spec")))  # null stays None
 
     @property
     def attrs(self) -> dict[str, Any]:
@@ -343,8 +340,11 @@ class EpisodeStore:
 
     def metadata(self, i: int) -> dict[str, Any]:
         """The JSON metadata given when episode `i` was appended (a copy)."""
-        i = self._check_episode(i)
-        return json.loads(json.dumps(self._metas[i]))
+        return json.loads(json.dumps(self._metas[self._check_episode(i)]))
+
+    def terminations(self) -> list[str | None]:
+        """Each episode's metadata ``termination`` (e.g. "goal_reached"; None if absent)."""
+        return [m.get("termination") for m in self._metas]
 
     # ------------------------------------------------------------------ reading
     def _check_key(self, key: str) -> str:

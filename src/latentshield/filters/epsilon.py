@@ -78,12 +78,12 @@ def clearances(value_run: Any, store: Any, episodes: Sequence[int] | None = None
         if idx.size == 0:
             raise ValueError(f"{st.path}: no episodes")
         keep, n_unsafe, n_no_goal = [], 0, 0
-        failure = st.read("failure")
+        failure, ends = st.read("failure"), st.terminations()
         for i in idx.tolist():
             lo, n = int(st.starts[i]), int(st.lengths[i])
             if failure[lo:lo + n].any():
                 n_unsafe += 1
-            elif st.metadata(i).get("termination") != "goal_reached":
+            elif ends[i] != "goal_reached":
                 n_no_goal += 1
             else:
                 keep.append(i)

@@ -54,8 +54,7 @@ def training_episodes(store: EpisodeStore, demonstrations: str = "all") -> np.nd
         return every
     if demonstrations != "successful":
         raise ValueError(f"demonstrations must be 'all' or 'successful', got {demonstrations!r}")
-    ok = np.array([store.metadata(i).get("termination") == "goal_reached" for i in every],
-                  dtype=bool)
+    ok = np.array([t == "goal_reached" for t in store.terminations()], dtype=bool)
     if not ok.any():
         raise ValueError(f"{store.path}: no episode reached the goal (metadata termination "
                          f"'goal_reached') among {len(store)}; train on all of them "

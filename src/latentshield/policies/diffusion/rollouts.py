@@ -53,7 +53,7 @@ def rollout_metrics(store: EpisodeStore | str | Path) -> dict[str, Any]:
             raise ValueError(f"{st.path}: no episodes to evaluate")
         failure = st.read("failure")
         unsafe = np.logical_or.reduceat(failure, st.starts)
-        ends = [st.metadata(i).get("termination") for i in range(n)]
+        ends = st.terminations()
         mean_steps = float(np.mean(st.lengths - 1))
     finally:
         if opened:
