@@ -277,6 +277,17 @@ def test_evaluate_constraint_filter_fallbacks(conditioned):
         evaluate_constraint_filter(vr, pc, {0.5: 0.0}, fallback="random", **kw)
     with pytest.raises(ValueError, match="horizon"):
         evaluate_constraint_filter(vr, pc, {0.5: 0.0}, fallback="lookahead", horizon=0, **kw)
+    # commitment to a sampled fallback: recorded where set, refused without samples
+    held = evaluate_constraint_filter(vr, pc, {0.5: 1e6}, fallback="lookahead", horizon=2,
+                                      commit=0.05, **kw)
+    assert held["commit"] == 0.05 and held["rows"]["0.5"]["filter"]["fallback_rate"] == 1.0
+    assert "commit" not in base
+    with pytest.raises(ValueError, match="'actor' fallback samples none"):
+        evaluate_constraint_filter(vr, pc, {0.5: 0.0}, commit=0.05, **kw)
+    assert "closed_loop_commit" not in DemoConfig.tiny().to_dict()  # earlier records stay
+    assert DemoConfig.tiny(closed_loop_commit=0.05).to_dict()["closed_loop_commit"] == 0.05
+    with pytest.raises(ValueError, match="closed_loop_commit"):
+        DemoConfig.tiny(closed_loop_commit=-1.0)
 
 
 def test_evaluate_constraint_filter_refuses_bad_inputs(conditioned):

@@ -275,6 +275,38 @@ def test_least_restrictive_best_sample_fallback_beats_a_poor_actor():
     assert critic.calls == [3]
 
 
+class TwoSidedCritic:
+    """Q(z, a) = |a| + z·a: turning fully either way is best, z tilts it (z > 0: +1 wins)."""
+
+    def q(self, features, actions, constraint=None):
+        return actions[:, 0].abs() + features[:, 0] * actions[:, 0]
+
+
+def test_fallback_commit_keeps_a_chosen_side_until_the_other_is_clearly_better():
+    def run(commit, tilts, nominals):
+        filt = LeastRestrictiveFilter(FakeWorldModel(), TwoSidedCritic(), ConstActor(0.0),
+                                      eps=1.05, fallback_sampler=GridSampler(1, 25),
+                                      fallback_commit=commit)
+        started(filt, tilts[0])
+        return [filt(obs(z), np.array([a]))[0].tolist()[0]
+                for z, a in zip(tilts, nominals, strict=True)]
+
+    # every nominal (0) refused: ±1 score 1 ± z; the tilt flips sign every step
+    tilts, zero = [0.01, -0.01, 0.01, -0.01], [0.0] * 4
+    assert run(None, tilts, zero) == [1.0, -1.0, 1.0, -1.0]  # chattering
+    assert run(0.05, tilts, zero) == [1.0, 1.0, 1.0, 1.0]  # within 0.05 of the best: kept
+    # −1 better by 0.4 > 0.05: it switches, and keeps −1 once the tilt swings back a little
+    assert run(0.05, [0.01, -0.2, 0.01], [0.0] * 3) == [1.0, -1.0, -1.0]
+    # a kept nominal (Q(0.1, 1) = 1.1 ≥ 1.05) ends the commitment: the next refusal starts anew
+    assert run(0.05, [0.01, 0.1, -0.01], [0.0, 1.0, 0.0]) == [1.0, 1.0, -1.0]
+    with pytest.raises(ValueError, match="fallback_commit must be a finite score"):
+        LeastRestrictiveFilter(FakeWorldModel(), TwoSidedCritic(), ConstActor(), eps=0.0,
+                               fallback_sampler=GridSampler(1, 25), fallback_commit=-0.1)
+    with pytest.raises(ValueError, match="give both"):
+        LeastRestrictiveFilter(FakeWorldModel(), TwoSidedCritic(), ConstActor(), eps=0.0,
+                               fallback_commit=0.1)
+
+
 def test_least_restrictive_best_sample_fallback_skips_non_finite_scores():
     class HalfNaN(VCritic):  # NaN for actions above 0: the best finite sample is 0 (Q = 0.25)
         def q(self, features, actions, constraint=None):

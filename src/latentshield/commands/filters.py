@@ -145,6 +145,9 @@ def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
                    "their worst margin and terminal value.")
 @click.option("--horizon", type=click.IntRange(min=1), default=16, show_default=True,
               help="Conditioned value: imagined steps of --fallback lookahead.")
+@click.option("--commit", type=click.FloatRange(min=0), default=None,
+              help="Conditioned value, --fallback best|lookahead: keep the previous step's "
+                   "fallback while it scores within COMMIT of the best (default: off).")
 @click.option("--sampler", type=click.Choice(["default", "local"]), default="default",
               show_default=True,
               help="Sampled-CBF candidates: default (a grid over the action box: 27 for 1-D, "
@@ -158,7 +161,8 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                         out: Path, gif: bool, oracle: bool, oracle_eps_list: str | None,
                         oracle_grid: int, calibrations: tuple[Path, ...],
                         delta_list: str | None, n_constraints: int, cc_margin: float,
-                        fallback: str, horizon: int, sampler: str, batch: int) -> None:
+                        fallback: str, horizon: int, commit: float | None, sampler: str,
+                        batch: int) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
 
     A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
@@ -218,8 +222,12 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                                      "has its own constraint)", param_hint="--batch")
         _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
                                 episodes, seed, max_steps, device, out, n_constraints,
-                                cc_margin, oracle_grid, fallback, horizon)
+                                cc_margin, oracle_grid, fallback, horizon, commit)
         return
+    if commit is not None:
+        raise click.BadParameter("keeps the fallback of a constraint-conditioned value's "
+                                 "filter; this value run is not conditioned",
+                                 param_hint="--commit")
     if calibrations or delta_list is not None:
         raise click.BadParameter(f"the value run {str(value_path)!r} is not "
                                  "constraint-conditioned", param_hint="--calibration/--deltas")
@@ -358,18 +366,21 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None,
 def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episodes: int,
                             seed: int, max_steps: int | None, device: str, out: Path,
                             n_constraints: int, margin: float, grid: int, fallback: str,
-                            horizon: int) -> None:
+                            horizon: int, commit: float | None = None) -> None:
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
     if not math.isfinite(margin):
         raise click.BadParameter(f"must be finite, got {margin}", param_hint="--margin")
+    if commit is not None and fallback == "actor":
+        raise click.BadParameter("keeps a sampled fallback: give --fallback best or "
+                                 "lookahead", param_hint="--commit")
     run = load_value_run(value_path, device)
     with common.progress_bar(episodes * (len(deltas) + 1), "eval-filter", "episode") as bar:
         result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
                                             margin=margin, max_steps=max_steps,
                                             gt_grid=grid, fallback=fallback, horizon=horizon,
-                                            progress=bar)
+                                            commit=commit, progress=bar)
     common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))

@@ -236,6 +236,9 @@ class DemoConfig(Config):
     closed_loop_fallback: str = checked("lookahead", Check(
         lambda: f"one of {list(_fallbacks())}", lambda v: one_of(*_fallbacks()).test(v)))
     closed_loop_horizon: int = checked(16, POSITIVE_INT)
+    #: with "best" / "lookahead": keep the previous step's fallback while it scores within this
+    #: of the best (`LeastRestrictiveFilter`'s ``fallback_commit``); None: off
+    closed_loop_commit: float | None = checked(None, optional(real(0.0, as_float=True)))
     #: positions chosen before training where the closed loop places its constraints (each
     #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
     #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)
@@ -263,6 +266,7 @@ class DemoConfig(Config):
 
     #: stage fields the demo sets itself (from its seed, image size and the collected data)
     OWN_FIELDS = ("preset", "seed", "image_size", "proprio_dim", "action_dim")
+    ADDED_LATER = {"closed_loop_commit": None}  # 2026-12-22
 
     def _cross_check(self) -> None:
         nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})

@@ -87,6 +87,11 @@ def _projector_chain(p: Pipeline, data: str, unit: str = "m", paper: bool = True
     return wm_run, proj_run
 
 
+def _commit_key(cfg) -> dict[str, Any]:
+    """The closed-loop key's fallback commitment, only where set (earlier keys stay)."""
+    return {} if cfg.closed_loop_commit is None else {"commit": cfg.closed_loop_commit}
+
+
 def run_anysafe(p: Pipeline, spec, env: str) -> None:
     cfg = p.cfg
     _collect_and_gt(p, spec, env)
@@ -123,7 +128,8 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
                           **({} if cfg.closed_loop_fallback == "actor" else
                              {"fallback": cfg.closed_loop_fallback}),
                           **({"horizon": cfg.closed_loop_horizon}
-                             if cfg.closed_loop_fallback == "lookahead" else {})},
+                             if cfg.closed_loop_fallback == "lookahead" else {}),
+                          **_commit_key(cfg)},
           ["value-cond", "calibrate"],
           closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))
@@ -257,7 +263,8 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
     p.run("closed-loop", {"episodes": n, "zones": zones, "near": cfg.zone_near,
                           "max_steps": cfg.max_steps, "margin": cfg.closed_loop_margin,
                           "fallback": cfg.closed_loop_fallback,
-                          "horizon": cfg.closed_loop_horizon, **batch_key(cfg)},
+                          "horizon": cfg.closed_loop_horizon, **batch_key(cfg),
+                          **_commit_key(cfg)},
           ["value-cond", "calibrate", "policy"],
           closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1)),

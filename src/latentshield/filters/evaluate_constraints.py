@@ -236,6 +236,7 @@ def evaluate_constraint_filter(
     horizon: int = 16,
     progress: Callable[[int], None] | None = None,
     batch: int = 1,
+    commit: float | None = None,
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
 
@@ -252,7 +253,9 @@ def evaluate_constraint_filter(
     nominal, one of `FALLBACKS`: "actor" (π_safe, anysafe eq. 8), "best" (the best-scoring of a
     25-point action grid plus π_safe, `LeastRestrictiveFilter`'s ``fallback_sampler``) or
     "lookahead" (the same samples, each held for `horizon` imagined steps and scored by its
-    worst margin and terminal value, `HeldActionLookahead`); horizon: those steps. batch:
+    worst margin and terminal value, `HeldActionLookahead`); horizon: those steps. commit:
+    with "best" or "lookahead", keep the previous step's fallback while it scores within this
+    of the best (`LeastRestrictiveFilter`'s ``fallback_commit``; None: off). batch:
     consecutive episodes stepped together, each through its own filter, the nominal acting
     for all at once (a policy with ``batched(n)``; equal to one at a time up to the nominal's
     float rounding). `progress(n)` after every n finished episodes of a row (episodes ×
@@ -280,6 +283,9 @@ def evaluate_constraint_filter(
         raise ValueError(f"gt_grid must be None or an integer ≥ 3, got {gt_grid!r}")
     if fallback not in FALLBACKS:
         raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+    if commit is not None and fallback == "actor":
+        raise ValueError("commit keeps a chosen fallback sample; the 'actor' fallback samples "
+                         "none (use 'best' or 'lookahead')")
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
     radii = _check_deltas(deltas)
@@ -343,7 +349,7 @@ def evaluate_constraint_filter(
         def make(d: float = d) -> SafetyFilter:
             return ConstraintConditionedFilter.from_value_run(
                 value_run, constraints.embedding(0), d, margin=margin, fallback_sampler=sampler,
-                fallback_scorer=lookahead)
+                fallback_scorer=lookahead, fallback_commit=commit)
 
         records = run_row(make, r, d)
         rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
@@ -364,6 +370,7 @@ def evaluate_constraint_filter(
         "margin": float(margin),
         "fallback": fallback,
         **({"horizon": horizon} if fallback == "lookahead" else {}),
+        **({} if commit is None else {"commit": commit}),
         "episodes": episodes,
         "seed": int(seed),
         "max_steps": int(spec.max_steps),

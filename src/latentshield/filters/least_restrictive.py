@@ -14,6 +14,12 @@ choice scores at least as well as π_safe). The samples are scored only when the
 refused, by ``fallback_scorer`` where given (e.g. `filters.lookahead.HeldActionLookahead`, which
 holds each sample for several imagined steps), else by the filter's own scorer. Among samples
 within 1e-6 of the best score, the one nearest the nominal wins.
+
+``fallback_commit`` c ≥ 0 (None: off) keeps a fallback it has chosen: on consecutive refused
+steps the sample nearest the previous step's fallback action wins while it scores within c of
+the best. Without it, a car heading straight at a constraint, where turning either way scores
+about the same, can flip between full left and full right every few steps and drive through
+(docs/safe-and-successful.md, "Committing to a fallback").
 The constraint-conditioned filter of anysafe eq. (8)
 (`filters.constraint_conditioned.ConstraintConditionedFilter`) is this filter with another
 threshold, (δ − δ_train) + margin, tested strictly.
@@ -21,8 +27,10 @@ threshold, (δ − δ_train) + margin, tested strictly.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
+import numpy as np
 import torch
 
 from latentshield.filters.admissibility import check_eps, nearest_feasible
@@ -38,6 +46,8 @@ class LeastRestrictiveFilter(LatentFilter):
     ``eps=-math.inf`` never intervenes: a monitor that still reports values.
     fallback_sampler: None (π_safe replaces a refused nominal) or a sampler whose best-scoring
     sample does, scored by ``fallback_scorer`` (default: the filter's scorer; module docstring).
+    fallback_commit: keep the previous step's fallback within this score of the best (module
+    docstring; None: off).
     """
 
     kind = "least_restrictive"
@@ -47,7 +57,8 @@ class LeastRestrictiveFilter(LatentFilter):
     def __init__(self, world_model: WorldModel, critic: Critic, actor: Actor, *, eps: float,
                  scorer: ActionScorer | None = None, constraint: Any = None,
                  fallback_sampler: ActionSampler | None = None,
-                 fallback_scorer: ActionScorer | None = None) -> None:
+                 fallback_scorer: ActionScorer | None = None,
+                 fallback_commit: float | None = None) -> None:
         eps = check_eps(eps, monitor=True)
         if scorer is None:
             scorer = QScorer(critic)
@@ -57,10 +68,28 @@ class LeastRestrictiveFilter(LatentFilter):
                 raise TypeError(f"{name} must be callable, got {type(obj).__name__}")
         if fallback_scorer is not None and fallback_sampler is None:
             raise ValueError("fallback_scorer scores the fallback_sampler's samples: give both")
+        if fallback_commit is not None:
+            if fallback_sampler is None:
+                raise ValueError("fallback_commit keeps a fallback_sampler's choice: give both")
+            if isinstance(fallback_commit, bool) or not isinstance(fallback_commit, int | float) \
+                    or not math.isfinite(fallback_commit) or fallback_commit < 0:
+                raise ValueError(f"fallback_commit must be a finite score ≥ 0, got "
+                                 f"{fallback_commit!r}")
         super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
         self.eps = float(eps)
         self.fallback_sampler = fallback_sampler
         self.fallback_scorer = fallback_scorer
+        self.fallback_commit = None if fallback_commit is None else float(fallback_commit)
+        self._last_fallback: torch.Tensor | None = None  # the committed step's, if it fell back
+        self._pending_fallback: torch.Tensor | None = None
+
+    def _reset(self, obs: dict[str, np.ndarray]) -> None:
+        super()._reset(obs)
+        self._last_fallback = self._pending_fallback = None
+
+    def _commit(self, action: torch.Tensor) -> None:
+        super()._commit(action)
+        self._last_fallback, self._pending_fallback = self._pending_fallback, None
 
     @property
     def threshold(self) -> float:
@@ -76,6 +105,7 @@ class LeastRestrictiveFilter(LatentFilter):
         action, value, n = (nominal, s_nom, 1) if keep else (safe, s_safe, 1)
         if not keep and self.fallback_sampler is not None:
             action, value, n = self._best_sample(state, features, nominal, safe)
+        self._pending_fallback = None if keep else action.detach().clone()
         return Decision(action=action, value=value, nominal_value=s_nom, safe_value=v,
                         threshold=tau, n_samples=n, fallback=not keep)
 
@@ -91,4 +121,9 @@ class LeastRestrictiveFilter(LatentFilter):
             return safe, float("nan"), int(samples.shape[0])
         # ties (within 1e-6 of the best): the sample nearest the nominal
         best = nearest_feasible(samples, scores >= top - 1e-6, nominal.float())
+        if self.fallback_commit is not None and self._last_fallback is not None:
+            kept = nearest_feasible(samples, torch.isfinite(scores),
+                                    self._last_fallback.to(samples).float())
+            if scores[kept] >= top - self.fallback_commit:
+                best = kept
         return samples[best], float(scores[best]), int(samples.shape[0])
