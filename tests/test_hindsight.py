@@ -10,7 +10,8 @@ from safetensors.torch import load_file
 from latentshield.cli import main
 from latentshield.data import EpisodeStore, WindowSampler
 from latentshield.reach.config import ValueConfig
-from latentshield.reach.train import ConstraintSampler, train_value
+from latentshield.reach.constraints import ConstraintSampler
+from latentshield.reach.train import train_value
 from latentshield.worldmodels.registry import load_world_model
 from latentshield.worldmodels.train import DataSplit
 

@@ -20,8 +20,9 @@ from latentshield.margins.config import ProjectorConfig
 from latentshield.margins.projector import nominal_delta
 from latentshield.margins.train import train_margin
 from latentshield.reach.config import ValueConfig
+from latentshield.reach.constraints import ConstraintSampler
 from latentshield.reach.run import load_value_run
-from latentshield.reach.train import ConstraintSampler, train_value
+from latentshield.reach.train import train_value
 from latentshield.worldmodels.registry import load_world_model
 from latentshield.worldmodels.rssm import RSSMConfig
 from latentshield.worldmodels.train import DataSplit, train_world_model

@@ -8,7 +8,7 @@ come from the world model's held-out episodes, at least `context` rows into an e
 centres at least `edge` metres inside the arena (0.9: |x_c|, |y_c| ≤ 0.6 on dubins-anysafe,
 which leaves room for a start and a goal on both sides), chosen by farthest-point sampling from a
 seeded first pick, so they are distinct and spread. z_c is the posterior feature of the
-`context`-frame window ending at the frame, which is how `reach.train.ConstraintSampler` draws
+`context`-frame window ending at the frame, which is how `reach.constraints.ConstraintSampler` draws
 the constraints a conditioned value run trains on. They are kept in a
 `margins.constraints.ConstraintLibrary` (image and embedding) with their centres.
 `constraints_at` takes instead the frame nearest each of K positions chosen beforehand.

@@ -61,7 +61,7 @@ class ValueConfig(Config):
     seed: int = checked(0, NON_NEGATIVE_INT)
     #: conditioned runs only: the share of imagined episodes whose constraint is a later frame
     #: (1 to `hindsight_steps` steps on) of the data episode their start comes from instead of
-    #: a random dataset frame (`reach.train.ConstraintSampler`); 0: anysafe eq. 7 as written
+    #: a random dataset frame (`reach.constraints.ConstraintSampler`); 0: anysafe eq. 7 as written
     hindsight: float = checked(0.0, probability())
     hindsight_steps: int = checked(32, POSITIVE_INT)
 
