@@ -372,9 +372,6 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
 
     if not math.isfinite(margin):
         raise click.BadParameter(f"must be finite, got {margin}", param_hint="--margin")
-    if commit is not None and fallback == "actor":
-        raise click.BadParameter("keeps a sampled fallback: give --fallback best or "
-                                 "lookahead", param_hint="--commit")
     run = load_value_run(value_path, device)
     with common.progress_bar(episodes * (len(deltas) + 1), "eval-filter", "episode") as bar:
         result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,

@@ -365,7 +365,7 @@ def check_until(experiments: tuple[str, ...], until: str | None) -> None:
 
 def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:
     """Run the stages of `p`'s experiment; → (p, the benchmark spec they used). With
-    ``p.until`` it returns once that stage is done (``p.stopped`` is then True)."""
+    ``p.until`` it returns once that stage is done."""
     from latentshield import benchmarks
 
     p.cfg = p.cfg.for_experiment(p.exp)
@@ -375,5 +375,5 @@ def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:
         {"anysafe": run_anysafe, "latent-cbf": run_latent_cbf, "pusht": run_pusht,
          "pusht-anysafe": run_pusht_anysafe}[p.exp](p, spec, env)
     except ChainStopped:
-        p.stopped = True
+        pass  # the chain ended at p.until, as asked
     return p, spec

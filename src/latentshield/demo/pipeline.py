@@ -55,7 +55,6 @@ class Pipeline:
         self.wait = wait if wait is not None else wait_for_stage
         self.keys: dict[str, str] = {}
         self.metrics: dict[str, Any] = {}
-        self.stopped = False  #: whether the chain ended at `until` (`run_experiment`)
 
     def folder(self, stage: str) -> Path:
         return self.work / self.exp / stage

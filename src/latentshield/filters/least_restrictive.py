@@ -105,7 +105,8 @@ class LeastRestrictiveFilter(LatentFilter):
         action, value, n = (nominal, s_nom, 1) if keep else (safe, s_safe, 1)
         if not keep and self.fallback_sampler is not None:
             action, value, n = self._best_sample(state, features, nominal, safe)
-        self._pending_fallback = None if keep else action.detach().clone()
+        if self.fallback_commit is not None:
+            self._pending_fallback = None if keep else action.detach().clone()
         return Decision(action=action, value=value, nominal_value=s_nom, safe_value=v,
                         threshold=tau, n_samples=n, fallback=not keep)
 

@@ -71,7 +71,7 @@ class ConstraintSampler:
         parts: list[dict[str, np.ndarray]] = []
         kept = 0
         for _ in range(_MAX_EXCLUDE_DRAWS):
-            keep = self._far_from_excluded(w["state"][:, -1])
+            keep = self._far_from_excluded(w)
             parts.append({k: v[keep] for k, v in w.items()})
             kept += int(keep.sum())
             if kept >= self.num:
@@ -80,10 +80,11 @@ class ConstraintSampler:
         raise ValueError(f"fewer than {self.num} constraint frames lie {self._radius} from the "
                          f"excluded positions in {_MAX_EXCLUDE_DRAWS} batches")
 
-    def _far_from_excluded(self, states: np.ndarray) -> np.ndarray:
+    def _far_from_excluded(self, w: dict[str, np.ndarray]) -> np.ndarray:
+        """(B,) whether each window's last frame lies outside every excluded disc."""
         if self._exclude is None:
-            return np.ones(states.shape[0], dtype=bool)
-        xy = self._position(states)
+            return np.ones(w["image"].shape[0], dtype=bool)
+        xy = self._position(w["state"][:, -1])
         return np.hypot(xy[:, None, 0] - self._exclude[None, :, 0],
                         xy[:, None, 1] - self._exclude[None, :, 1]).min(axis=1) >= self._radius
 
@@ -104,8 +105,7 @@ class ConstraintSampler:
         if not chosen.any():
             return w
         h = self._sampler.windows_at(ep[chosen], later[chosen])
-        keep = self._far_from_excluded(h["state"][:, -1]) if self._exclude is not None else (
-            np.ones(int(chosen.sum()), dtype=bool))
+        keep = self._far_from_excluded(h)
         rows = np.flatnonzero(chosen)[keep]
         out = {k: v.copy() for k, v in w.items()}
         for k in out:
