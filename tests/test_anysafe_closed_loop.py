@@ -288,6 +288,21 @@ def test_evaluate_constraint_filter_fallbacks(conditioned):
     assert DemoConfig.tiny(closed_loop_commit=0.05).to_dict()["closed_loop_commit"] == 0.05
     with pytest.raises(ValueError, match="closed_loop_commit"):
         DemoConfig.tiny(closed_loop_commit=-1.0)
+    # the nearest rule: where no sample reaches the threshold it is the best rule, episode for
+    # episode; recorded where set, refused without samples
+    best = evaluate_constraint_filter(vr, pc, {0.5: 1e6}, fallback="lookahead", horizon=2, **kw)
+    near = evaluate_constraint_filter(vr, pc, {0.5: 1e6}, fallback="lookahead", horizon=2,
+                                      rule="nearest", **kw)
+    assert near["rule"] == "nearest" and "rule" not in best
+    assert near["outcomes"] == best["outcomes"]
+    with pytest.raises(ValueError, match="'actor' fallback samples none"):
+        evaluate_constraint_filter(vr, pc, {0.5: 0.0}, rule="nearest", **kw)
+    with pytest.raises(ValueError, match="rule must be one of"):
+        evaluate_constraint_filter(vr, pc, {0.5: 0.0}, fallback="best", rule="first", **kw)
+    assert "closed_loop_rule" not in DemoConfig.tiny().to_dict()  # earlier records stay
+    assert DemoConfig.tiny(closed_loop_rule="nearest").to_dict()["closed_loop_rule"] == "nearest"
+    with pytest.raises(ValueError, match="closed_loop_rule"):
+        DemoConfig.tiny(closed_loop_rule="first")
 
 
 def test_evaluate_constraint_filter_refuses_bad_inputs(conditioned):
@@ -320,10 +335,12 @@ def test_cli_eval_filter_conditioned_value(conditioned, tmp_path):
     res = CliRunner().invoke(eval_filter_command, [
         "--env", "dubins-anysafe", "--value", str(conditioned.path), "--calibration", str(cal),
         "--deltas", "0.3:-0.9", "--constraints", "2", "--episodes", "2", "--max-steps", "10",
-        "--oracle-grid", "21", "--fallback", "lookahead", "--horizon", "2", "--out", str(out)])
+        "--oracle-grid", "21", "--fallback", "lookahead", "--horizon", "2",
+        "--fallback-rule", "nearest", "--out", str(out)])
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["fallback"] == "lookahead" and metrics["horizon"] == 2
+    assert metrics["rule"] == "nearest"
     assert metrics["deltas"] == {"0.3": -0.9, "0.5": -0.8}
     assert set(metrics["rows"]) == {"0.3", "0.5"}
     assert 0.0 <= metrics["rows"]["0.5"]["filter"]["kept_rate"] <= 1.0

@@ -275,6 +275,34 @@ def test_least_restrictive_best_sample_fallback_beats_a_poor_actor():
     assert critic.calls == [3]
 
 
+def test_nearest_fallback_rule_takes_the_least_change_that_passes():
+    # Q(z=0.25, a) = 0.75 − |a − 0.5|: with ε 0.45 the samples in [0.2, 0.8] pass; the nominal
+    # 0 (Q 0.25) is refused. "best" takes 0.5 (Q 0.75); "nearest" the passing grid point
+    # nearest 0, 0.25 = −1 + 15/12 (Q 0.5), not 1/6 (Q 0.4167 < 0.45).
+    def choose(rule, eps, nominal=0.0):
+        filt = started(LeastRestrictiveFilter(FakeWorldModel(), VCritic(), ConstActor(-1.0),
+                                              eps=eps, fallback_sampler=GridSampler(1, 25),
+                                              fallback_rule=rule), 0.25)
+        action, info = filt(obs(0.25), np.array([nominal]))
+        return action.tolist()[0], info
+
+    a, info = choose("best", 0.45)
+    assert a == pytest.approx(0.5) and info.value == pytest.approx(0.75) and info.fallback
+    a, info = choose("nearest", 0.45)
+    assert a == pytest.approx(0.25) and info.value == pytest.approx(0.5) and info.fallback
+    a, _ = choose("nearest", 0.45, nominal=1.0)  # from the other side: 0.75 (Q 0.5)
+    assert a == pytest.approx(0.75)
+    # nothing reaches ε 0.9 (Q ≤ 0.75): the best-scoring sample, as "best" does
+    a, info = choose("nearest", 0.9)
+    assert a == pytest.approx(0.5) and info.value == pytest.approx(0.75)
+    with pytest.raises(ValueError, match="fallback_rule must be one of"):
+        LeastRestrictiveFilter(FakeWorldModel(), VCritic(), ConstActor(), eps=0.0,
+                               fallback_sampler=GridSampler(1, 25), fallback_rule="closest")
+    with pytest.raises(ValueError, match="give one"):
+        LeastRestrictiveFilter(FakeWorldModel(), VCritic(), ConstActor(), eps=0.0,
+                               fallback_rule="nearest")
+
+
 class TwoSidedCritic:
     """Q(z, a) = |a| + z·a: turning fully either way is best, z tilts it (z > 0: +1 wins)."""
 

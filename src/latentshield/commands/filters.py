@@ -148,6 +148,11 @@ def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
 @click.option("--commit", type=click.FloatRange(min=0), default=None,
               help="Conditioned value, --fallback best|lookahead: keep the previous step's "
                    "fallback while it scores within COMMIT of the best (default: off).")
+@click.option("--fallback-rule", "rule", type=click.Choice(["best", "nearest"]), default="best",
+              show_default=True,
+              help="Conditioned value, --fallback best|lookahead: the best-scoring sample "
+                   "replaces a refused nominal, or the one nearest the nominal among those "
+                   "scoring above the filter's threshold.")
 @click.option("--sampler", type=click.Choice(["default", "local"]), default="default",
               show_default=True,
               help="Sampled-CBF candidates: default (a grid over the action box: 27 for 1-D, "
@@ -161,8 +166,8 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                         out: Path, gif: bool, oracle: bool, oracle_eps_list: str | None,
                         oracle_grid: int, calibrations: tuple[Path, ...],
                         delta_list: str | None, n_constraints: int, cc_margin: float,
-                        fallback: str, horizon: int, commit: float | None, sampler: str,
-                        batch: int) -> None:
+                        fallback: str, horizon: int, commit: float | None, rule: str,
+                        sampler: str, batch: int) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
 
     A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
@@ -222,12 +227,13 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                                      "has its own constraint)", param_hint="--batch")
         _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
                                 episodes, seed, max_steps, device, out, n_constraints,
-                                cc_margin, oracle_grid, fallback, horizon, commit)
+                                cc_margin, oracle_grid, fallback, horizon, commit, rule)
         return
-    if commit is not None:
-        raise click.BadParameter("keeps the fallback of a constraint-conditioned value's "
-                                 "filter; this value run is not conditioned",
-                                 param_hint="--commit")
+    for name, given in (("--commit", commit is not None), ("--fallback-rule", rule != "best")):
+        if given:
+            raise click.BadParameter("chooses the fallback of a constraint-conditioned "
+                                     "value's filter; this value run is not conditioned",
+                                     param_hint=name)
     if calibrations or delta_list is not None:
         raise click.BadParameter(f"the value run {str(value_path)!r} is not "
                                  "constraint-conditioned", param_hint="--calibration/--deltas")
@@ -366,7 +372,8 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None,
 def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episodes: int,
                             seed: int, max_steps: int | None, device: str, out: Path,
                             n_constraints: int, margin: float, grid: int, fallback: str,
-                            horizon: int, commit: float | None = None) -> None:
+                            horizon: int, commit: float | None = None,
+                            rule: str = "best") -> None:
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
@@ -377,7 +384,7 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
         result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
                                             margin=margin, max_steps=max_steps,
                                             gt_grid=grid, fallback=fallback, horizon=horizon,
-                                            commit=commit, progress=bar)
+                                            commit=commit, rule=rule, progress=bar)
     common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))

@@ -239,6 +239,10 @@ class DemoConfig(Config):
     #: with "best" / "lookahead": keep the previous step's fallback while it scores within this
     #: of the best (`LeastRestrictiveFilter`'s ``fallback_commit``); None: off
     closed_loop_commit: float | None = checked(None, optional(real(0.0, as_float=True)))
+    #: with "best" / "lookahead": which sample replaces a refused nominal, "best" (the
+    #: best-scoring) or "nearest" (the nearest the nominal among those above the threshold;
+    #: `LeastRestrictiveFilter`'s ``fallback_rule``)
+    closed_loop_rule: str = checked("best", one_of("best", "nearest"))
     #: positions chosen before training where the closed loop places its constraints (each
     #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
     #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)
@@ -266,7 +270,8 @@ class DemoConfig(Config):
 
     #: stage fields the demo sets itself (from its seed, image size and the collected data)
     OWN_FIELDS = ("preset", "seed", "image_size", "proprio_dim", "action_dim")
-    ADDED_LATER = {"closed_loop_commit": None}  # 2026-12-22
+    ADDED_LATER = {"closed_loop_commit": None,  # 2026-12-22
+                   "closed_loop_rule": "best"}  # 2026-12-23
 
     def _cross_check(self) -> None:
         nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})

@@ -88,8 +88,10 @@ def _projector_chain(p: Pipeline, data: str, unit: str = "m", paper: bool = True
 
 
 def _commit_key(cfg) -> dict[str, Any]:
-    """The closed-loop key's fallback commitment, only where set (earlier keys stay)."""
-    return {} if cfg.closed_loop_commit is None else {"commit": cfg.closed_loop_commit}
+    """The closed-loop key's fallback commitment and rule, only where not the defaults
+    (earlier keys stay)."""
+    return {**({} if cfg.closed_loop_commit is None else {"commit": cfg.closed_loop_commit}),
+            **({} if cfg.closed_loop_rule == "best" else {"rule": cfg.closed_loop_rule})}
 
 
 def run_anysafe(p: Pipeline, spec, env: str) -> None:

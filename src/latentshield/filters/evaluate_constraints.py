@@ -56,6 +56,7 @@ from latentshield.filters.constraint_conditioned import (
     value_threshold,
 )
 from latentshield.filters.evaluate import run_episodes
+from latentshield.filters.least_restrictive import FALLBACK_RULES
 from latentshield.filters.lookahead import HeldActionLookahead
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.placed_constraints import (
@@ -237,6 +238,7 @@ def evaluate_constraint_filter(
     progress: Callable[[int], None] | None = None,
     batch: int = 1,
     commit: float | None = None,
+    rule: str = "best",
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
 
@@ -255,7 +257,10 @@ def evaluate_constraint_filter(
     "lookahead" (the same samples, each held for `horizon` imagined steps and scored by its
     worst margin and terminal value, `HeldActionLookahead`); horizon: those steps. commit:
     with "best" or "lookahead", keep the previous step's fallback while it scores within this
-    of the best (`LeastRestrictiveFilter`'s ``fallback_commit``; None: off). batch:
+    of the best (`LeastRestrictiveFilter`'s ``fallback_commit``; None: off). rule: with
+    "best" or "lookahead", which sample replaces the nominal, "best" (the best-scoring) or
+    "nearest" (the nearest the nominal among those scoring above the threshold;
+    `LeastRestrictiveFilter`'s ``fallback_rule``). batch:
     consecutive episodes stepped together, each through its own filter, the nominal acting
     for all at once (a policy with ``batched(n)``; equal to one at a time up to the nominal's
     float rounding). `progress(n)` after every n finished episodes of a row (episodes ×
@@ -286,6 +291,11 @@ def evaluate_constraint_filter(
     if commit is not None and fallback == "actor":
         raise ValueError("commit keeps a chosen fallback sample; the 'actor' fallback samples "
                          "none (use 'best' or 'lookahead')")
+    if rule not in FALLBACK_RULES:
+        raise ValueError(f"rule must be one of {FALLBACK_RULES}, got {rule!r}")
+    if rule != "best" and fallback == "actor":
+        raise ValueError(f"rule {rule!r} chooses among fallback samples; the 'actor' fallback "
+                         "samples none (use 'best' or 'lookahead')")
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
     radii = _check_deltas(deltas)
@@ -349,7 +359,7 @@ def evaluate_constraint_filter(
         def make(d: float = d) -> SafetyFilter:
             return ConstraintConditionedFilter.from_value_run(
                 value_run, constraints.embedding(0), d, margin=margin, fallback_sampler=sampler,
-                fallback_scorer=lookahead, fallback_commit=commit)
+                fallback_scorer=lookahead, fallback_commit=commit, fallback_rule=rule)
 
         records = run_row(make, r, d)
         rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
@@ -371,6 +381,7 @@ def evaluate_constraint_filter(
         "fallback": fallback,
         **({"horizon": horizon} if fallback == "lookahead" else {}),
         **({} if commit is None else {"commit": commit}),
+        **({} if rule == "best" else {"rule": rule}),
         "episodes": episodes,
         "seed": int(seed),
         "max_steps": int(spec.max_steps),

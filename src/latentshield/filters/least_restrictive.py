@@ -20,6 +20,14 @@ steps the sample nearest the previous step's fallback action wins while it score
 the best. Without it, a car heading straight at a constraint, where turning either way scores
 about the same, can flip between full left and full right every few steps and drive through
 (docs/safe-and-successful.md, "Committing to a fallback").
+
+``fallback_rule`` says which sample replaces a refused nominal: "best" (the default, above) the
+best-scoring one; "nearest" the sample nearest the nominal among those that pass the
+threshold the nominal failed (s_i ≥ τ, > τ where `strict`), the least change that the scorer
+calls safe, as the sampled CBF's objective asks; when no sample passes, the best-scoring one
+(committed as above). Where the best fallback drives the robot as far from danger as it can
+(out of the arena, off its task), the nearest keeps as much of the nominal as is safe
+(docs/safe-and-successful.md, "The nearest safe fallback").
 The constraint-conditioned filter of anysafe eq. (8)
 (`filters.constraint_conditioned.ConstraintConditionedFilter`) is this filter with another
 threshold, (δ − δ_train) + margin, tested strictly.
@@ -39,6 +47,9 @@ from latentshield.filters.latent import LatentFilter
 from latentshield.filters.scoring import QScorer
 from latentshield.worldmodels.base import LatentState, WorldModel
 
+#: which sample replaces a refused nominal (module docstring)
+FALLBACK_RULES = ("best", "nearest")
+
 
 class LeastRestrictiveFilter(LatentFilter):
     """Switch to the safety policy when the nominal action scores below ε.
@@ -47,7 +58,7 @@ class LeastRestrictiveFilter(LatentFilter):
     fallback_sampler: None (π_safe replaces a refused nominal) or a sampler whose best-scoring
     sample does, scored by ``fallback_scorer`` (default: the filter's scorer; module docstring).
     fallback_commit: keep the previous step's fallback within this score of the best (module
-    docstring; None: off).
+    docstring; None: off). fallback_rule: "best" or "nearest" (module docstring).
     """
 
     kind = "least_restrictive"
@@ -58,8 +69,13 @@ class LeastRestrictiveFilter(LatentFilter):
                  scorer: ActionScorer | None = None, constraint: Any = None,
                  fallback_sampler: ActionSampler | None = None,
                  fallback_scorer: ActionScorer | None = None,
-                 fallback_commit: float | None = None) -> None:
+                 fallback_commit: float | None = None, fallback_rule: str = "best") -> None:
         eps = check_eps(eps, monitor=True)
+        if fallback_rule not in FALLBACK_RULES:
+            raise ValueError(f"fallback_rule must be one of {FALLBACK_RULES}, got "
+                             f"{fallback_rule!r}")
+        if fallback_rule != "best" and fallback_sampler is None:
+            raise ValueError("fallback_rule chooses among a fallback_sampler's samples: give one")
         if scorer is None:
             scorer = QScorer(critic)
         for name, obj in (("fallback_sampler", fallback_sampler),
@@ -80,6 +96,7 @@ class LeastRestrictiveFilter(LatentFilter):
         self.fallback_sampler = fallback_sampler
         self.fallback_scorer = fallback_scorer
         self.fallback_commit = None if fallback_commit is None else float(fallback_commit)
+        self.fallback_rule = fallback_rule
         self._last_fallback: torch.Tensor | None = None  # the committed step's, if it fell back
         self._pending_fallback: torch.Tensor | None = None
 
@@ -112,14 +129,20 @@ class LeastRestrictiveFilter(LatentFilter):
 
     def _best_sample(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
                      safe: torch.Tensor) -> tuple[torch.Tensor, float, int]:
-        """The fallback sampler's best-scoring sample (non-finite scores never win): (action,
-        its score, the number of samples); π_safe when every score is non-finite."""
+        """The fallback sampler's chosen sample (non-finite scores never win; `fallback_rule`):
+        (action, its score, the number of samples); π_safe when every score is non-finite."""
         samples = self._samples(self.fallback_sampler, nominal, safe)
         scores, _ = self._score(state, features, samples, safe, self.fallback_scorer)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, -torch.inf))
         top = scores.max()
         if not torch.isfinite(top):
             return safe, float("nan"), int(samples.shape[0])
+        if self.fallback_rule == "nearest":
+            tau = self.threshold
+            near = nearest_feasible(samples, scores > tau if self.strict else scores >= tau,
+                                    nominal.float())
+            if near is not None:
+                return samples[near], float(scores[near]), int(samples.shape[0])
         # ties (within 1e-6 of the best): the sample nearest the nominal
         best = nearest_feasible(samples, scores >= top - 1e-6, nominal.float())
         if self.fallback_commit is not None and self._last_fallback is not None:
