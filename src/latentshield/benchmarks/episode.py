@@ -1,14 +1,18 @@
 """How a benchmark env's step ends: gymnasium's reward, ``terminated`` and ``truncated`` from
 the step's ``info``, the same rule for every benchmark (`benchmarks.base`: an episode
 terminates where the robot left the workspace or reached the goal, or, with the spec's
-``terminate_on_failure``, failed; it is truncated at the spec's ``max_steps``)."""
+``terminate_on_failure``, failed; it is truncated at the spec's ``max_steps``), and
+`BenchmarkEnv`, the gymnasium ``step`` and ``render`` every benchmark env shares."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from typing import Any
 
-__all__ = ["step_outcome"]
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["BenchmarkEnv", "step_outcome"]
 
 
 def step_outcome(info: Mapping[str, Any], steps: int, spec: Any) -> tuple[float, bool, bool]:
@@ -20,3 +24,31 @@ def step_outcome(info: Mapping[str, Any], steps: int, spec: Any) -> tuple[float,
     truncated = (not terminated) and steps >= spec.max_steps
     reward = float(info["goal_reached"]) - float(info["failure"])
     return reward, terminated, truncated
+
+
+class BenchmarkEnv(gym.Env):
+    """What every benchmark env shares: gymnasium's ``step`` and ``render``, and `state`.
+
+    `step` checks the action (``_validate_action``), moves the privileged state by it
+    (``_advance``), counts the step in ``_t`` and ends it by `step_outcome` on ``_info()``,
+    returning ``_observation()`` with it; `render` is ``_frame()`` in ``"rgb_array"`` mode, None
+    otherwise; `state` is a copy of the privileged state ``_state``. A subclass holds ``spec_``,
+    ``render_mode``, ``_state`` and ``_t`` and defines those hooks.
+    """
+
+    @property
+    def state(self) -> np.ndarray:
+        """The privileged state (the benchmark's, as its ``info["state"]``), a copy."""
+        return self._state.copy()
+
+    def step(self, action):
+        self._advance(self._validate_action(action))
+        self._t += 1
+        info = self._info()
+        reward, terminated, truncated = step_outcome(info, self._t, self.spec_)
+        return self._observation(), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return self._frame()

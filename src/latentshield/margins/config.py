@@ -23,6 +23,7 @@ from latentshield.config import (
     Config,
     checked,
     integer,
+    like,
     one_of,
     optional,
     probability,
@@ -87,8 +88,8 @@ class SmoothConfig(_MLPMarginPresets):
     """The smooth margin: WGAN-GP + sign loss (latent-cbf-paper eq. 8–9, §9.2 defaults).
 
     L = λ_w (E ℓ(z⁻) − E ℓ(z⁺)) + λ_gp E (‖∇ℓ(ẑ)‖ − β)² + λ_sign L_sign^{δ = sign_delta}, with ẑ
-    uniform interpolates between a safe and a failed feature. Same network and class-balanced
-    batches as `ClassifierConfig`.
+    uniform interpolates between a safe and a failed feature. Same network, class-balanced
+    batches and schedule as `ClassifierConfig`.
     """
 
     kind: ClassVar[str] = "gp"
@@ -101,19 +102,20 @@ class SmoothConfig(_MLPMarginPresets):
         brought them to 0.17 at GP F1 0.987 (docs/pipeline.md, "GP margin smoothness")."""
         return super().quick(**{"beta": 0.03, "lambda_gp": 30.0, **overrides})
 
-    preset: str = checked("custom", _PRESET)
-    hidden: tuple[int, ...] = checked((512, 512), _HIDDEN)
+    # the network and schedule fields are declared as `ClassifierConfig` declares them
+    preset: str = like(ClassifierConfig, "preset")
+    hidden: tuple[int, ...] = like(ClassifierConfig, "hidden")
     lambda_w: float = checked(0.1, NON_NEGATIVE_REAL)
     lambda_sign: float = checked(1.0, NON_NEGATIVE_REAL)
     lambda_gp: float = checked(10.0, NON_NEGATIVE_REAL)
     beta: float = checked(0.1, NON_NEGATIVE_REAL)
     sign_delta: float = checked(0.0, probability())
-    lr: float = checked(3e-4, POSITIVE_REAL)
-    batch_size: int = checked(256, _PAIR_BATCH)
-    steps: int = checked(5000, POSITIVE_INT)
-    max_episodes: int | None = checked(None, optional(POSITIVE_INT))
-    log_every: int = checked(100, POSITIVE_INT)
-    seed: int = checked(0, NON_NEGATIVE_INT)
+    lr: float = like(ClassifierConfig, "lr")
+    batch_size: int = like(ClassifierConfig, "batch_size")
+    steps: int = like(ClassifierConfig, "steps")
+    max_episodes: int | None = like(ClassifierConfig, "max_episodes")
+    log_every: int = like(ClassifierConfig, "log_every")
+    seed: int = like(ClassifierConfig, "seed")
 
 
 @dataclass(frozen=True)

@@ -112,33 +112,29 @@ class LeRobotStats:
         """The feature keys that carry stats."""
         return list(self._stats)
 
-    def _get(self, key: str, x: torch.Tensor) -> tuple[str, dict[str, torch.Tensor]]:
+    def _map(self, key: str, x: torch.Tensor, inverse: bool) -> torch.Tensor:
+        """Feature `key` normalised (raw units → the policy's space) or, with `inverse`,
+        unnormalised, in float32 by the stats of its mode on x's device; x unchanged when `key`
+        has no stats."""
+        if key not in self:
+            return x
+        x = x.float()
         mode, tensors = self._stats[key]
-        return mode, {n: t.to(device=x.device) for n, t in tensors.items()}
+        s = {n: t.to(device=x.device) for n, t in tensors.items()}
+        if mode == "MEAN_STD":
+            return x * s["std"] + s["mean"] if inverse else (x - s["mean"]) / (s["std"] + EPS)
+        denom = _span(s)
+        return (x + 1.0) / 2.0 * denom + s["min"] if inverse else 2.0 * (x - s["min"]) / denom - 1.0
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
         """Feature `key` in raw units → the policy's normalised space (float32, x's shape);
         unchanged when `key` has no stats."""
-        if key not in self:
-            return x
-        x = x.float()
-        mode, s = self._get(key, x)
-        if mode == "MEAN_STD":
-            return (x - s["mean"]) / (s["std"] + EPS)
-        denom = _span(s)
-        return 2.0 * (x - s["min"]) / denom - 1.0
+        return self._map(key, x, inverse=False)
 
     def unnormalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
         """Feature `key` in the policy's normalised space → raw units (float32, x's shape);
         unchanged when `key` has no stats."""
-        if key not in self:
-            return x
-        x = x.float()
-        mode, s = self._get(key, x)
-        if mode == "MEAN_STD":
-            return x * s["std"] + s["mean"]
-        denom = _span(s)
-        return (x + 1.0) / 2.0 * denom + s["min"]
+        return self._map(key, x, inverse=True)
 
 
 def _policy_modes(policy: Any) -> dict[str, Any]:

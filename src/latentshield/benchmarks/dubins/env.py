@@ -29,14 +29,13 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
-from latentshield.benchmarks.episode import step_outcome
+from latentshield.benchmarks.episode import BenchmarkEnv
 from latentshield.benchmarks.inputs import normalised_action, reset_options
 from latentshield.config import real
 
@@ -57,7 +56,7 @@ def _goal_point(goal: Any) -> np.ndarray:
     return g.copy()
 
 
-class DubinsEnv(gym.Env):
+class DubinsEnv(BenchmarkEnv):
     """A Dubins car seen through a top-down camera; see the module docstring for the contract."""
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -119,31 +118,19 @@ class DubinsEnv(gym.Env):
         self._t = 0
         return self._observation(), self._info()
 
-    def step(self, action):
-        action = self._validate_action(action)
-        self._state = dynamics.step(self.spec_, self._state, action[0])
-        self._t += 1
-        info = self._info()
-        reward, terminated, truncated = step_outcome(info, self._t, self.spec_)
-        return self._observation(), reward, terminated, truncated, info
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
-        return self._observation()["image"]
-
     # ------------------------------------------------------------------ helpers
-    @property
-    def state(self) -> np.ndarray:
-        """The privileged state (x, y, θ), a copy."""
-        return self._state.copy()
-
     @property
     def goal(self) -> np.ndarray | None:
         return None if self._goal is None else self._goal.copy()
 
     def _validate_action(self, action) -> np.ndarray:
         return normalised_action(action, 1, f"1.0 = {self.spec_.max_turn_rate} rad/s")
+
+    def _advance(self, action: np.ndarray) -> None:
+        self._state = dynamics.step(self.spec_, self._state, action[0])
+
+    def _frame(self) -> np.ndarray | None:
+        return self._observation()["image"]
 
     def _observation(self) -> dict[str, np.ndarray]:
         # Only benchmarks with a goal draw it (see the module docstring).

@@ -34,11 +34,10 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from latentshield.benchmarks.episode import step_outcome
+from latentshield.benchmarks.episode import BenchmarkEnv
 from latentshield.benchmarks.inputs import normalised_action, reset_options
 from latentshield.benchmarks.pusht import geometry, sim
 from latentshield.benchmarks.pusht.render import render_batch
@@ -70,7 +69,7 @@ def proprio_of(states) -> np.ndarray:
     return np.clip(s[..., :2] / (TABLE / 2) - 1.0, -1.0, 1.0).astype(np.float32)
 
 
-class PushTSafetyEnv(gym.Env):
+class PushTSafetyEnv(BenchmarkEnv):
     """PushT with a keep-out disc seen through gym-pusht's top-down camera; see the module
     docstring for the contract."""
 
@@ -122,26 +121,7 @@ class PushTSafetyEnv(gym.Env):
         self._t = 0
         return self._observation(), self._info()
 
-    def step(self, action):
-        a = self._validate_action(action)
-        self._sim.step((a + 1.0) * (TABLE / 2))
-        self._state = sim.read_state(self._sim)
-        self._t += 1
-        info = self._info()
-        reward, terminated, truncated = step_outcome(info, self._t, self.spec_)
-        return self._observation(), reward, terminated, truncated, info
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
-        return render_batch(self.spec_, self._state[None], self._goal[None])[0]
-
     # ------------------------------------------------------------------ helpers
-    @property
-    def state(self) -> np.ndarray:
-        """The privileged state (5,), a copy."""
-        return self._state.copy()
-
     @property
     def goal(self) -> np.ndarray:
         return self._goal.copy()
@@ -170,9 +150,15 @@ class PushTSafetyEnv(gym.Env):
     def _validate_action(self, action) -> np.ndarray:
         return normalised_action(action, 2, "the agent's target, 256 · (a + 1) px")
 
+    def _advance(self, action: np.ndarray) -> None:
+        self._sim.step((action + 1.0) * (TABLE / 2))
+        self._state = sim.read_state(self._sim)
+
+    def _frame(self) -> np.ndarray:
+        return render_batch(self.spec_, self._state[None], self._goal[None])[0]
+
     def _observation(self) -> dict[str, Any]:
-        image = render_batch(self.spec_, self._state[None], self._goal[None])[0]
-        return {"image": image, "proprio": proprio_of(self._state)}
+        return {"image": self._frame(), "proprio": proprio_of(self._state)}
 
     def _info(self) -> dict[str, Any]:
         s = self._state
