@@ -3,9 +3,9 @@ set, against the true disc, as JSON lines.
 
 For the demo closed loop's constraints (`dataset_constraints(run, K, seed=0)`), states on a
 grid × headings are rendered and encoded; a state is a learned failure where the projector's
-margin with the calibrated δ at --radius is ≤ 0. Per constraint: IoU with the disc of that
-radius around the constraint's centre, the learned set's area over the disc's, its centroid,
-and the share of the disc it misses.
+margin with the calibrated δ at --radius (or --delta) is ≤ 0. Per constraint: IoU with the
+disc of that radius around the constraint's centre, the learned set's area over the disc's,
+its centroid, and the share of the disc it misses.
 
     python benchmarks/projector_discs.py --value runs/a28/work/anysafe/value-cond/run \\
         --calibration runs/a28/work/anysafe/calibrate --radius 0.5
@@ -26,6 +26,9 @@ def main() -> None:
     ap.add_argument("--value", type=Path, required=True)
     ap.add_argument("--calibration", type=Path, required=True, help="the calibrate folder")
     ap.add_argument("--radius", type=float, default=0.5)
+    ap.add_argument("--delta", default=None,
+                    help="the δ to read the margin with instead of the calibrated one at "
+                         "--radius: a number, or 'train' for the value run's δ_train")
     ap.add_argument("--constraints", type=int, default=10)
     ap.add_argument("--grid", type=int, default=41)
     ap.add_argument("--headings", type=int, default=4)
@@ -37,7 +40,12 @@ def main() -> None:
     from latentshield.reach.run import load_value_run
 
     vr = load_value_run(args.value)
-    delta = calibrated_delta(args.calibration, args.radius)
+    if args.delta == "train":
+        delta = float(vr.delta)
+    elif args.delta is not None:
+        delta = float(args.delta)
+    else:
+        delta = calibrated_delta(args.calibration, args.radius)
     if delta is None:
         raise SystemExit(f"{args.calibration} has no calibrated δ at radius {args.radius}")
     spec = spec_of(vr)
