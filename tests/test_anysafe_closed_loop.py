@@ -299,6 +299,10 @@ def test_evaluate_constraint_filter_fallbacks(conditioned):
         evaluate_constraint_filter(vr, pc, {0.5: 0.0}, rule="nearest", **kw)
     with pytest.raises(ValueError, match="rule must be one of"):
         evaluate_constraint_filter(vr, pc, {0.5: 0.0}, fallback="best", rule="first", **kw)
+    from latentshield.filters.least_restrictive import FALLBACK_RULES
+
+    (rule_option,) = [p for p in eval_filter_command.params if p.name == "rule"]
+    assert tuple(rule_option.type.choices) == FALLBACK_RULES
     assert "closed_loop_rule" not in DemoConfig.tiny().to_dict()  # earlier records stay
     assert DemoConfig.tiny(closed_loop_rule="nearest").to_dict()["closed_loop_rule"] == "nearest"
     with pytest.raises(ValueError, match="closed_loop_rule"):

@@ -120,6 +120,12 @@ def _fallbacks() -> tuple[str, ...]:
     return FALLBACKS
 
 
+def _fallback_rules() -> tuple[str, ...]:
+    from latentshield.filters.least_restrictive import FALLBACK_RULES
+
+    return FALLBACK_RULES
+
+
 _POSITIVE_INTS = tuple_of(POSITIVE_INT, min_len=1)
 _POSITIVE_REALS = tuple_of(real(0.0, low_open=True, as_float=True), min_len=1)
 _OPEN_UNIT = probability(low_open=True, high_open=True)
@@ -242,7 +248,9 @@ class DemoConfig(Config):
     #: with "best" / "lookahead": which sample replaces a refused nominal, "best" (the
     #: best-scoring) or "nearest" (the nearest the nominal among those above the threshold;
     #: `LeastRestrictiveFilter`'s ``fallback_rule``)
-    closed_loop_rule: str = checked("best", one_of("best", "nearest"))
+    closed_loop_rule: str = checked("best", Check(
+        lambda: f"one of {list(_fallback_rules())}",
+        lambda v: one_of(*_fallback_rules()).test(v)))
     #: positions chosen before training where the closed loop places its constraints (each
     #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
     #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)
