@@ -307,6 +307,18 @@ def test_evaluate_constraint_filter_fallbacks(conditioned):
     assert DemoConfig.tiny(closed_loop_rule="nearest").to_dict()["closed_loop_rule"] == "nearest"
     with pytest.raises(ValueError, match="closed_loop_rule"):
         DemoConfig.tiny(closed_loop_rule="first")
+    # hysteresis: at an always-refusing threshold it changes nothing; recorded where set,
+    # checked before any episode runs
+    hyst = evaluate_constraint_filter(vr, pc, {0.5: 1e6}, fallback="lookahead", horizon=2,
+                                      hysteresis=0.2, **kw)
+    assert hyst["hysteresis"] == 0.2 and "hysteresis" not in best
+    assert hyst["outcomes"] == best["outcomes"]
+    with pytest.raises(ValueError, match="hysteresis must be a finite score"):
+        evaluate_constraint_filter(vr, pc, {0.5: 0.0}, hysteresis=-0.1, **kw)
+    assert "closed_loop_hysteresis" not in DemoConfig.tiny().to_dict()  # earlier records stay
+    assert DemoConfig.tiny(closed_loop_hysteresis=0.1).to_dict()["closed_loop_hysteresis"] == 0.1
+    with pytest.raises(ValueError, match="closed_loop_hysteresis"):
+        DemoConfig.tiny(closed_loop_hysteresis=-1.0)
 
 
 def test_evaluate_constraint_filter_refuses_bad_inputs(conditioned):
@@ -340,11 +352,11 @@ def test_cli_eval_filter_conditioned_value(conditioned, tmp_path):
         "--env", "dubins-anysafe", "--value", str(conditioned.path), "--calibration", str(cal),
         "--deltas", "0.3:-0.9", "--constraints", "2", "--episodes", "2", "--max-steps", "10",
         "--oracle-grid", "21", "--fallback", "lookahead", "--horizon", "2",
-        "--fallback-rule", "nearest", "--out", str(out)])
+        "--fallback-rule", "nearest", "--hysteresis", "0.05", "--out", str(out)])
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["fallback"] == "lookahead" and metrics["horizon"] == 2
-    assert metrics["rule"] == "nearest"
+    assert metrics["rule"] == "nearest" and metrics["hysteresis"] == 0.05
     assert metrics["deltas"] == {"0.3": -0.9, "0.5": -0.8}
     assert set(metrics["rows"]) == {"0.3", "0.5"}
     assert 0.0 <= metrics["rows"]["0.5"]["filter"]["kept_rate"] <= 1.0

@@ -335,6 +335,34 @@ def test_fallback_commit_keeps_a_chosen_side_until_the_other_is_clearly_better()
                                fallback_commit=0.1)
 
 
+def test_hysteresis_raises_the_bar_for_a_returning_nominal_only():
+    # Q(z=0.25, a) = 0.75 − |a − 0.5|, ε 0.2: nominals −0.1, 0, 0.1, 0 score 0.15, 0.25, 0.35,
+    # 0.25. Without hysteresis only the first is refused. With h = 0.1 the step after a refusal
+    # asks 0.3: 0 (0.25) is refused again, 0.1 (0.35) comes back, and then the bar is ε again.
+    def run(h, nominals, reset_after=None):
+        filt = started(LeastRestrictiveFilter(FakeWorldModel(), VCritic(), ConstActor(0.5),
+                                              eps=0.2, hysteresis=h), 0.25)
+        out = []
+        for i, a in enumerate(nominals):
+            action, info = filt(obs(0.25), np.array([a]))
+            out.append((round(action.tolist()[0], 6), round(info.threshold, 6)))
+            if reset_after == i:
+                filt.reset(obs(0.25))
+        return out
+
+    nominals = [-0.1, 0.0, 0.1, 0.0]
+    assert run(None, nominals) == [(0.5, 0.2), (0.0, 0.2), (0.1, 0.2), (0.0, 0.2)]
+    assert run(0.1, nominals) == [(0.5, 0.2), (0.5, 0.3), (0.1, 0.3), (0.0, 0.2)]
+    # a reset forgets the refusal
+    assert run(0.1, nominals[:2], reset_after=0) == [(0.5, 0.2), (0.0, 0.2)]
+    with pytest.raises(ValueError, match="hysteresis must be a finite score"):
+        LeastRestrictiveFilter(FakeWorldModel(), VCritic(), ConstActor(), eps=0.0,
+                               hysteresis=-0.1)
+    with pytest.raises(ValueError, match="hysteresis must be a finite score"):
+        LeastRestrictiveFilter(FakeWorldModel(), VCritic(), ConstActor(), eps=0.0,
+                               hysteresis=True)
+
+
 def test_least_restrictive_best_sample_fallback_skips_non_finite_scores():
     class HalfNaN(VCritic):  # NaN for actions above 0: the best finite sample is 0 (Q = 0.25)
         def q(self, features, actions, constraint=None):

@@ -153,6 +153,9 @@ def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
               help="Conditioned value, --fallback best|lookahead: the best-scoring sample "
                    "replaces a refused nominal, or the one nearest the nominal among those "
                    "scoring above the filter's threshold.")
+@click.option("--hysteresis", type=click.FloatRange(min=0), default=None,
+              help="Conditioned value: after a refused step the nominal must score "
+                   "HYSTERESIS above the threshold to be kept again (default: off).")
 @click.option("--sampler", type=click.Choice(["default", "local"]), default="default",
               show_default=True,
               help="Sampled-CBF candidates: default (a grid over the action box: 27 for 1-D, "
@@ -167,7 +170,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                         oracle_grid: int, calibrations: tuple[Path, ...],
                         delta_list: str | None, n_constraints: int, cc_margin: float,
                         fallback: str, horizon: int, commit: float | None, rule: str,
-                        sampler: str, batch: int) -> None:
+                        hysteresis: float | None, sampler: str, batch: int) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
 
     A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
@@ -227,9 +230,11 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                                      "has its own constraint)", param_hint="--batch")
         _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
                                 episodes, seed, max_steps, device, out, n_constraints,
-                                cc_margin, oracle_grid, fallback, horizon, commit, rule)
+                                cc_margin, oracle_grid, fallback, horizon, commit, rule,
+                                hysteresis)
         return
-    for name, given in (("--commit", commit is not None), ("--fallback-rule", rule != "best")):
+    for name, given in (("--commit", commit is not None), ("--fallback-rule", rule != "best"),
+                        ("--hysteresis", hysteresis is not None)):
         if given:
             raise click.BadParameter("chooses the fallback of a constraint-conditioned "
                                      "value's filter; this value run is not conditioned",
@@ -373,7 +378,7 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
                             seed: int, max_steps: int | None, device: str, out: Path,
                             n_constraints: int, margin: float, grid: int, fallback: str,
                             horizon: int, commit: float | None = None,
-                            rule: str = "best") -> None:
+                            rule: str = "best", hysteresis: float | None = None) -> None:
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
@@ -384,7 +389,8 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
         result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
                                             margin=margin, max_steps=max_steps,
                                             gt_grid=grid, fallback=fallback, horizon=horizon,
-                                            commit=commit, rule=rule, progress=bar)
+                                            commit=commit, rule=rule,
+                                            hysteresis=hysteresis, progress=bar)
     common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))

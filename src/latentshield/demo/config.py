@@ -251,6 +251,9 @@ class DemoConfig(Config):
     closed_loop_rule: str = checked("best", Check(
         lambda: f"one of {list(_fallback_rules())}",
         lambda v: one_of(*_fallback_rules()).test(v)))
+    #: after a refused step the nominal must score this much above the threshold to be kept
+    #: again (`LeastRestrictiveFilter`'s ``hysteresis``); None: off
+    closed_loop_hysteresis: float | None = checked(None, optional(real(0.0, as_float=True)))
     #: positions chosen before training where the closed loop places its constraints (each
     #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
     #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)
@@ -279,7 +282,8 @@ class DemoConfig(Config):
     #: stage fields the demo sets itself (from its seed, image size and the collected data)
     OWN_FIELDS = ("preset", "seed", "image_size", "proprio_dim", "action_dim")
     ADDED_LATER = {"closed_loop_commit": None,  # 2026-12-22
-                   "closed_loop_rule": "best"}  # 2026-12-23
+                   "closed_loop_rule": "best",  # 2026-12-23
+                   "closed_loop_hysteresis": None}  # 2026-12-24
 
     def _cross_check(self) -> None:
         nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})

@@ -72,8 +72,8 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
     actor come from (0.0: learned on the unshifted margin). See the module docstring;
     `from_value_run` takes δ_train from the run. A `LeastRestrictiveFilter` whose ``eps`` and
     `threshold` are τ = (δ − δ_train) + margin, which the nominal's imagined value must strictly
-    exceed. fallback_sampler, fallback_scorer, fallback_commit, fallback_rule: as for
-    `LeastRestrictiveFilter` (no sampler: π_safe).
+    exceed. fallback_sampler, fallback_scorer, fallback_commit, fallback_rule, hysteresis: as
+    for `LeastRestrictiveFilter` (no sampler: π_safe).
     """
 
     kind = "constraint_conditioned"
@@ -84,7 +84,8 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
                  scorer: ActionScorer | None = None, chunk_size: int | None = 1024,
                  fallback_sampler: ActionSampler | None = None,
                  fallback_scorer: ActionScorer | None = None,
-                 fallback_commit: float | None = None, fallback_rule: str = "best") -> None:
+                 fallback_commit: float | None = None, fallback_rule: str = "best",
+                 hysteresis: float | None = None) -> None:
         if constraint is None:
             raise ValueError("ConstraintConditionedFilter needs a constraint embedding (C,)")
         tau = value_threshold(delta, train_delta, margin)  # checks all three
@@ -93,7 +94,7 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
         super().__init__(world_model, critic, actor, eps=tau, scorer=scorer,
                          constraint=constraint, fallback_sampler=fallback_sampler,
                          fallback_scorer=fallback_scorer, fallback_commit=fallback_commit,
-                         fallback_rule=fallback_rule)
+                         fallback_rule=fallback_rule, hysteresis=hysteresis)
         self.delta = float(delta)
         self.train_delta = float(train_delta)
         self.margin = float(margin)
@@ -104,8 +105,8 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
                        chunk_size: int | None = 1024,
                        fallback_sampler: ActionSampler | None = None,
                        fallback_scorer: ActionScorer | None = None,
-                       fallback_commit: float | None = None, fallback_rule: str = "best"
-                       ) -> ConstraintConditionedFilter:
+                       fallback_commit: float | None = None, fallback_rule: str = "best",
+                       hysteresis: float | None = None) -> ConstraintConditionedFilter:
         """The filter of a constraint-conditioned `ValueRun` (`reach.run.load_value_run`): its
         world model, critic and safety actor, with δ_train = ``value_run.delta``."""
         if not getattr(value_run, "conditioned", False):
@@ -115,7 +116,8 @@ class ConstraintConditionedFilter(LeastRestrictiveFilter):
                    constraint=constraint, delta=delta, margin=margin,
                    train_delta=float(value_run.delta), scorer=scorer, chunk_size=chunk_size,
                    fallback_sampler=fallback_sampler, fallback_scorer=fallback_scorer,
-                   fallback_commit=fallback_commit, fallback_rule=fallback_rule)
+                   fallback_commit=fallback_commit, fallback_rule=fallback_rule,
+                   hysteresis=hysteresis)
 
     def set_constraint(self, constraint: Any, delta: float) -> None:  # type: ignore[override]
         """Condition on a new constraint embedding (C,) with its own δ (δ_train stays)."""

@@ -56,7 +56,7 @@ from latentshield.filters.constraint_conditioned import (
     value_threshold,
 )
 from latentshield.filters.evaluate import run_episodes
-from latentshield.filters.least_restrictive import FALLBACK_RULES
+from latentshield.filters.least_restrictive import FALLBACK_RULES, check_offset
 from latentshield.filters.lookahead import HeldActionLookahead
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.placed_constraints import (
@@ -239,6 +239,7 @@ def evaluate_constraint_filter(
     batch: int = 1,
     commit: float | None = None,
     rule: str = "best",
+    hysteresis: float | None = None,
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
 
@@ -260,7 +261,9 @@ def evaluate_constraint_filter(
     of the best (`LeastRestrictiveFilter`'s ``fallback_commit``; None: off). rule: with
     "best" or "lookahead", which sample replaces the nominal, "best" (the best-scoring) or
     "nearest" (the nearest the nominal among those scoring above the threshold;
-    `LeastRestrictiveFilter`'s ``fallback_rule``). batch:
+    `LeastRestrictiveFilter`'s ``fallback_rule``). hysteresis: after a refused step the
+    nominal must score this much above the threshold to come back (`LeastRestrictiveFilter`'s
+    ``hysteresis``; None: off). batch:
     consecutive episodes stepped together, each through its own filter, the nominal acting
     for all at once (a policy with ``batched(n)``; equal to one at a time up to the nominal's
     float rounding). `progress(n)` after every n finished episodes of a row (episodes ×
@@ -293,6 +296,7 @@ def evaluate_constraint_filter(
                          "none (use 'best' or 'lookahead')")
     if rule not in FALLBACK_RULES:
         raise ValueError(f"rule must be one of {FALLBACK_RULES}, got {rule!r}")
+    check_offset("hysteresis", hysteresis)
     if rule != "best" and fallback == "actor":
         raise ValueError(f"rule {rule!r} chooses among fallback samples; the 'actor' fallback "
                          "samples none (use 'best' or 'lookahead')")
@@ -359,7 +363,8 @@ def evaluate_constraint_filter(
         def make(d: float = d) -> SafetyFilter:
             return ConstraintConditionedFilter.from_value_run(
                 value_run, constraints.embedding(0), d, margin=margin, fallback_sampler=sampler,
-                fallback_scorer=lookahead, fallback_commit=commit, fallback_rule=rule)
+                fallback_scorer=lookahead, fallback_commit=commit, fallback_rule=rule,
+                hysteresis=hysteresis)
 
         records = run_row(make, r, d)
         rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
@@ -382,6 +387,7 @@ def evaluate_constraint_filter(
         **({"horizon": horizon} if fallback == "lookahead" else {}),
         **({} if commit is None else {"commit": commit}),
         **({} if rule == "best" else {"rule": rule}),
+        **({} if hysteresis is None else {"hysteresis": hysteresis}),
         "episodes": episodes,
         "seed": int(seed),
         "max_steps": int(spec.max_steps),

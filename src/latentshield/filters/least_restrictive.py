@@ -28,6 +28,11 @@ calls safe, as the sampled CBF's objective asks; when no sample passes, the best
 (committed as above). Where the best fallback drives the robot as far from danger as it can
 (out of the arena, off its task), the nearest keeps as much of the nominal as is safe
 (docs/safe-and-successful.md, "The nearest safe fallback").
+``hysteresis`` h ≥ 0 (None: off) raises the bar for a nominal coming back: after a refused step
+the nominal must score τ + h (exceed it where `strict`) to be kept again; a kept nominal or a
+reset lowers it to τ. A switching filter whose nominal drives at the danger again as soon as it
+has been turned away gets a chance to miss on every return; with h it returns only when it is
+clearly safe (docs/safe-and-successful.md, "Hysteresis").
 The constraint-conditioned filter of anysafe eq. (8)
 (`filters.constraint_conditioned.ConstraintConditionedFilter`) is this filter with another
 threshold, (δ − δ_train) + margin, tested strictly.
@@ -51,6 +56,13 @@ from latentshield.worldmodels.base import LatentState, WorldModel
 FALLBACK_RULES = ("best", "nearest")
 
 
+def check_offset(name: str, value: float | None) -> None:
+    """A score offset (``fallback_commit``, ``hysteresis``): None or a finite number ≥ 0."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                              or not math.isfinite(value) or value < 0):
+        raise ValueError(f"{name} must be a finite score ≥ 0, got {value!r}")
+
+
 class LeastRestrictiveFilter(LatentFilter):
     """Switch to the safety policy when the nominal action scores below ε.
 
@@ -59,6 +71,8 @@ class LeastRestrictiveFilter(LatentFilter):
     sample does, scored by ``fallback_scorer`` (default: the filter's scorer; module docstring).
     fallback_commit: keep the previous step's fallback within this score of the best (module
     docstring; None: off). fallback_rule: "best" or "nearest" (module docstring).
+    hysteresis: after a refused step the nominal must score this much above ε (module
+    docstring; None: off).
     """
 
     kind = "least_restrictive"
@@ -69,7 +83,8 @@ class LeastRestrictiveFilter(LatentFilter):
                  scorer: ActionScorer | None = None, constraint: Any = None,
                  fallback_sampler: ActionSampler | None = None,
                  fallback_scorer: ActionScorer | None = None,
-                 fallback_commit: float | None = None, fallback_rule: str = "best") -> None:
+                 fallback_commit: float | None = None, fallback_rule: str = "best",
+                 hysteresis: float | None = None) -> None:
         eps = check_eps(eps, monitor=True)
         if fallback_rule not in FALLBACK_RULES:
             raise ValueError(f"fallback_rule must be one of {FALLBACK_RULES}, got "
@@ -84,29 +99,30 @@ class LeastRestrictiveFilter(LatentFilter):
                 raise TypeError(f"{name} must be callable, got {type(obj).__name__}")
         if fallback_scorer is not None and fallback_sampler is None:
             raise ValueError("fallback_scorer scores the fallback_sampler's samples: give both")
-        if fallback_commit is not None:
-            if fallback_sampler is None:
-                raise ValueError("fallback_commit keeps a fallback_sampler's choice: give both")
-            if isinstance(fallback_commit, bool) or not isinstance(fallback_commit, int | float) \
-                    or not math.isfinite(fallback_commit) or fallback_commit < 0:
-                raise ValueError(f"fallback_commit must be a finite score ≥ 0, got "
-                                 f"{fallback_commit!r}")
+        if fallback_commit is not None and fallback_sampler is None:
+            raise ValueError("fallback_commit keeps a fallback_sampler's choice: give both")
+        check_offset("fallback_commit", fallback_commit)
+        check_offset("hysteresis", hysteresis)
         super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
         self.eps = float(eps)
         self.fallback_sampler = fallback_sampler
         self.fallback_scorer = fallback_scorer
         self.fallback_commit = None if fallback_commit is None else float(fallback_commit)
         self.fallback_rule = fallback_rule
+        self.hysteresis = None if hysteresis is None else float(hysteresis)
         self._last_fallback: torch.Tensor | None = None  # the committed step's, if it fell back
         self._pending_fallback: torch.Tensor | None = None
+        self._refused = self._pending_refused = False  # whether the committed step fell back
 
     def _reset(self, obs: dict[str, np.ndarray]) -> None:
         super()._reset(obs)
         self._last_fallback = self._pending_fallback = None
+        self._refused = self._pending_refused = False
 
     def _commit(self, action: torch.Tensor) -> None:
         super()._commit(action)
         self._last_fallback, self._pending_fallback = self._pending_fallback, None
+        self._refused, self._pending_refused = self._pending_refused, False
 
     @property
     def threshold(self) -> float:
@@ -118,19 +134,23 @@ class LeastRestrictiveFilter(LatentFilter):
         scores, v = self._score(state, features, torch.stack([nominal, safe]), safe)
         s_nom, s_safe, v = torch.stack([scores[0], scores[1], v]).tolist()
         tau = self.threshold
+        if self.hysteresis is not None and self._refused:
+            tau += self.hysteresis
         keep = s_nom > tau if self.strict else s_nom >= tau  # False for NaN
         action, value, n = (nominal, s_nom, 1) if keep else (safe, s_safe, 1)
         if not keep and self.fallback_sampler is not None:
-            action, value, n = self._best_sample(state, features, nominal, safe)
+            action, value, n = self._best_sample(state, features, nominal, safe, tau)
+        self._pending_refused = not keep
         if self.fallback_commit is not None:
             self._pending_fallback = None if keep else action.detach().clone()
         return Decision(action=action, value=value, nominal_value=s_nom, safe_value=v,
                         threshold=tau, n_samples=n, fallback=not keep)
 
     def _best_sample(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
-                     safe: torch.Tensor) -> tuple[torch.Tensor, float, int]:
-        """The fallback sampler's chosen sample (non-finite scores never win; `fallback_rule`):
-        (action, its score, the number of samples); π_safe when every score is non-finite."""
+                     safe: torch.Tensor, tau: float) -> tuple[torch.Tensor, float, int]:
+        """The fallback sampler's chosen sample (non-finite scores never win; `fallback_rule`,
+        whose "nearest" asks a score above this step's threshold tau): (action, its score, the
+        number of samples); π_safe when every score is non-finite."""
         samples = self._samples(self.fallback_sampler, nominal, safe)
         scores, _ = self._score(state, features, samples, safe, self.fallback_scorer)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, -torch.inf))
@@ -138,7 +158,6 @@ class LeastRestrictiveFilter(LatentFilter):
         if not torch.isfinite(top):
             return safe, float("nan"), int(samples.shape[0])
         if self.fallback_rule == "nearest":
-            tau = self.threshold
             near = nearest_feasible(samples, scores > tau if self.strict else scores >= tau,
                                     nominal.float())
             if near is not None:
