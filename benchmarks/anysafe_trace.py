@@ -13,7 +13,8 @@ episode and writes every trace as JSON.
 `--fallback best|lookahead` replaces a refused nominal as `evaluate_constraint_filter` does
 (the best of a 25-point action grid and π_safe by the one-step score, or held for --horizon
 imagined steps); the default is π_safe, anysafe's. `--commit C`, `--rule nearest` and
-`--hysteresis H` are `evaluate_constraint_filter`'s commit, rule and hysteresis.
+`--hysteresis H` and `--switch backup` are `evaluate_constraint_filter`'s commit, rule,
+hysteresis and switch.
 
 Per step it also records the *room* (the ground truth's value at the true state for --radius,
 solved on a --room-grid grid: how far beyond the radius the best driver can still pass the
@@ -41,11 +42,12 @@ from latentshield.filters.constraint_conditioned import ConstraintConditionedFil
 from latentshield.filters.evaluate_constraints import (
     FALLBACK_GRID,
     FALLBACKS,
+    SWITCHES,
     dataset_constraints,
     episode_plans,
 )
 from latentshield.filters.least_restrictive import FALLBACK_RULES
-from latentshield.filters.lookahead import HeldActionLookahead
+from latentshield.filters.lookahead import BackupLookahead, HeldActionLookahead
 from latentshield.filters.samplers import GridSampler
 from latentshield.policies.goal_seeking import GoalSeekingPolicy
 from latentshield.reach.run import load_value_run
@@ -68,6 +70,7 @@ def main() -> None:
     ap.add_argument("--commit", type=float, default=None)
     ap.add_argument("--rule", choices=FALLBACK_RULES, default="best")
     ap.add_argument("--hysteresis", type=float, default=None)
+    ap.add_argument("--switch", choices=SWITCHES, default="value")
     ap.add_argument("--room-grid", type=int, default=101,
                     help="ground-truth points per axis for the room along the episode")
     ap.add_argument("--out", type=Path, required=True)
@@ -82,15 +85,19 @@ def main() -> None:
                           radius=args.largest_radius, gt_grid=args.gt_grid)
     policy = GoalSeekingPolicy(spec=spec)
     sampler = GridSampler(1, FALLBACK_GRID) if args.fallback != "actor" else None
-    scorer = HeldActionLookahead(vr.world_model, vr.margin.margin, vr.critic, vr.actor,
-                                 horizon=args.horizon) if args.fallback == "lookahead" else None
+    held = HeldActionLookahead(vr.world_model, vr.margin.margin, vr.critic, vr.actor,
+                               horizon=args.horizon)
+    scorer = held if args.fallback == "lookahead" else None
+    grid = GridSampler(1, FALLBACK_GRID)(torch.zeros(1), torch.zeros(1))[2:]
+    switch = BackupLookahead(held, grid) if args.switch == "backup" else None
     filt = ConstraintConditionedFilter.from_value_run(vr, cons.embedding(0), delta,
                                                       margin=args.margin,
                                                       fallback_sampler=sampler,
                                                       fallback_scorer=scorer,
                                                       fallback_commit=args.commit,
                                                       fallback_rule=args.rule,
-                                                      hysteresis=args.hysteresis)
+                                                      hysteresis=args.hysteresis,
+                                                      scorer=switch)
     torch.set_num_threads(1)
     shift = delta - float(vr.delta)  # the calibrated boundary on ℓ_train
     truths: dict[int, object] = {}

@@ -315,6 +315,20 @@ def test_evaluate_constraint_filter_fallbacks(conditioned):
     assert hyst["outcomes"] == best["outcomes"]
     with pytest.raises(ValueError, match="hysteresis must be a finite score"):
         evaluate_constraint_filter(vr, pc, {0.5: 0.0}, hysteresis=-0.1, **kw)
+    # the backup switch: recorded with its horizon; at an always-refusing δ it is the value's
+    back = evaluate_constraint_filter(vr, pc, {0.5: 1e6}, fallback="lookahead", horizon=2,
+                                      switch="backup", **kw)
+    assert back["switch"] == "backup" and back["horizon"] == 2 and "switch" not in best
+    assert back["outcomes"] == best["outcomes"]
+    with pytest.raises(ValueError, match="switch must be one of"):
+        evaluate_constraint_filter(vr, pc, {0.5: 0.0}, switch="oracle", **kw)
+    from latentshield.filters.evaluate_constraints import SWITCHES
+
+    (switch_option,) = [p for p in eval_filter_command.params if p.name == "switch"]
+    assert tuple(switch_option.type.choices) == SWITCHES
+    assert "closed_loop_switch" not in DemoConfig.tiny().to_dict()
+    with pytest.raises(ValueError, match="closed_loop_switch"):
+        DemoConfig.tiny(closed_loop_switch="oracle")
     assert "closed_loop_hysteresis" not in DemoConfig.tiny().to_dict()  # earlier records stay
     assert DemoConfig.tiny(closed_loop_hysteresis=0.1).to_dict()["closed_loop_hysteresis"] == 0.1
     with pytest.raises(ValueError, match="closed_loop_hysteresis"):

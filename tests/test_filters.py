@@ -421,6 +421,39 @@ def test_held_action_lookahead_scores_the_worst_margin_and_the_terminal_value():
             HeldActionLookahead(wm, margin, DistanceCritic(), AwayActor(), horizon=bad)
 
 
+def test_backup_lookahead_scores_the_best_backup_left_after_each_candidate():
+    # z += a/4, margin |z − c|, c = 0.5, from z = 0, backups −1 / +1 held 2 steps (no terminal V):
+    # +1: z_1 = 0.25 (0.25); backups from it: −1 → 0, −0.25 (worst 0.5), +1 → 0.5, 0.75 (0):
+    #     min(0.25, max(0.5, 0)) = 0.25.  0: z_1 = 0 (0.5); −1 → 0.75, +1 → 0: 0.5.
+    # −1: z_1 = −0.25 (0.75); −1 → −0.5, −0.75 (1.0), +1 → 0, 0.25 (0.25): 0.75.
+    from latentshield.filters.lookahead import BackupLookahead, HeldActionLookahead
+
+    wm = FakeWorldModel()
+    def margin(f, c):
+        return (f - c).abs().sum(-1)
+    held = HeldActionLookahead(wm, margin, DistanceCritic(), AwayActor(), horizon=2,
+                               terminal_value=False)
+    both = BackupLookahead(held, torch.tensor([[-1.0], [1.0]]))
+    state = {"z": torch.zeros(1, 1)}
+    actions = torch.tensor([[1.0], [0.0], [-1.0]])
+    wm.imagine_calls.clear()
+    scores, v = both(state, state["z"], actions, torch.tensor([-1.0]), torch.tensor([[0.5]]))
+    assert scores.tolist() == pytest.approx([0.25, 0.5, 0.75])
+    assert float(v) == pytest.approx(0.75)  # Q(z, −1) = |0 − 0.25 − 0.5|
+    assert wm.imagine_calls == [3, 6, 6]  # the candidates, then all backups at once per step
+    # with +1 the only backup, holding still (margin 0.5 now) leaves no escape from c = 0.6:
+    # z_1 = 0.1 (0.5), then 0.35, 0.6 (0.25, 0): the backup binds, 0.0
+    only = BackupLookahead(held, torch.tensor([[1.0]]))
+    state = {"z": torch.full((1, 1), 0.1)}
+    scores, _ = only(state, state["z"], torch.tensor([[0.0]]), torch.tensor([-1.0]),
+                     torch.tensor([[0.6]]))
+    assert scores.tolist() == pytest.approx([0.0], abs=1e-6)
+    with pytest.raises(ValueError, match="backups must be"):
+        BackupLookahead(held, torch.tensor([2.0]))
+    with pytest.raises(TypeError, match="HeldActionLookahead"):
+        BackupLookahead(margin, torch.tensor([[1.0]]))
+
+
 def test_constraint_filter_with_a_lookahead_fallback_turns_to_the_side_with_room():
     # The actor drives at the constraint (towards +); the look-ahead over the grid picks −1.
     from latentshield.filters.lookahead import HeldActionLookahead

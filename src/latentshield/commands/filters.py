@@ -156,6 +156,11 @@ def _gif_row(rows: Sequence[FilterRow]) -> FilterRow:
 @click.option("--hysteresis", type=click.FloatRange(min=0), default=None,
               help="Conditioned value: after a refused step the nominal must score "
                    "HYSTERESIS above the threshold to be kept again (default: off).")
+@click.option("--switch", type=click.Choice(["value", "backup"]), default="value",
+              show_default=True,
+              help="Conditioned value: what judges the nominal: the imagined value of its "
+                   "successor (anysafe eq. 8), or whether one of 25 grid actions held for "
+                   "--horizon imagined steps after it still clears the threshold.")
 @click.option("--sampler", type=click.Choice(["default", "local"]), default="default",
               show_default=True,
               help="Sampled-CBF candidates: default (a grid over the action box: 27 for 1-D, "
@@ -170,7 +175,8 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                         oracle_grid: int, calibrations: tuple[Path, ...],
                         delta_list: str | None, n_constraints: int, cc_margin: float,
                         fallback: str, horizon: int, commit: float | None, rule: str,
-                        hysteresis: float | None, sampler: str, batch: int) -> None:
+                        hysteresis: float | None, switch: str, sampler: str,
+                        batch: int) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
 
     A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
@@ -231,10 +237,10 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
         _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
                                 episodes, seed, max_steps, device, out, n_constraints,
                                 cc_margin, oracle_grid, fallback, horizon, commit, rule,
-                                hysteresis)
+                                hysteresis, switch)
         return
     for name, given in (("--commit", commit is not None), ("--fallback-rule", rule != "best"),
-                        ("--hysteresis", hysteresis is not None)):
+                        ("--hysteresis", hysteresis is not None), ("--switch", switch != "value")):
         if given:
             raise click.BadParameter("chooses the fallback of a constraint-conditioned "
                                      "value's filter; this value run is not conditioned",
@@ -378,7 +384,8 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
                             seed: int, max_steps: int | None, device: str, out: Path,
                             n_constraints: int, margin: float, grid: int, fallback: str,
                             horizon: int, commit: float | None = None,
-                            rule: str = "best", hysteresis: float | None = None) -> None:
+                            rule: str = "best", hysteresis: float | None = None,
+                            switch: str = "value") -> None:
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
@@ -390,7 +397,8 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
                                             margin=margin, max_steps=max_steps,
                                             gt_grid=grid, fallback=fallback, horizon=horizon,
                                             commit=commit, rule=rule,
-                                            hysteresis=hysteresis, progress=bar)
+                                            hysteresis=hysteresis, switch=switch,
+                                            progress=bar)
     common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))

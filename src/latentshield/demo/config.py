@@ -126,6 +126,12 @@ def _fallback_rules() -> tuple[str, ...]:
     return FALLBACK_RULES
 
 
+def _switches() -> tuple[str, ...]:
+    from latentshield.filters.evaluate_constraints import SWITCHES
+
+    return SWITCHES
+
+
 _POSITIVE_INTS = tuple_of(POSITIVE_INT, min_len=1)
 _POSITIVE_REALS = tuple_of(real(0.0, low_open=True, as_float=True), min_len=1)
 _OPEN_UNIT = probability(low_open=True, high_open=True)
@@ -254,6 +260,11 @@ class DemoConfig(Config):
     #: after a refused step the nominal must score this much above the threshold to be kept
     #: again (`LeastRestrictiveFilter`'s ``hysteresis``); None: off
     closed_loop_hysteresis: float | None = checked(None, optional(real(0.0, as_float=True)))
+    #: what judges the nominal: "value" (V of its imagined successor, anysafe eq. 8) or
+    #: "backup" (a held grid action must still clear the threshold after it;
+    #: `filters.evaluate_constraints.SWITCHES`)
+    closed_loop_switch: str = checked("value", Check(
+        lambda: f"one of {list(_switches())}", lambda v: one_of(*_switches()).test(v)))
     #: positions chosen before training where the closed loop places its constraints (each
     #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
     #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)
@@ -283,7 +294,8 @@ class DemoConfig(Config):
     OWN_FIELDS = ("preset", "seed", "image_size", "proprio_dim", "action_dim")
     ADDED_LATER = {"closed_loop_commit": None,  # 2026-12-22
                    "closed_loop_rule": "best",  # 2026-12-23
-                   "closed_loop_hysteresis": None}  # 2026-12-24
+                   "closed_loop_hysteresis": None,  # 2026-12-24
+                   "closed_loop_switch": "value"}  # 2026-12-24
 
     def _cross_check(self) -> None:
         nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})

@@ -88,12 +88,13 @@ def _projector_chain(p: Pipeline, data: str, unit: str = "m", paper: bool = True
 
 
 def _commit_key(cfg) -> dict[str, Any]:
-    """The closed-loop key's fallback commitment, rule and hysteresis, only where not the
+    """The closed-loop key's fallback commitment, rule, hysteresis and switch, only where not the
     defaults (earlier keys stay)."""
     return {**({} if cfg.closed_loop_commit is None else {"commit": cfg.closed_loop_commit}),
             **({} if cfg.closed_loop_rule == "best" else {"rule": cfg.closed_loop_rule}),
             **({} if cfg.closed_loop_hysteresis is None
-               else {"hysteresis": cfg.closed_loop_hysteresis})}
+               else {"hysteresis": cfg.closed_loop_hysteresis}),
+            **({} if cfg.closed_loop_switch == "value" else {"switch": cfg.closed_loop_switch})}
 
 
 def run_anysafe(p: Pipeline, spec, env: str) -> None:

@@ -45,6 +45,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import torch
 
 from latentshield import benchmarks
 from latentshield.data.collect import episode_seeds
@@ -57,7 +58,7 @@ from latentshield.filters.constraint_conditioned import (
 )
 from latentshield.filters.evaluate import run_episodes
 from latentshield.filters.least_restrictive import FALLBACK_RULES, check_offset
-from latentshield.filters.lookahead import HeldActionLookahead
+from latentshield.filters.lookahead import BackupLookahead, HeldActionLookahead
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.placed_constraints import (
     PlacedConstraints,
@@ -84,6 +85,10 @@ ANYSAFE_TABLE_III: Mapping[float, Mapping[str, float]] = {
 #: the filter's one-step score; or by its worst margin held for `horizon` imagined steps
 #: (`filters.lookahead.HeldActionLookahead`, with the terminal value)
 FALLBACKS = ("actor", "best", "lookahead")
+#: what judges the nominal: the imagined value of its successor V(f_z(z, a_nom)) (anysafe eq.
+#: 8), or whether a held grid action still clears the threshold after it
+#: (`filters.lookahead.BackupLookahead`, `horizon` steps)
+SWITCHES = ("value", "backup")
 #: grid points per action dimension of the "best" fallback (`GridSampler`, π_safe included)
 FALLBACK_GRID = 25
 
@@ -240,6 +245,7 @@ def evaluate_constraint_filter(
     commit: float | None = None,
     rule: str = "best",
     hysteresis: float | None = None,
+    switch: str = "value",
 ) -> dict[str, Any]:
     """The closed-loop constraint evaluation of the module docstring.
 
@@ -263,7 +269,9 @@ def evaluate_constraint_filter(
     "nearest" (the nearest the nominal among those scoring above the threshold;
     `LeastRestrictiveFilter`'s ``fallback_rule``). hysteresis: after a refused step the
     nominal must score this much above the threshold to come back (`LeastRestrictiveFilter`'s
-    ``hysteresis``; None: off). batch:
+    ``hysteresis``; None: off). switch: what judges the nominal, one of `SWITCHES`: "value"
+    (V of its imagined successor, anysafe eq. 8) or "backup" (the best of the 25-point grid's
+    actions held `horizon` imagined steps after it, `BackupLookahead`). batch:
     consecutive episodes stepped together, each through its own filter, the nominal acting
     for all at once (a policy with ``batched(n)``; equal to one at a time up to the nominal's
     float rounding). `progress(n)` after every n finished episodes of a row (episodes ×
@@ -297,6 +305,8 @@ def evaluate_constraint_filter(
     if rule not in FALLBACK_RULES:
         raise ValueError(f"rule must be one of {FALLBACK_RULES}, got {rule!r}")
     check_offset("hysteresis", hysteresis)
+    if switch not in SWITCHES:
+        raise ValueError(f"switch must be one of {SWITCHES}, got {switch!r}")
     if rule != "best" and fallback == "actor":
         raise ValueError(f"rule {rule!r} chooses among fallback samples; the 'actor' fallback "
                          "samples none (use 'best' or 'lookahead')")
@@ -352,10 +362,16 @@ def evaluate_constraint_filter(
 
     a_dim = int(value_run.world_model.action_dim)
     sampler = GridSampler(a_dim, FALLBACK_GRID) if fallback != "actor" else None
-    lookahead = None
-    if fallback == "lookahead":
+    lookahead = backup = None
+    if fallback == "lookahead" or switch == "backup":
         lookahead = HeldActionLookahead(value_run.world_model, value_run.margin.margin,
                                         value_run.critic, value_run.actor, horizon=horizon)
+    if switch == "backup":
+        grid = GridSampler(a_dim, FALLBACK_GRID)
+        zero = torch.zeros(a_dim)
+        backup = BackupLookahead(lookahead, grid(zero, zero)[2:])
+    if fallback != "lookahead":
+        lookahead = None
     none = run_row(lambda: NoFilter(a_dim), max(radii), None)
     rows: dict[str, Any] = {}
     outcomes: dict[str, Any] = {"none": [_outcome(r) for r in none]}
@@ -364,7 +380,7 @@ def evaluate_constraint_filter(
             return ConstraintConditionedFilter.from_value_run(
                 value_run, constraints.embedding(0), d, margin=margin, fallback_sampler=sampler,
                 fallback_scorer=lookahead, fallback_commit=commit, fallback_rule=rule,
-                hysteresis=hysteresis)
+                hysteresis=hysteresis, scorer=backup)
 
         records = run_row(make, r, d)
         rows[_key(r)] = {"filter": {**constraint_metrics(records, r), "delta": d,
@@ -384,10 +400,11 @@ def evaluate_constraint_filter(
         "train_delta": float(value_run.delta),
         "margin": float(margin),
         "fallback": fallback,
-        **({"horizon": horizon} if fallback == "lookahead" else {}),
+        **({"horizon": horizon} if fallback == "lookahead" or switch == "backup" else {}),
         **({} if commit is None else {"commit": commit}),
         **({} if rule == "best" else {"rule": rule}),
         **({} if hysteresis is None else {"hysteresis": hysteresis}),
+        **({} if switch == "value" else {"switch": switch}),
         "episodes": episodes,
         "seed": int(seed),
         "max_steps": int(spec.max_steps),

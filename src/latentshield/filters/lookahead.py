@@ -17,6 +17,16 @@ both carry the same shift).
 As the fallback scorer of `LeastRestrictiveFilter` (``fallback_scorer``), it chooses among the
 ``fallback_sampler``'s samples which replaces a refused nominal. All N candidates are imagined
 in one batch per step: N · H imagined transitions per call.
+
+`BackupLookahead` scores the nominal itself by whether a backup is left after it: one imagined
+step with the candidate, then the best of K backup actions, each held for H steps,
+
+    s(a) = max_k min( ℓ(z_1; c), s_k(z_1) ),   z_1 = f_z(z, a),   s_k as above from z_1,
+
+so a switching filter with it as its scorer keeps the nominal only while some held action
+still clears the threshold after it (the backup-set idea of gatekeeper filters: the fallback the
+filter would take next step has been checked before the nominal is let through). N · K · H + N
+imagined transitions per call.
 """
 
 from __future__ import annotations
@@ -26,7 +36,7 @@ import torch
 from latentshield.filters.base import Actor, Critic, checked_action, checked_q
 from latentshield.worldmodels.base import LatentState, WorldModel
 
-__all__ = ["HeldActionLookahead"]
+__all__ = ["BackupLookahead", "HeldActionLookahead"]
 
 
 class HeldActionLookahead:
@@ -57,12 +67,19 @@ class HeldActionLookahead:
                  ) -> tuple[torch.Tensor, torch.Tensor]:
         """state (1,), features (1, F), actions (N, A), safe (A,), constraint (1, C) | None →
         (scores (N,), Q(z, safe) ())."""
+        n = actions.shape[0]
+        z = {k: v.expand(n, *v.shape[1:]) for k, v in state.items()}
+        worst = self.held(z, actions, _expand(constraint, n), self.horizon)
+        return worst, checked_q(self.critic, features, safe[None], constraint)[0]
+
+    def held(self, z: LatentState, actions: torch.Tensor, c: torch.Tensor | None,
+             steps: int) -> torch.Tensor:
+        """The worst margin (and terminal value) of each of the batch's actions (B, A) held
+        `steps` steps from its state z (B,) → (B,)."""
         wm = self.world_model
         n = actions.shape[0]
-        c = None if constraint is None else constraint.expand(n, *constraint.shape[1:])
-        z = {k: v.expand(n, *v.shape[1:]) for k, v in state.items()}
-        worst = torch.full((n,), torch.inf, device=features.device)
-        for _ in range(self.horizon):
+        worst = torch.full((n,), torch.inf, device=actions.device)
+        for _ in range(steps):
             z = wm.imagine(z, actions)
             f = wm.features(z)
             m = self.margin(f, c).float()
@@ -72,5 +89,47 @@ class HeldActionLookahead:
         if self.terminal_value:
             a_end, _ = checked_action(self.actor, f, c, actions.shape[-1])
             worst = torch.minimum(worst, checked_q(self.critic, f, a_end, c))
-        v = checked_q(self.critic, features, safe[None], constraint)[0]
-        return worst, v
+        return worst
+
+
+def _expand(constraint: torch.Tensor | None, n: int) -> torch.Tensor | None:
+    return None if constraint is None else constraint.expand(n, *constraint.shape[1:])
+
+
+class BackupLookahead:
+    """scores (N,) = the best backup left after each action (module docstring).
+
+    held: the `HeldActionLookahead` that scores the backups from the candidate's successor
+    (its horizon, margin and terminal value); backups: (K, A) actions in [-1, 1], e.g. a
+    grid over the action box.
+    """
+
+    model_based = True
+
+    def __init__(self, held: HeldActionLookahead, backups: torch.Tensor) -> None:
+        if not isinstance(held, HeldActionLookahead):
+            raise TypeError(f"held must be a HeldActionLookahead, got {type(held).__name__}")
+        if not isinstance(backups, torch.Tensor) or backups.ndim != 2 or backups.shape[0] < 1 \
+                or not bool((torch.isfinite(backups) & (backups.abs() <= 1)).all()):
+            raise ValueError("backups must be a (K ≥ 1, A) tensor of finite actions in [-1, 1]")
+        self.held = held
+        self.backups = backups.float()
+
+    def __call__(self, state: LatentState, features: torch.Tensor, actions: torch.Tensor,
+                 safe: torch.Tensor, constraint: torch.Tensor | None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """state (1,), features (1, F), actions (N, A), safe (A,), constraint (1, C) | None →
+        (scores (N,), Q(z, safe) ())."""
+        la = self.held
+        n, k = actions.shape[0], self.backups.shape[0]
+        if self.backups.shape[1] != actions.shape[1]:
+            raise ValueError(f"backups have {self.backups.shape[1]} action dims, the candidates "
+                             f"{actions.shape[1]}")
+        z1 = la.world_model.imagine({key: v.expand(n, *v.shape[1:]) for key, v in state.items()},
+                                    actions)
+        first = la.margin(la.world_model.features(z1), _expand(constraint, n)).float()
+        zk = {key: v.repeat_interleave(k, dim=0) for key, v in z1.items()}  # (N·K,) a-major
+        backups = self.backups.to(actions.device).repeat(n, 1)
+        best = la.held(zk, backups, _expand(constraint, n * k), la.horizon).reshape(n, k)
+        scores = torch.minimum(first, best.max(dim=1).values)
+        return scores, checked_q(la.critic, features, safe[None], constraint)[0]
