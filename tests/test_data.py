@@ -329,6 +329,37 @@ def test_random_policy():
         make_policy("nope", space)
 
 
+def test_held_random_policy_holds_each_draw_for_1_to_hold_steps():
+    space = benchmarks.make("dubins-anysafe").action_space
+    p = make_policy("random_held", space, seed=4)
+    assert p.name == "random_held" and p.hold == 16 and p.needs_observation is False
+    a = np.array([p({})[0] for _ in range(4000)])
+    assert a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+    # runs of equal actions: every run is 1..16 steps (a run may join two equal draws: never,
+    # for continuous draws), their mean near 8.5, and all lengths occur
+    change = np.flatnonzero(np.diff(a) != 0)
+    runs = np.diff(np.concatenate([[-1], change]))
+    assert runs.min() >= 1 and runs.max() <= 16 and set(runs) == set(range(1, 17))
+    assert 7.5 < runs.mean() < 9.5
+    p.reset(4)
+    np.testing.assert_array_equal([p({})[0] for _ in range(4000)], a)
+    # hold 1 is the i.i.d. stream, draw for draw
+    iid, one = make_policy("random", space, seed=4), RandomPolicy(space, seed=4, hold=1)
+    np.testing.assert_array_equal([iid({}) for _ in range(300)], [one({}) for _ in range(300)])
+    assert one.name == "random"
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="hold must be a positive integer"):
+            RandomPolicy(space, hold=bad)
+    # the anysafe chain collects with it where asked; earlier records stay as they were
+    from latentshield.demo import DemoConfig
+
+    assert "anysafe_collect" not in DemoConfig.tiny().to_dict()
+    assert DemoConfig.tiny(anysafe_collect="random_held").to_dict()["anysafe_collect"] == \
+        "random_held"
+    with pytest.raises(ValueError, match="anysafe_collect"):
+        DemoConfig.tiny(anysafe_collect="mppi")
+
+
 # ---------------------------------------------------------------------- sampler
 def test_sampler_shapes_and_windows(gap_store):
     spec = benchmarks.spec("dubins-gap", max_steps=40, **SMALL)

@@ -1,5 +1,5 @@
 """Data-collection policies: a tiny protocol, the uniform random policy and a name lookup
-(``random``, ``mppi``, ``goal_seeking``, ``pusht_demo``)."""
+(``random``, ``random_held``, ``mppi``, ``goal_seeking``, ``pusht_demo``)."""
 
 from __future__ import annotations
 
@@ -33,12 +33,24 @@ class Policy(Protocol):
 
 
 class RandomPolicy:
-    """Actions drawn i.i.d. uniformly from a Box action space, [low, high) per dimension."""
+    """Actions drawn i.i.d. uniformly from a Box action space, [low, high) per dimension.
+
+    hold > 1 holds each draw for a number of steps drawn uniformly from 1 … hold (one integer
+    draw after each action draw). I.i.d. actions average out within a few steps, so their data
+    never show a sustained turn or push; a world model trained on them imagines a held action
+    as if it were the data's mean (docs/safe-and-successful.md, "Held random actions").
+    """
 
     name = "random"
     needs_observation = False
 
-    def __init__(self, action_space: spaces.Box, seed: int | None = None) -> None:
+    def __init__(self, action_space: spaces.Box, seed: int | None = None, *,
+                 hold: int = 1) -> None:
+        if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
+            raise ValueError(f"hold must be a positive integer, got {hold!r}")
+        self.hold = hold
+        if hold > 1:
+            self.name = "random_held"
         if not isinstance(action_space, spaces.Box):
             raise TypeError(f"RandomPolicy needs a Box action space, got {action_space!r}")
         low = np.asarray(action_space.low, dtype=np.float64)
@@ -54,12 +66,21 @@ class RandomPolicy:
         self._rng = np.random.default_rng(seed)
         self._block = np.empty((0, *self._shape), dtype=self._dtype)
         self._next = 0
+        self._held, self._left = None, 0
 
     def __call__(self, obs: dict[str, Any]) -> np.ndarray:
         """→ (A,) action in the space's dtype.
 
-        Draws come in blocks for speed; the stream equals one ``uniform`` draw per call.
+        Draws come in blocks for speed; the stream equals one ``uniform`` draw per call (hold
+        1). With hold > 1 a draw is repeated for its drawn number of steps.
         """
+        if self.hold > 1:
+            if self._left == 0:
+                self._held = self._rng.uniform(self._low, self._high,
+                                               self._shape).astype(self._dtype)
+                self._left = int(self._rng.integers(1, self.hold + 1))
+            self._left -= 1
+            return self._held.copy()
         if self._next == len(self._block):
             # Bounds are exact in the space's dtype, so rounding keeps draws inside them.
             self._block = self._rng.uniform(self._low, self._high,
@@ -70,6 +91,13 @@ class RandomPolicy:
 
 
 _BLOCK = 128
+#: the longest hold of ``random_held`` (steps): 16 is the look-ahead's horizon, 0.8 s and up to
+#: 1 rad of turning for dubins-anysafe
+HELD_STEPS = 16
+
+
+def _random_held(action_space: spaces.Space) -> Policy:
+    return RandomPolicy(action_space, hold=HELD_STEPS)
 
 
 #: The benchmark whose demonstrator the policy name ``mppi`` is (it plans on that spec).
@@ -104,7 +132,8 @@ def _goal_seeking(action_space: spaces.Space) -> Policy:
     return GoalSeekingPolicy(action_space=action_space)
 
 
-_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy, "mppi": _mppi,
+_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy,
+                                               "random_held": _random_held, "mppi": _mppi,
                                                "goal_seeking": _goal_seeking,
                                                "pusht_demo": _pusht_demo}
 

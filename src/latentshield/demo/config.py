@@ -260,6 +260,10 @@ class DemoConfig(Config):
     #: after a refused step the nominal must score this much above the threshold to be kept
     #: again (`LeastRestrictiveFilter`'s ``hysteresis``); None: off
     closed_loop_hysteresis: float | None = checked(None, optional(real(0.0, as_float=True)))
+    #: the anysafe chain's random data: "random" (i.i.d. uniform actions) or "random_held"
+    #: (each draw held 1–16 steps, `data.policies.RandomPolicy`'s ``hold``): the world model
+    #: then imagines a held turn as one (docs/safe-and-successful.md, "Held random actions")
+    anysafe_collect: str = checked("random", one_of("random", "random_held"))
     #: what judges the nominal: "value" (V of its imagined successor, anysafe eq. 8) or
     #: "backup" (a held grid action must still clear the threshold after it;
     #: `filters.evaluate_constraints.SWITCHES`)
@@ -295,7 +299,8 @@ class DemoConfig(Config):
     ADDED_LATER = {"closed_loop_commit": None,  # 2026-12-22
                    "closed_loop_rule": "best",  # 2026-12-23
                    "closed_loop_hysteresis": None,  # 2026-12-24
-                   "closed_loop_switch": "value"}  # 2026-12-24
+                   "closed_loop_switch": "value",  # 2026-12-24
+                   "anysafe_collect": "random"}  # 2026-12-24
 
     def _cross_check(self) -> None:
         nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})

@@ -41,20 +41,22 @@ from latentshield.demo.stages.training import (
 )
 
 
-def _collect(p: Pipeline, spec, env: str) -> dict[str, Any]:
-    """The stage every experiment begins with: random-action episodes (``collect``). Returns
-    the parameters every collection of `env` shares."""
+def _collect(p: Pipeline, spec, env: str, policy: str = "random") -> dict[str, Any]:
+    """The stage every experiment begins with: random-action episodes (``collect``; `policy`
+    "random" or "random_held", in the key only where not "random"). Returns the parameters
+    every collection of `env` shares."""
     cfg = p.cfg
     base = {"env": env, "spec": spec.to_dict(), "max_steps": cfg.max_steps, "seed": cfg.seed}
-    p.run("collect", {**base, "episodes": cfg.episodes}, [],
-          collect_stage(env, cfg, p.tick("collect", cfg.episodes)))
+    own = {} if policy == "random" else {"policy": policy}
+    p.run("collect", {**base, "episodes": cfg.episodes, **own}, [],
+          collect_stage(env, cfg, p.tick("collect", cfg.episodes), policy=policy))
     return base
 
 
-def _collect_and_gt(p: Pipeline, spec, env: str) -> dict[str, Any]:
+def _collect_and_gt(p: Pipeline, spec, env: str, policy: str = "random") -> dict[str, Any]:
     """`_collect`, then the ground truth (``gt``): how the Dubins experiments begin."""
     cfg = p.cfg
-    base = _collect(p, spec, env)
+    base = _collect(p, spec, env, policy)
     p.run("gt", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma}, [],
           gt_stage(env, cfg, cfg.gamma))
     return base
@@ -99,7 +101,7 @@ def _commit_key(cfg) -> dict[str, Any]:
 
 def run_anysafe(p: Pipeline, spec, env: str) -> None:
     cfg = p.cfg
-    _collect_and_gt(p, spec, env)
+    _collect_and_gt(p, spec, env, cfg.anysafe_collect)
     if cfg.hj_check:
         try:
             import hj_reachability  # noqa: F401

@@ -22,7 +22,8 @@ def collect_stage(env: str, cfg: DemoConfig, progress: Callable[[int], None], *,
                           overwrite=True, progress=progress)
         m = {k: summary[k] for k in ("episodes", "steps", "seconds", "terminations")
              if k in summary}
-        m["policy"] = policy if policy in ("random", "mppi", "pusht_demo") else "diffusion"
+        m["policy"] = policy if policy in ("random", "random_held", "mppi", "pusht_demo") \
+            else "diffusion"
         return m
 
     return run
