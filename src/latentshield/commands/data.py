@@ -58,7 +58,8 @@ def render(env_name: str, state: str, out: Path, size: int | None, goal_y: float
 @click.command()
 @common.env_option
 @click.option("--policy", default="random", show_default=True,
-              help="Data-collection policy: random, mppi (dubins-gap), pusht_demo "
+              help="Data-collection policy: random (i.i.d. uniform actions), random_held "
+                   "(each uniform draw held for 1-16 steps), mppi (dubins-gap), pusht_demo "
                    "(pusht-*), or the path of a trained diffusion-policy run or one of its "
                    "checkpoints.")
 @click.option("--episodes", type=click.IntRange(min=1), required=True,
