@@ -304,6 +304,8 @@ def _before(d: dict) -> dict:
     if old["preset"] == "quick":
         assert old["wm_amp"] is None
         old["wm_amp"] = True
+        # the anysafe chain's held random actions (2026-12-24), a field added after the dump
+        assert old.pop("anysafe_collect") == "random_held"
     if old["preset"] in ("tiny", "quick"):
         assert old["wm_aux_state"] is False
         old["wm_aux_state"] = True
