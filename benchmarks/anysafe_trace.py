@@ -88,8 +88,8 @@ def main() -> None:
     held = HeldActionLookahead(vr.world_model, vr.margin.margin, vr.critic, vr.actor,
                                horizon=args.horizon)
     scorer = held if args.fallback == "lookahead" else None
-    grid = GridSampler(1, FALLBACK_GRID)(torch.zeros(1), torch.zeros(1))[2:]
-    switch = BackupLookahead(held, grid) if args.switch == "backup" else None
+    switch = (BackupLookahead(held, GridSampler(1, FALLBACK_GRID).grid)
+              if args.switch == "backup" else None)
     filt = ConstraintConditionedFilter.from_value_run(vr, cons.embedding(0), delta,
                                                       margin=args.margin,
                                                       fallback_sampler=sampler,

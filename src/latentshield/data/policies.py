@@ -37,8 +37,9 @@ class RandomPolicy:
 
     hold > 1 holds each draw for a number of steps drawn uniformly from 1 … hold (one integer
     draw after each action draw). I.i.d. actions average out within a few steps, so their data
-    never show a sustained turn or push; a world model trained on them imagines a held action
-    as if it were the data's mean (docs/safe-and-successful.md, "Held random actions").
+    never show a sustained turn or push; on held ones the anysafe chain's value and safety
+    policy learn that turning away saves the car (docs/safe-and-successful.md, "Held random
+    actions").
     """
 
     name = "random"

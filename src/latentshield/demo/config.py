@@ -261,8 +261,8 @@ class DemoConfig(Config):
     #: again (`LeastRestrictiveFilter`'s ``hysteresis``); None: off
     closed_loop_hysteresis: float | None = checked(None, optional(real(0.0, as_float=True)))
     #: the anysafe chain's random data: "random" (i.i.d. uniform actions) or "random_held"
-    #: (each draw held 1–16 steps, `data.policies.RandomPolicy`'s ``hold``): the world model
-    #: then imagines a held turn as one (docs/safe-and-successful.md, "Held random actions")
+    #: (each draw held 1–16 steps, `data.policies.RandomPolicy`'s ``hold``; the quick preset's):
+    #: the data then show sustained turns (docs/safe-and-successful.md, "Held random actions")
     anysafe_collect: str = checked("random", one_of("random", "random_held"))
     #: what judges the nominal: "value" (V of its imagined successor, anysafe eq. 8) or
     #: "backup" (a held grid action must still clear the threshold after it;

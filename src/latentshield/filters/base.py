@@ -102,6 +102,11 @@ class ActionScorer(Protocol):
 
 
 # ---------------------------------------------------------------------- checked calls
+def expand_rows(t: torch.Tensor | None, n: int) -> torch.Tensor | None:
+    """A (1, …) tensor viewed as n rows (n, …), without a copy; None stays None."""
+    return None if t is None else t.expand(n, *t.shape[1:])
+
+
 def checked_q(critic: Critic, features: torch.Tensor, actions: torch.Tensor,
               constraint: torch.Tensor | None) -> torch.Tensor:
     """`critic.q` with its output checked to be a (B,) tensor; returned as float32."""

@@ -45,7 +45,6 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-import torch
 
 from latentshield import benchmarks
 from latentshield.data.collect import episode_seeds
@@ -362,16 +361,11 @@ def evaluate_constraint_filter(
 
     a_dim = int(value_run.world_model.action_dim)
     sampler = GridSampler(a_dim, FALLBACK_GRID) if fallback != "actor" else None
-    lookahead = backup = None
-    if fallback == "lookahead" or switch == "backup":
-        lookahead = HeldActionLookahead(value_run.world_model, value_run.margin.margin,
-                                        value_run.critic, value_run.actor, horizon=horizon)
-    if switch == "backup":
-        grid = GridSampler(a_dim, FALLBACK_GRID)
-        zero = torch.zeros(a_dim)
-        backup = BackupLookahead(lookahead, grid(zero, zero)[2:])
-    if fallback != "lookahead":
-        lookahead = None
+    held = HeldActionLookahead(value_run.world_model, value_run.margin.margin,
+                               value_run.critic, value_run.actor, horizon=horizon)
+    lookahead = held if fallback == "lookahead" else None
+    backup = (BackupLookahead(held, GridSampler(a_dim, FALLBACK_GRID).grid)
+              if switch == "backup" else None)
     none = run_row(lambda: NoFilter(a_dim), max(radii), None)
     rows: dict[str, Any] = {}
     outcomes: dict[str, Any] = {"none": [_outcome(r) for r in none]}

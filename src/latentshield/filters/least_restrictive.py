@@ -32,7 +32,7 @@ calls safe, as the sampled CBF's objective asks; when no sample passes, the best
 the nominal must score τ + h (exceed it where `strict`) to be kept again; a kept nominal or a
 reset lowers it to τ. A switching filter whose nominal drives at the danger again as soon as it
 has been turned away gets a chance to miss on every return; with h it returns only when it is
-clearly safe (docs/safe-and-successful.md, "Hysteresis").
+clearly safe (docs/safe-and-successful.md, "What the filter sees along its own episodes").
 The constraint-conditioned filter of anysafe eq. (8)
 (`filters.constraint_conditioned.ConstraintConditionedFilter`) is this filter with another
 threshold, (δ − δ_train) + margin, tested strictly.

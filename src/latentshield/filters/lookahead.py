@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import torch
 
-from latentshield.filters.base import Actor, Critic, checked_action, checked_q
+from latentshield.filters.base import Actor, Critic, checked_action, checked_q, expand_rows
 from latentshield.worldmodels.base import LatentState, WorldModel
 
 __all__ = ["BackupLookahead", "HeldActionLookahead"]
@@ -68,8 +68,8 @@ class HeldActionLookahead:
         """state (1,), features (1, F), actions (N, A), safe (A,), constraint (1, C) | None →
         (scores (N,), Q(z, safe) ())."""
         n = actions.shape[0]
-        z = {k: v.expand(n, *v.shape[1:]) for k, v in state.items()}
-        worst = self.held(z, actions, _expand(constraint, n), self.horizon)
+        z = {k: expand_rows(v, n) for k, v in state.items()}
+        worst = self.held(z, actions, expand_rows(constraint, n), self.horizon)
         return worst, checked_q(self.critic, features, safe[None], constraint)[0]
 
     def held(self, z: LatentState, actions: torch.Tensor, c: torch.Tensor | None,
@@ -90,10 +90,6 @@ class HeldActionLookahead:
             a_end, _ = checked_action(self.actor, f, c, actions.shape[-1])
             worst = torch.minimum(worst, checked_q(self.critic, f, a_end, c))
         return worst
-
-
-def _expand(constraint: torch.Tensor | None, n: int) -> torch.Tensor | None:
-    return None if constraint is None else constraint.expand(n, *constraint.shape[1:])
 
 
 class BackupLookahead:
@@ -125,11 +121,10 @@ class BackupLookahead:
         if self.backups.shape[1] != actions.shape[1]:
             raise ValueError(f"backups have {self.backups.shape[1]} action dims, the candidates "
                              f"{actions.shape[1]}")
-        z1 = la.world_model.imagine({key: v.expand(n, *v.shape[1:]) for key, v in state.items()},
-                                    actions)
-        first = la.margin(la.world_model.features(z1), _expand(constraint, n)).float()
+        z1 = la.world_model.imagine({key: expand_rows(v, n) for key, v in state.items()}, actions)
+        first = la.margin(la.world_model.features(z1), expand_rows(constraint, n)).float()
         zk = {key: v.repeat_interleave(k, dim=0) for key, v in z1.items()}  # (N·K,) a-major
         backups = self.backups.to(actions.device).repeat(n, 1)
-        best = la.held(zk, backups, _expand(constraint, n * k), la.horizon).reshape(n, k)
+        best = la.held(zk, backups, expand_rows(constraint, n * k), la.horizon).reshape(n, k)
         scores = torch.minimum(first, best.max(dim=1).values)
         return scores, checked_q(la.critic, features, safe[None], constraint)[0]

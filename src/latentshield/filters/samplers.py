@@ -57,6 +57,12 @@ class GridSampler:
     def n_samples(self) -> int:
         return 2 + self.points ** self.action_dim
 
+    @property
+    def grid(self) -> torch.Tensor:
+        """The grid points alone, (points**A, A) on the CPU: the samples without the nominal and
+        safe rows."""
+        return self._grid
+
     def __call__(self, nominal: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         _check_pair(nominal, safe, self.action_dim)
         grid = self._cache.get(nominal.device)

@@ -20,7 +20,7 @@ import contextlib
 
 import torch
 
-from latentshield.filters.base import Actor, Critic, checked_action, checked_q
+from latentshield.filters.base import Actor, Critic, checked_action, checked_q, expand_rows
 from latentshield.worldmodels.base import LatentState, WorldModel
 
 
@@ -28,10 +28,6 @@ def _autocast(device: torch.device, dtype: torch.dtype | None):
     if dtype is None:
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=dtype)
-
-
-def _expand(t: torch.Tensor | None, n: int) -> torch.Tensor | None:
-    return None if t is None else t.expand(n, *t.shape[1:])
 
 
 def _check_dtype(autocast: torch.dtype | None) -> None:
@@ -57,7 +53,7 @@ class QScorer:
         rows = torch.cat([actions, safe[None]])
         n = rows.shape[0]
         with _autocast(features.device, self.autocast):
-            q = checked_q(self.critic, _expand(features, n), rows, _expand(constraint, n))
+            q = checked_q(self.critic, expand_rows(features, n), rows, expand_rows(constraint, n))
         return q[:-1], q[-1]
 
 
@@ -91,12 +87,12 @@ class ImaginedValueScorer:
                 a = actions[start:start + chunk]
                 b = a.shape[0]
                 # expand (no copy): a backend writing into its input state in place would raise.
-                nxt = wm.imagine({k: _expand(v, b) for k, v in state.items()}, a)
+                nxt = wm.imagine({k: expand_rows(v, b) for k, v in state.items()}, a)
                 f_next = wm.features(nxt)
                 if f_next.shape != (b, features.shape[-1]):
                     raise RuntimeError(f"world_model.features returned shape "
                                        f"{tuple(f_next.shape)} for {b} imagined states")
-                c = _expand(constraint, b)
+                c = expand_rows(constraint, b)
                 a_next, _ = checked_action(self.actor, f_next, c, actions.shape[-1])
                 scores.append(checked_q(self.critic, f_next, a_next, c))
             v = checked_q(self.critic, features, safe[None], constraint)[0]

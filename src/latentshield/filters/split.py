@@ -38,7 +38,14 @@ import torch
 from torch import nn
 
 from latentshield.filters.admissibility import cbf_feasible, cbf_margin, nearest_feasible
-from latentshield.filters.base import ActionSampler, Actor, Critic, Decision, checked_q
+from latentshield.filters.base import (
+    ActionSampler,
+    Actor,
+    Critic,
+    Decision,
+    checked_q,
+    expand_rows,
+)
 from latentshield.filters.sampled_cbf import SampledCBFFilter
 from latentshield.worldmodels.base import LatentState, WorldModel
 
@@ -179,10 +186,6 @@ class _LowPrecision(nn.Module):
         return self.body(h.to(self.dtype)).float() if len(self.body) else h
 
 
-def _expand(t: torch.Tensor | None, n: int) -> torch.Tensor | None:
-    return None if t is None else t.expand(n, *t.shape[1:])
-
-
 class ScreenedCBFFilter(SampledCBFFilter):
     """A model-free sampled CBF that scores in reduced precision and decides in float32.
 
@@ -221,15 +224,16 @@ class ScreenedCBFFilter(SampledCBFFilter):
 
     def _exact(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         k = actions.shape[0]
-        return checked_q(self.critic, _expand(features, k), actions, _expand(self._constraint, k))
+        return checked_q(self.critic, expand_rows(features, k), actions,
+                         expand_rows(self._constraint, k))
 
     def _choose(self, state: LatentState, features: torch.Tensor, nominal: torch.Tensor,
                 safe: torch.Tensor) -> Decision:
         samples = self._samples(self.sampler, nominal, safe)
         n = samples.shape[0]
         q_nom, v = self._exact(features, torch.stack([nominal, safe])).unbind()
-        margin = cbf_margin(checked_q(self.fast, _expand(features, n), samples,
-                                      _expand(self._constraint, n)), v, self.alpha, self.eps)
+        margin = cbf_margin(checked_q(self.fast, expand_rows(features, n), samples,
+                                      expand_rows(self._constraint, n)), v, self.alpha, self.eps)
         # the samples from the nearest to the farthest; ties keep the lower index first
         order = torch.argsort((samples - nominal).square().sum(-1), stable=True)
         m = margin[order]

@@ -15,6 +15,7 @@ def collect_stage(env: str, cfg: DemoConfig, progress: Callable[[int], None], *,
                   ) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.data import collect
+        from latentshield.data.policies import policy_names
 
         summary = collect(env, policy, episodes=episodes or cfg.episodes, out=folder / "store",
                           max_steps=cfg.max_steps, seed=cfg.seed if seed is None else seed,
@@ -22,8 +23,7 @@ def collect_stage(env: str, cfg: DemoConfig, progress: Callable[[int], None], *,
                           overwrite=True, progress=progress)
         m = {k: summary[k] for k in ("episodes", "steps", "seconds", "terminations")
              if k in summary}
-        m["policy"] = policy if policy in ("random", "random_held", "mppi", "pusht_demo") \
-            else "diffusion"
+        m["policy"] = policy if policy in policy_names() else "diffusion"
         return m
 
     return run
