@@ -306,6 +306,8 @@ def _before(d: dict) -> dict:
         old["wm_amp"] = True
         # the anysafe chain's held random actions (2026-12-24), a field added after the dump
         assert old.pop("anysafe_collect") == "random_held"
+        # the filters stages' episodes 50 at a time (2026-12-24), also added after the dump
+        assert old.pop("filter_batch") == 50
     if old["preset"] in ("tiny", "quick"):
         assert old["wm_aux_state"] is False
         old["wm_aux_state"] = True

@@ -12,7 +12,7 @@ from latentshield import benchmarks
 from latentshield.data import EpisodeStore, collect
 from latentshield.data.lockstep import batch_of
 from latentshield.demo.config import DemoConfig
-from latentshield.demo.stages.data import batch_key
+from latentshield.demo.stages.data import batch_key, filter_batch, filter_batch_key
 from latentshield.demo.stages.training import wm_eval_settings, wm_stage_key
 from latentshield.filters.evaluate import evaluate_filters
 from latentshield.filters.passthrough import NoFilter
@@ -108,7 +108,15 @@ def test_the_demo_keys_change_only_where_the_new_settings_are_used():
     tiny = DemoConfig.tiny()
     assert batch_key(tiny) == {}
     assert batch_key(tiny.replace(rollout_batch=8)) == {"batch": 8}
+    # the filters stages follow rollout_batch unless filter_batch is set
+    assert filter_batch_key(tiny) == {}
+    assert filter_batch_key(tiny.replace(rollout_batch=8)) == {"batch": 8}
+    assert filter_batch_key(tiny.replace(rollout_batch=8, filter_batch=1)) == {}
     quick = DemoConfig.quick()
+    assert batch_key(quick) == {} and filter_batch_key(quick) == {"batch": 50}
+    assert filter_batch(quick.for_experiment("pusht")) == 50
+    with pytest.raises(ValueError, match="filter_batch"):
+        tiny.replace(filter_batch=0)
     wm_cfg = object.__new__(type("C", (), {"to_dict": lambda self: {"steps": 1}}))
     assert wm_stage_key(quick, wm_cfg) == {"config": {"steps": 1}}
     pusht = quick.for_experiment("pusht")

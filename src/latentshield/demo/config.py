@@ -196,6 +196,11 @@ class DemoConfig(Config):
     #: (`latentshield.data.lockstep`; equal to one at a time up to float rounding). Above 1 it
     #: enters those stages' keys
     rollout_batch: int = checked(1, POSITIVE_INT)
+    #: episodes the filters stages (and a closed loop with a diffusion nominal) step together;
+    #: None: `rollout_batch`. Separate because the rollouts stage also splits its checkpoints
+    #: over the workers, and its store feeds the world model; above 1 it enters the filters
+    #: stages' keys (as `rollout_batch` does)
+    filter_batch: int | None = checked(None, optional(POSITIVE_INT))
     calib_radii: tuple[float, ...] = checked((0.3, 0.4, 0.5), _POSITIVE_REALS)
     calib_alpha: float = checked(0.005, _OPEN_UNIT)
     calib_frames: int = checked(3000, POSITIVE_INT)
@@ -300,7 +305,8 @@ class DemoConfig(Config):
                    "closed_loop_rule": "best",  # 2026-12-23
                    "closed_loop_hysteresis": None,  # 2026-12-24
                    "closed_loop_switch": "value",  # 2026-12-24
-                   "anysafe_collect": "random"}  # 2026-12-24
+                   "anysafe_collect": "random",  # 2026-12-24
+                   "filter_batch": None}  # 2026-12-24
 
     def _cross_check(self) -> None:
         nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})
@@ -349,7 +355,7 @@ class DemoConfig(Config):
         demonstrations for 12,000 steps (`QUICK_PUSHT`)."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
                    wm_amp=None, value_cond={"updates": 12000}, anysafe_collect="random_held",
-                   pusht=QUICK_PUSHT).replace(**overrides)
+                   filter_batch=50, pusht=QUICK_PUSHT).replace(**overrides)
 
     @classmethod
     def paper(cls, device: str = "cuda", **overrides: Any) -> DemoConfig:

@@ -13,6 +13,7 @@ from latentshield.demo.pipeline import ChainStopped, Pipeline
 from latentshield.demo.stages.data import (
     batch_key,
     collect_stage,
+    filter_batch_key,
     gt_stage,
     hj_stage,
     merge_stage,
@@ -270,7 +271,7 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
     p.run("closed-loop", {"episodes": n, "zones": zones, "near": cfg.zone_near,
                           "max_steps": cfg.max_steps, "margin": cfg.closed_loop_margin,
                           "fallback": cfg.closed_loop_fallback,
-                          "horizon": cfg.closed_loop_horizon, **batch_key(cfg),
+                          "horizon": cfg.closed_loop_horizon, **filter_batch_key(cfg),
                           **_commit_key(cfg)},
           ["value-cond", "calibrate", "policy"],
           closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
@@ -314,7 +315,7 @@ def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "",
     n_oracle = sum(1 + len(a) for _, a in oracle_plan(1.0, cfg, variant)) if truth else 0
     params = {"plan": plan, "episodes": cfg.filter_episodes, "max_steps": cfg.max_steps,
               "eps_quantile": cfg.filter_eps_quantile, "oracle_eps": cfg.oracle_eps,
-              "alphas": cfg.filter_alphas, **batch_key(cfg),
+              "alphas": cfg.filter_alphas, **filter_batch_key(cfg),
               **({} if cfg.filter_sampler == "default" else {"sampler": cfg.filter_sampler})}
     gt = [f"gt{variant}"] if truth else []
     if not truth:

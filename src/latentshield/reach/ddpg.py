@@ -215,10 +215,17 @@ class DDPG(nn.Module):
         out = {"value/critic_loss": float(critic_loss.detach()),
                "value/q_mean": float(q.detach().mean()), "value/target_mean": float(y.mean())}
         if update_actor:
-            actor_loss = -self.critic.q(batch["features"],
-                                        self.actor.action(batch["features"], c), c).mean()
-            self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            # the critic is frozen for the actor's step: the actor's gradient is the same, and
+            # the critic's own gradient of this loss, which the next critic step would discard,
+            # is not computed
+            self.critic.requires_grad_(False)
+            try:
+                actor_loss = -self.critic.q(batch["features"],
+                                            self.actor.action(batch["features"], c), c).mean()
+                self.actor_opt.zero_grad(set_to_none=True)
+                actor_loss.backward()
+            finally:
+                self.critic.requires_grad_(True)
             self.actor_opt.step()
             out["value/actor_loss"] = float(actor_loss.detach())
         polyak(self.critic_target, self.critic, self.config.tau)

@@ -81,6 +81,19 @@ def batch_key(cfg: DemoConfig) -> dict[str, Any]:
     return {"batch": cfg.rollout_batch} if cfg.rollout_batch > 1 else {}
 
 
+def filter_batch(cfg: DemoConfig) -> int:
+    """Episodes the filters and closed-loop stages step together: `DemoConfig.filter_batch`,
+    else `DemoConfig.rollout_batch`."""
+    return cfg.rollout_batch if cfg.filter_batch is None else cfg.filter_batch
+
+
+def filter_batch_key(cfg: DemoConfig) -> dict[str, Any]:
+    """`batch_key` for the filters and closed-loop stages: ``batch`` where `filter_batch` is
+    above 1."""
+    n = filter_batch(cfg)
+    return {"batch": n} if n > 1 else {}
+
+
 def merge_stage(sources: list[Path], cfg: DemoConfig) -> Callable[[Path], dict[str, Any]]:
     def run(folder: Path) -> dict[str, Any]:
         from latentshield.data import merge_stores

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from latentshield.demo.config import DemoConfig
+from latentshield.demo.stages.data import filter_batch
 from latentshield.demo.stages.training import calibrated_delta
 from latentshield.filters.results import ORACLE, FilterEvaluation, FilterRow
 from latentshield.serialize import jsonable as _jsonable
@@ -54,7 +55,7 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
                                             max_steps=cfg.max_steps,
                                             gt_grid=cfg.grid if truth else None,
                                             policy=policy, progress=progress,
-                                            batch=1 if policy is None else cfg.rollout_batch)
+                                            batch=1 if policy is None else filter_batch(cfg))
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
         return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "vacuous",
                                        "train_delta",
@@ -189,7 +190,7 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
             result = evaluate_filters(env, vr, policy, factories, cfg.filter_episodes, seed,
                                       max_steps=cfg.max_steps, progress=progress,
                                       env_overrides=overrides, device=cfg.device,
-                                      batch=cfg.rollout_batch)
+                                      batch=filter_batch(cfg))
             spec = result.spec
             for row in result.rows:
                 row = dataclasses.replace(row, value=tag, eps=None if row.kind == "none" else eps)
@@ -208,7 +209,7 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
             result = evaluate_filters(env, None, policy, factories, cfg.filter_episodes, seed,
                                       max_steps=cfg.max_steps, progress=progress,
                                       env_overrides=_spec_overrides(env, spec),
-                                      batch=cfg.rollout_batch)
+                                      batch=filter_batch(cfg))
             for row in result.rows:  # value "oracle", ε from the row's name
                 label = _add_row(rows, row, result)
                 trajectories[label] = result.trajectories[row.name]
