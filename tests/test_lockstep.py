@@ -104,6 +104,38 @@ def test_filter_rows_in_lockstep_match_one_at_a_time():
         evaluate_filters("dubins-gap", None, policy, {"none": NoFilter(1)}, batch=2, **kwargs)
 
 
+def test_latent_filter_rows_in_lockstep_share_their_posterior_steps(monkeypatch):
+    from latentshield.filters import LeastRestrictiveFilter, SampledCBFFilter
+    from latentshield.filters import latent as latent_mod
+    from latentshield.reach.ddpg import Actor, Critic
+    from latentshield.worldmodels.rssm import RSSMConfig, RSSMWorldModel
+
+    torch.manual_seed(0)
+    wm = RSSMWorldModel(RSSMConfig.tiny(image_size=SIZE)).eval()
+    f = wm.features(wm.initial(1)).shape[-1]
+    critic, actor = Critic(f, 1, hidden=(16, 16)).eval(), Actor(f, 1, hidden=(16, 16)).eval()
+    rows = {"lr": lambda: LeastRestrictiveFilter(wm, critic, actor, eps=0.0),
+            "cbf": lambda: SampledCBFFilter(wm, critic, actor, eps=0.0, alpha=0.7)}
+    prepared: list[int] = []
+    real = latent_mod.step_together
+
+    def counted(filters, observations):
+        prepared.append(real(filters, observations))
+        return prepared[-1]
+
+    monkeypatch.setattr("latentshield.filters.evaluate.step_together", counted)
+    policy = DiffusionPolicy(tiny_model(), name="tiny-diffusion")
+    kwargs = dict(episodes=3, seed=2, max_steps=12, env_overrides={"image_size": SIZE})
+    one = evaluate_filters("dubins-gap", None, policy, rows, **kwargs)
+    assert prepared == []  # one episode at a time: nothing to share
+    three = evaluate_filters("dubins-gap", None, policy, rows, batch=3, **kwargs)
+    assert max(prepared) == 3 and prepared[0] == 0  # the first call of an episode does not step
+    for name in rows:
+        for ea, eb in zip(one.trajectories[name], three.trajectories[name], strict=True):
+            assert ea["steps"] == eb["steps"]
+            np.testing.assert_allclose(ea["actions"], eb["actions"], atol=1e-4)
+
+
 def test_the_demo_keys_change_only_where_the_new_settings_are_used():
     tiny = DemoConfig.tiny()
     assert batch_key(tiny) == {}

@@ -18,7 +18,7 @@ take alone up to the float rounding of a batched network evaluation.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -103,10 +103,15 @@ def batch_of(policy: Any, n: int) -> BatchPolicy:
 
 def run_lockstep(envs: Sequence[Any], policy: BatchPolicy, seeds: Sequence[tuple[int, int]],
                  steppers: Sequence[Stepper], *,
-                 options: Sequence[Mapping[str, Any] | None] | None = None) -> None:
+                 options: Sequence[Mapping[str, Any] | None] | None = None,
+                 prepare: Callable[[Sequence[int], Sequence[Any], Sequence[Any]], None]
+                 | None = None) -> None:
     """Run ``len(seeds)`` episodes: slot i resets ``envs[i]`` with env seed ``seeds[i][0]``
     (and ``options[i]``), the policy's slot i with policy seed ``seeds[i][1]``, and
-    ``steppers[i]`` records it. Returns when every stepper has said its episode is over."""
+    ``steppers[i]`` records it. Returns when every stepper has said its episode is over.
+    ``prepare(slots, obs, infos)``, where given, is called every step with the running slots
+    and their observations and infos before their steppers' actions (e.g. to batch work the
+    steppers share: `latentshield.filters.latent.step_together`)."""
     n = len(seeds)
     if not (len(envs) == len(steppers) == n == policy.n) or n == 0:
         raise ValueError(f"give one env, one stepper and one policy slot per episode: "
@@ -124,6 +129,8 @@ def run_lockstep(envs: Sequence[Any], policy: BatchPolicy, seeds: Sequence[tuple
     running = list(range(n))
     while running:
         nominal = policy.act([obs[i] for i in running], running, [infos[i] for i in running])
+        if prepare is not None:
+            prepare(running, [obs[i] for i in running], [infos[i] for i in running])
         still = []
         for i, nom in zip(running, nominal, strict=True):
             action = steppers[i].action(obs[i], infos[i], nom)

@@ -56,6 +56,7 @@ from latentshield.data.lockstep import batch_of, run_lockstep
 from latentshield.eval.stats import wilson_interval
 from latentshield.filters.admissibility import check_alpha, check_eps
 from latentshield.filters.base import SafetyFilter
+from latentshield.filters.latent import step_together
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.passthrough import NoFilter
 from latentshield.filters.results import SCHEMES, FilterEvaluation, FilterRow
@@ -271,11 +272,12 @@ class _FilteredEpisode:
         self.scale, self.a_dim = scale, a_dim
         self.needs_state = bool(getattr(filt, "needs_state", False))
 
-    def _seen(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> Mapping[str, Any]:
+    def seen(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> Mapping[str, Any]:
+        """The observation the filter gets (with the simulator's state where it needs it)."""
         return {**obs, "state": info["state"]} if self.needs_state else obs
 
     def start(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> None:
-        self.filt.reset(self._seen(obs, info))
+        self.filt.reset(self.seen(obs, info))
         self.states, self.failure = [info["state"]], [bool(info["failure"])]
         self.margins = [float(info["margin"])]
         self.goal = info.get("goal")
@@ -292,7 +294,7 @@ class _FilteredEpisode:
         nom = np.asarray(nominal, dtype=np.float32)
         if nom.size == self.a_dim:
             nom = nom.reshape(self.a_dim)
-        action, finfo = self.filt(self._seen(obs, info), nom)
+        action, finfo = self.filt(self.seen(obs, info), nom)
         self.nominal.append(finfo.nominal)
         self.executed.append(finfo.action)
         self.intervened.append(finfo.intervened)
@@ -344,7 +346,15 @@ def run_episodes(envs: Sequence[Any], policy: Any, filters: Sequence[SafetyFilte
     a_dim = int(envs[0].action_space.shape[0])
     steppers = [_FilteredEpisode(f, int(e), int(p), scale, a_dim)
                 for f, (e, p) in zip(filters, seeds, strict=True)]
-    run_lockstep(envs, batch_of(policy, len(seeds)), seeds, steppers, options=options)
+
+    def prepare(slots: Sequence[int], obs: Sequence[Any], infos: Sequence[Any]) -> None:
+        # the latent filters' posterior updates in one batched world-model step
+        step_together([steppers[i].filt for i in slots],
+                      [steppers[i].seen(o, info) for i, o, info in zip(slots, obs, infos,
+                                                                     strict=True)])
+
+    run_lockstep(envs, batch_of(policy, len(seeds)), seeds, steppers, options=options,
+                 prepare=prepare if len(seeds) > 1 else None)
     return [s.result() for s in steppers]
 
 

@@ -19,6 +19,12 @@ where it enters (construction, `set_constraint`) against the ``constraint_dim`` 
 actor declare (0: they take none; a conditioned pair needs one); a mismatch is a
 `FilterInputError` naming both sizes.
 
+`step_together(filters, observations)` updates the posteriors of several filters that share one
+world model (the episodes of a closed-loop evaluation stepped in lockstep) in one batched
+world-model step; each filter's next call with that same observation then uses its row instead
+of stepping alone, so it decides as it would alone up to the float rounding of a batched
+network evaluation.
+
 Observations are checked by `SafetyFilter.check_obs` (images uint8 (S, S, 3) in [0, 255], S
 the world model's ``image_size``; proprio finite (P,) with the world model's ``proprio_dim``;
 `latentshield.filters.observation`) at `reset` and at every call, before the posterior moves.
@@ -28,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 from abc import abstractmethod
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -47,7 +54,7 @@ from latentshield.filters.observation import (
     FilterInputTypeError,
     check_real_array,
 )
-from latentshield.worldmodels.base import LatentState, WorldModel
+from latentshield.worldmodels.base import LatentState, WorldModel, index_state
 
 
 class LatentFilter(SafetyFilter):
@@ -71,6 +78,8 @@ class LatentFilter(SafetyFilter):
         self._pending: LatentState | None = None
         self._reset_obs: dict[str, torch.Tensor] | None = None
         self._prev_action: torch.Tensor | None = None
+        #: (observation tensors, next posterior) from `step_together`, for the next call
+        self._primed: tuple[dict[str, torch.Tensor], LatentState] | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -123,6 +132,7 @@ class LatentFilter(SafetyFilter):
             self._state = wm.step(wm.initial(1), prev, batch, first)
         self._reset_obs = batch
         self._prev_action = None
+        self._primed = None
 
     def _advance(self, obs: dict[str, np.ndarray]) -> LatentState:
         if self._state is None:
@@ -138,9 +148,17 @@ class LatentFilter(SafetyFilter):
                     "reset (each call is one control step; o_t comes with a_{t-1})")
             self._pending = self._state
             return self._state
+        primed, self._primed = self._primed, None
+        if primed is not None and _same_obs(primed[0], batch):
+            self._pending = primed[1]
+            return self._pending
         not_first = torch.zeros(1, dtype=torch.bool, device=self.device)
         self._pending = self.world_model.step(self._state, self._prev_action, batch, not_first)
         return self._pending
+
+    def _steps_next(self) -> bool:
+        """Whether the next call steps the posterior (not the first call of an episode)."""
+        return self._state is not None and self._prev_action is not None
 
     def _commit(self, action: torch.Tensor) -> None:
         # Only a call that succeeds advances the posterior: after an exception the filter is as
@@ -241,3 +259,43 @@ class LatentFilter(SafetyFilter):
                 f"the constraint embedding has C={c.shape[0]} values but the {who} "
                 f"C={expected}" + (" (no constraint)" if expected == 0 else ""))
         return torch.from_numpy(np.array(c, np.float32)).to(self.device).unsqueeze(0)
+
+
+def _same_obs(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def step_together(filters: Sequence[Any], observations: Sequence[Mapping[str, Any]]) -> int:
+    """Prepare the next call of every `LatentFilter` in `filters` (with ``observations[i]``,
+    the observation its next call will get) by one batched world-model step per world model
+    they share, instead of one step per filter inside each call. Filters that are not latent,
+    or whose next call does not step (the first of an episode), are left alone, as is a world
+    model only one filter uses. An observation is validated here as its call validates it; a
+    call given another observation steps alone. → the number of filters prepared."""
+    if len(filters) != len(observations):
+        raise ValueError(f"give one observation per filter, got {len(observations)} for "
+                         f"{len(filters)} filters")
+    groups: dict[int, list[tuple[LatentFilter, dict[str, torch.Tensor]]]] = {}
+    for filt, obs in zip(filters, observations, strict=True):
+        if isinstance(filt, LatentFilter) and filt._steps_next():
+            batch = filt._batch_obs(filt.check_obs(obs))
+            groups.setdefault(id(filt.world_model), []).append((filt, batch))
+    prepared = 0
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        head = members[0][0]
+        keys = list(members[0][1])
+        if any(list(b) != keys for _, b in members):
+            continue  # observations with different keys cannot share one batch
+        states = [f._state for f, _ in members]
+        with torch.inference_mode():
+            state = {k: torch.cat([s[k] for s in states]) for k in states[0]}
+            prev = torch.cat([f._prev_action for f, _ in members])
+            obs = {k: torch.cat([b[k] for _, b in members]) for k in keys}
+            first = torch.zeros(len(members), dtype=torch.bool, device=head.device)
+            nxt = head.world_model.step(state, prev, obs, first)
+        for i, (filt, batch) in enumerate(members):
+            filt._primed = (batch, index_state(nxt, slice(i, i + 1)))
+        prepared += len(members)
+    return prepared
