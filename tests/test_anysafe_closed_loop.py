@@ -167,6 +167,18 @@ def test_goal_seeking_policy_reads_info_and_is_registered():
     q = make_policy("goal_seeking", env.action_space, seed=3)
     obs, info = env.reset(seed=0, options={"state": [0, 0, 0], "goal": (0.0, 1.0)})
     assert q.act(obs, info)[0] == pytest.approx(1.0)  # 2·(π/2)/1.25 clipped
+    # several episodes stepped together: each slot exactly as alone
+    batch = p.batched(3)
+    batch.reset([0, 1, 2])
+    infos = [{"state": np.array([0.1 * k, 0.0, 0.3 * k]), "goal": np.array([1.0, -1.0])}
+             for k in range(3)]
+    together = batch.act([{}] * 3, [0, 1, 2], infos)
+    assert together.shape == (3, 1)
+    np.testing.assert_array_equal(together, np.stack([p.act({}, i) for i in infos]))
+    with pytest.raises(ValueError, match="3 seeds"):
+        batch.reset([0])
+    with pytest.raises(ValueError, match="info"):
+        batch.act([{}] * 3, [0, 1, 2])
 
 
 # ---------------------------------------------------------------- constraints and episodes
@@ -242,6 +254,13 @@ def test_evaluate_constraint_filter_end_to_end(conditioned):
     row = free["rows"]["0.5"]
     assert row["filter"]["intervention_rate"] == 0.0 and row["filter"]["override_mean"] == 0.0
     assert row["filter"]["mean_min_distance"] == row["none"]["mean_min_distance"]
+    # the episodes stepped together (the goal-seeking nominal batches; the filters' posterior
+    # steps are shared): the same outcomes up to float rounding, here exactly
+    batched = evaluate_constraint_filter(vr, pc, deltas, batch=3, **kw)
+    for key in ("0.3", "0.5"):
+        for a, b in zip(out["outcomes"][key], batched["outcomes"][key], strict=True):
+            assert a["termination"] == b["termination"] and a["steps"] == b["steps"]
+            assert a["min_distance"] == pytest.approx(b["min_distance"], abs=1e-6)
 
 
 def test_evaluate_constraint_filter_fallbacks(conditioned):

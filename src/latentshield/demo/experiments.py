@@ -137,7 +137,7 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
                              {"fallback": cfg.closed_loop_fallback}),
                           **({"horizon": cfg.closed_loop_horizon}
                              if cfg.closed_loop_fallback == "lookahead" else {}),
-                          **_commit_key(cfg)},
+                          **filter_batch_key(cfg), **_commit_key(cfg)},
           ["value-cond", "calibrate"],
           closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
                             p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))

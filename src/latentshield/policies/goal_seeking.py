@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import types
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -94,6 +94,11 @@ class GoalSeekingPolicy:
                         "act(obs, info) with the env's info (collectors and evaluations do so "
                         "for policies with needs_info = True)")
 
+    def batched(self, n: int) -> _GoalSeekingBatch:
+        """`n` episodes of this policy stepped together (`latentshield.data.lockstep`); each
+        slot's action is exactly the one `act` gives it alone."""
+        return _GoalSeekingBatch(self, n)
+
     def act(self, obs: Mapping[str, Any], info: Mapping[str, Any]) -> np.ndarray:
         """→ (1,) float32 action in [-1, 1] from ``info["state"]`` and ``info["goal"]``."""
         state = info_state(info)
@@ -106,3 +111,23 @@ class GoalSeekingPolicy:
             raise ValueError(f"info['goal'] must be 2 finite numbers, got {info['goal']!r}")
         a = goal_seeking_action(state, goal, gain=self.gain, max_turn_rate=self.max_turn_rate)
         return np.asarray(a, dtype=np.float32).reshape(1)
+
+
+class _GoalSeekingBatch:
+    """A `latentshield.data.lockstep.BatchPolicy` of `n` goal-seeking episodes (nothing is
+    random or batched: each slot's action is `GoalSeekingPolicy.act` of its info)."""
+
+    def __init__(self, policy: GoalSeekingPolicy, n: int) -> None:
+        self.policy, self.n, self.name = policy, int(n), policy.name
+
+    def reset(self, seeds: Sequence[int]) -> None:
+        if len(seeds) != self.n:
+            raise ValueError(f"a batch of {self.n} episodes takes {self.n} seeds, got "
+                             f"{len(seeds)}")
+
+    def act(self, obs: Sequence[Mapping[str, Any]], slots: Sequence[int],
+            infos: Sequence[Mapping[str, Any]] | None = None) -> np.ndarray:
+        if infos is None or len(infos) != len(slots):
+            raise ValueError("GoalSeekingPolicy steers on the env's info: give one info per "
+                             "slot")
+        return np.stack([self.policy.act(o, i) for o, i in zip(obs, infos, strict=True)])

@@ -55,7 +55,7 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
                                             max_steps=cfg.max_steps,
                                             gt_grid=cfg.grid if truth else None,
                                             policy=policy, progress=progress,
-                                            batch=1 if policy is None else filter_batch(cfg))
+                                            batch=filter_batch(cfg))
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
         return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "vacuous",
                                        "train_delta",

@@ -62,7 +62,8 @@ class RSSMWorldModel(nn.Module):
     # ---------------------------------------------------------------- helpers
     @property
     def device(self) -> torch.device:
-        return next(self.parameters()).device
+        # one small submodule's parameter, not the whole model's (filters ask every call)
+        return next(self.gru.parameters()).device
 
     def _image_to_net(self, image: torch.Tensor) -> torch.Tensor:
         """uint8 (N, S, S, 3) → float (N, 3, S, S) in [-0.5, 0.5]."""
