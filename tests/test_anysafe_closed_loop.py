@@ -385,9 +385,11 @@ def test_cli_eval_filter_conditioned_value(conditioned, tmp_path):
         "--env", "dubins-anysafe", "--value", str(conditioned.path), "--calibration", str(cal),
         "--deltas", "0.3:-0.9", "--constraints", "2", "--episodes", "2", "--max-steps", "10",
         "--oracle-grid", "21", "--fallback", "lookahead", "--horizon", "2",
-        "--fallback-rule", "nearest", "--hysteresis", "0.05", "--out", str(out)])
+        "--fallback-rule", "nearest", "--hysteresis", "0.05", "--batch", "2",
+        "--out", str(out)])
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["episodes"] == 2
     assert metrics["fallback"] == "lookahead" and metrics["horizon"] == 2
     assert metrics["rule"] == "nearest" and metrics["hysteresis"] == 0.05
     assert metrics["deltas"] == {"0.3": -0.9, "0.5": -0.8}

@@ -231,13 +231,10 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
         if oracle:
             raise click.BadParameter("oracle rows exist for fixed-constraint values only",
                                      param_hint="--oracle")
-        if batch > 1:
-            raise click.BadParameter("a conditioned value's episodes run one at a time (each "
-                                     "has its own constraint)", param_hint="--batch")
         _eval_constraint_filter(value_path, _deltas(calibrations, delta_list, record),
                                 episodes, seed, max_steps, device, out, n_constraints,
                                 cc_margin, oracle_grid, fallback, horizon, commit, rule,
-                                hysteresis, switch)
+                                hysteresis, switch, batch)
         return
     for name, given in (("--commit", commit is not None), ("--fallback-rule", rule != "best"),
                         ("--hysteresis", hysteresis is not None), ("--switch", switch != "value")):
@@ -385,7 +382,7 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
                             n_constraints: int, margin: float, grid: int, fallback: str,
                             horizon: int, commit: float | None = None,
                             rule: str = "best", hysteresis: float | None = None,
-                            switch: str = "value") -> None:
+                            switch: str = "value", batch: int = 1) -> None:
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
@@ -398,7 +395,7 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
                                             gt_grid=grid, fallback=fallback, horizon=horizon,
                                             commit=commit, rule=rule,
                                             hysteresis=hysteresis, switch=switch,
-                                            progress=bar)
+                                            batch=batch, progress=bar)
     common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
     (out / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))
