@@ -128,9 +128,10 @@ def run_lockstep(envs: Sequence[Any], policy: BatchPolicy, seeds: Sequence[tuple
         steppers[i].start(obs[i], infos[i])
     running = list(range(n))
     while running:
-        nominal = policy.act([obs[i] for i in running], running, [infos[i] for i in running])
+        now, now_infos = [obs[i] for i in running], [infos[i] for i in running]
+        nominal = policy.act(now, running, now_infos)
         if prepare is not None:
-            prepare(running, [obs[i] for i in running], [infos[i] for i in running])
+            prepare(running, now, now_infos)
         still = []
         for i, nom in zip(running, nominal, strict=True):
             action = steppers[i].action(obs[i], infos[i], nom)

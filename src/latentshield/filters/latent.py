@@ -140,9 +140,7 @@ class LatentFilter(SafetyFilter):
         batch = self._batch_obs(obs)
         if self._prev_action is None:  # first call of the episode: z_0 is already encoded
             assert self._reset_obs is not None
-            same = batch.keys() == self._reset_obs.keys() and all(
-                torch.equal(batch[k], self._reset_obs[k]) for k in batch)
-            if not same:
+            if not _same_obs(batch, self._reset_obs):
                 raise ValueError(
                     "the first call after reset(obs) must be given the same observation as "
                     "reset (each call is one control step; o_t comes with a_{t-1})")

@@ -78,7 +78,11 @@ def rollouts_stage(cfg: DemoConfig, env: str, policy_run: Path,
 def batch_key(cfg: DemoConfig) -> dict[str, Any]:
     """What the stages that step the diffusion policy add to their keys: ``batch`` where
     `DemoConfig.rollout_batch` is above 1 (keys of one-at-a-time runs stay as they were)."""
-    return {"batch": cfg.rollout_batch} if cfg.rollout_batch > 1 else {}
+    return _batch_entry(cfg.rollout_batch)
+
+
+def _batch_entry(n: int) -> dict[str, Any]:
+    return {"batch": n} if n > 1 else {}
 
 
 def filter_batch(cfg: DemoConfig) -> int:
@@ -90,8 +94,7 @@ def filter_batch(cfg: DemoConfig) -> int:
 def filter_batch_key(cfg: DemoConfig) -> dict[str, Any]:
     """`batch_key` for the filters and closed-loop stages: ``batch`` where `filter_batch` is
     above 1."""
-    n = filter_batch(cfg)
-    return {"batch": n} if n > 1 else {}
+    return _batch_entry(filter_batch(cfg))
 
 
 def merge_stage(sources: list[Path], cfg: DemoConfig) -> Callable[[Path], dict[str, Any]]:
