@@ -72,8 +72,6 @@ def read_tensors(path: str | Path, device: str | torch.device = "cpu",
 def load_module(module: nn.Module, path: str | Path, device: str | torch.device = "cpu") -> None:
     """Load safetensors weights into `module` strictly, with an error naming mismatches."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: weights file missing")
     tensors = read_tensors(path, device, "weights file")
     try:
         module.load_state_dict(tensors, strict=True)
@@ -146,22 +144,16 @@ def list_checkpoints(parent: str | Path) -> list[Path]:
     other name are ignored; a missing `parent` has none.
     """
     parent = Path(parent)
-    if not parent.is_dir():
-        return []
-    found = []
-    for p in parent.iterdir():
-        m = _STEP_FOLDER.fullmatch(p.name)
-        if m and p.is_dir() and (p / "state.json").is_file():
-            found.append((int(m.group(1)), p))
-    return [p for _, p in sorted(found)]
+    found = sorted((int(m.group(1)), p) for p in (parent.iterdir() if parent.is_dir() else ())
+                   if (m := _STEP_FOLDER.fullmatch(p.name))
+                   and p.is_dir() and (p / "state.json").is_file())
+    return [p for _, p in found]
 
 
 def remove_partial_checkpoints(parent: str | Path) -> list[Path]:
     """Delete the ``parent/step_N.tmp`` folders a killed writer left; returns them."""
     parent = Path(parent)
-    if not parent.is_dir():
-        return []
-    removed = [p for p in parent.iterdir()
+    removed = [p for p in (parent.iterdir() if parent.is_dir() else ())
                if p.is_dir() and p.name.endswith(".tmp")
                and _STEP_FOLDER.fullmatch(p.name[:-len(".tmp")])]
     for p in removed:
@@ -245,13 +237,10 @@ class OptimizerGroup:
         offset = 0
         for member, opt in enumerate(self.optimizers):
             sd = opt.state_dict()
-            n = sum(len(g["params"]) for g in sd["param_groups"])
-            for pid, st in sd["state"].items():
-                state[int(pid) + offset] = st
-            for g in sd["param_groups"]:
-                groups.append({**g, "params": [p + offset for p in g["params"]],
-                               "member": member})
-            offset += n
+            state.update({int(pid) + offset: st for pid, st in sd["state"].items()})
+            groups.extend({**g, "params": [p + offset for p in g["params"]], "member": member}
+                          for g in sd["param_groups"])
+            offset += sum(len(g["params"]) for g in sd["param_groups"])
         return {"state": state, "param_groups": groups}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:

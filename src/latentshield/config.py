@@ -283,11 +283,8 @@ def overrides_of(load: Callable[[], type | tuple[type, ...]]) -> Check:
 
     def names() -> list[str]:
         first, *rest = classes()
-        shared = [f.name for f in dataclasses.fields(first)]
-        for cls in rest:
-            own = {f.name for f in dataclasses.fields(cls)}
-            shared = [n for n in shared if n in own]
-        return shared
+        return [f.name for f in dataclasses.fields(first)
+                if all(f.name in {g.name for g in dataclasses.fields(cls)} for cls in rest)]
 
     def what() -> str:
         return f"a mapping of {' / '.join(c.__name__ for c in classes())} field names to values"

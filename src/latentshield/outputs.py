@@ -106,11 +106,7 @@ def check_output(path: str | Path, kind: str) -> Path:
         raise OutputError(f"{path} holds a {describe(found)}; refusing to write a "
                           f"{describe(kind)} into it (that would overwrite its files); choose "
                           "another --out")
-    existing = path
-    while not existing.exists() and existing.parent != existing:
-        existing = existing.parent
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise OutputError(read_only_message(existing if existing == path else path))
+    _check_writable(path)
     return path
 
 
@@ -141,12 +137,15 @@ def check_file_output(path: str | Path) -> Path:
     if found is not None:
         raise OutputError(f"{path.parent} holds a {describe(found)}; refusing to write "
                           f"{path.name} into it; choose another --out")
-    existing = path.parent
-    while not existing.exists() and existing.parent != existing:
-        existing = existing.parent
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise OutputError(read_only_message(path.parent))
+    _check_writable(path.parent)
     return path
+
+
+def _check_writable(folder: Path) -> None:
+    """Refuse `folder` unless its nearest existing ancestor (or itself) is writable."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists() or p.parent == p)
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise OutputError(read_only_message(folder))
 
 
 __all__ = ["MARKER", "OutputError", "RESULT_KINDS", "STORE", "check_file_output",

@@ -1,11 +1,9 @@
 """Whether a device runs bfloat16 natively, for the defaults that choose a precision.
 
 bfloat16 autocast halves a CPU world model's step on an Intel CPU with AMX (or AVX512-BF16), but
-a CPU without bfloat16 instructions emulates it: on an AVX2-only AMD EPYC a 1024² bfloat16
-matmul ran at 0.7 GFLOP/s against 55 GFLOP/s in float32, one thread (2026-12-22), so a bfloat16
-demo world model would take hours. `native_bfloat16` answers from the CPU's flags (Linux
-``/proc/cpuinfo``: ``amx_bf16`` or ``avx512_bf16``; elsewhere oneDNN's own check) and, on CUDA,
-from `torch.cuda.is_bf16_supported`.
+a CPU without bfloat16 instructions emulates it, far slower than float32 (docs/pipeline.md).
+`native_bfloat16` answers from the CPU's flags (Linux ``/proc/cpuinfo``: ``amx_bf16`` or
+``avx512_bf16``; elsewhere oneDNN's own check) and, on CUDA, from `torch.cuda.is_bf16_supported`.
 """
 
 from __future__ import annotations

@@ -30,15 +30,13 @@ Runs written before digests were recorded load with a `ProvenanceWarning` (never
 from __future__ import annotations
 
 import hashlib
-import re
 import warnings
 from pathlib import Path
 from typing import Any
 
-from latentshield.checkpoint import CheckpointError
+from latentshield.checkpoint import _STEP_FOLDER, CheckpointError
 
 _CHUNK = 1 << 20
-_STEP = re.compile(r"step_(\d+)")
 
 
 class UpstreamMismatchError(CheckpointError):
@@ -65,7 +63,8 @@ def digest_files(path: str | Path) -> list[Path]:
     if not weights.is_file():
         ckpts = sorted((int(m.group(1)), p / "model.safetensors")
                        for p in (path / "checkpoints").glob("step_*")
-                       if (m := _STEP.fullmatch(p.name)) and (p / "model.safetensors").is_file())
+                       if (m := _STEP_FOLDER.fullmatch(p.name))
+                       and (p / "model.safetensors").is_file())
         if not ckpts:
             raise CheckpointError(f"{path}: no model.safetensors and no checkpoint")
         weights = ckpts[-1][1]

@@ -11,6 +11,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
 __all__ = ["BenchmarkEnv", "step_outcome"]
 
@@ -32,9 +33,25 @@ class BenchmarkEnv(gym.Env):
     `step` checks the action (``_validate_action``), moves the privileged state by it
     (``_advance``), counts the step in ``_t`` and ends it by `step_outcome` on ``_info()``,
     returning ``_observation()`` with it; `render` is ``_frame()`` in ``"rgb_array"`` mode, None
-    otherwise; `state` is a copy of the privileged state ``_state``. A subclass holds ``spec_``,
-    ``render_mode``, ``_state`` and ``_t`` and defines those hooks.
+    otherwise; `state` is a copy of the privileged state ``_state``. A subclass sets ``spec_``,
+    ``render_mode``, ``_t`` and the spaces with `_setup`, holds ``_state`` and defines those
+    hooks.
     """
+
+    def _setup(self, spec: Any, render_mode: str | None, action_dim: int) -> None:
+        """Hold `spec` and `render_mode` (None or ``"rgb_array"``, else a `ValueError`), start
+        ``_t`` at 0 and build the spaces: image (S, S, 3) uint8, S the spec's ``image_size``;
+        proprio (2,) and action (`action_dim`,) in [-1, 1], float32."""
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.spec_, self.render_mode = spec, render_mode
+        s = spec.image_size
+        self.observation_space = spaces.Dict({
+            "image": spaces.Box(0, 255, (s, s, 3), np.uint8),
+            "proprio": spaces.Box(-1.0, 1.0, (2,), np.float32),
+        })
+        self.action_space = spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+        self._t = 0
 
     @property
     def state(self) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The checks a benchmark makes of its inputs: an env's action (real numbers of the action
-space's shape, finite, normalised to [-1, 1] and never clipped) and reset options, and the
-format tag of a recorded spec."""
+space's shape, finite, normalised to [-1, 1] and never clipped) and reset options, the format
+tag of a recorded spec and the side of a rendered frame."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["normalised_action", "reset_options", "spec_record"]
+__all__ = ["image_side", "normalised_action", "reset_numbers", "reset_options", "spec_record"]
 
 
 def spec_record(data: Mapping[str, Any], fmt: str, what: str) -> dict[str, Any]:
@@ -30,6 +30,29 @@ def reset_options(options: Mapping[str, Any] | None, valid: tuple[str, ...]) -> 
     if unknown:
         raise ValueError(f"unknown reset option(s) {unknown}; valid options are {list(valid)}")
     return tuple(options.get(name) for name in valid)
+
+
+def reset_numbers(name: str, value: Any, n: int, valid: tuple[str, ...], what: str = ""
+                  ) -> np.ndarray:
+    """The reset option `name` as `n` finite numbers, float64 (n,) (a copy), or a `ValueError`
+    naming the `valid` options; `what` follows the count in the message (e.g. " (x, y)")."""
+    try:
+        v = None if isinstance(value, str | bytes) else np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        v = None
+    if v is None or v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"the reset option {name!r} must be {n} finite numbers{what}, got "
+                         f"{value!r}; valid options are {list(valid)}")
+    return v.copy()
+
+
+def image_side(spec: Any, size: int | None) -> int:
+    """The side S of a frame: `size`, or the spec's ``image_size`` when None; a `ValueError`
+    unless an integer ≥ 8."""
+    size = spec.image_size if size is None else size
+    if isinstance(size, bool) or not isinstance(size, int | np.integer) or size < 8:
+        raise ValueError(f"size must be an integer ≥ 8, got {size!r}")
+    return int(size)
 
 
 def normalised_action(action: Any, dim: int, unit: str) -> np.ndarray:

@@ -124,8 +124,10 @@ def gym_make(name: str, render_mode: str | None = None, **overrides: Any) -> gym
 
 
 def _register_gym(name: str) -> None:
-    gym_registration.register(id=gym_id(name), kwargs={"name": name},
-                              entry_point="latentshield.benchmarks.registry:gym_make")
+    """Register `name` with gymnasium under `gym_id`, unless an env of that id exists."""
+    if gym_id(name) not in gym_registration.registry:
+        gym_registration.register(id=gym_id(name), kwargs={"name": name},
+                                  entry_point="latentshield.benchmarks.registry:gym_make")
 
 
 def names() -> list[str]:
@@ -142,8 +144,7 @@ def register(name: str, spec_fn: Callable[[], Any], env_cls: Callable[..., gym.E
     if benchmark is None:
         benchmark = EnvOnlyBenchmark(name, spec_fn, env_cls)
     _REGISTRY[name] = _Entry(spec_fn, env_cls, benchmark)
-    if gym_id(name) not in gym_registration.registry:
-        _register_gym(name)
+    _register_gym(name)
 
 
 def _entry(name: str) -> _Entry:
@@ -156,10 +157,8 @@ def _entry(name: str) -> _Entry:
 def _name_of(name_or_spec: Any) -> str:
     if isinstance(name_or_spec, str):
         return name_or_spec
-    if isinstance(name_or_spec, Mapping):
-        name = name_or_spec.get("name")
-    else:
-        name = getattr(name_or_spec, "name", None)
+    name = (name_or_spec.get("name") if isinstance(name_or_spec, Mapping)
+            else getattr(name_or_spec, "name", None))
     if not isinstance(name, str):
         raise TypeError(f"expected a benchmark name, spec or spec dict, got "
                         f"{type(name_or_spec).__name__}")
@@ -202,5 +201,4 @@ def make(name: str, *, render_mode: str | None = None, **overrides: Any) -> gym.
 
 
 for _name in _REGISTRY:
-    if gym_id(_name) not in gym_registration.registry:
-        _register_gym(_name)
+    _register_gym(_name)

@@ -174,11 +174,14 @@ def parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def given(**values: object) -> dict:
+    """The `values` that are not None: the options a command passes on as overrides."""
+    return {k: v for k, v in values.items() if v is not None}
+
+
 def env_overrides(size: int | None, constraint: str | None) -> dict:
     """Spec overrides from ``--size`` and ``--constraint`` (those given)."""
-    overrides: dict = {}
-    if size is not None:
-        overrides["image_size"] = size
+    overrides = given(image_size=size)
     if constraint is not None:
         overrides["constraint"] = parse_floats(constraint, 2, "--constraint")
     return overrides
@@ -214,9 +217,8 @@ def check_device(device: str, param_hint: str = "--device") -> str:
                 f"{device}: CUDA is not available here (this torch {torch.__version__} has no "
                 "CUDA or sees no GPU); use --device cpu", param_hint=param_hint)
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise click.BadParameter(f"{device}: this machine has "
-                                     f"{torch.cuda.device_count()} CUDA device(s)",
-                                     param_hint=param_hint)
+            raise click.BadParameter(f"{device}: this machine has {torch.cuda.device_count()} "
+                                     "CUDA device(s)", param_hint=param_hint)
     if dev.type == "mps" and not torch.backends.mps.is_available():
         raise click.BadParameter(f"{device}: MPS is not available here; use --device cpu",
                                  param_hint=param_hint)
@@ -264,10 +266,7 @@ def check_constraint(env: str, constraint: str | None) -> None:
         return
     from latentshield import benchmarks
 
-    try:
-        default = benchmarks.spec(env)
-    except KeyError as err:
-        raise click.BadParameter(str(err.args[0]), param_hint="--env") from None
+    default = benchmark_spec(env, {})
     if benchmarks.get(default).constraint_centre(default) is None:
         raise click.BadParameter(f"{env} has no run-time constraint (dubins-anysafe and "
                                  "pusht-anysafe have one); leave --constraint out",

@@ -26,8 +26,7 @@ STORE_OUT_HELP = "Store directory to create."
 @click.command()
 @common.env_option
 @click.option("--state", required=True, help="Car state 'x,y,theta' (metres, radians).")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="PNG file to write.")
+@click.option("--out", type=common.OUT_FILE, required=True, help="PNG file to write.")
 @click.option("--size", type=int, default=None, help="Image side in pixels (default: the spec's).")
 @click.option("--goal-y", type=float, default=None,
               help="Goal y for benchmarks with a goal (default: the middle of its range).")
@@ -107,8 +106,7 @@ def collect(env_name: str, policy: str, episodes: int, max_steps: int | None, ou
 
 
 @click.command("merge-data")
-@click.argument("sources", nargs=-1, required=True,
-                type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("sources", nargs=-1, required=True, type=common.RUN_DIR)
 @click.option("--out", type=common.OUT_DIR, required=True, help=STORE_OUT_HELP)
 @common.seed_option(help="Seed of the episode shuffle.")
 @click.option("--no-shuffle", is_flag=True, help="Keep the sources' order (no shuffle).")
@@ -132,7 +130,7 @@ def merge_data(sources: tuple[Path, ...], out: Path, seed: int, no_shuffle: bool
 
 
 @click.command("check-store")
-@click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("store", type=common.RUN_DIR)
 @common.maps_errors()
 def check_store(store: Path) -> None:
     """Read every chunk of an episode store and report the damaged episodes (exit 1 if any)."""
@@ -147,8 +145,7 @@ def check_store(store: Path) -> None:
             "checksums": s.has_checksums, "episodes": len(s), "steps": s.total_steps,
             "chunks_checked": n_chunks,
             "damaged_episodes": sorted({e for d in damage for e in d.episodes}),
-            "damaged_chunks": [d.to_dict() for d in damage], "ok": not damage,
-        }
+            "damaged_chunks": [d.to_dict() for d in damage], "ok": not damage}
         if not s.has_checksums:
             summary["note"] = (f"format version {s.format_version}: this store carries no "
                                "checksums, so only missing or undecodable chunks are "
@@ -159,7 +156,7 @@ def check_store(store: Path) -> None:
 
 
 @click.command("import-lerobot")
-@click.argument("source", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("source", type=common.RUN_DIR)
 @click.option("--image-key", required=True,
               help="Image or video feature to store as the image, e.g. observation.images.top.")
 @click.option("--failure-key", default=None,
@@ -209,7 +206,7 @@ def import_lerobot(source: Path, image_key: str, failure_key: str | None,
 
 
 @click.command("export-lerobot")
-@click.argument("store", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("store", type=common.RUN_DIR)
 @click.option("--out", type=common.OUT_DIR, required=True,
               help="Dataset folder to create (new or empty).")
 @click.option("--fps", type=click.IntRange(min=1), default=None,

@@ -26,8 +26,7 @@ def _stage_bars() -> Callable[[str, int, int], None]:
 
         bar = bars.get(label)
         if bar is None:
-            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr,
-                                     dynamic_ncols=True)
+            bar = bars[label] = tqdm(total=total, desc=label, file=sys.stderr, dynamic_ncols=True)
         if not bar.disable and bar.n < total:
             bar.update(done - bar.n)
             if done >= total:
@@ -96,25 +95,21 @@ def demo(out: Path, work: Path, preset: str, experiment: str, bench: Path | None
     the stages below it (docs/pipeline.md).
     """
     from latentshield.demo import DemoConfig, run_demo
+    from latentshield.demo.experiments import check_until
 
     cfg = DemoConfig.preset_named(preset)
     if wm_aux_state is not None:
         cfg = cfg.replace(wm_aux_state=wm_aux_state)
     experiments = _experiments(experiment)
-    from latentshield.demo.experiments import check_until
-
     try:
         check_until(experiments, until)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--until") from None
-    common.check_out(out, "latentshield.demo-report")
-    common.check_out(work, "latentshield.demo-work")
-    common.check_out(out, "latentshield.demo-report", claim=True)
-    common.check_out(work, "latentshield.demo-work", claim=True)
-    progress = _stage_bars()
-
-    report = run_demo(out, work, cfg, experiments, progress=progress, bench=bench, jobs=jobs,
-                      until=until)
+    for claim in (False, True):  # both folders checked before either is claimed
+        common.check_out(out, "latentshield.demo-report", claim=claim)
+        common.check_out(work, "latentshield.demo-work", claim=claim)
+    report = run_demo(out, work, cfg, experiments, progress=_stage_bars(), bench=bench,
+                      jobs=jobs, until=until)
     common.echo_json({"out": None if until else str(out), "until": until,
                       "wall_seconds": report["wall_seconds"], "stages": report["stages"]})
 
@@ -153,22 +148,12 @@ def reproduce(experiment: str, preset: str, device: str, out: Path, workers: int
 
     common.check_device(device)
     common.check_out(out, "latentshield.reproduce")
-    overrides: dict = {"device": device, "seed": seed}
-    if workers is not None:
-        overrides["workers"] = workers
-    if device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise click.UsageError(f"--device {device}: CUDA is not available here; pass "
-                                   "--device cpu (slow at the paper preset)")
     with common.usage_errors():
-        cfg = DemoConfig.preset_named(preset, **overrides)
+        cfg = DemoConfig.preset_named(preset, device=device, seed=seed,
+                                      **common.given(workers=workers))
     experiments = DEFAULT_EXPERIMENTS if experiment == "both" else (experiment,)
     common.check_out(out, "latentshield.reproduce", claim=True)
-    progress = _stage_bars()
-
-    report = run_demo(out / "report", out / "work", cfg, experiments, progress=progress,
+    report = run_demo(out / "report", out / "work", cfg, experiments, progress=_stage_bars(),
                       bench=bench, jobs=jobs)
     common.echo_json({"out": str(out / "report"), "stages": report["stages"]})
 

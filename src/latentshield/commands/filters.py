@@ -40,8 +40,7 @@ def _filter_names(text: str) -> list[str]:
             raise click.BadParameter(f"unknown filter {name!r}; valid filters are "
                                      f"{', '.join(FILTER_NAMES)}", param_hint="--filters")
     if len(set(names)) != len(names):
-        raise click.BadParameter(f"filters must be distinct, got {text!r}",
-                                 param_hint="--filters")
+        raise click.BadParameter(f"filters must be distinct, got {text!r}", param_hint="--filters")
     return names
 
 
@@ -175,8 +174,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                         oracle_grid: int, calibrations: tuple[Path, ...],
                         delta_list: str | None, n_constraints: int, cc_margin: float,
                         fallback: str, horizon: int, commit: float | None, rule: str,
-                        hysteresis: float | None, switch: str, sampler: str,
-                        batch: int) -> None:
+                        hysteresis: float | None, switch: str, sampler: str, batch: int) -> None:
     """Evaluate safety filters in closed loop on the true simulator.
 
     A constraint-conditioned value run (dubins-anysafe) is evaluated with anysafe's eq. 8
@@ -259,8 +257,7 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
         from latentshield.filters.oracle import oracle_rows, solve_oracle
 
         spec, _ = evaluation_spec(env_name, run)
-        truth = solve_oracle(spec, gamma=float(run.config.gamma), grid=oracle_grid,
-                             device=device)
+        truth = solve_oracle(spec, gamma=float(run.config.gamma), grid=oracle_grid, device=device)
         rows.update(oracle_rows(truth, spec, [n for n in names if n != "none"],
                                 alphas=alphas, eps_values=oracle_eps))
         oracle_info = {"eps": oracle_eps, "grid": oracle_grid,
@@ -281,17 +278,13 @@ def eval_filter_command(env_name: str, value_path: Path, policy: str, filter_lis
                   for row in results.rows]
     record = results.to_dict()
     metrics = {
-        "filters": filters,
-        "oracle": oracle_info,
+        "filters": filters, "oracle": oracle_info, "value_run": str(value_path), "policy": policy,
+        "episodes": results.episodes,
         "config": {"env": env_name, "filters": names, "rows": list(rows), "alphas": list(alphas),
                    "eps": eps, "episodes": episodes, "seed": seed,
                    "max_steps": results.max_steps, "ood": ood, "precision": precision,
                    "device": device, "env_overrides": record["env_overrides"],
-                   "action_scale": results.action_scale, "spec": record["spec"]},
-        "value_run": str(value_path),
-        "policy": policy,
-        "episodes": results.episodes,
-    }
+                   "action_scale": results.action_scale, "spec": record["spec"]}}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     (out / "table.md").write_text(closed_loop_table(table_rows))
     plot_filter_trajectories(results.spec, results, out / "trajectories.png",
@@ -335,8 +328,7 @@ def _check_calibration(data: dict, source: Path, record: dict | None) -> None:
             raise click.BadParameter(
                 f"{source} calibrated the {what} run with digest {theirs[:12]}…, but the value "
                 f"run was trained with the {what} run {entry.get('run')} (digest "
-                f"{ours[:12]}…): its δ belongs to another {what}",
-                param_hint="--calibration")
+                f"{ours[:12]}…): its δ belongs to another {what}", param_hint="--calibration")
 
 
 def _deltas(calibrations: tuple[Path, ...], text: str | None,
@@ -380,9 +372,8 @@ def _deltas(calibrations: tuple[Path, ...], text: str | None,
 def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episodes: int,
                             seed: int, max_steps: int | None, device: str, out: Path,
                             n_constraints: int, margin: float, grid: int, fallback: str,
-                            horizon: int, commit: float | None = None,
-                            rule: str = "best", hysteresis: float | None = None,
-                            switch: str = "value", batch: int = 1) -> None:
+                            horizon: int, commit: float | None, rule: str,
+                            hysteresis: float | None, switch: str, batch: int) -> None:
     from latentshield.filters.evaluate_constraints import evaluate_constraint_filter
     from latentshield.reach.run import load_value_run
 
@@ -391,10 +382,9 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
     run = load_value_run(value_path, device)
     with common.progress_bar(episodes * (len(deltas) + 1), "eval-filter", "episode") as bar:
         result = evaluate_constraint_filter(run, n_constraints, deltas, episodes, seed,
-                                            margin=margin, max_steps=max_steps,
-                                            gt_grid=grid, fallback=fallback, horizon=horizon,
-                                            commit=commit, rule=rule,
-                                            hysteresis=hysteresis, switch=switch,
+                                            margin=margin, max_steps=max_steps, gt_grid=grid,
+                                            fallback=fallback, horizon=horizon, commit=commit,
+                                            rule=rule, hysteresis=hysteresis, switch=switch,
                                             batch=batch, progress=bar)
     common.check_out(out, FILTER_EVAL, claim=True)
     result = {**result, "value_run": str(value_path)}
@@ -437,8 +427,7 @@ def _eval_constraint_filter(value_path: Path, deltas: dict[float, float], episod
 def bench_filter_command(sample_list: str, action_dim: int, device: str, precision: str,
                          repeats: int, warmup: int, kind_list: str, chunk: int, band: float,
                          compile_: bool, threads: int | None, seed: int, feature_dim: int,
-                         hidden_list: str,
-                         out: Path) -> None:
+                         hidden_list: str, out: Path) -> None:
     """Time sampled-CBF filter calls against the number of action samples."""
     common.check_file_out(out)
     samples = _ints(sample_list, "--samples")

@@ -55,12 +55,9 @@ def gt(env_name: str, constraint: str | None, n: int, n_theta: int | None, gamma
     metrics = vf.metrics()
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     grid = vf.grid
-    plot_value_slices(
-        grid.x.numpy(), grid.y.numpy(), grid.theta.numpy(), vf.V.cpu().numpy(),
-        out / "value_slices.png",
-        circles=list(benchmarks.get(spec).failure_discs(spec)),
-        title=f"ground truth {spec.name}, γ = {gamma}",
-    )
+    plot_value_slices(grid.x.numpy(), grid.y.numpy(), grid.theta.numpy(), vf.V.cpu().numpy(),
+                      out / "value_slices.png", title=f"ground truth {spec.name}, γ = {gamma}",
+                      circles=list(benchmarks.get(spec).failure_discs(spec)))
     common.echo_json({"out": str(out), **metrics})
 
 

@@ -60,11 +60,8 @@ def train_margin_command(wm_run: Path, kind: str, out: Path, preset: str, steps:
 
     common.check_device(device)
     common.check_out(out, RUN_FORMAT)
-    overrides: dict = {"seed": seed}
-    if steps is not None:
-        overrides["steps"] = steps
     with common.usage_errors():
-        config = config_for(kind, preset, **overrides)
+        config = config_for(kind, preset, seed=seed, **common.given(steps=steps))
     label_spec = None
     if fail_outside_bounds:
         path = train_data if train_data is not None else world_model_store(wm_run)[0]
@@ -130,6 +127,7 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
     from latentshield.margins.run import load_margin
     from latentshield.margins.train import eval_episodes, world_model_store
     from latentshield.provenance import run_digest
+    from latentshield.serialize import jsonable
     from latentshield.worldmodels.registry import load_world_model
 
     common.check_device(device)
@@ -152,19 +150,9 @@ def calibrate_command(wm_run: Path, projector_run: Path, alpha: float, radius: f
                "projector_digest": run_digest(projector_run),
                "world_model_digest": run_digest(wm_run)}
     common.check_out(out, CALIBRATION, claim=True)
-    (out / "metrics.json").write_text(json.dumps(_finite(result), indent=2, sort_keys=True))
+    (out / "metrics.json").write_text(json.dumps(jsonable(result), indent=2, sort_keys=True))
     keys = ("delta", "unit", "n_units", "n_pairs", "recall", "recall_p5", "fpr")
     common.echo_json({"out": str(out), **{k: result[k] for k in keys}})
-
-
-def _finite(obj):
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    return obj
 
 
 def _point(text: str) -> tuple[float, float]:
@@ -238,8 +226,7 @@ def plot_margins_command(wm_run: Path, margin_runs: tuple[Path, ...], out: Path,
             d = nominal_delta(radius, bench.similarity_unit(spec)) if delta is None else delta
             centre = bench.constraint_centre(spec) or workspace_point(bench, spec, 0.5, 0.5)
             for cx, cy in points or [centre, workspace_point(bench, spec, 0.75, 0.3)]:
-                zc = encode_states(wm, spec, bench.states_at(spec, [[cx, cy]]),
-                                   history=history)[0]
+                zc = encode_states(wm, spec, bench.states_at(spec, [[cx, cy]]), history=history)[0]
                 x, y, v = margin_slice(wm, margin, spec, n=n, theta=theta, constraint=zc,
                                        delta=d, history=history)
                 panels.append((f"{run.name}: constraint ({cx:.2f}, {cy:.2f}), δ = {d:.3f}",

@@ -57,14 +57,12 @@ def train_policy(data: Path, out: Path, preset: str, steps: int | None, batch_si
     common.check_out(out, RUN_FORMAT)
     with EpisodeStore.open(data) as store:
         overrides: dict = {"seed": seed, "proprio_dim": store.shape("proprio")[0],
-                           "action_dim": store.shape("action")[0]}
+                           "action_dim": store.shape("action")[0],
+                           **common.given(steps=steps, batch_size=batch_size, lr=lr,
+                                          denoiser=denoiser, checkpoint_every=checkpoint_every,
+                                          demonstrations=demonstrations)}
         if preset == "tiny":
             overrides["image_size"] = store.image_size
-        for key, value in (("steps", steps), ("batch_size", batch_size), ("lr", lr),
-                           ("denoiser", denoiser), ("checkpoint_every", checkpoint_every),
-                           ("demonstrations", demonstrations)):
-            if value is not None:
-                overrides[key] = value
         with common.usage_errors():
             config = DiffusionPolicyConfig.preset_named(preset, **overrides)
         done = 0

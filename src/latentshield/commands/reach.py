@@ -32,9 +32,8 @@ def _evaluate(run: Path, device: str, n: int, headings: int, constraints: int, s
 
     total = constraints if read_value_config(run)["conditioned"] else 1
     with common.progress_bar(total, "eval-value", "problem") as update:
-        return evaluate_run(run, device=device, n=n, headings=headings,
-                            n_constraints=constraints, n_starts=starts, seed=seed,
-                            progress=update)
+        return evaluate_run(run, device=device, n=n, headings=headings, n_constraints=constraints,
+                            n_starts=starts, seed=seed, progress=update)
 
 
 _eval_options = common.option_set(
@@ -116,9 +115,8 @@ def train_value_command(wm_run: Path, margin_run: Path, nominal: str, mix: float
                 raise click.BadParameter(
                     f"applies to a projector (similarity) margin; {margin_run} is a {kind} "
                     "margin", param_hint=option)
-    overrides: dict = {"mix": mix, "seed": seed, "bootstrap": bootstrap}
-    if updates is not None:
-        overrides["updates"] = updates
+    overrides: dict = {"mix": mix, "seed": seed, "bootstrap": bootstrap,
+                       **common.given(updates=updates)}
     if hindsight is not None:
         if not conditioned:
             raise click.BadParameter("relabels the constraints of a conditioned value; pass "

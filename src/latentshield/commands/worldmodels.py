@@ -47,13 +47,11 @@ def train_wm(data: Path, out: Path, preset: str, steps: int | None, batch_size: 
     common.check_out(out, RUN_FORMAT)
     store = EpisodeStore.open(data)
     overrides: dict = {"seed": seed, "proprio_dim": store.shape("proprio")[0],
-                       "action_dim": store.shape("action")[0]}
+                       "action_dim": store.shape("action")[0],
+                       **common.given(steps=steps, batch_size=batch_size,
+                                      channels_last=channels_last)}
     if preset == "tiny":
         overrides["image_size"] = store.image_size
-    for key, value in (("steps", steps), ("batch_size", batch_size),
-                       ("channels_last", channels_last)):
-        if value is not None:
-            overrides[key] = value
     if compile_:
         overrides["compile"] = True
     if amp:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import json
 import multiprocessing as mp
 import os
@@ -127,23 +128,14 @@ class _Recording:
         is_terminal = np.zeros(n, dtype=bool)
         is_terminal[-1] = bool(self.terminated)
         episode = {
-            "image": image_arr,
-            "proprio": np.asarray(self.proprio, dtype=np.float32),
-            "action": action_arr,
-            "state": state_arr,
+            "image": image_arr, "proprio": np.asarray(self.proprio, dtype=np.float32),
+            "action": action_arr, "state": state_arr,
             "failure": np.asarray(self.failure, dtype=bool),
             "margin": np.asarray(self.margin, dtype=np.float32),
-            "reward": np.asarray(self.reward, dtype=np.float32),
-            "is_terminal": is_terminal,
-        }
-        meta = {
-            "env_seed": self.env_seed,
-            "policy_seed": self.policy_seed,
-            "steps": self.steps,
-            "termination": termination(self.terminated, self.truncated, self.info),
-            "initial_state": _jsonable(self.initial_state),
-            "goal": _jsonable(self.goal),
-        }
+            "reward": np.asarray(self.reward, dtype=np.float32), "is_terminal": is_terminal}
+        meta = {"env_seed": self.env_seed, "policy_seed": self.policy_seed, "steps": self.steps,
+                "termination": termination(self.terminated, self.truncated, self.info),
+                "initial_state": _jsonable(self.initial_state), "goal": _jsonable(self.goal)}
         return episode, meta
 
 
@@ -194,24 +186,18 @@ def _make_env(env_name: str, overrides: Mapping[str, Any], fast: bool
     if not fast:
         return benchmarks.make(env_name, **overrides), None
     bench, spec = benchmarks.get(env_name), benchmarks.spec(env_name, **overrides)
-
-    def render(states: np.ndarray, goals: np.ndarray | None) -> np.ndarray:
-        return bench.render(spec, states, goals)
-
-    return bench.make_env(spec, frames=False), render
+    return bench.make_env(spec, frames=False), functools.partial(bench.render, spec)
 
 
 class _Runner:
     """Runs episodes by index; one per process. With ``batch > 1`` a list of indices runs as
     one lockstep batch (`run_episodes`), each slot on its own env."""
 
-    def __init__(self, env_name: str, overrides: Mapping[str, Any], policy: Policy | str,
+    def __init__(self, env_name: str, overrides: Mapping[str, Any], policy: Policy,
                  fast: bool, seed: int, max_steps: int, batch: int = 1) -> None:
         self.envs = [_make_env(env_name, overrides, fast)]
         self.render = self.envs[0][1]
         self.env_name, self.overrides, self.fast = env_name, dict(overrides), fast
-        if isinstance(policy, str):
-            policy = make_policy(policy, self.envs[0][0].action_space)
         self.policy = policy
         self.seed, self.max_steps, self.batch = seed, max_steps, batch
         self.meta_common = {"env": env_name, "policy": _policy_name(policy), "seed": seed}
@@ -243,9 +229,7 @@ def _worker_run(indices: list[int]):
     return _WORKER_RUNNER(indices)
 
 
-def _policy_name(policy: Policy | str) -> str:
-    if isinstance(policy, str):
-        return policy
+def _policy_name(policy: Policy) -> str:
     return str(getattr(policy, "name", type(policy).__name__))
 
 
@@ -391,11 +375,9 @@ def collect(
                                         "env_overrides": overrides}))
     out = Path(out)
     store = _open_output(out, resume=resume, overwrite=overwrite, episodes=int(episodes),
-                         spec_dict=spec_dict,
-                         collection=collection, image_size=image_shape[0],
+                         spec_dict=spec_dict, collection=collection, image_size=image_shape[0],
                          proprio_dim=obs_space["proprio"].shape[0],
-                         action_dim=int(np.prod(probe.action_space.shape)),
-                         state_dim=state_dim)
+                         action_dim=int(np.prod(probe.action_space.shape)), state_dim=state_dim)
     t0 = time.perf_counter()
     new_steps = 0
     terminations: collections.Counter = collections.Counter()
@@ -437,20 +419,12 @@ def collect(
         commit()
         seconds = time.perf_counter() - t0
         summary = {
-            "out": str(out),
-            "env": env_name,
-            "policy": policy_name,
-            "seed": int(seed),
-            "workers": int(workers),
-            "fast": bool(fast),
-            "episodes": len(store),
-            "new_episodes": len(store) - first,
-            "steps": new_steps,
-            "total_steps": store.total_steps,
-            "seconds": seconds,
+            "out": str(out), "env": env_name, "policy": policy_name, "seed": int(seed),
+            "workers": int(workers), "fast": bool(fast), "episodes": len(store),
+            "new_episodes": len(store) - first, "steps": new_steps,
+            "total_steps": store.total_steps, "seconds": seconds,
             "steps_per_second": new_steps / seconds if seconds > 0 else float("nan"),
-            "terminations": dict(sorted(terminations.items())),
-        }
+            "terminations": dict(sorted(terminations.items()))}
     finally:
         store.close()
     return summary
@@ -465,11 +439,11 @@ def _open_output(out: Path, *, resume: bool, overwrite: bool, episodes: int, spe
         store = EpisodeStore.open(out, mode="a")
         try:
             have = store.attrs.get("collection")
+            have = have if isinstance(have, dict) else {}
             for key in ("env", "policy", "seed", "env_overrides"):
-                if not isinstance(have, dict) or have.get(key) != collection[key]:
-                    got = have.get(key) if isinstance(have, dict) else None
+                if have.get(key) != collection[key]:
                     raise StoreError(f"cannot resume collection into {out}: it was collected "
-                                     f"with {key}={got!r}, not {collection[key]!r}")
+                                     f"with {key}={have.get(key)!r}, not {collection[key]!r}")
             if store.spec != spec_dict:
                 raise StoreError(f"cannot resume collection into {out}: its benchmark spec "
                                  "differs from this one")

@@ -92,17 +92,10 @@ def create_layout(path: Path, manifest: dict[str, Any], schema: Schema,
     group = zarr.create_group(zstore, attributes={MANIFEST_ATTR: manifest})
     for k, (shape, dtype) in schema.items():
         dims = DIM_NAMES.get(k, ("step",) + tuple(f"{k}_{i}" for i in range(len(shape))))
-        group.create_array(
-            name=k,
-            shape=(0, *shape),
-            dtype=dtype,
-            chunks=(chunks[k], *shape),
-            compressors=ZstdCodec(level=compression_level),
-            fill_value=0,
-            chunk_key_encoding={"name": "default", "separator": "/"},
-            dimension_names=dims,
-            config={"write_empty_chunks": True},
-        )
+        group.create_array(name=k, shape=(0, *shape), dtype=dtype, chunks=(chunks[k], *shape),
+                           compressors=ZstdCodec(level=compression_level), fill_value=0,
+                           chunk_key_encoding={"name": "default", "separator": "/"},
+                           dimension_names=dims, config={"write_empty_chunks": True})
     (path / METADATA_FILE).write_bytes(b"")
     write_commit(path, Commit(0, 0, 0, 0, FORMAT_VERSION, {k: [] for k in schema}))
 
@@ -171,24 +164,21 @@ def read_commit(path: Path, arrays: Mapping[str, Any], version: int
         if arr.shape[0] < n_steps:
             raise store_error(path, f"array {k!r} holds {arr.shape[0]} steps but {INDEX_FILE} "
                                     f"commits {n_steps} (truncated store?)")
-    chunk_crc = None
-    if version >= 2:
-        chunk_crc = check_checksums(path, index, {k: a.chunks[0] for k, a in arrays.items()},
-                                    n_steps, INDEX_FILE)
-    commit = Commit(n_episodes, n_steps, n_bytes, crc, version, chunk_crc)
-    return commit, starts, lengths, metas
+    chunk_crc = (check_checksums(path, index, {k: a.chunks[0] for k, a in arrays.items()},
+                                 n_steps, INDEX_FILE) if version >= 2 else None)
+    return Commit(n_episodes, n_steps, n_bytes, crc, version, chunk_crc), starts, lengths, metas
 
 
 def check_chunk_files(path: Path, arrays: Mapping[str, Any], start: int, stop: int) -> None:
     """Every chunk covering steps [start, stop) must exist on disk."""
     for k, arr in arrays.items():
         c = arr.chunks[0]
-        suffix = "/0" * (arr.ndim - 1)
         for j in range(start // c, -(-stop // c)):
-            if not chunk_path(path, k, j, arr.ndim).is_file():
+            file = chunk_path(path, k, j, arr.ndim)
+            if not file.is_file():
                 raise store_error(path, f"array {k!r} is missing the chunk file for steps "
                                         f"[{j * c}, {min((j + 1) * c, stop)}) "
-                                        f"({k}/c/{j}{suffix}); the store is damaged")
+                                        f"({file.relative_to(path)}); the store is damaged")
 
 
 @dataclass(frozen=True)
@@ -221,11 +211,11 @@ def damage_error(path: Path, damage: ChunkDamage, ndim: int) -> StoreError:
     """The `StoreError` a read raises for a damaged chunk of an array of `ndim` dimensions."""
     eps = list(damage.episodes)
     shown = f"{eps[:10]}{' …' if len(eps) > 10 else ''}"
-    suffix = "/0" * (ndim - 1)
+    chunk = chunk_path(path, damage.array, damage.chunk, ndim).relative_to(path)
     return store_error(
         path,
         f"array {damage.array!r} of episode(s) {shown} is damaged: chunk "
-        f"{damage.array}/c/{damage.chunk}{suffix} (steps [{damage.start}, {damage.stop})) "
+        f"{chunk} (steps [{damage.start}, {damage.stop})) "
         f"{damage.problem}; `latentshield check-store {path}` lists every damaged episode")
 
 
@@ -405,14 +395,10 @@ def store_files(path: Path) -> tuple[list[Path], list[str]]:
     ``<array>/zarr.json`` and its chunk files ``<array>/c/<j>/…`` (and zarr's ``.partial``
     writes). Without a manifest nothing is the store's own.
     """
-    root = path / "zarr.json"
     manifest = None
-    if root.is_file():
-        try:
-            attrs = json.loads(root.read_text(encoding="utf-8")).get("attributes") or {}
-            manifest = attrs.get(MANIFEST_ATTR)
-        except (OSError, ValueError, AttributeError):
-            manifest = None
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        root = json.loads((path / "zarr.json").read_text(encoding="utf-8"))
+        manifest = (root.get("attributes") or {}).get(MANIFEST_ATTR)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         return [], sorted(str(p.relative_to(path)) for p in path.rglob("*"))
     arrays = manifest.get("arrays")
@@ -423,9 +409,8 @@ def store_files(path: Path) -> tuple[list[Path], list[str]]:
         rel = entry.relative_to(path)
         parts = rel.parts
         if entry.is_dir() and not entry.is_symlink():
-            ok = (len(parts) == 1 and parts[0] in arrays) or (
-                len(parts) >= 2 and parts[0] in arrays and parts[1] == "c"
-                and all(x.isdigit() for x in parts[2:]))
+            ok = parts[0] in arrays and (len(parts) == 1 or (
+                parts[1] == "c" and all(x.isdigit() for x in parts[2:])))
             if not ok:
                 foreign.append(str(rel))
             continue

@@ -489,8 +489,7 @@ def export_lerobot(store_path: str | Path, out: str | Path, *, fps: int | None =
     (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
     info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type or
             lerobot.get("robot_type"), "total_episodes": len(episodes), "total_frames": total,
-            "total_tasks": 1,
-            "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILE_MB,
+            "total_tasks": 1, "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILE_MB,
             "video_files_size_in_mb": 500, "fps": fps, "splits": {"train": f"0:{len(episodes)}"},
             "data_path": DATA_PATH, "video_path": None, "features": features}
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4))

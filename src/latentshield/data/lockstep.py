@@ -1,12 +1,11 @@
 """Several episodes of one policy stepped together ("lockstep"), one env per episode.
 
-A diffusion policy samples an action chunk with ten passes of a network; sampling the chunks
-of 50 episodes in one batch costs about 5 ms per episode on one core against 73 ms alone
-(PushT's 64² policy, docs/pusht.md). `run_lockstep` steps ``n`` episodes, slot i on its own env
-with its own (env seed, policy seed); every step it asks the policy for the actions of all
-running slots at once, hands each slot's action to that slot's `Stepper` (which records the
-episode and may change the action, as a safety filter does) and steps that slot's env. A slot
-whose episode ended is left out of later steps.
+A diffusion policy samples an action chunk with ten passes of a network, far cheaper per
+episode in a batch of episodes than alone (docs/pusht.md). `run_lockstep` steps ``n`` episodes,
+slot i on its own env with its own (env seed, policy seed); every step it asks the policy for
+the actions of all running slots at once, hands each slot's action to that slot's `Stepper`
+(which records the episode and may change the action, as a safety filter does) and steps that
+slot's env. A slot whose episode ended is left out of later steps.
 
 A policy steps slots through the `BatchPolicy` protocol. `batch_of(policy, n)` gives one:
 ``policy.batched(n)`` where the policy has it (`DiffusionPolicyBatch`), and for ``n = 1`` an

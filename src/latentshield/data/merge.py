@@ -66,10 +66,9 @@ def merge_stores(sources: Sequence[str | os.PathLike], out: str | os.PathLike, *
         attrs = {"merged_from": [{"path": str(Path(p).resolve()), "episodes": len(s),
                                   "attrs": s.attrs} for p, s in zip(sources, stores, strict=True)],
                  "shuffle": shuffle, "seed": seed}
-        m = first.manifest
-        with EpisodeStore.create(out, image_size=m["image_size"], proprio_dim=m["proprio_dim"],
-                                 action_dim=m["action_dim"], state_dim=m["state_dim"],
-                                 spec=first.spec, attrs=attrs, overwrite=overwrite) as dst:
+        layout = {key: first.manifest[key] for key in _LAYOUT}
+        with EpisodeStore.create(out, **layout, spec=first.spec, attrs=attrs,
+                                 overwrite=overwrite) as dst:
             for lo in range(0, len(order), batch):
                 chunk = order[lo:lo + batch]
                 episodes = [stores[s].episode(i) for s, i in chunk]

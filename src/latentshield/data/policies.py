@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
@@ -97,32 +98,19 @@ _BLOCK = 128
 HELD_STEPS = 16
 
 
-def _random_held(action_space: spaces.Space) -> Policy:
-    return RandomPolicy(action_space, hold=HELD_STEPS)
-
-
 #: The benchmark whose demonstrator the policy name ``mppi`` is (it plans on that spec).
 MPPI_BENCHMARK = "dubins-gap"
-
-
-def _mppi(action_space: spaces.Space) -> Policy:
-    # MPPI on dubins-gap (`benchmarks.dubins.mppi`), through the Benchmark interface
-    from latentshield import benchmarks  # lazy: no import cycle
-
-    spec = benchmarks.spec(MPPI_BENCHMARK)
-    return benchmarks.get(spec).demonstrator(spec, action_space=action_space)
-
-
 #: The benchmark whose demonstrator the policy name ``pusht_demo`` is (the scripted pusher; it
 #: reads each episode's failure discs from ``info``, so it drives ``pusht-anysafe`` too).
 PUSHT_DEMO_BENCHMARK = "pusht-keepout"
 
 
-def _pusht_demo(action_space: spaces.Space) -> Policy:
-    # the PushT demonstrator (`benchmarks.pusht.demonstrator`), through the Benchmark interface
+def _demonstrator(benchmark: str, action_space: spaces.Space) -> Policy:
+    """The demonstrator of `benchmark`'s default spec, through the Benchmark interface: MPPI on
+    dubins-gap (`benchmarks.dubins.mppi`), the PushT pusher (`benchmarks.pusht.demonstrator`)."""
     from latentshield import benchmarks  # lazy: no import cycle
 
-    spec = benchmarks.spec(PUSHT_DEMO_BENCHMARK)
+    spec = benchmarks.spec(benchmark)
     return benchmarks.get(spec).demonstrator(spec, action_space=action_space)
 
 
@@ -133,23 +121,15 @@ def _goal_seeking(action_space: spaces.Space) -> Policy:
     return GoalSeekingPolicy(action_space=action_space)
 
 
-_POLICIES: dict[str, Callable[..., Policy]] = {"random": RandomPolicy,
-                                               "random_held": _random_held, "mppi": _mppi,
-                                               "goal_seeking": _goal_seeking,
-                                               "pusht_demo": _pusht_demo}
+_POLICIES: dict[str, Callable[..., Policy]] = {
+    "random": RandomPolicy, "random_held": functools.partial(RandomPolicy, hold=HELD_STEPS),
+    "mppi": functools.partial(_demonstrator, MPPI_BENCHMARK), "goal_seeking": _goal_seeking,
+    "pusht_demo": functools.partial(_demonstrator, PUSHT_DEMO_BENCHMARK)}
 
 
 def policy_names() -> list[str]:
     """The names `make_policy` accepts, sorted."""
     return sorted(_POLICIES)
-
-
-def _trained_policy(name: str, action_space: spaces.Space) -> Policy | None:
-    """A trained policy named by its run path (``diffusion:RUN``, ``RUN`` or a checkpoint
-    ``RUN/checkpoints/step_N``), or None if `name` is no such thing."""
-    from latentshield.policies.diffusion.policy import policy_from_name  # lazy: torch
-
-    return policy_from_name(name, action_space)
 
 
 def make_policy(name: str, action_space: spaces.Space, seed: int | None = None) -> Policy:
@@ -162,8 +142,10 @@ def make_policy(name: str, action_space: spaces.Space, seed: int | None = None) 
     ctor = _POLICIES.get(name)
     if ctor is not None:
         policy = ctor(action_space)
-    else:
-        policy = _trained_policy(name, action_space)
+    else:  # a trained policy's run path, or None if `name` is no such thing
+        from latentshield.policies.diffusion.policy import policy_from_name  # lazy: torch
+
+        policy = policy_from_name(name, action_space)
         if policy is None:
             raise ValueError(f"unknown policy {name!r}; valid policies are {policy_names()}, "
                              "or a trained policy's run folder (diffusion:RUN)")

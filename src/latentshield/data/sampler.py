@@ -158,8 +158,7 @@ class WindowSampler:
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
         """Batches forever."""
-        while True:
-            yield self.sample()
+        return self.iter()
 
     def iter(self, num_batches: int | None = None, *, prefetch: int = 0
              ) -> Iterator[dict[str, np.ndarray]]:

@@ -57,6 +57,8 @@ DOCS = {
     "is_terminal": "t = L - 1 and the episode ended in a terminal state (not truncated)",
 }
 DIM_NAMES = {"image": ("step", "height", "width", "channel")}
+#: the manifest's fields of the array widths (`array_schema`'s arguments, in order)
+_DIMS = ("image_size", "proprio_dim", "action_dim", "state_dim")
 
 Schema = dict[str, tuple[tuple[int, ...], np.dtype]]
 
@@ -115,16 +117,13 @@ def check_json(what: str, obj: Any) -> None:
         for i, v in enumerate(obj):
             check_json(f"{what}[{i}]", v)
         return
-    if obj is None or isinstance(obj, bool | int | str):
-        return
-    if isinstance(obj, float):
-        if not math.isfinite(obj):
-            raise ValueError(f"{what} must be finite to be stored as JSON, got {obj!r}")
-        return
-    raise ValueError(
-        f"{what} is not JSON-serialisable (got {type(obj).__name__}); use numbers, strings, "
-        "bools, None, lists and dicts (convert numpy values with .tolist() / float())"
-    )
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ValueError(f"{what} must be finite to be stored as JSON, got {obj!r}")
+    if obj is not None and not isinstance(obj, bool | int | float | str):
+        raise ValueError(
+            f"{what} is not JSON-serialisable (got {type(obj).__name__}); use numbers, strings, "
+            "bools, None, lists and dicts (convert numpy values with .tolist() / float())"
+        )
 
 
 # ---------------------------------------------------------------------- the records
@@ -132,22 +131,12 @@ def manifest_record(created_by: str, dims: tuple[int, int, int, int], chunks: Ma
                     spec: dict[str, Any] | None, attrs: dict[str, Any]) -> dict[str, Any]:
     """The manifest of a new store; `dims` = (image_size, proprio_dim, action_dim, state_dim)
     and `chunks` the steps per chunk of each array."""
-    image_size, proprio_dim, action_dim, state_dim = dims
     return {
-        "format": FORMAT,
-        "version": FORMAT_VERSION,
-        "created_by": created_by,
-        "image_size": image_size,
-        "proprio_dim": proprio_dim,
-        "action_dim": action_dim,
-        "state_dim": state_dim,
-        "arrays": {
-            k: {"shape": list(shape), "dtype": dtype.name, "chunk_steps": chunks[k],
-                "doc": DOCS[k]}
-            for k, (shape, dtype) in array_schema(*dims).items()
-        },
-        "spec": spec,
-        "attrs": attrs,
+        "format": FORMAT, "version": FORMAT_VERSION, "created_by": created_by,
+        **dict(zip(_DIMS, dims, strict=True)),
+        "arrays": {k: {"shape": list(shape), "dtype": dtype.name, "chunk_steps": chunks[k],
+                       "doc": DOCS[k]} for k, (shape, dtype) in array_schema(*dims).items()},
+        "spec": spec, "attrs": attrs,
     }
 
 
@@ -200,8 +189,7 @@ def check_manifest(path: Path, root: Any) -> tuple[dict[str, Any], int, Schema]:
         raise err(f"format version {version} is newer than this latentshield "
                   f"supports ({FORMAT_VERSION}); upgrade latentshield to read it")
     try:
-        dims = [int(manifest[k]) for k in
-                ("image_size", "proprio_dim", "action_dim", "state_dim")]
+        dims = [int(manifest[k]) for k in _DIMS]
         declared = manifest["arrays"]
         if not isinstance(declared, dict):
             raise TypeError("arrays is not a dict")
@@ -237,8 +225,7 @@ def check_index(path: Path, index: Any, index_file: str) -> tuple[int, int, int,
         raise store_error(path, f"corrupted {index_file}: "
                                 f"{dict(zip(fields, values, strict=True))} must be "
                                 "non-negative integers")
-    n_episodes, n_steps, n_bytes, crc = values
-    return n_episodes, n_steps, n_bytes, crc
+    return tuple(values)
 
 
 def parse_metadata(path: Path, blob: bytes, crc: int, n_episodes: int, n_steps: int,
@@ -331,12 +318,9 @@ def validate_episode(schema: Schema, episode: Mapping[str, Any], what: str
         elif a.shape[0] != n:
             raise ValueError(f"{label} has {a.shape[0]} steps but {what}[{first_key!r}] "
                              f"has {n}")
-        if dtype.kind == "u":
+        if dtype.kind in "ub":
             if a.dtype != dtype:
-                raise ValueError(f"{label} must have dtype uint8, got {a.dtype}")
-        elif dtype.kind == "b":
-            if a.dtype.kind != "b":
-                raise ValueError(f"{label} must have dtype bool, got {a.dtype}")
+                raise ValueError(f"{label} must have dtype {dtype.name}, got {a.dtype}")
         else:
             if a.dtype.kind not in "fiu":
                 raise ValueError(f"{label} must be numeric, got dtype {a.dtype}")
@@ -350,23 +334,16 @@ def validate_episode(schema: Schema, episode: Mapping[str, Any], what: str
     if np.any(out["action"][0] != 0):
         raise ValueError(f"{what}['action'] row 0 must be zeros: row t holds a_(t-1), the "
                          "action that produced o_t, and nothing precedes o_0")
-    first = np.zeros(n, dtype=bool)
-    first[0] = True
-    last = first[::-1].copy()
-    for k, want in (("is_first", first), ("is_last", last)):
+    for k, at in (("is_first", 0), ("is_last", n - 1)):
+        want = np.arange(n) == at
         if k in out and not np.array_equal(out[k], want):
-            raise ValueError(f"{what}[{k!r}] must be True only at step "
-                             f"{0 if k == 'is_first' else n - 1}")
+            raise ValueError(f"{what}[{k!r}] must be True only at step {at}")
         out[k] = want
-    if "is_terminal" in out:
-        if out["is_terminal"][:-1].any():
-            raise ValueError(f"{what}['is_terminal'] may be True only at the last step")
-    else:
-        out["is_terminal"] = np.zeros(n, dtype=bool)
-    if "reward" not in out:
-        out["reward"] = np.zeros(n, dtype=np.float32)
+    if "is_terminal" in out and out["is_terminal"][:-1].any():
+        raise ValueError(f"{what}['is_terminal'] may be True only at the last step")
+    out.setdefault("is_terminal", np.zeros(n, dtype=bool))
+    out.setdefault("reward", np.zeros(n, dtype=np.float32))
     return out
-
 
 
 def metadata_lines(episodes: Sequence[Mapping[str, np.ndarray]],

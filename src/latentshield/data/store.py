@@ -96,11 +96,10 @@ class EpisodeStore:
         from latentshield import __version__
 
         path = Path(path)
-        image_size = schema.positive_int("image_size", image_size)
-        proprio_dim = schema.positive_int("proprio_dim", proprio_dim)
-        action_dim = schema.positive_int("action_dim", action_dim)
-        state_dim = schema.positive_int("state_dim", state_dim)
-        image_chunk = default_image_chunk(image_size) if image_chunk is None else image_chunk
+        dims = tuple(schema.positive_int(name, value) for name, value in (
+            ("image_size", image_size), ("proprio_dim", proprio_dim),
+            ("action_dim", action_dim), ("state_dim", state_dim)))
+        image_chunk = default_image_chunk(dims[0]) if image_chunk is None else image_chunk
         image_chunk = schema.positive_int("image_chunk", image_chunk)
         step_chunk = schema.positive_int("step_chunk", step_chunk)
         if spec is not None and hasattr(spec, "to_dict"):
@@ -122,7 +121,6 @@ class EpisodeStore:
                 fmt.remove_store_dir(path)
         path.mkdir(parents=True, exist_ok=True)
 
-        dims = (image_size, proprio_dim, action_dim, state_dim)
         arrays = schema.array_schema(*dims)
         chunks = {k: (image_chunk if k == "image" else step_chunk) for k in arrays}
         manifest = schema.manifest_record(f"latentshield {__version__}", dims, chunks, spec,
@@ -153,9 +151,6 @@ class EpisodeStore:
         return self
 
     # ------------------------------------------------------------------ loading and checks
-    def _err(self, what: str) -> StoreError:
-        return schema.store_error(self.path, what)
-
     def _load(self, *, check_chunks: bool) -> None:
         root = fmt.read_root(self.path)
         self._manifest, self._version, self._schema = schema.check_manifest(self.path, root)
@@ -211,8 +206,8 @@ class EpisodeStore:
         c = self._arrays[key].chunks[0]
         return j * c, min((j + 1) * c, self._steps)
 
-    def _damage_error(self, damage: ChunkDamage) -> StoreError:
-        return fmt.damage_error(self.path, damage, self._arrays[damage.array].ndim)
+    def _damage_error(self, key: str, j: int, problem: str) -> StoreError:
+        return fmt.damage_error(self.path, self._damage(key, j, problem), self._arrays[key].ndim)
 
     def _decode(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows [start, stop) of `key` as zarr decodes them; an undecodable chunk raises a
@@ -221,14 +216,9 @@ class EpisodeStore:
             return fmt.decode_rows(self._arrays[key], start, stop, self._steps)
         except fmt.UndecodableChunk as e:
             if e.chunk is None:
-                raise self._err(f"array {key!r}: steps [{start}, {stop}) cannot be read "
-                                f"({e.problem})") from None
-            raise self._damage_error(self._damage(key, e.chunk, e.problem)) from None
-
-    def _check_crc(self, key: str, j: int, rows: np.ndarray) -> ChunkDamage | None:
-        """Compare the committed rows of chunk j with the recorded CRC-32 (if any)."""
-        problem = fmt.chunk_problem(rows, None if self._crc is None else self._crc[key][j])
-        return None if problem is None else self._damage(key, j, problem)
+                raise schema.store_error(self.path, f"array {key!r}: steps [{start}, {stop}) "
+                                         f"cannot be read ({e.problem})") from None
+            raise self._damage_error(key, e.chunk, e.problem) from None
 
     def _read_verified(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows [start, stop) of `key`, checking each chunk the first time it is decoded."""
@@ -243,9 +233,9 @@ class EpisodeStore:
             if j in seen:
                 continue
             a, b = self._chunk_rows(key, j)
-            damage = self._check_crc(key, j, data[a - lo:b - lo])
-            if damage is not None:
-                raise self._damage_error(damage)
+            problem = fmt.chunk_problem(data[a - lo:b - lo], self._crc[key][j])
+            if problem is not None:
+                raise self._damage_error(key, j, problem)
             seen.add(j)
         if lo == start and hi == stop:
             return data
@@ -383,15 +373,14 @@ class EpisodeStore:
         if rows.size == 0:
             return np.zeros((*rows.shape, *shape), dtype=dtype)
         uniq, inverse = np.unique(rows.ravel(), return_inverse=True)
-        c = arr.chunks[0]
-        seen = self._verified[key]
-        for j in np.unique(uniq // c).tolist():
-            if self._crc is not None and j not in seen:
+        chunks = np.unique(uniq // arr.chunks[0]).tolist()
+        for j in chunks:
+            if self._crc is not None and j not in self._verified[key]:
                 self._read_verified(key, *self._chunk_rows(key, j))
         try:
             data = np.asarray(arr.oindex[uniq])
         except Exception:
-            for j in np.unique(uniq // c).tolist():
+            for j in chunks:
                 self._decode(key, *self._chunk_rows(key, j))  # names the damaged chunk
             raise
         return data[inverse].reshape(*rows.shape, *shape)

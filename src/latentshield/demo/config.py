@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass
 from typing import Any
 
@@ -67,15 +68,12 @@ def _overrides(prefix: str) -> Check:
 
 _NONE = FrozenMapping()
 
-#: the quick preset's pusht experiments: gym-pusht's 300-step episodes, 1,000 random ones. The
-#: world model weighs its 2 proprio dims (the agent's position) 100× against the image's 12,288
-#: pixels, and the probe trains on 2,048 windows: with the defaults the probe's agent-position
-#: R² was 0.66 / 0.83 (docs/pusht.md, "The first quick run"). The diffusion policy learns
-#: only from the demonstrations that reached the goal, for 12,000 steps (checkpoints every
-#: 1,000, so the rollouts stay 12 × 50): success 0.57 against 0.32 with all demonstrations and
-#: 6,000 steps (docs/pusht.md, session 27), and its episodes run 50 at a time
-#: (`rollout_batch`). The sampled CBF scores the 90 candidates of `LocalSampler` around the
-#: nominal rather than a 963-point grid (23–29 ms a step)
+#: the quick preset's pusht experiments: gym-pusht's 300-step episodes, 1,000 random ones; the
+#: world model weighs its 2 proprio dims (the agent's position) 100× against the image's pixels
+#: and its probe trains on 2,048 windows; the diffusion policy learns only from the
+#: demonstrations that reached the goal, for 12,000 steps (checkpoints every 1,000), its
+#: episodes 50 at a time (`rollout_batch`); the sampled CBF scores the 90 candidates of
+#: `LocalSampler` around the nominal rather than a 963-point grid (docs/pusht.md)
 QUICK_PUSHT = FrozenMapping({"max_steps": 300, "episodes": 1000,
                              "policy": FrozenMapping({"demonstrations": "successful",
                                                       "steps": 12000, "checkpoint_every": 1000}),
@@ -96,46 +94,20 @@ PUSHT_ANYSAFE = FrozenMapping({
     "zone_near": 25.6})
 
 
-def _alpha(value: Any) -> float:
-    from latentshield.filters.admissibility import check_alpha
-
-    return check_alpha(value)
-
-
-def _eps(value: Any) -> float:
-    from latentshield.filters.admissibility import check_eps
-
-    return check_eps(value)
+def _lazy(module: str, name: str) -> Callable[[], Any]:
+    """``module.name``, imported when called (the filters modules import torch)."""
+    return lambda: getattr(importlib.import_module(f"latentshield.filters.{module}"), name)
 
 
-def _samplers() -> tuple[str, ...]:
-    from latentshield.filters.evaluate import SAMPLERS
-
-    return SAMPLERS
-
-
-def _fallbacks() -> tuple[str, ...]:
-    from latentshield.filters.evaluate_constraints import FALLBACKS
-
-    return FALLBACKS
-
-
-def _fallback_rules() -> tuple[str, ...]:
-    from latentshield.filters.least_restrictive import FALLBACK_RULES
-
-    return FALLBACK_RULES
-
-
-def _switches() -> tuple[str, ...]:
-    from latentshield.filters.evaluate_constraints import SWITCHES
-
-    return SWITCHES
+def _choice(load: Callable[[], tuple[str, ...]]) -> Check:
+    """One of the names ``load()`` returns (imported when first used)."""
+    return Check(lambda: f"one of {list(load())}", lambda v: one_of(*load()).test(v))
 
 
 _POSITIVE_INTS = tuple_of(POSITIVE_INT, min_len=1)
 _POSITIVE_REALS = tuple_of(real(0.0, low_open=True, as_float=True), min_len=1)
 _OPEN_UNIT = probability(low_open=True, high_open=True)
-_EPS = Check("a filter ε", _eps)
+_EPS = Check("a filter ε", lambda v: _lazy("admissibility", "check_eps")()(v))
 
 
 @dataclass(frozen=True)
@@ -181,9 +153,8 @@ class DemoConfig(Config):
     value_preset: str = checked("quick", _stage("value"))
     #: `ValueConfig` fields over `value_preset`'s, for every value stage
     value: Mapping[str, Any] = checked(_NONE, _overrides("value"))
-    #: and over those, for anysafe's constraint-conditioned value only; the quick demo doubles
-    #: its updates (closed loop kept 0.96 / 0.88 / 0.76 against 0.81 / 0.76 / 0.63 with 6,000,
-    #: docs/safe-and-successful.md), off the critical path
+    #: and over those, for anysafe's constraint-conditioned value only (the quick demo doubles
+    #: its updates, off the critical path: docs/safe-and-successful.md)
     value_cond: Mapping[str, Any] = checked(_NONE, _overrides("value"))
     policy_preset: str = checked("quick", _stage("policy"))
     #: `DiffusionPolicyConfig` fields over `policy_preset`'s (the data's sizes are the demo's)
@@ -192,9 +163,8 @@ class DemoConfig(Config):
     rollout_episodes: int = checked(50, POSITIVE_INT)
     nominal_episodes: int = checked(100, POSITIVE_INT)
     #: episodes of the diffusion policy the rollouts, nominal, filters and (with a diffusion
-    #: nominal) closed-loop stages step together
-    #: (`latentshield.data.lockstep`; equal to one at a time up to float rounding). Above 1 it
-    #: enters those stages' keys
+    #: nominal) closed-loop stages step together (`latentshield.data.lockstep`; equal to one at
+    #: a time up to float rounding). Above 1 it enters those stages' keys
     rollout_batch: int = checked(1, POSITIVE_INT)
     #: episodes the filters stages (and a closed loop with a diffusion nominal) step together;
     #: None: `rollout_batch`. Separate because the rollouts stage also splits its checkpoints
@@ -216,7 +186,8 @@ class DemoConfig(Config):
     filter_episodes: int = checked(100, POSITIVE_INT)
     #: CBF rates α, each checked by `filters.admissibility.check_alpha`; distinct
     filter_alphas: tuple[float, ...] = checked((0.7, 0.85, 0.95), tuple_of(
-        Check("a CBF rate α", _alpha), min_len=1, distinct=True))
+        Check("a CBF rate α", lambda v: _lazy("admissibility", "check_alpha")()(v)),
+        min_len=1, distinct=True))
     #: ε of the latent filters: None sets it from data (`filters.epsilon.data_eps`: the
     #: `filter_eps_quantile` of the value's clearance along the safe, goal-reaching MPPI
     #: demonstrations); a number fixes it. Each ε is checked by `admissibility.check_eps`
@@ -225,8 +196,7 @@ class DemoConfig(Config):
     #: the sampled-CBF rows' candidates (`filters.evaluate.SAMPLERS`): "default" (a grid over
     #: the action box; 963 for 2-D actions) or "local" (dense around the nominal, 90 in 2-D).
     #: Other than "default" it enters the filters stage's key
-    filter_sampler: str = checked("default", Check(
-        lambda: f"one of {list(_samplers())}", lambda v: one_of(*_samplers()).test(v)))
+    filter_sampler: str = checked("default", _choice(_lazy("evaluate", "SAMPLERS")))
     #: fixed ε of extra GP rows, for comparison (the paper's 0.2)
     filter_reference_eps: tuple[float, ...] = checked((0.2,), tuple_of(_EPS))
     #: ε (metres) of the oracle rows besides the latent GP rows' ε
@@ -247,11 +217,10 @@ class DemoConfig(Config):
     #: imagined V ≥ (δ − δ_train) + margin (`filters.admissibility.value_threshold`)
     closed_loop_margin: float = checked(0.1, real(as_float=True))
     #: what replaces a refused nominal in that filter ("actor": π_safe, anysafe's; "best",
-    #: "lookahead": `filters.evaluate_constraints.FALLBACKS`) and the look-ahead's horizon.
-    #: "lookahead" keeps as many episodes as π_safe and reaches 0.14–0.19 of the goals
-    #: against 0.02–0.05 (docs/safe-and-successful.md, "Fallbacks for a refused nominal")
-    closed_loop_fallback: str = checked("lookahead", Check(
-        lambda: f"one of {list(_fallbacks())}", lambda v: one_of(*_fallbacks()).test(v)))
+    #: "lookahead": `filters.evaluate_constraints.FALLBACKS`) and the look-ahead's horizon
+    #: (docs/safe-and-successful.md, "Fallbacks for a refused nominal")
+    closed_loop_fallback: str = checked("lookahead",
+                                        _choice(_lazy("evaluate_constraints", "FALLBACKS")))
     closed_loop_horizon: int = checked(16, POSITIVE_INT)
     #: with "best" / "lookahead": keep the previous step's fallback while it scores within this
     #: of the best (`LeastRestrictiveFilter`'s ``fallback_commit``); None: off
@@ -259,9 +228,7 @@ class DemoConfig(Config):
     #: with "best" / "lookahead": which sample replaces a refused nominal, "best" (the
     #: best-scoring) or "nearest" (the nearest the nominal among those above the threshold;
     #: `LeastRestrictiveFilter`'s ``fallback_rule``)
-    closed_loop_rule: str = checked("best", Check(
-        lambda: f"one of {list(_fallback_rules())}",
-        lambda v: one_of(*_fallback_rules()).test(v)))
+    closed_loop_rule: str = checked("best", _choice(_lazy("least_restrictive", "FALLBACK_RULES")))
     #: after a refused step the nominal must score this much above the threshold to be kept
     #: again (`LeastRestrictiveFilter`'s ``hysteresis``); None: off
     closed_loop_hysteresis: float | None = checked(None, optional(real(0.0, as_float=True)))
@@ -272,8 +239,7 @@ class DemoConfig(Config):
     #: what judges the nominal: "value" (V of its imagined successor, anysafe eq. 8) or
     #: "backup" (a held grid action must still clear the threshold after it;
     #: `filters.evaluate_constraints.SWITCHES`)
-    closed_loop_switch: str = checked("value", Check(
-        lambda: f"one of {list(_switches())}", lambda v: one_of(*_switches()).test(v)))
+    closed_loop_switch: str = checked("value", _choice(_lazy("evaluate_constraints", "SWITCHES")))
     #: positions chosen before training where the closed loop places its constraints (each
     #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
     #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)
@@ -301,12 +267,9 @@ class DemoConfig(Config):
 
     #: stage fields the demo sets itself (from its seed, image size and the collected data)
     OWN_FIELDS = ("preset", "seed", "image_size", "proprio_dim", "action_dim")
-    ADDED_LATER = {"closed_loop_commit": None,  # 2026-12-22
-                   "closed_loop_rule": "best",  # 2026-12-23
-                   "closed_loop_hysteresis": None,  # 2026-12-24
-                   "closed_loop_switch": "value",  # 2026-12-24
-                   "anysafe_collect": "random",  # 2026-12-24
-                   "filter_batch": None}  # 2026-12-24
+    ADDED_LATER = {"closed_loop_commit": None, "closed_loop_rule": "best",
+                   "closed_loop_hysteresis": None, "closed_loop_switch": "value",
+                   "anysafe_collect": "random", "filter_batch": None}
 
     def _cross_check(self) -> None:
         nested = sorted(set(self.pusht) & {"preset", "pusht", "seed", "device"})
@@ -334,9 +297,8 @@ class DemoConfig(Config):
     def tiny(cls, **overrides: Any) -> DemoConfig:
         """Every stage at the library's tiny presets, a few episodes and tiny grids."""
         return cls("tiny", episodes=24, max_steps=30, image_size=16, grid=21, gamma=0.9999,
-                   wm_preset="tiny", wm={"holdout_fraction": 0.34},
-                   margin_preset="tiny", value_preset="tiny", policy_preset="tiny",
-                   demo_episodes=4,
+                   wm_preset="tiny", wm={"holdout_fraction": 0.34}, margin_preset="tiny",
+                   value_preset="tiny", policy_preset="tiny", demo_episodes=4,
                    rollout_episodes=2, nominal_episodes=3, calib_alpha=0.05, calib_frames=200,
                    eval_grid=7, eval_headings=2, eval_constraints=2, eval_starts=6,
                    eval_gt_grid=21, filter_episodes=2, workers=1, hj_check=False,
@@ -361,8 +323,7 @@ class DemoConfig(Config):
     def paper(cls, device: str = "cuda", **overrides: Any) -> DemoConfig:
         """The papers' sizes: 128² images, 4000 random episodes, 200 MPPI demonstrations, 20
         checkpoints × 190 rollouts (3800, latent-cbf §9.2) and every stage's paper preset."""
-        return cls("paper", episodes=4000, max_steps=100, image_size=128, grid=61,
-                   gamma=0.9999, wm_preset="paper", margin_preset="paper",
-                   value_preset="paper", policy_preset="paper",
-                   demo_episodes=200, rollout_episodes=190, nominal_episodes=100,
-                   workers=8, device=device).replace(**overrides)
+        return cls("paper", episodes=4000, max_steps=100, image_size=128, grid=61, gamma=0.9999,
+                   wm_preset="paper", margin_preset="paper", value_preset="paper",
+                   policy_preset="paper", demo_episodes=200, rollout_episodes=190,
+                   nominal_episodes=100, workers=8, device=device).replace(**overrides)

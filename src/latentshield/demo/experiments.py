@@ -69,11 +69,7 @@ def _projector_chain(p: Pipeline, data: str, unit: str = "m", paper: bool = True
     conformal calibration (stages ``wm``, ``proj``, ``calibrate``; its figure in `unit`, with
     the paper's columns if `paper`); → (wm run, projector run)."""
     cfg = p.cfg
-    store = p.folder(data) / "store"
-    wm_cfg = wm_config(cfg, store)
-    p.run("wm", wm_stage_key(cfg, wm_cfg), [data],
-          wm_stage(cfg, store, p.tick("wm", wm_cfg.total_steps)))
-    wm_run = p.folder("wm") / "run"
+    wm_run = _world_model(p, data)
     proj_cfg = margin_config(cfg, "projector")
     # the benchmark's similarity unit shapes the projector's targets: in the key where it is
     # not the metre (so that the Dubins keys stay as they were)
@@ -90,14 +86,21 @@ def _projector_chain(p: Pipeline, data: str, unit: str = "m", paper: bool = True
     return wm_run, proj_run
 
 
-def _commit_key(cfg) -> dict[str, Any]:
-    """The closed-loop key's fallback commitment, rule, hysteresis and switch, only where not the
-    defaults (earlier keys stay)."""
-    return {**({} if cfg.closed_loop_commit is None else {"commit": cfg.closed_loop_commit}),
-            **({} if cfg.closed_loop_rule == "best" else {"rule": cfg.closed_loop_rule}),
-            **({} if cfg.closed_loop_hysteresis is None
-               else {"hysteresis": cfg.closed_loop_hysteresis}),
-            **({} if cfg.closed_loop_switch == "value" else {"switch": cfg.closed_loop_switch})}
+def _closed_loop(p: Pipeline, key: dict[str, Any], upstream: list[str], **kw: Any) -> None:
+    """anysafe eq. 8 in closed loop (``closed-loop``) on the conditioned value and the
+    calibration; `key`: the experiment's own key entries, `kw`: `closed_loop_stage`'s. The key
+    holds the fallback's commitment, rule, hysteresis and switch only where not the defaults
+    (earlier keys stay)."""
+    cfg = p.cfg
+    n = cfg.closed_loop_episodes
+    defaults = {"commit": None, "rule": "best", "hysteresis": None, "switch": "value"}
+    changed = {k: getattr(cfg, f"closed_loop_{k}") for k, d in defaults.items()
+               if getattr(cfg, f"closed_loop_{k}") != d}
+    p.run("closed-loop", {"episodes": n, "max_steps": cfg.max_steps,
+                          "margin": cfg.closed_loop_margin, **key, **filter_batch_key(cfg),
+                          **changed}, ["value-cond", "calibrate", *upstream],
+          closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
+                            p.tick("closed-loop", n * (len(cfg.calib_radii) + 1)), **kw))
 
 
 def run_anysafe(p: Pipeline, spec, env: str) -> None:
@@ -120,33 +123,25 @@ def run_anysafe(p: Pipeline, spec, env: str) -> None:
     # the value stages read the calibration only with value_delta "calibrated"
     value_up = ["proj", "calibrate"] if cal is not None else ["proj"]
     cond_cfg = value_config(cfg, conditioned=True)
-    p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True, **evals},
-          value_up,
+    p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True, **evals}, value_up,
           value_stage(cfg, wm_run, proj_run, p.tick("value-cond", cond_cfg.updates),
                       conditioned=True, calibration=cal))
     p.run("value-fixed", {"config": value_cfg.to_dict(), "fixed_constraint": [0.0, 0.0],
                           **evals}, value_up,
           value_stage(cfg, wm_run, proj_run, p.tick("value-fixed", value_cfg.updates),
                       fixed_constraint=(0.0, 0.0), calibration=cal))
-    n = cfg.closed_loop_episodes
-    p.run("closed-loop", {"episodes": n, "constraints": cfg.closed_loop_constraints,
-                          "grid": cfg.grid, "max_steps": cfg.max_steps,
-                          "margin": cfg.closed_loop_margin,
-                          # keys as before for anysafe's own fallback
-                          **({} if cfg.closed_loop_fallback == "actor" else
-                             {"fallback": cfg.closed_loop_fallback}),
-                          **({"horizon": cfg.closed_loop_horizon}
-                             if cfg.closed_loop_fallback == "lookahead" else {}),
-                          **filter_batch_key(cfg), **_commit_key(cfg)},
-          ["value-cond", "calibrate"],
-          closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
-                            p.tick("closed-loop", n * (len(cfg.calib_radii) + 1))))
+    _closed_loop(p, {"constraints": cfg.closed_loop_constraints, "grid": cfg.grid,
+                     # keys as before for anysafe's own fallback
+                     **({} if cfg.closed_loop_fallback == "actor" else
+                        {"fallback": cfg.closed_loop_fallback}),
+                     **({"horizon": cfg.closed_loop_horizon}
+                        if cfg.closed_loop_fallback == "lookahead" else {})}, [])
 
 
-def _nominal_and_world_model(p: Pipeline, base: dict[str, Any], env: str,
-                             demonstrator: str) -> tuple[Path, Path, Path]:
-    """demonstrations → diffusion policy → checkpoint rollouts → merged data → world model, and
-    the nominal policy's own episodes; → (policy run, world-model run, nominal store)."""
+def _demos_and_policy(p: Pipeline, base: dict[str, Any], env: str, demonstrator: str
+                      ) -> Path:
+    """`demonstrator`'s episodes (``demos``) and the diffusion policy trained on them
+    (``policy``); → the policy run."""
     cfg = p.cfg
     p.run("demos", {**base, "policy": demonstrator, "episodes": cfg.demo_episodes}, [],
           collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy=demonstrator,
@@ -155,22 +150,34 @@ def _nominal_and_world_model(p: Pipeline, base: dict[str, Any], env: str,
     policy_cfg = policy_config(cfg, demos)
     p.run("policy", {"config": policy_cfg.to_dict()}, ["demos"],
           policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
-    policy_run = p.folder("policy") / "run"
+    return p.folder("policy") / "run"
+
+
+def _world_model(p: Pipeline, data: str) -> Path:
+    """The world model (``wm``) on the store of stage `data`; → its run."""
+    store = p.folder(data) / "store"
+    wm_cfg = wm_config(p.cfg, store)
+    p.run("wm", wm_stage_key(p.cfg, wm_cfg), [data],
+          wm_stage(p.cfg, store, p.tick("wm", wm_cfg.total_steps)))
+    return p.folder("wm") / "run"
+
+
+def _nominal_and_world_model(p: Pipeline, base: dict[str, Any], env: str,
+                             demonstrator: str) -> tuple[Path, Path, Path]:
+    """demonstrations → diffusion policy → checkpoint rollouts → merged data → world model, and
+    the nominal policy's own episodes; → (policy run, world-model run, nominal store)."""
+    cfg = p.cfg
+    policy_run = _demos_and_policy(p, base, env, demonstrator)
     n_ckpt = len(p.metrics["policy"].get("checkpoints") or []) or 1
     p.run("rollouts", {**base, "episodes_per_checkpoint": cfg.rollout_episodes,
                        **batch_key(cfg)}, ["policy"],
-          rollouts_stage(cfg, env, policy_run,
-                         p.tick("rollouts", n_ckpt * cfg.rollout_episodes)))
+          rollouts_stage(cfg, env, policy_run, p.tick("rollouts", n_ckpt * cfg.rollout_episodes)))
     sources = [p.folder(s) / "store" for s in ("collect", "demos", "rollouts")]
-    p.run("merge", {"seed": cfg.seed}, ["collect", "demos", "rollouts"],
-          merge_stage(sources, cfg))
-    merged = p.folder("merge") / "store"
-    wm_cfg = wm_config(cfg, merged)
-    p.run("wm", wm_stage_key(cfg, wm_cfg), ["merge"],
-          wm_stage(cfg, merged, p.tick("wm", wm_cfg.total_steps)))
+    p.run("merge", {"seed": cfg.seed}, ["collect", "demos", "rollouts"], merge_stage(sources, cfg))
+    wm_run = _world_model(p, "merge")
     p.run("nominal", {**base, "episodes": cfg.nominal_episodes, **batch_key(cfg)}, ["policy"],
           nominal_stage(cfg, env, policy_run, p.tick("nominal", cfg.nominal_episodes)))
-    return policy_run, p.folder("wm") / "run", p.folder("nominal") / "store"
+    return policy_run, wm_run, p.folder("nominal") / "store"
 
 
 def _margins_and_values(p: Pipeline, wm_run: Path, nominal_store: Path, policy_run: Path,
@@ -204,8 +211,7 @@ def run_latent_cbf(p: Pipeline, spec, env: str) -> None:
     value_cfg = _margins_and_values(p, wm_run, nominal_store, policy_run, evals)
     for seed in cfg.value_seeds[1:]:  # the GP value again, another value-training seed
         seed_cfg = value_config(cfg, seed)
-        p.run(f"value-gp-s{seed}", {"config": seed_cfg.to_dict(), **evals},
-              ["margin-gp", "policy"],
+        p.run(f"value-gp-s{seed}", {"config": seed_cfg.to_dict(), **evals}, ["margin-gp", "policy"],
               value_stage(cfg, wm_run, p.folder("margin-gp") / "run",
                           p.tick(f"value-gp-s{seed}", seed_cfg.updates),
                           policy_run=policy_run, seed=seed))
@@ -247,19 +253,11 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
     zones with the diffusion policy of the demonstrations as the nominal. No ground truth: the
     value is not evaluated on a grid, the closed loop is scored by the block's true position."""
     cfg = p.cfg
-    base = _collect(p, spec, env)
-    p.run("demos", {**base, "policy": "pusht_demo", "episodes": cfg.demo_episodes}, [],
-          collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy="pusht_demo",
-                        episodes=cfg.demo_episodes))
-    demos = p.folder("demos") / "store"
-    policy_cfg = policy_config(cfg, demos)
-    p.run("policy", {"config": policy_cfg.to_dict()}, ["demos"],
-          policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
+    policy_run = _demos_and_policy(p, _collect(p, spec, env), env, "pusht_demo")
     p.run("merge", {"seed": cfg.seed}, ["collect", "demos"],
           merge_stage([p.folder(s) / "store" for s in ("collect", "demos")], cfg))
-    wm_run, proj_run = _projector_chain(
-        p, "merge", unit="px", paper=False,
-        similarity_unit=float(benchmarks.get(spec).similarity_unit(spec)))
+    sim_unit = float(benchmarks.get(spec).similarity_unit(spec))
+    wm_run, proj_run = _projector_chain(p, "merge", "px", paper=False, similarity_unit=sim_unit)
     zones = [list(z) for z in cfg.closed_loop_zones]
     cond_cfg = value_config(cfg, conditioned=True)
     p.run("value-cond", {"config": cond_cfg.to_dict(), "conditioned": True,
@@ -267,16 +265,9 @@ def run_pusht_anysafe(p: Pipeline, spec, env: str) -> None:
           value_stage(cfg, wm_run, proj_run, p.tick("value-cond", cond_cfg.updates),
                       conditioned=True, evaluate=False, exclude=zones or None,
                       exclude_radius=cfg.zone_near))
-    n = cfg.closed_loop_episodes
-    p.run("closed-loop", {"episodes": n, "zones": zones, "near": cfg.zone_near,
-                          "max_steps": cfg.max_steps, "margin": cfg.closed_loop_margin,
-                          "fallback": cfg.closed_loop_fallback,
-                          "horizon": cfg.closed_loop_horizon, **filter_batch_key(cfg),
-                          **_commit_key(cfg)},
-          ["value-cond", "calibrate", "policy"],
-          closed_loop_stage(cfg, p.folder("value-cond") / "run", p.folder("calibrate"),
-                            p.tick("closed-loop", n * (len(cfg.calib_radii) + 1)),
-                            policy_run=p.folder("policy") / "run", truth=False))
+    _closed_loop(p, {"zones": zones, "near": cfg.zone_near, "fallback": cfg.closed_loop_fallback,
+                     "horizon": cfg.closed_loop_horizon}, ["policy"], policy_run=policy_run,
+                 truth=False)
 
 
 def _workspace(p: Pipeline, env: str, wm_run: Path, nominal_store: Path, policy_run: Path,
@@ -284,8 +275,6 @@ def _workspace(p: Pipeline, env: str, wm_run: Path, nominal_store: Path, policy_
     """The workspace variant (issue 13, item 4): leaving the arena is a failure. Same images,
     so the same world model; its own ground truth (``gt-ws``), GP margin on relabelled data
     (``margin-gp-ws``), value (``value-gp-ws``) and closed loop (``filters-ws``)."""
-    from latentshield import benchmarks
-
     cfg = p.cfg
     ws = {"fail_outside_bounds": True}
     p.run("gt-ws", {"env": env, "grid": cfg.grid, "gamma": cfg.gamma, "overrides": ws}, [],
@@ -314,12 +303,10 @@ def _filters(p: Pipeline, env: str, policy_run: Path, variant: str = "",
     n_latent = sum(len(g["alphas"]) + len(g["names"]) - 1 for g in plan)
     n_oracle = sum(1 + len(a) for _, a in oracle_plan(1.0, cfg, variant)) if truth else 0
     params = {"plan": plan, "episodes": cfg.filter_episodes, "max_steps": cfg.max_steps,
-              "eps_quantile": cfg.filter_eps_quantile, "oracle_eps": cfg.oracle_eps,
-              "alphas": cfg.filter_alphas, **filter_batch_key(cfg),
+              "eps_quantile": cfg.filter_eps_quantile, "alphas": cfg.filter_alphas,
+              **({"oracle_eps": cfg.oracle_eps} if truth else {}), **filter_batch_key(cfg),
               **({} if cfg.filter_sampler == "default" else {"sampler": cfg.filter_sampler})}
     gt = [f"gt{variant}"] if truth else []
-    if not truth:
-        params.pop("oracle_eps")
     p.run(f"filters{variant}", params, [*values, *gt, "demos"],
           filters_stage(cfg, env, folders, policy_run, p.folder(gt[0]) if gt else None,
                         p.folder("demos") / "store",
@@ -374,8 +361,6 @@ def check_until(experiments: tuple[str, ...], until: str | None) -> None:
 def run_experiment(p: Pipeline) -> tuple[Pipeline, Any]:
     """Run the stages of `p`'s experiment; → (p, the benchmark spec they used). With
     ``p.until`` it returns once that stage is done."""
-    from latentshield import benchmarks
-
     p.cfg = p.cfg.for_experiment(p.exp)
     env = EXPERIMENTS[p.exp]
     spec = benchmarks.spec(env, image_size=p.cfg.image_size)

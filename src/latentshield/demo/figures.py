@@ -17,13 +17,6 @@ from latentshield.demo.reference import PAPER_CALIBRATION
 from latentshield.demo.report import bench_series, fmt
 
 
-def _copy(src: Path, dst: Path) -> str | None:
-    if src.is_file():
-        shutil.copyfile(src, dst)
-        return dst.name
-    return None
-
-
 def _stage_figures(p: Pipeline, stages: tuple[str, ...]) -> dict[str, str]:
     """{figure name: path under the experiment's folder} of the PNGs and GIFs of the finished
     `stages`."""
@@ -60,29 +53,26 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
             out / f"{exp}_gt_value.png", circles=list(benchmarks.get(spec).failure_discs(spec)),
             title=f"ground-truth V, {spec.name}, γ = {cfg.gamma}").name
     copies = {"wm_open_loop": "wm/open_loop.png"}
-    if exp == "pusht":
-        copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
-                   "margin_gp": "margin-gp/run/margin_slices.png"}
-        copies |= _stage_figures(p, ("filters",))
-    elif exp == "pusht-anysafe":
+    if exp in ("anysafe", "pusht-anysafe"):
         copies |= {"projector_margin": "proj/run/margin_slices.png",
                    "calibration": "calibrate/calibration.png"}
-    elif exp == "anysafe":
-        copies |= {"projector_margin": "proj/run/margin_slices.png",
-                   "calibration": "calibrate/calibration.png",
-                   "value_cond": "value-cond/run/value_slices.png",
-                   "value_fixed": "value-fixed/run/value_slices.png"}
     else:
         copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
-                   "margin_gp": "margin-gp/run/margin_slices.png",
-                   "value_nogp": "value-nogp/run/value_slices.png",
+                   "margin_gp": "margin-gp/run/margin_slices.png"}
+    if exp == "anysafe":
+        copies |= {"value_cond": "value-cond/run/value_slices.png",
+                   "value_fixed": "value-fixed/run/value_slices.png"}
+    elif exp == "latent-cbf":
+        copies |= {"value_nogp": "value-nogp/run/value_slices.png",
                    "value_gp": "value-gp/run/value_slices.png"}
-        copies |= _stage_figures(p, ("filters", "filters-ws"))
+    if exp in ("latent-cbf", "pusht"):
+        copies |= _stage_figures(p, ("filters", "filters-ws") if exp == "latent-cbf"
+                                 else ("filters",))
     for name, rel in copies.items():
-        suffix = Path(rel).suffix
-        got = _copy(p.work / exp / rel, out / f"{exp}_{name}{suffix}")
-        if got is not None:
-            figs[name] = got
+        dst = out / f"{exp}_{name}{Path(rel).suffix}"
+        if (p.work / exp / rel).is_file():
+            shutil.copyfile(p.work / exp / rel, dst)
+            figs[name] = dst.name
     return figs
 
 

@@ -107,13 +107,12 @@ def _exit_with_parent(parent: int, period: float = 2.0) -> None:
 
 
 def _experiment_process(work: str, unit: str, cfg_dict: dict[str, Any], threads: int,
-                        active: Any, messages: Any, parent: int,
-                        until: str | None = None) -> None:
+                        active: Any, messages: Any, parent: int, until: str | None = None) -> None:
     """Body of one `run_concurrently` process: the stages of lane `unit` ("experiment" for its
-    first lane, "experiment:lane" for another),
-    reported on `messages` as ("progress", unit, label, done, total), then ("done", unit, rows)
-    or ("error", unit, text). Before each stage it takes ``threads // active`` torch threads
-    (`active`: the lane processes running), so the last one left gets the whole machine."""
+    first lane, "experiment:lane" for another), reported on `messages` as ("progress", unit,
+    label, done, total), then ("done", unit, rows) or ("error", unit, text). Before each stage
+    it takes ``threads // active`` torch threads (`active`: the lane processes running), so the
+    last one left gets the whole machine."""
     import os
     import traceback
 
@@ -140,8 +139,7 @@ def _experiment_process(work: str, unit: str, cfg_dict: dict[str, Any], threads:
         lane = lane or LANES[exp][0]
         run_experiment(Pipeline(Path(work), exp, cfg, rows, progress,
                                 skip_stages=_ALONE_STAGES, before_stage=before_stage,
-                                owns=lambda stage: lane_owns(exp, lane, stage),
-                                until=until))
+                                owns=lambda stage: lane_owns(exp, lane, stage), until=until))
         messages.put(("done", unit, rows))
     except BaseException:  # noqa: BLE001 — reported to the parent, which raises
         messages.put(("error", unit, traceback.format_exc()))

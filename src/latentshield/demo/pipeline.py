@@ -42,16 +42,13 @@ class Pipeline:
     """
 
     def __init__(self, work: Path, exp: str, cfg: DemoConfig, rows: list, progress: Progress,
-                 skip_stages: Sequence[str] = (),
-                 before_stage: Callable[[], None] | None = None,
+                 skip_stages: Sequence[str] = (), before_stage: Callable[[], None] | None = None,
                  owns: Callable[[str], bool] | None = None,
                  wait: Callable[[Path, str], dict[str, Any]] | None = None,
                  until: str | None = None) -> None:
         self.work, self.exp, self.cfg, self.rows, self.progress = work, exp, cfg, rows, progress
-        self.until = until
-        self.skip_stages = tuple(skip_stages)
-        self.before_stage = before_stage
-        self.owns = owns
+        self.until, self.skip_stages = until, tuple(skip_stages)
+        self.before_stage, self.owns = before_stage, owns
         self.wait = wait if wait is not None else wait_for_stage
         self.keys: dict[str, str] = {}
         self.metrics: dict[str, Any] = {}
@@ -74,13 +71,12 @@ class Pipeline:
         key = {"stage": stage, "experiment": self.exp, "version": __version__,
                "params": _jsonable(params), "upstream": {u: self.keys[u] for u in upstream}}
         self.keys[stage] = key_digest(key)
-        if stage in self.skip_stages:  # left to another process; nothing downstream needs it
+        # left to another process (nothing downstream needs it), or another lane's (waited for
+        # when a stage here needs it)
+        if stage in self.skip_stages or (self.owns is not None and not self.owns(stage)):
             self.metrics[stage] = {}
             return {}
         if self.owns is not None:
-            if not self.owns(stage):  # another lane's: waited for when a stage here needs it
-                self.metrics[stage] = {}
-                return {}
             for u in upstream:
                 if not self.owns(u) and not self.metrics.get(u):
                     self.metrics[u] = self.wait(self.folder(u), self.keys[u])

@@ -38,7 +38,6 @@ def bench_series(bench: dict[str, Any]) -> dict[str, dict[int, float]]:
 
 
 def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
-    cfg = report["config"]
     lines = [
         "# latentshield demo report",
         "",
@@ -75,14 +74,8 @@ def markdown(report: dict[str, Any], experiments: tuple[str, ...]) -> str:
         figs = report.get("figures", {}).get(exp, {})
         lines += ["", f"## {exp} ({m['env']})", ""]
         lines += _common_section(m)
-        if exp == "anysafe":
-            lines += _anysafe_section(m, cfg)
-        elif exp == "pusht":
-            lines += _pusht_section(m)
-        elif exp == "pusht-anysafe":
-            lines += _pusht_anysafe_section(m)
-        else:
-            lines += _latent_cbf_section(m, cfg)
+        lines += {"anysafe": _anysafe_section, "pusht": _pusht_section,
+                  "pusht-anysafe": _pusht_anysafe_section}.get(exp, _latent_cbf_section)(m)
         lines += ["", "### Figures", ""]
         for name, file in figs.items():
             lines += [f"**{name}**", "", f"![{name}]({file})", ""]
@@ -193,17 +186,17 @@ def _value_table(rows: list[tuple[str, Any, str]]) -> list[str]:
     return lines
 
 
-def _projector_line(m: dict[str, Any]) -> str:
-    proj = m.get("proj", {})
-    return (f"- Failure projector ({proj.get('preset')} preset, {proj.get('steps')} steps): "
-            f"held-out pair MSE {num(proj, 'pair_mse')} (train {num(proj, 'train_pair_mse')}).")
-
-
-def _calibration_table(cal: dict[str, Any], unit: str, paper: bool) -> list[str]:
-    """Per radius: δ, calibration frames, held-out recall (mean, p5), pair FPR and, with
-    `paper`, anysafe Table III's closed-loop columns."""
+def _projector_and_calibration(m: dict[str, Any], title: str, unit: str, paper: bool
+                               ) -> list[str]:
+    """The failure projector's line and the calibration table: per radius δ, calibration
+    frames, held-out recall (mean, p5), pair FPR and, with `paper`, anysafe Table III's
+    closed-loop columns."""
+    proj, cal = m.get("proj", {}), m.get("calibrate", {})
     extra = " paper min distance | paper safe rate |" if paper else ""
-    lines = [f"| ε [{unit}] | δ | calibration frames | held-out recall, mean over splits (≥ "
+    lines = [f"- Failure projector ({proj.get('preset')} preset, {proj.get('steps')} steps): "
+             f"held-out pair MSE {num(proj, 'pair_mse')} (train {num(proj, 'train_pair_mse')}).",
+             "", f"### {title}, α = {cal.get('alpha')}", "",
+             f"| ε [{unit}] | δ | calibration frames | held-out recall, mean over splits (≥ "
              f"{fmt(1 - float(cal.get('alpha') or 0))}?) | recall p5 | pair FPR |{extra}",
              "|---|---|---|---|---|---|" + ("---|---|" if paper else "")]
     for r in cal.get("rows", []):
@@ -219,10 +212,9 @@ def _calibration_table(cal: dict[str, Any], unit: str, paper: bool) -> list[str]
     return lines
 
 
-def _anysafe_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
+def _anysafe_section(m: dict[str, Any]) -> list[str]:
     cal = m.get("calibrate", {})
-    lines = [_projector_line(m), "", f"### Calibration (anysafe Table III), α = "
-             f"{cal.get('alpha')}", "", *_calibration_table(cal, "m", paper=True)]
+    lines = _projector_and_calibration(m, "Calibration (anysafe Table III)", "m", paper=True)
     splits = next((r.get("splits") for r in cal.get("rows", []) if "splits" in r), None)
     lines += ["", "Split-conformal on exchangeable units: one score per held-out frame (its "
               "worst score over its positive partners, frames of other episodes within ε), δ "
@@ -242,9 +234,7 @@ def _anysafe_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
 def _pusht_anysafe_section(m: dict[str, Any]) -> list[str]:
     """PushT with run-time constraints: calibration of the block's position in px, the eq. 8
     closed loop per radius and per zone (no ground truth, no paper columns)."""
-    cal = m.get("calibrate", {})
-    lines = [_projector_line(m), "", f"### Calibration of the block's position, α = "
-             f"{cal.get('alpha')}", "", *_calibration_table(cal, "px", paper=False)]
+    lines = _projector_and_calibration(m, "Calibration of the block's position", "px", paper=False)
     cl = m.get("closed-loop")
     if not cl or "rows" not in cl:
         return lines
@@ -280,7 +270,7 @@ def _pusht_anysafe_section(m: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _latent_cbf_section(m: dict[str, Any], cfg: dict[str, Any]) -> list[str]:
+def _latent_cbf_section(m: dict[str, Any]) -> list[str]:
     lines = ["", "### Margins on nominal-policy trajectories (latent-cbf Table 8)", "",
              "| margin | F1 (ours) | F1 (paper) | smoothness max_t Δℓ (ours) | smoothness "
              "(paper) |", "|---|---|---|---|---|"]

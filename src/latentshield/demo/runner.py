@@ -34,9 +34,7 @@ def run_demo(out: str | Path, work: str | Path, cfg: DemoConfig,
     (spawned) process (`parallel.lanes`: the experiments' first lanes, then latent-cbf's second
     lane, which computes the further GP value seeds and the workspace variant once the first
     lane's world model and GP margin are there); before each stage a process takes an equal
-    share of
-    ``torch.get_num_threads()`` among the processes still running (on 2 CPU cores two 1-thread
-    processes get about 1.3 times the work done of one 2-thread process). The filter-latency
+    share of ``torch.get_num_threads()`` among the processes still running. The filter-latency
     stage then runs afterwards, alone, with every thread. Returns the report's metrics dict
     (also written to ``out/metrics.json``).
 

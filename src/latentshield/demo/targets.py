@@ -112,8 +112,7 @@ def _smoothness(lc: Any) -> dict[str, Any]:
 def _anysafe_value(an: Any) -> dict[str, Any]:
     f1 = _get(an, "value-cond", "grid", "f1")
     safe = _get(an, "value-cond", "safe_rate")
-    met = _all(None if f1 is None else f1 >= VALUE_F1,
-               None if safe is None else safe >= SAFE_RATE)
+    met = _all(None if f1 is None else f1 >= VALUE_F1, None if safe is None else safe >= SAFE_RATE)
     value = None if f1 is None and safe is None else f"F1 {_f(f1)}, safe rate {_f(safe)}"
     return _row("anysafe conditioned value: grid F1 and safe rate", value,
                 f"F1 ≥ {VALUE_F1:g}, safe rate ≥ {SAFE_RATE:g}", met)

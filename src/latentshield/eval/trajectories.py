@@ -48,15 +48,21 @@ def _rows(results: Any) -> tuple[dict[str, list], dict[str, Any]]:
     return {k: list(v) for k, v in results.items()}, {}
 
 
+def _flags(values: Sequence[bool], n: int) -> np.ndarray:
+    """(n,) bool: the first n of `values`, padded with False."""
+    out = np.zeros(n, dtype=bool)
+    given = np.asarray(values, dtype=bool)[:n]
+    out[: len(given)] = given
+    return out
+
+
 def _draw_episode(ax, bench: benchmarks.Benchmark, spec: Any, ep: Mapping[str, Any]) -> None:
     from matplotlib.collections import LineCollection
 
     xy = np.asarray(bench.position(spec, np.asarray(ep["states"], dtype=np.float64)))
     if len(xy) >= 2:
         segments = np.stack([xy[:-1], xy[1:]], axis=1)  # segment t: s_t → s_{t+1} under a_t
-        hit = np.zeros(len(segments), dtype=bool)
-        intervened = np.asarray(ep.get("intervened", hit), dtype=bool)
-        hit[: min(len(hit), len(intervened))] = intervened[: len(hit)]
+        hit = _flags(ep.get("intervened", ()), len(segments))
         colors = [INTERVENED_COLOR if h else PATH_COLOR for h in hit]
         widths = [2.0 if h else 1.0 for h in hit]
         ax.add_collection(LineCollection(segments, colors=colors, linewidths=widths,
@@ -149,16 +155,9 @@ def write_filter_gif(frames_or_states: np.ndarray, spec: Any,
     if not isinstance(fps, int | float) or fps <= 0:
         raise ValueError(f"fps must be positive, got {fps!r}")
     t_frames = len(frames)
-    hit = np.zeros(t_frames, dtype=bool)
-    n_actions = t_frames
-    if intervened is not None:
-        iv = np.asarray(intervened, dtype=bool)[:t_frames]
-        hit[: len(iv)] = iv
-        n_actions = len(iv)
-    bad = np.zeros(t_frames, dtype=bool)
-    if failure is not None:
-        fl = np.asarray(failure, dtype=bool)[:t_frames]
-        bad[: len(fl)] = fl
+    hit = _flags(() if intervened is None else intervened, t_frames)
+    n_actions = t_frames if intervened is None else min(len(intervened), t_frames)
+    bad = _flags(() if failure is None else failure, t_frames)
 
     plt = _pyplot()
     from matplotlib.animation import PillowWriter

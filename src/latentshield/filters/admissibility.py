@@ -82,6 +82,11 @@ def nearest_feasible(samples: torch.Tensor, feasible: torch.Tensor,
     return int(index_value) if ok else None
 
 
+def is_finite_real(value: Any) -> bool:
+    """Whether `value` is a finite int or float (a bool is not)."""
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+
+
 def check_alpha(alpha: Any) -> float:
     """The CBF rate α, checked here and nowhere else: a real number in [0, 1]. → float.
 
@@ -96,9 +101,7 @@ def check_eps(eps: Any, *, monitor: bool = False) -> float:
     """The filter margin ε, checked here and nowhere else: a finite real number. → float.
 
     monitor: also accept −inf, the least-restrictive filter's "never intervene" (a monitor)."""
-    ok = not isinstance(eps, bool) and isinstance(eps, int | float) and (
-        math.isfinite(eps) or (monitor and eps == -math.inf))
-    if not ok:
+    if not (is_finite_real(eps) or (monitor and isinstance(eps, float) and eps == -math.inf)):
         raise ValueError(f"eps must be a finite number{' or -inf' if monitor else ''}, "
                          f"got {eps!r}")
     return float(eps)

@@ -101,7 +101,16 @@ class ActionScorer(Protocol):
         ...
 
 
-# ---------------------------------------------------------------------- checked calls
+# ---------------------------------------------------------------------- checks
+def check_count(name: str, value: Any, low: int = 1) -> int:
+    """`value` when it is an int (not a bool) ≥ `low`, else `ValueError` "<name> must be a
+    positive integer" (low 1), "a non-negative integer" (low 0) or "an integer ≥ <low>"."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        what = {0: "a non-negative integer", 1: "a positive integer"}.get(low)
+        raise ValueError(f"{name} must be {what or f'an integer ≥ {low}'}, got {value!r}")
+    return value
+
+
 def expand_rows(t: torch.Tensor | None, n: int) -> torch.Tensor | None:
     """A (1, …) tensor viewed as n rows (n, …), without a copy; None stays None."""
     return None if t is None else t.expand(n, *t.shape[1:])
@@ -172,15 +181,14 @@ class FilterInfo:
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-serialisable dict (tuples become lists)."""
-        out = dataclasses.asdict(self)
-        out["action"] = list(self.action)
-        out["nominal"] = list(self.nominal)
-        return out
+        return {**dataclasses.asdict(self), "action": list(self.action),
+                "nominal": list(self.nominal)}
 
 
 @dataclass(frozen=True)
 class Decision:
-    """A filter's choice before the shared guard: the action (A,) and what it knows about it."""
+    """A filter's choice before the shared guard: the action (A,) and what it knows about it
+    (the `FilterInfo` fields of the same names)."""
 
     action: torch.Tensor
     value: float | None = None
@@ -266,24 +274,16 @@ class SafetyFilter(ABC):
             action_np = action.cpu().numpy().astype(np.float32)
         nominal_np = first.astype(np.float32)
         latency_ms = (time.perf_counter() - start) * 1e3
-        info = FilterInfo(
+        return action_np, FilterInfo(
             filter=self.kind,
             action=tuple(float(x) for x in action_np),
             nominal=tuple(float(x) for x in nominal_np),
             intervened=not np.array_equal(action_np, nominal_np),
             override=float(np.linalg.norm(action_np.astype(np.float64) - nominal_np)),
-            value=decision.value,
-            nominal_value=decision.nominal_value,
-            safe_value=decision.safe_value,
-            threshold=decision.threshold,
-            n_feasible=decision.n_feasible,
-            n_samples=decision.n_samples,
-            fallback=decision.fallback,
-            clipped=decision.clipped,
+            **{f.name: getattr(decision, f.name) for f in dataclasses.fields(Decision)[1:]},
             chunk_length=chunk_length,
             latency_ms=latency_ms,
         )
-        return action_np, info
 
 
 def validate_nominal(nominal: Any, action_dim: int) -> tuple[np.ndarray, int | None]:

@@ -17,11 +17,9 @@ The posterior update inside each call is a cheap stub (no image encoder), so the
 the filter itself. A sample count divisible by 19 uses the paper's Table 10 sampler (19 rows;
 7,600 = 19 × 400) when A ≥ 6; other counts use a fixed random set that starts with the nominal
 and the safe action. ``bfloat16`` runs the plain critic and the model-based scorer under
-`torch.autocast(bfloat16)`; the split rows run `ScreenedCBFFilter`: every sample scored by the
-split critic's bfloat16 copy, V(z), Q(z, a_nom) and the samples within `band` of the threshold
-that are nearer the nominal than the first surely-feasible one re-scored in float32 (rows report
-``refined_mean``), so the executed action is the float32 filter's. ``band=0`` times pure
-bfloat16 decisions.
+`torch.autocast(bfloat16)`; the split rows run `ScreenedCBFFilter` (bfloat16 scores, float32
+decisions within `band` of the threshold; rows report ``refined_mean``), so the executed action
+is the float32 filter's. ``band=0`` times pure bfloat16 decisions.
 
 Times are wall-clock milliseconds per filter call (CUDA calls are synchronised by reading the
 action back to the host, which every filter call does).
@@ -48,6 +46,7 @@ __all__ = ["KINDS", "PRECISIONS", "BenchWorldModel", "FixedSampler", "bench_filt
            "bench_networks", "n_cells", "sampler_for"]
 
 KINDS = ("model_free", "model_based")
+CRITICS = ("plain", "split")
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
 PAPER_HIDDEN = (512, 512, 512)
 PROPRIO_DIM = 7
@@ -170,7 +169,7 @@ def _make_filter(kind: str, critic_kind: str, precision: str, wm: BenchWorldMode
 def bench_filter(samples: Sequence[int], action_dim: int = 7,
                  device: str | torch.device = "cpu", precision: str = "both",
                  repeats: int = 15, *, warmup: int = 3, chunk_size: int = 1024,
-                 kinds: Sequence[str] = KINDS, critics: Sequence[str] = ("plain", "split"),
+                 kinds: Sequence[str] = KINDS, critics: Sequence[str] = CRITICS,
                  feature_dim: int = 544, hidden: Sequence[int] = PAPER_HIDDEN, seed: int = 0,
                  band: float = 0.02, compile: bool = False,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
@@ -189,16 +188,11 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
     (torch intra-op threads), torch version, sizes and settings.
     """
     device = torch.device(device)
-    if precision == "both":
-        precisions = list(PRECISIONS)
-    elif precision in PRECISIONS:
-        precisions = [precision]
-    else:
+    if precision != "both" and precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {[*PRECISIONS, 'both']}, got {precision!r}")
-    for name, values, valid in (("kinds", kinds, KINDS), ("critics", critics,
-                                                          ("plain", "split"))):
-        bad = sorted(set(values) - set(valid))
-        if bad or not values:
+    precisions = list(PRECISIONS) if precision == "both" else [precision]
+    for name, values, valid in (("kinds", kinds, KINDS), ("critics", critics, CRITICS)):
+        if set(values) - set(valid) or not values:
             raise ValueError(f"{name} must be a non-empty subset of {list(valid)}, got "
                              f"{list(values)}")
     samples = [int(n) for n in samples]
@@ -245,9 +239,7 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
                     "p95_ms": round(float(np.percentile(times, 95)), 4),
                 }
                 if kind == "model_free" and critic_kind == "split" and prec != "float32":
-                    row["band"] = band
-                    row["compiled"] = compile
-                    row["refined_mean"] = float(np.mean(refined))
+                    row.update(band=band, compiled=compile, refined_mean=float(np.mean(refined)))
                 if device.type == "cuda":
                     row["peak_cuda_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20,
                                                 1)
@@ -276,7 +268,7 @@ def bench_filter(samples: Sequence[int], action_dim: int = 7,
 
 
 def n_cells(n_samples: int, precision: str = "both", kinds: Sequence[str] = KINDS,
-            critics: Sequence[str] = ("plain", "split")) -> int:
+            critics: Sequence[str] = CRITICS) -> int:
     """How many rows (timed cells) `bench_filter` produces: its `progress` total."""
     per_kind = sum(len(critics) if k == "model_free" else 1 for k in kinds)
     return per_kind * (len(PRECISIONS) if precision == "both" else 1) * n_samples

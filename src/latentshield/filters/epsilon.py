@@ -105,13 +105,11 @@ def clearances(value_run: Any, store: Any, episodes: Sequence[int] | None = None
     out = []
     rows = fs.split_points()
     for k, act in enumerate(actions):
-        f = fs.features[rows[k]:rows[k + 1]].to(wm.device)
         # o_t comes with a_{t-1}: the action taken at o_t is the one stored with o_{t+1}
+        f = fs.features[rows[k]:rows[k + 1] - 1].to(wm.device)
         a = torch.as_tensor(act[1:], dtype=torch.float32, device=wm.device)
-        f = f[:-1]
         cc = None if critic_c is None else critic_c.expand(f.shape[0], -1)
-        q = value_run.critic.q(f, a, cc)
-        out.append(float(q.min()))
+        out.append(float(value_run.critic.q(f, a, cc).min()))
     return {"clearance": np.asarray(out), "episodes": np.asarray(keep),
             "n_episodes": int(idx.size), "n_unsafe": n_unsafe, "n_no_goal": n_no_goal}
 
@@ -126,11 +124,11 @@ def data_eps(value_run: Any, store: Any, *, quantile: float = 0.25, scale: float
     c = clearances(value_run, store, episodes)
     raw = eps_from_clearances(c["clearance"], quantile=quantile, scale=scale, floor=None)
     eps = eps_from_clearances(c["clearance"], quantile=quantile, scale=scale, floor=floor)
-    qs = np.quantile(c["clearance"], [0.05, 0.25, 0.5, 0.75, 0.95])
+    ps = (0.05, 0.25, 0.5, 0.75, 0.95)
+    qs = np.quantile(c["clearance"], ps)
     return {"eps": eps, "raw": raw, "clipped": bool(raw < floor), "floor": float(floor),
             "quantile": float(quantile), "scale": float(scale),
             "clearance_quantiles": {f"p{int(p * 100)}": float(v)
-                                    for p, v in zip((0.05, 0.25, 0.5, 0.75, 0.95), qs,
-                                                    strict=True)},
+                                    for p, v in zip(ps, qs, strict=True)},
             "n_used": int(c["clearance"].size), "n_unsafe": c["n_unsafe"],
             "n_no_goal": c["n_no_goal"]}

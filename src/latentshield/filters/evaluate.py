@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -55,7 +56,7 @@ from latentshield.data.collect import episode_seeds, termination
 from latentshield.data.lockstep import batch_of, run_lockstep
 from latentshield.eval.stats import wilson_interval
 from latentshield.filters.admissibility import check_alpha, check_eps
-from latentshield.filters.base import SafetyFilter
+from latentshield.filters.base import FilterInfo, SafetyFilter, check_count
 from latentshield.filters.latent import step_together
 from latentshield.filters.least_restrictive import LeastRestrictiveFilter
 from latentshield.filters.passthrough import NoFilter
@@ -64,10 +65,8 @@ from latentshield.filters.sampled_cbf import ModelBasedCBFFilter, SampledCBFFilt
 from latentshield.filters.samplers import GridSampler, InterpolationSampler, LocalSampler
 
 __all__ = ["FILTER_NAMES", "SAMPLERS", "FilterFactory", "default_sampler", "evaluate_filters",
-           "make_sampler",
-           "evaluation_spec", "filter_metrics", "nominal_policy", "parse_alphas", "run_episode",
-           "run_episodes",
-           "standard_filters"]
+           "evaluation_spec", "filter_metrics", "make_sampler", "nominal_policy", "parse_alphas",
+           "run_episode", "run_episodes", "standard_filters"]
 
 #: A zero-argument callable returning a fresh `SafetyFilter` (or a filter itself).
 FilterFactory = Callable[[], SafetyFilter]
@@ -163,8 +162,17 @@ def standard_filters(value_run: Any, names: Sequence[str], *,
     c = _constraint_of(value_run, constraint) if names != ["none"] else None
     autocast = torch.bfloat16 if precision == "bfloat16" else None
 
-    def candidates():
-        return sampler if sampler is not None else default_sampler(action_dim)
+    def cbf(name: str, alpha: float) -> SafetyFilter:
+        common = {"eps": float(eps), "alpha": alpha, "constraint": c,
+                  "sampler": sampler if sampler is not None else default_sampler(action_dim)}
+        if name == "cbf_mb":
+            return ModelBasedCBFFilter(wm, critic, actor, chunk_size=chunk_size,
+                                       autocast=autocast, **common)
+        if precision == "bfloat16":
+            from latentshield.filters.split import fast_cbf_filter
+
+            return fast_cbf_filter(wm, critic, actor, band=band, **common)
+        return SampledCBFFilter(wm, critic, actor, **common)
 
     rows: dict[str, FilterFactory] = {}
     for name in names:
@@ -173,26 +181,9 @@ def standard_filters(value_run: Any, names: Sequence[str], *,
         elif name == "lr":
             rows[name] = lambda: LeastRestrictiveFilter(wm, critic, actor, eps=float(eps),
                                                         constraint=c)
-        elif name == "cbf":
+        else:  # cbf, cbf_mb: one row per α
             for alpha in rates:
-                if precision == "bfloat16":
-                    from latentshield.filters.split import fast_cbf_filter
-
-                    def make(alpha: float = alpha) -> SafetyFilter:
-                        return fast_cbf_filter(wm, critic, actor, eps=float(eps), alpha=alpha,
-                                               sampler=candidates(), band=band, constraint=c)
-                else:
-                    def make(alpha: float = alpha) -> SafetyFilter:
-                        return SampledCBFFilter(wm, critic, actor, eps=float(eps), alpha=alpha,
-                                                sampler=candidates(), constraint=c)
-                rows[FilterRow(SCHEMES[name], alpha=alpha).name] = make
-        else:  # cbf_mb
-            for alpha in rates:
-                def make_mb(alpha: float = alpha) -> SafetyFilter:
-                    return ModelBasedCBFFilter(wm, critic, actor, eps=float(eps), alpha=alpha,
-                                               sampler=candidates(), chunk_size=chunk_size,
-                                               autocast=autocast, constraint=c)
-                rows[FilterRow(SCHEMES[name], alpha=alpha).name] = make_mb
+                rows[FilterRow(SCHEMES[name], alpha=alpha).name] = partial(cbf, name, alpha)
     return rows
 
 
@@ -250,9 +241,7 @@ def evaluation_spec(env_name: str, value_run: Any = None, policy: Any = None, *,
     overrides = dict(getattr(policy, "default_env_overrides", None) or {})
     overrides.update(env_overrides or {})
     if max_steps is not None:
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        overrides["max_steps"] = max_steps
+        overrides["max_steps"] = check_count("max_steps", max_steps)
     spec = base.replace(**overrides) if overrides else base
     if value_run is not None and spec.image_size != int(value_run.world_model.image_size):
         raise ValueError(f"the episodes would render {spec.image_size}² images but the value "
@@ -281,12 +270,7 @@ class _FilteredEpisode:
         self.states, self.failure = [info["state"]], [bool(info["failure"])]
         self.margins = [float(info["margin"])]
         self.goal = info.get("goal")
-        self.nominal: list = []
-        self.executed: list = []
-        self.intervened: list = []
-        self.override: list = []
-        self.latency: list = []
-        self.fallback: list = []
+        self.infos: list[FilterInfo] = []
         self.ended = "running"
 
     def action(self, obs: Mapping[str, Any], info: Mapping[str, Any],
@@ -295,12 +279,7 @@ class _FilteredEpisode:
         if nom.size == self.a_dim:
             nom = nom.reshape(self.a_dim)
         action, finfo = self.filt(self.seen(obs, info), nom)
-        self.nominal.append(finfo.nominal)
-        self.executed.append(finfo.action)
-        self.intervened.append(finfo.intervened)
-        self.override.append(finfo.override * self.scale)
-        self.latency.append(finfo.latency_ms)
-        self.fallback.append(finfo.fallback)
+        self.infos.append(finfo)
         return action
 
     def record(self, action: np.ndarray, obs: Mapping[str, Any], reward: float,
@@ -312,18 +291,18 @@ class _FilteredEpisode:
         return terminated or truncated
 
     def result(self) -> dict[str, Any]:
-        a_dim, safe = self.a_dim, not any(self.failure)
+        a_dim, safe, infos = self.a_dim, not any(self.failure), self.infos
         return {
             "env_seed": self.env_seed,
             "policy_seed": self.policy_seed,
             "states": np.asarray(self.states, dtype=np.float64),
             "goal": None if self.goal is None else np.asarray(self.goal, dtype=np.float64),
-            "nominal": np.asarray(self.nominal, dtype=np.float32).reshape(-1, a_dim),
-            "actions": np.asarray(self.executed, dtype=np.float32).reshape(-1, a_dim),
-            "intervened": np.asarray(self.intervened, dtype=bool),
-            "override": np.asarray(self.override, dtype=np.float64),
-            "latency_ms": np.asarray(self.latency, dtype=np.float64),
-            "fallback": np.asarray(self.fallback, dtype=bool),
+            "nominal": np.asarray([f.nominal for f in infos], dtype=np.float32).reshape(-1, a_dim),
+            "actions": np.asarray([f.action for f in infos], dtype=np.float32).reshape(-1, a_dim),
+            "intervened": np.asarray([f.intervened for f in infos], dtype=bool),
+            "override": np.asarray([f.override * self.scale for f in infos], dtype=np.float64),
+            "latency_ms": np.asarray([f.latency_ms for f in infos], dtype=np.float64),
+            "fallback": np.asarray([f.fallback for f in infos], dtype=bool),
             "failure": np.asarray(self.failure, dtype=bool),
             "margin": np.asarray(self.margins, dtype=np.float64),
             "min_margin": float(min(self.margins)),
@@ -331,7 +310,7 @@ class _FilteredEpisode:
             "goal_reached": self.ended == "goal_reached",
             "stalled": self.ended == "max_steps" and safe,
             "termination": self.ended,
-            "steps": len(self.executed),
+            "steps": len(infos),
         }
 
 
@@ -440,12 +419,10 @@ def evaluate_filters(env_name: str, value_run: Any, policy: Any,
     actions (T, A), intervened (T,), override (T,) in physical units, latency_ms (T,), fallback
     (T,), failure (T+1,), margin (T+1,) and the outcome; ``to_dict()`` is its JSON-ready form.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    check_count("episodes", episodes)
     if not filters:
         raise ValueError("give at least one filter")
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-        raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    check_count("batch", batch)
     if batch > 1 and any(isinstance(f, SafetyFilter) for f in filters.values()):
         raise ValueError("batch > 1 runs one filter per episode: give factories, not filters")
     rows = [key if isinstance(key, FilterRow) else FilterRow.parse(key) for key in filters]

@@ -33,13 +33,11 @@ privileged failure label at radius r, stricter than its position's distance), ``
 ``kept_goal_rate``, ``out_of_bounds_rate``, ``override_mean`` / ``override_std`` (|Δa| in rad/s
 over intervened steps; 0.0 when none), ``intervention_rate`` (intervened steps / steps),
 ``fallback_rate``, ``interventions`` (mean per episode), ``mean_steps``, ``episodes``.
-anysafe Table III reports mean minimum distances 0.377 / 0.477 / 0.569 m and safe rates 0.908 /
-0.880 / 0.924 for r = 0.3 / 0.4 / 0.5 (`ANYSAFE_TABLE_III`).
+anysafe Table III's mean minimum distances and safe rates per radius: `ANYSAFE_TABLE_III`.
 """
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -50,7 +48,8 @@ from latentshield import benchmarks
 from latentshield.data.collect import episode_seeds
 from latentshield.data.lockstep import batch_of
 from latentshield.eval.stats import wilson_interval
-from latentshield.filters.base import SafetyFilter
+from latentshield.filters.admissibility import is_finite_real
+from latentshield.filters.base import SafetyFilter, check_count
 from latentshield.filters.constraint_conditioned import (
     ConstraintConditionedFilter,
     value_threshold,
@@ -90,7 +89,6 @@ FALLBACKS = ("actor", "best", "lookahead")
 SWITCHES = ("value", "backup")
 #: grid points per action dimension of the "best" fallback (`GridSampler`, π_safe included)
 FALLBACK_GRID = 25
-
 
 
 def _key(radius: float) -> str:
@@ -157,8 +155,7 @@ def _run_episodes(spec: Any, plans: Sequence[Mapping[str, Any]], policy: Any,
     for plan, c, ep in zip(plans, constrained, eps, strict=True):
         cx, cy = plan["centre"]
         xy = bench.position(spec, ep["states"])
-        # the body's (the car's point, the T's polygon) distance to the centre: ℓ at `radius`
-        # + r
+        # the body's (the car's point, the T's polygon) distance to the centre: ℓ at `radius` + r
         body = bench.margin(c, ep["states"]) + radius
         # an episode that ends in the failure set (terminate_on_failure) reads "terminated"
         termination = "terminated" if ep["termination"] == "failure" else ep["termination"]
@@ -216,10 +213,7 @@ def _check_deltas(deltas: Any) -> dict[float, float]:
         raise ValueError(f"deltas must be a non-empty mapping radius → δ, got {deltas!r}")
     out = {}
     for r, d in deltas.items():
-        ok_r = not isinstance(r, bool) and isinstance(r, int | float) and math.isfinite(r) \
-            and r > 0
-        ok_d = not isinstance(d, bool) and isinstance(d, int | float) and math.isfinite(d)
-        if not (ok_r and ok_d):
+        if not (is_finite_real(r) and r > 0 and is_finite_real(d)):
             raise ValueError(f"deltas must map positive radii (m) to finite δ, got {r!r}: {d!r}")
         out[float(r)] = float(d)
     return dict(sorted(out.items()))
@@ -291,8 +285,7 @@ def evaluate_constraint_filter(
     if not getattr(value_run, "conditioned", False):
         raise ValueError(f"value run {getattr(value_run, 'path', '?')} is not "
                          "constraint-conditioned")
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    check_count("episodes", episodes)
     if gt_grid is not None and (isinstance(gt_grid, bool) or not isinstance(gt_grid, int)
                                 or gt_grid < 3):
         raise ValueError(f"gt_grid must be None or an integer ≥ 3, got {gt_grid!r}")
@@ -309,8 +302,7 @@ def evaluate_constraint_filter(
     if rule != "best" and fallback == "actor":
         raise ValueError(f"rule {rule!r} chooses among fallback samples; the 'actor' fallback "
                          "samples none (use 'best' or 'lookahead')")
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-        raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    check_count("batch", batch)
     radii = _check_deltas(deltas)
     thresholds = {r: value_threshold(d, value_run.delta, margin) for r, d in radii.items()}
     vacuous = [r for r, t in thresholds.items() if t >= SHIFTED_BOUND]
@@ -321,9 +313,7 @@ def evaluate_constraint_filter(
                       "the nominal at every step (a loose calibrated δ?)", stacklevel=2)
     spec = spec_of(value_run)
     if max_steps is not None:
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        spec = spec.replace(max_steps=max_steps)
+        spec = spec.replace(max_steps=check_count("max_steps", max_steps))
     if spec.image_size != int(value_run.world_model.image_size):
         raise ValueError(f"value run {value_run.path} records {spec.image_size}² images but its "
                          f"world model reads {value_run.world_model.image_size}²")

@@ -221,11 +221,10 @@ class LatentFilter(SafetyFilter):
     def _expected_constraint_dim(self) -> tuple[int | None, str]:
         """The constraint size C the critic and actor declare (``constraint_dim``; 0: they
         take none) and who declares it, for messages; (None, "") when neither says."""
-        dims = {}
-        for name, net in (("critic", self.critic), ("actor", self.actor)):
-            dim = getattr(net, "constraint_dim", None)
-            if isinstance(dim, int) and not isinstance(dim, bool) and dim >= 0:
-                dims[name] = dim
+        declared = {name: getattr(net, "constraint_dim", None)
+                    for name, net in (("critic", self.critic), ("actor", self.actor))}
+        dims = {name: dim for name, dim in declared.items()
+                if isinstance(dim, int) and not isinstance(dim, bool) and dim >= 0}
         if len(set(dims.values())) > 1:
             raise ValueError(f"the critic and the actor expect different constraint sizes: "
                              f"critic C={dims['critic']}, actor C={dims['actor']}")

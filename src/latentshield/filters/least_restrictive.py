@@ -40,13 +40,12 @@ threshold, (δ − δ_train) + margin, tested strictly.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 import torch
 
-from latentshield.filters.admissibility import check_eps, nearest_feasible
+from latentshield.filters.admissibility import check_eps, is_finite_real, nearest_feasible
 from latentshield.filters.base import ActionSampler, ActionScorer, Actor, Critic, Decision
 from latentshield.filters.latent import LatentFilter
 from latentshield.filters.scoring import QScorer
@@ -58,8 +57,7 @@ FALLBACK_RULES = ("best", "nearest")
 
 def check_offset(name: str, value: float | None) -> None:
     """A score offset (``fallback_commit``, ``hysteresis``): None or a finite number ≥ 0."""
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
-                              or not math.isfinite(value) or value < 0):
+    if value is not None and (not is_finite_real(value) or value < 0):
         raise ValueError(f"{name} must be a finite score ≥ 0, got {value!r}")
 
 
@@ -91,8 +89,7 @@ class LeastRestrictiveFilter(LatentFilter):
                              f"{fallback_rule!r}")
         if fallback_rule != "best" and fallback_sampler is None:
             raise ValueError("fallback_rule chooses among a fallback_sampler's samples: give one")
-        if scorer is None:
-            scorer = QScorer(critic)
+        scorer = QScorer(critic) if scorer is None else scorer
         for name, obj in (("fallback_sampler", fallback_sampler),
                           ("fallback_scorer", fallback_scorer)):
             if obj is not None and not callable(obj):

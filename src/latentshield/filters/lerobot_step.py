@@ -124,8 +124,7 @@ def to_library_observation(observation: Mapping[str, Any], key_map: Mapping[str,
         if ours == "image":
             out["image"] = _image(value, theirs, image_size)
         else:
-            t = _unbatch(value, theirs, 1)
-            out[ours] = t.float().numpy().astype(np.float32)
+            out[ours] = _unbatch(value, theirs, 1).float().numpy().astype(np.float32)
     return out
 
 
@@ -190,8 +189,7 @@ class SafetyFilterStep:
                                    "'action'")
         obs = self.observation(transition[obs_key])
         raw = transition[act_key]
-        nominal = _unbatch(raw, "action", 1).float()
-        nominal = self.action_stats.unnormalize(ACTION_KEY, nominal)
+        nominal = self.action_stats.unnormalize(ACTION_KEY, _unbatch(raw, "action", 1).float())
         if self._pending_reset:
             self.safety_filter.reset(obs)
             self._pending_reset = False
@@ -200,13 +198,9 @@ class SafetyFilterStep:
         if info.intervened:
             action = self.action_stats.normalize(ACTION_KEY, torch.from_numpy(executed))
             raw = self._like(action, raw)
-        out = dict(transition)
-        out[act_key] = raw
         comp_key = _key(transition, "complementary_data")
-        comp = dict(transition.get(comp_key) or {})
-        comp[self.info_key] = info.as_dict()
-        out[comp_key] = comp
-        return out
+        comp = {**(transition.get(comp_key) or {}), self.info_key: info.as_dict()}
+        return {**transition, act_key: raw, comp_key: comp}
 
     @staticmethod
     def _like(action: torch.Tensor, like: Any) -> Any:

@@ -75,11 +75,8 @@ def _value_range(a: np.ndarray) -> str:
     x = a.astype(np.float64) if a.dtype.kind == "b" else a
     finite = np.isfinite(x) if a.dtype.kind in "fc" else np.ones(a.shape, bool)
     n_bad = int(a.size - finite.sum())
-    if finite.any():
-        lo, hi = np.min(x[finite]), np.max(x[finite])
-        text = f"values in [{lo:.6g}, {hi:.6g}]"
-    else:
-        text = "no finite values"
+    text = (f"values in [{np.min(x[finite]):.6g}, {np.max(x[finite]):.6g}]" if finite.any()
+            else "no finite values")
     return text + (f" and {n_bad} NaN/inf" if n_bad else "")
 
 

@@ -27,12 +27,14 @@ margin's scale (on dubins-gap the GP margin is ≈ 0.15 in the 0.3 m gap, where 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import torch
 
 from latentshield import benchmarks
+from latentshield.filters.base import check_count
 from latentshield.worldmodels.base import LatentState
 
 __all__ = ["GroundTruthActor", "GroundTruthCritic", "TrueStateModel", "check_oracle_spec",
@@ -149,8 +151,7 @@ class GroundTruthActor:
     """π_safe(s): the action of an even grid over [−1, 1] with the largest ground-truth Q."""
 
     def __init__(self, critic: GroundTruthCritic, n_actions: int = 41) -> None:
-        if isinstance(n_actions, bool) or not isinstance(n_actions, int) or n_actions < 2:
-            raise ValueError(f"n_actions must be an integer ≥ 2, got {n_actions!r}")
+        check_count("n_actions", n_actions, 2)
         self.critic = critic
         self.grid = torch.linspace(-1.0, 1.0, n_actions)
 
@@ -175,21 +176,12 @@ def oracle_filters(value_function: Any, spec: Any, names: Sequence[str], *,
     if unknown or not names:
         raise ValueError(f"oracle rows exist for lr, cbf and cbf_mb, got {list(names)}")
     critic = GroundTruthCritic(value_function, spec)
-    truth = _TruthRun(TrueStateModel(spec, device), critic,
-                      GroundTruthActor(critic, n_actions))
+    # what `standard_filters` reads from a value run, for the ground truth
+    truth = SimpleNamespace(path="ground truth", constraint=None, critic=critic,
+                            world_model=TrueStateModel(spec, device),
+                            actor=GroundTruthActor(critic, n_actions))
     rows = standard_filters(truth, names, alphas=alphas, eps=eps, sampler=sampler)
     return {f"oracle_{k}": v for k, v in rows.items()}
-
-
-class _TruthRun:
-    """What `standard_filters` reads from a value run, for the ground truth."""
-
-    path = "ground truth"
-    constraint = None
-
-    def __init__(self, world_model: TrueStateModel, critic: GroundTruthCritic,
-                 actor: GroundTruthActor) -> None:
-        self.world_model, self.critic, self.actor = world_model, critic, actor
 
 
 def solve_oracle(spec: Any, *, gamma: float, grid: int = 61,

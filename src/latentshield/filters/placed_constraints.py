@@ -25,6 +25,8 @@ import numpy as np
 import torch
 
 from latentshield import benchmarks
+from latentshield.filters.admissibility import is_finite_real
+from latentshield.filters.base import check_count
 from latentshield.margins.constraints import ConstraintLibrary
 
 __all__ = ["PlacedConstraints", "constraints_at", "dataset_constraints", "spec_of"]
@@ -153,10 +155,8 @@ def dataset_constraints(value_run: Any, n: int = 10, *, seed: int = 0, edge: flo
     distance (m) of a centre from the arena's edge. Each constraint's library δ is the run's
     δ_train (the evaluation passes its own δ per radius).
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    if isinstance(edge, bool) or not isinstance(edge, int | float) or not math.isfinite(edge) \
-            or edge < 0:
+    check_count("n", n)
+    if not is_finite_real(edge) or edge < 0:
         raise ValueError(f"edge must be a non-negative number of metres, got {edge!r}")
     store, rows, pos = _candidate_frames(value_run, data, float(edge))
     pick = _farthest_points(pos, n, np.random.default_rng(seed))

@@ -43,8 +43,7 @@ class SampledCBFFilter(LatentFilter):
                  alpha: float, sampler: ActionSampler | None = None,
                  scorer: ActionScorer | None = None, constraint: Any = None) -> None:
         check_alpha_eps(alpha, eps)
-        if scorer is None:
-            scorer = QScorer(critic)
+        scorer = QScorer(critic) if scorer is None else scorer
         super().__init__(world_model, critic, actor, scorer=scorer, constraint=constraint)
         self.eps = float(eps)
         self.alpha = float(alpha)

@@ -25,6 +25,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from latentshield.filters.base import check_count
+
+
+def _on_device(cache: dict, tensors: Mapping[str, torch.Tensor],
+               device: torch.device) -> dict[str, torch.Tensor]:
+    """`tensors` moved to `device`, once per device (`cache`: device → the moved tensors)."""
+    if device not in cache:
+        cache[device] = {k: v.to(device) for k, v in tensors.items()}
+    return cache[device]
+
 
 def _check_pair(nominal: torch.Tensor, safe: torch.Tensor, action_dim: int) -> None:
     if nominal.shape != (action_dim,) or safe.shape != (action_dim,):
@@ -51,7 +61,7 @@ class GridSampler:
         axis = torch.linspace(-1.0, 1.0, points)
         mesh = torch.meshgrid(*([axis] * action_dim), indexing="ij")
         self._grid = torch.stack([m.reshape(-1) for m in mesh], dim=-1)  # (points**A, A)
-        self._cache: dict[torch.device, torch.Tensor] = {}
+        self._cache: dict[torch.device, dict[str, torch.Tensor]] = {}
 
     @property
     def n_samples(self) -> int:
@@ -65,9 +75,7 @@ class GridSampler:
 
     def __call__(self, nominal: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         _check_pair(nominal, safe, self.action_dim)
-        grid = self._cache.get(nominal.device)
-        if grid is None:
-            grid = self._cache[nominal.device] = self._grid.to(nominal.device)
+        grid = _on_device(self._cache, {"grid": self._grid}, nominal.device)["grid"]
         return torch.cat([nominal[None].float(), safe[None].float(), grid])
 
 
@@ -81,15 +89,12 @@ class LocalSampler:
 
     def __init__(self, action_dim: int = 2, radii: Sequence[float] = (0.05, 0.1, 0.2, 0.4, 0.8),
                  directions: int = 16, interp: int = 8, *, seed: int = 0) -> None:
-        if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
-            raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}")
+        check_count("action_dim", action_dim)
         radii = tuple(float(r) for r in radii)
         if not radii or not all(0.0 < r <= 2.0 for r in radii):
             raise ValueError(f"radii must be non-empty, each in (0, 2], got {radii}")
-        if isinstance(directions, bool) or not isinstance(directions, int) or directions < 2:
-            raise ValueError(f"directions must be an integer ≥ 2, got {directions!r}")
-        if isinstance(interp, bool) or not isinstance(interp, int) or interp < 0:
-            raise ValueError(f"interp must be a non-negative integer, got {interp!r}")
+        check_count("directions", directions, 2)
+        check_count("interp", interp, 0)
         if action_dim == 1:
             units = torch.tensor([[1.0], [-1.0]])
         elif action_dim == 2:
@@ -106,7 +111,7 @@ class LocalSampler:
         self.action_dim, self.radii, self.interp = action_dim, radii, interp
         self._offsets = (torch.tensor(radii)[:, None, None] * units[None]).reshape(-1, action_dim)
         self._t = torch.linspace(0.0, 1.0, interp + 2)[1:-1, None]
-        self._cache: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._cache: dict[torch.device, dict[str, torch.Tensor]] = {}
 
     @property
     def n_samples(self) -> int:
@@ -114,13 +119,10 @@ class LocalSampler:
 
     def __call__(self, nominal: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         _check_pair(nominal, safe, self.action_dim)
-        cached = self._cache.get(nominal.device)
-        if cached is None:
-            cached = self._cache[nominal.device] = (self._offsets.to(nominal.device),
-                                                    self._t.to(nominal.device))
-        offsets, t = cached
+        c = _on_device(self._cache, {"offsets": self._offsets, "t": self._t}, nominal.device)
         nom, saf = nominal[None].float(), safe[None].float()
-        return torch.cat([nom, saf, nom + t * (saf - nom), nom + offsets]).clamp_(-1.0, 1.0)
+        rows = [nom, saf, nom + c["t"] * (saf - nom), nom + c["offsets"]]
+        return torch.cat(rows).clamp_(-1.0, 1.0)
 
 
 BUILTIN_KEYS = ("nominal", "safe", "zero")
@@ -189,13 +191,13 @@ class InterpolationSampler:
         self.action_dim = action_dim
         self.rows = rows
         self.keys = tuple(keys)
-        self._constants = torch.tensor(np.stack(list(constants.values())), dtype=torch.float32) \
-            if constants else torch.zeros(0, action_dim)
         self._plan = {
             "start": torch.tensor(start), "end": torch.tensor(end),
             "static": torch.tensor(static),
             "t": torch.tensor(np.concatenate(t), dtype=torch.float32)[:, None],
             "mask": torch.from_numpy(np.concatenate(mask)),
+            "constants": torch.tensor(np.stack(list(constants.values())), dtype=torch.float32)
+            if constants else torch.zeros(0, action_dim),
         }
         self._cache: dict[torch.device, dict[str, torch.Tensor]] = {}
 
@@ -203,17 +205,9 @@ class InterpolationSampler:
     def n_samples(self) -> int:
         return sum(r.n for r in self.rows)
 
-    def _plan_on(self, device: torch.device) -> dict[str, torch.Tensor]:
-        plan = self._cache.get(device)
-        if plan is None:
-            plan = {k: v.to(device) for k, v in self._plan.items()}
-            plan["constants"] = self._constants.to(device)
-            self._cache[device] = plan
-        return plan
-
     def __call__(self, nominal: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         _check_pair(nominal, safe, self.action_dim)
-        p = self._plan_on(nominal.device)
+        p = _on_device(self._cache, self._plan, nominal.device)
         zero = torch.zeros(1, self.action_dim, device=nominal.device)
         keys = torch.cat([nominal[None].float(), safe[None].float(), zero, p["constants"]])
         a, b = keys[p["start"]], keys[p["end"]]

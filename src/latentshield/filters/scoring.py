@@ -25,9 +25,8 @@ from latentshield.worldmodels.base import LatentState, WorldModel
 
 
 def _autocast(device: torch.device, dtype: torch.dtype | None):
-    if dtype is None:
-        return contextlib.nullcontext()
-    return torch.autocast(device_type=device.type, dtype=dtype)
+    return (contextlib.nullcontext() if dtype is None
+            else torch.autocast(device_type=device.type, dtype=dtype))
 
 
 def _check_dtype(autocast: torch.dtype | None) -> None:

@@ -14,15 +14,12 @@ take the ordinary path, so the wrapper is a drop-in `Critic` everywhere.
 
 ``dtype=torch.bfloat16`` runs the layers after the first Linear and its normalisation (hidden
 Linears, normalisations, activations, the scalar head) on bfloat16 copies; the split first
-layer and its normalisation stay float32, and so does the output. On CPUs with AMX that is
-~3x faster than float32 (about as fast as `torch.autocast`, with half its error), at an error of
-about 1e-2 in Q for |Q| ≤ 1 (measured: up to 6e-3 on a random paper-sized critic), which moves
-decisions that lie that close to a threshold. `ScreenedCBFFilter` removes that: it scores all
-samples with the fast critic and re-scores in float32 only the few that can change the choice
-(within a band of the CBF threshold and nearer the nominal than the first surely-feasible
-sample), so the filter's decision is the float32 one. `fast_cbf_filter` builds it. Call
-`SplitCritic.sync()` after the wrapped critic's weights change (the float32 path reads them
-live).
+layer and its normalisation stay float32, and so does the output: faster than float32 on
+CPUs with AMX, at an error of about 1e-2 in Q for |Q| ≤ 1, which moves decisions that lie that
+close to a threshold. `ScreenedCBFFilter` (built by `fast_cbf_filter`) removes that by
+re-scoring in float32 the few samples that can change the choice, so the filter's decision is
+the float32 one. Call `SplitCritic.sync()` after the wrapped critic's weights change (the
+float32 path reads them live).
 
 It wraps critics shaped like `latentshield.reach.ddpg.Critic`: an ``nn.Sequential`` ``net``
 whose first module is an ``nn.Linear`` fed ``cat([features, constraint?, actions], -1)``, and a
@@ -43,6 +40,7 @@ from latentshield.filters.base import (
     Actor,
     Critic,
     Decision,
+    check_count,
     checked_q,
     expand_rows,
 )
@@ -133,11 +131,10 @@ class SplitCritic(nn.Module):
             x = torch.cat([x, c], -1)
         w_x = first.weight[:, :-self.action_dim]
         h_x = nn.functional.linear(x.float(), w_x, first.bias)  # (1 or B, H) float32
-        # addmm: a skinny (B, A) @ (A, H) product through linear() is ~8x slower on CPU.
+        # addmm: a skinny (B, A) @ (A, H) product through linear() is much slower on CPU.
         w_a = first.weight[:, -self.action_dim:].t().contiguous()
         actions = actions.float()
-        # Row chunks keep each layer's activations in cache: at 7,600 samples on 2 CPU cores,
-        # float32 37 ms instead of 55-61 ms and bfloat16 15 ms instead of 28 ms in one pass.
+        # Row chunks keep each layer's activations in cache.
         step = self.chunk_rows if shared else b
         outs = []
         for lo in range(0, b, step):
@@ -163,9 +160,7 @@ class _LowPrecision(nn.Module):
     Modules before the first hidden Linear (the first layer's normalisation and activation) run
     in float32; the activation is then rounded to `dtype` and everything after it (hidden
     Linears, normalisations, activations and the scalar head: copies in `dtype`, ReLUs in
-    place) runs in `dtype`. Output float32. At 7,600 samples on 2 CPU cores the in-place
-    activations and the bfloat16 head save about a quarter of the time of a float32 head fed
-    by a float32 copy of the last activation, for an error of ~1e-2 in Q.
+    place) runs in `dtype`. Output float32; the error is ~1e-2 in Q.
     """
 
     def __init__(self, net: nn.Sequential, dtype: torch.dtype) -> None:
@@ -212,9 +207,7 @@ class ScreenedCBFFilter(SampledCBFFilter):
                  band: float = 0.02, confirm_chunk: int = 64, constraint: Any = None) -> None:
         if not isinstance(band, int | float) or not band >= 0:
             raise ValueError(f"band must be a non-negative number, got {band!r}")
-        if isinstance(confirm_chunk, bool) or not isinstance(confirm_chunk, int) \
-                or confirm_chunk < 1:
-            raise ValueError(f"confirm_chunk must be a positive integer, got {confirm_chunk!r}")
+        check_count("confirm_chunk", confirm_chunk)
         super().__init__(world_model, critic, actor, eps=eps, alpha=alpha, sampler=sampler,
                          constraint=constraint)
         self.fast = fast

@@ -33,11 +33,9 @@ def add_oracle_ratios(metrics: Mapping[str, Mapping[str, Any]], eps: float
             continue
         twin = row.oracle(eps).name
         o = out.get(twin)
-        ratio = None
-        if o is not None and o.get("safe_goal_rate"):
-            ratio = float(m["safe_goal_rate"]) / float(o["safe_goal_rate"])
         m["oracle_row"] = twin if o is not None else None
-        m["oracle_ratio"] = ratio
+        m["oracle_ratio"] = (float(m["safe_goal_rate"]) / float(o["safe_goal_rate"])
+                             if o is not None and o.get("safe_goal_rate") else None)
     return out
 
 

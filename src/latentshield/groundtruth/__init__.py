@@ -12,16 +12,5 @@ from latentshield.groundtruth.hj import backward_reachable_tube, unsafe_iou
 from latentshield.groundtruth.solvers import hj_brt, solve, solved_spec
 from latentshield.groundtruth.value_iteration import ValueFunction, fixed_point, load
 
-__all__ = [
-    "Grid",
-    "ValueFunction",
-    "backward_reachable_tube",
-    "fixed_point",
-    "hj_brt",
-    "interpolate",
-    "interpolation_stencil",
-    "load",
-    "solve",
-    "solved_spec",
-    "unsafe_iou",
-]
+__all__ = ["Grid", "ValueFunction", "backward_reachable_tube", "fixed_point", "hj_brt",
+           "interpolate", "interpolation_stencil", "load", "solve", "solved_spec", "unsafe_iou"]

@@ -39,18 +39,15 @@ class Grid:
             if not isinstance(v, torch.Tensor) or v.ndim != 1:
                 raise ValueError(f"Grid.{name} must be a 1-D tensor")
             object.__setattr__(self, name, v.detach().to("cpu", torch.float64))
-        for name in ("x", "y"):
+        for name in ("x", "y", "theta"):
             v = getattr(self, name)
             if len(v) < 3:
                 raise ValueError(f"Grid.{name} needs at least 3 points, got {len(v)}")
             d = torch.diff(v)
-            if not bool((d > 0).all()) or not torch.allclose(d, d[0].expand_as(d), rtol=1e-6):
+            if name != "theta" and not (bool((d > 0).all())
+                                        and torch.allclose(d, d[0].expand_as(d), rtol=1e-6)):
                 raise ValueError(f"Grid.{name} must be increasing and evenly spaced")
-        n_theta = len(self.theta)
-        if n_theta < 3:
-            raise ValueError(f"Grid.theta needs at least 3 points, got {n_theta}")
-        expected = _theta_nodes(n_theta)
-        if not torch.allclose(self.theta, expected, atol=1e-9):
+        if not torch.allclose(self.theta, _theta_nodes(len(self.theta)), atol=1e-9):
             raise ValueError("Grid.theta must be -π + 2π k / Nθ for k = 0..Nθ-1")
 
     # ------------------------------------------------------------------ construction
@@ -75,17 +72,13 @@ class Grid:
     @property
     def size(self) -> int:
         """Nx · Ny · Nθ."""
-        nx, ny, nt = self.shape
-        return nx * ny * nt
+        return math.prod(self.shape)
 
     @property
     def spacing(self) -> tuple[float, float, float]:
         """(Δx, Δy, Δθ)."""
-        return (
-            float(self.x[1] - self.x[0]),
-            float(self.y[1] - self.y[0]),
-            2 * math.pi / len(self.theta),
-        )
+        return (float(self.x[1] - self.x[0]), float(self.y[1] - self.y[0]),
+                2 * math.pi / len(self.theta))
 
     def states(self, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu"
                ) -> torch.Tensor:
@@ -96,10 +89,8 @@ class Grid:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Grid):
             return NotImplemented
-        return all(
-            a.shape == b.shape and bool(torch.equal(a, b))
-            for a, b in ((self.x, other.x), (self.y, other.y), (self.theta, other.theta))
-        )
+        return all(a.shape == b.shape and bool(torch.equal(a, b))
+                   for a, b in ((self.x, other.x), (self.y, other.y), (self.theta, other.theta)))
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -111,9 +102,7 @@ def _theta_nodes(n_theta: int) -> torch.Tensor:
 def _axis_clamped(coord: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Lower node index (...,) and weight of the upper node for a clamped, non-periodic axis."""
     n = len(axis)
-    lo = float(axis[0])
-    h = float(axis[1] - axis[0])
-    pos = ((coord - lo) / h).clamp(0.0, n - 1.0)
+    pos = ((coord - float(axis[0])) / float(axis[1] - axis[0])).clamp(0.0, n - 1.0)
     i0 = pos.floor().clamp(max=n - 2)
     return i0.long(), pos - i0
 
@@ -146,18 +135,12 @@ def interpolation_stencil(grid: Grid, states: torch.Tensor
     iy, fy = _axis_clamped(work[..., 1], grid.y.to(work.device))
     it, ft = _axis_periodic(work[..., 2], nt)
     it1 = torch.remainder(it + 1, nt)
-    indices = []
-    weights = []
+    indices, weights = [], []
     for c in range(8):
         dx, dy, dt = (c >> 2) & 1, (c >> 1) & 1, c & 1
-        i = ix + dx
-        j = iy + dy
-        k = it1 if dt else it
-        indices.append((i * ny + j) * nt + k)
-        wx = fx if dx else 1.0 - fx
-        wy = fy if dy else 1.0 - fy
-        wt = ft if dt else 1.0 - ft
-        weights.append(wx * wy * wt)
+        indices.append(((ix + dx) * ny + iy + dy) * nt + (it1 if dt else it))
+        weights.append((fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
+                       * (ft if dt else 1.0 - ft))
     return torch.stack(indices, dim=-1), torch.stack(weights, dim=-1).to(states.dtype)
 
 

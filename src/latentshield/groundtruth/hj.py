@@ -36,9 +36,8 @@ def import_hj() -> tuple[Any, Any]:
         import jax
         import jax.numpy as jnp  # noqa: F401
     except ImportError as err:
-        raise ImportError(
-            f"the hj_reachability cross-check needs jax and hj_reachability: {_INSTALL_HINT}"
-        ) from err
+        raise ImportError("the hj_reachability cross-check needs jax and hj_reachability: "
+                          f"{_INSTALL_HINT}") from err
     return jax, hj
 
 
@@ -53,15 +52,9 @@ def check_tube_args(grid: Any, horizon: Any, accuracy: Any) -> None:
         raise ValueError(f"accuracy must be one of {ACCURACIES}, got {accuracy!r}")
 
 
-def backward_reachable_tube(
-    grid: Grid,
-    ell: np.ndarray,
-    dynamics: Any,
-    horizon: float,
-    *,
-    accuracy: str = "high",
-    return_seconds: bool = False,
-) -> torch.Tensor | tuple[torch.Tensor, float]:
+def backward_reachable_tube(grid: Grid, ell: np.ndarray, dynamics: Any, horizon: float, *,
+                            accuracy: str = "high", return_seconds: bool = False
+                            ) -> torch.Tensor | tuple[torch.Tensor, float]:
     """The tube's value at `horizon` seconds, (Nx, Ny, Nθ) float64 on `grid`.
 
     `ell` (Nx, Ny, Nθ) is the margin at the grid's nodes (the value at horizon 0); `dynamics` an
@@ -78,20 +71,17 @@ def backward_reachable_tube(
     jax, hj = import_hj()
     import jax.numpy as jnp
 
-    nx, ny, nt = grid.shape
     lo = np.array([float(grid.x[0]), float(grid.y[0]), -math.pi])
     hi = np.array([float(grid.x[-1]), float(grid.y[-1]), math.pi])
     hj_grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
-        hj.sets.Box(jnp.array(lo), jnp.array(hi)), (nx, ny, nt), periodic_dims=2
-    )
+        hj.sets.Box(jnp.array(lo), jnp.array(hi)), grid.shape, periodic_dims=2)
     for ours, theirs in zip((grid.x, grid.y, grid.theta), hj_grid.coordinate_vectors,
                             strict=True):
         if not np.allclose(ours.numpy(), np.asarray(theirs), atol=1e-5):
             raise RuntimeError("hj_reachability's grid does not match ours node for node")
 
     settings = hj.SolverSettings.with_accuracy(
-        accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube
-    )
+        accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
     start = time.perf_counter()
     values = hj.step(settings, dynamics, hj_grid, 0.0, jnp.asarray(ell), -float(horizon),
                      progress_bar=False)
@@ -112,13 +102,9 @@ def unsafe_iou(v_a: torch.Tensor | np.ndarray, v_b: torch.Tensor | np.ndarray, g
                          f"{tuple(v_a.shape)} and {tuple(v_b.shape)}")
     if not box > 0:
         raise ValueError(f"box must be positive, got {box!r}")
-    tol = 1e-9
-    inside_x = grid.x.abs() <= box + tol
-    inside_y = grid.y.abs() <= box + tol
+    inside_x, inside_y = (axis.abs() <= box + 1e-9 for axis in (grid.x, grid.y))
     mask = (inside_x[:, None, None] & inside_y[None, :, None]).expand(grid.shape)
     a = (torch.as_tensor(v_a).detach().cpu() < 0) & mask
     b = (torch.as_tensor(v_b).detach().cpu() < 0) & mask
     union = int((a | b).sum())
-    if union == 0:
-        return 1.0
-    return int((a & b).sum()) / union
+    return int((a & b).sum()) / union if union else 1.0

@@ -23,10 +23,8 @@ builds them for its spec and returns a `ValueFunction`, which can be queried, sa
 
 Leaving the grid's box. A next state f(s, a) outside the box is read off the grid clamped to the
 box's edge (`grid.interpolate`) unless the adapter marks it an *exit* (the ``exits`` of
-`fixed_point`): then it is valued by a given number instead of interpolated. The Dubins adapter
-does so with ``spec.fail_outside_bounds`` (the workspace variant, where leaving the arena is
-failure), valuing an exit by ℓ(f(s, a)) < 0; ℓ(f) bounds the true value there from above
-(V ≤ ℓ everywhere) and has its sign, which is what the solve needs.
+`fixed_point`): then it is valued by a given number instead of interpolated (the Dubins
+adapter's workspace variant values it by its margin ℓ(f(s, a)) < 0).
 """
 
 from __future__ import annotations
@@ -52,6 +50,11 @@ VALUE_VERSION = 1
 
 Progress = Callable[[int], None] | None
 
+# The scalar fields of a `ValueFunction` as its file holds them, in order, with their readers.
+_SCALARS: dict[str, Callable[[Any], Any]] = {
+    "gamma": float, "residual": float, "iterations": int, "solve_seconds": float,
+    "converged": bool, "tol": float}
+
 
 # ---------------------------------------------------------------------------------------- core
 def check_gamma(gamma: Any) -> float:
@@ -73,52 +76,35 @@ def _backup_operator(indices: torch.Tensor, weights: torch.Tensor,
 
     With `exits` = (mask (K, S) bool, value (K, S)), the term of a masked (a, s) is value[a, s]
     instead. Uses one sparse CSR matrix-vector product over all actions where the device
-    supports it (about 3× faster than gathering on CPU), else a gather.
+    supports it (faster than gathering on CPU), else a gather.
     """
     k, s, m = indices.shape
-    flat_idx = indices.reshape(-1)
-    flat_w = weights.reshape(-1)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "CSR support is in beta"
             crow = torch.arange(0, k * s * m + 1, m, device=indices.device, dtype=torch.int64)
-            matrix = torch.sparse_csr_tensor(crow, flat_idx, flat_w, (k * s, s),
-                                             check_invariants=False)
+            matrix = torch.sparse_csr_tensor(crow, indices.reshape(-1), weights.reshape(-1),
+                                             (k * s, s), check_invariants=False)
             torch.mv(matrix, torch.zeros(s, dtype=weights.dtype, device=weights.device))
     except (RuntimeError, NotImplementedError):  # pragma: no cover - device without CSR mv
-        def gather(values: torch.Tensor) -> torch.Tensor:
+        matrix = None
+
+    def backup(values: torch.Tensor) -> torch.Tensor:
+        if matrix is None:
             q = (values[indices] * weights).sum(-1)
-            if exits is not None:
-                q = torch.where(exits[0], exits[1], q)
-            return q.amax(0)
+        else:
+            q = torch.mv(matrix, values).view(k, s)
+        if exits is not None:
+            q = torch.where(exits[0], exits[1], q)
+        return q.amax(0)
 
-        return gather
-
-    if exits is not None:
-        mask, exit_value = exits
-
-        def spmv_exits(values: torch.Tensor) -> torch.Tensor:
-            return torch.where(mask, exit_value, torch.mv(matrix, values).view(k, s)).amax(0)
-
-        return spmv_exits
-
-    def spmv(values: torch.Tensor) -> torch.Tensor:
-        return torch.mv(matrix, values).view(k, s).amax(0)
-
-    return spmv
+    return backup
 
 
-def fixed_point(
-    ell: torch.Tensor,
-    indices: torch.Tensor,
-    weights: torch.Tensor,
-    gamma: float,
-    tol: float = 1e-6,
-    max_iters: int = 10_000,
-    progress: Progress = None,
-    *,
-    exits: tuple[torch.Tensor, torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, float, int]:
+def fixed_point(ell: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor, gamma: float,
+                tol: float = 1e-6, max_iters: int = 10_000, progress: Progress = None, *,
+                exits: tuple[torch.Tensor, torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, float, int]:
     """Value iteration to the safety fixed point over precomputed interpolation stencils.
 
     Shapes: S states, K actions, M stencil points. `ell` (S,) is the margin, `indices` (K, S, M)
@@ -142,10 +128,8 @@ def fixed_point(
         raise ValueError(f"ell must be a floating-point (S,) tensor, got shape {tuple(ell.shape)}")
     s = ell.shape[0]
     if indices.ndim != 3 or indices.shape[1] != s or weights.shape != indices.shape:
-        raise ValueError(
-            f"indices and weights must both be (K, S={s}, M), got {tuple(indices.shape)} and "
-            f"{tuple(weights.shape)}"
-        )
+        raise ValueError(f"indices and weights must both be (K, S={s}, M), got "
+                         f"{tuple(indices.shape)} and {tuple(weights.shape)}")
     if indices.dtype != torch.int64:
         raise ValueError(f"indices must be int64, got {indices.dtype}")
     if weights.dtype != ell.dtype or weights.device != ell.device or indices.device != ell.device:
@@ -154,16 +138,14 @@ def fixed_point(
         raise ValueError("ell must be finite")
     if indices.numel() and (int(indices.min()) < 0 or int(indices.max()) >= s):
         raise ValueError(f"indices must lie in [0, {s})")
-    if bool((weights < 0).any()) or not torch.allclose(
-        weights.sum(-1), torch.ones((), dtype=weights.dtype, device=weights.device), atol=1e-4
-    ):
+    one = torch.ones((), dtype=weights.dtype, device=weights.device)
+    if bool((weights < 0).any()) or not torch.allclose(weights.sum(-1), one, atol=1e-4):
         raise ValueError("weights must be non-negative and sum to 1 over the stencil")
     if exits is not None:
         exits = _check_exits(exits, indices.shape[:2], ell)
 
     backup = _backup_operator(indices, weights, exits)
-    discounted = gamma < 1.0
-    scaled_ell = (1.0 - gamma) * ell if discounted else None
+    scaled_ell = (1.0 - gamma) * ell if gamma < 1.0 else None
     values = ell.clone()
     residual = math.inf
     iterations = 0
@@ -238,19 +220,10 @@ class ValueFunction:
     def metrics(self) -> dict[str, Any]:
         """JSON-serialisable facts about the solve."""
         nx, ny, nt = self.grid.shape
-        return {
-            "solve_seconds": self.solve_seconds,
-            "residual": self.residual,
-            "iterations": self.iterations,
-            "converged": self.converged,
-            "gamma": self.gamma,
-            "tol": self.tol,
-            "n_actions": len(self.actions),
-            "nx": nx,
-            "ny": ny,
-            "n_theta": nt,
-            "unsafe_fraction": float((self.V < 0).double().mean()),
-        }
+        solve = ("solve_seconds", "residual", "iterations", "converged", "gamma", "tol")
+        return {**{name: getattr(self, name) for name in solve}, "n_actions": len(self.actions),
+                "nx": nx, "ny": ny, "n_theta": nt,
+                "unsafe_fraction": float((self.V < 0).double().mean())}
 
     # ------------------------------------------------------------------ files
     def save(self, directory: str | os.PathLike[str]) -> Path:
@@ -268,17 +241,10 @@ class ValueFunction:
             path,
             format=np.array(VALUE_FORMAT),
             version=np.array(VALUE_VERSION),
-            x=self.grid.x.numpy(),
-            y=self.grid.y.numpy(),
-            theta=self.grid.theta.numpy(),
+            **{axis: getattr(self.grid, axis).numpy() for axis in ("x", "y", "theta")},
             V=self.V.detach().cpu().numpy(),
             actions=np.array(self.actions, dtype=np.float64),
-            gamma=np.array(self.gamma),
-            residual=np.array(self.residual),
-            iterations=np.array(self.iterations),
-            solve_seconds=np.array(self.solve_seconds),
-            converged=np.array(self.converged),
-            tol=np.array(self.tol),
+            **{name: np.array(getattr(self, name)) for name in _SCALARS},
             spec=np.array(json.dumps(self.spec, sort_keys=True)),
         )
         return path
@@ -298,17 +264,10 @@ class ValueFunction:
             if version > VALUE_VERSION:
                 raise ValueError(f"{path} has version {version}; this code reads up to "
                                  f"{VALUE_VERSION}")
-            grid = Grid(torch.from_numpy(data["x"].copy()), torch.from_numpy(data["y"].copy()),
-                        torch.from_numpy(data["theta"].copy()))
             return cls(
-                grid=grid,
+                grid=Grid(*(torch.from_numpy(data[axis].copy()) for axis in ("x", "y", "theta"))),
                 V=torch.from_numpy(data["V"].copy()).to(device),
-                gamma=float(data["gamma"]),
-                residual=float(data["residual"]),
-                iterations=int(data["iterations"]),
-                solve_seconds=float(data["solve_seconds"]),
-                converged=bool(data["converged"]),
-                tol=float(data["tol"]),
+                **{name: read(data[name]) for name, read in _SCALARS.items()},
                 actions=tuple(float(a) for a in data["actions"]),
                 spec=json.loads(str(data["spec"])),
             )

@@ -13,12 +13,7 @@ from latentshield.margins.calibration import (
     similarity_threshold,
 )
 from latentshield.margins.classifier import hinge_sign_loss
-from latentshield.margins.config import (
-    ClassifierConfig,
-    ProjectorConfig,
-    SmoothConfig,
-    config_for,
-)
+from latentshield.margins.config import ClassifierConfig, ProjectorConfig, SmoothConfig, config_for
 from latentshield.margins.constraints import Constraint, ConstraintLibrary
 from latentshield.margins.encode import (
     FeatureSet,
@@ -36,29 +31,9 @@ from latentshield.margins.projector import (
 from latentshield.margins.run import load_margin, read_margin_config
 from latentshield.margins.smooth import gradient_penalty, wgan_gp_loss
 
-__all__ = [
-    "ClassifierConfig",
-    "Constraint",
-    "ConstraintLibrary",
-    "FailureProjector",
-    "FeatureSet",
-    "MLPMargin",
-    "Margin",
-    "ProjectorConfig",
-    "SimilarityMargin",
-    "SmoothConfig",
-    "config_for",
-    "conformal_threshold",
-    "detection_rates",
-    "encode_observations",
-    "encode_states",
-    "episode_features",
-    "gradient_penalty",
-    "hinge_sign_loss",
-    "load_margin",
-    "nominal_delta",
-    "read_margin_config",
-    "similarity_target",
-    "similarity_threshold",
-    "wgan_gp_loss",
-]
+__all__ = ["ClassifierConfig", "Constraint", "ConstraintLibrary", "FailureProjector", "FeatureSet",
+           "MLPMargin", "Margin", "ProjectorConfig", "SimilarityMargin", "SmoothConfig",
+           "config_for", "conformal_threshold", "detection_rates", "encode_observations",
+           "encode_states", "episode_features", "gradient_penalty", "hinge_sign_loss",
+           "load_margin", "nominal_delta", "read_margin_config", "similarity_target",
+           "similarity_threshold", "wgan_gp_loss"]

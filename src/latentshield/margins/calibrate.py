@@ -17,8 +17,8 @@ split of the scored frames makes them exchangeable, and
 
 is the δ returned for use. With `confidence` c (default 0.9) k is raised to the smallest rank
 whose recall is ≥ 1 − α with probability ≥ c over the calibration draw (`conformal_rank`): the
-plain rank promises 1 − α only on average, and a mean over 20 splits then falls below it about
-half of the time (the demo's 0.5 m row: 0.9945 against 0.995 with c = None).
+plain rank promises 1 − α only on average, so a mean over splits falls below it about half of
+the time.
 
 Its promise, P(S_test ≤ δ) ≥ 1 − α, is checked on `splits` random half/half splits of the scored
 frames: each split calibrates δ_s on one half and measures on the other the frame recall (mean
@@ -40,17 +40,10 @@ import numpy as np
 import torch
 
 from latentshield.margins.calibration import SplitConformal, frame_scores, split_conformal
-from latentshield.margins.encode import FeatureSet, episode_features
+from latentshield.margins.encode import episode_features
 from latentshield.margins.projector import SimilarityMargin
 
 _BLOCK = 128  # rows of the (n, n) pair matrices held at once
-
-
-@torch.no_grad()
-def _embed(margin: SimilarityMargin, data: FeatureSet, rows: np.ndarray) -> torch.Tensor:
-    """Unit projector embeddings (n, D) float64 CPU of the frames `rows`."""
-    z = margin.projector(data.features[torch.from_numpy(rows)].to(margin.device))
-    return torch.nn.functional.normalize(z, dim=-1, eps=1e-8).cpu().double()
 
 
 def _pair_blocks(z: torch.Tensor, positions: np.ndarray, episode: np.ndarray, radius: float
@@ -77,10 +70,6 @@ def _pair_counts(z: torch.Tensor, positions: np.ndarray, episode: np.ndarray, ra
         out += [int((flagged & positive).sum()), int(positive.sum()),
                 int((flagged & negative).sum()), int(negative.sum())]
     return out
-
-
-def _frames(n: int, frames: int, rng: np.random.Generator) -> np.ndarray:
-    return np.sort(rng.choice(n, size=min(n, frames), replace=False))
 
 
 def _ratio(num: np.ndarray, den: np.ndarray) -> float:
@@ -128,9 +117,12 @@ def calibrate_projector(wm, margin: SimilarityMargin, store, episodes, *, alpha:
                          "are pairs of frames from different episodes)")
     frame_seed, split_seed = np.random.SeedSequence(seed).spawn(2)
     data = episode_features(wm, store, episodes, progress=progress)
-    rows = _frames(len(data), 2 * frames, np.random.default_rng(frame_seed))
+    rng = np.random.default_rng(frame_seed)
+    rows = np.sort(rng.choice(len(data), size=min(len(data), 2 * frames), replace=False))
     positions, episode = data.positions[rows], data.episode[rows]
-    z = _embed(margin, data, rows)
+    with torch.no_grad():  # unit projector embeddings (n, D), float64 CPU
+        z = margin.projector(data.features[torch.from_numpy(rows)].to(margin.device))
+        z = torch.nn.functional.normalize(z, dim=-1, eps=1e-8).cpu().double()
 
     scores = np.empty(rows.size)
     n_pos = n_neg = 0

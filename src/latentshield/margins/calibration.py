@@ -32,11 +32,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from latentshield.margins.metrics import _np
+
 
 def _as_1d(values: Any, what: str) -> np.ndarray:
-    if isinstance(values, torch.Tensor):
-        values = values.detach().cpu().numpy()
-    arr = np.asarray(values, dtype=np.float64)
+    arr = _np(values, np.float64)
     if arr.ndim != 1:
         raise ValueError(f"{what} must be 1-D, got shape {arr.shape}")
     if not np.isfinite(arr).all():
@@ -126,8 +126,7 @@ def detection_rates(similarities: Any, positive: Any, delta: float) -> dict[str,
     "n_neg"} (a rate with no pairs to count is NaN).
     """
     sims = _as_1d(similarities, "similarities")
-    pos = np.asarray(positive.cpu() if isinstance(positive, torch.Tensor) else positive,
-                     dtype=bool)
+    pos = _np(positive, bool)
     if pos.shape != sims.shape:
         raise ValueError(f"positive {pos.shape} must match similarities {sims.shape}")
     flagged = -sims <= delta
@@ -175,8 +174,7 @@ def frame_scores(scores: Any, positive: Any) -> np.ndarray:
     """
     sc = np.asarray(scores.cpu() if isinstance(scores, torch.Tensor) else scores,
                     dtype=np.float64)
-    pos = np.asarray(positive.cpu() if isinstance(positive, torch.Tensor) else positive,
-                     dtype=bool)
+    pos = _np(positive, bool)
     if sc.ndim != 2 or pos.shape != sc.shape:
         raise ValueError(f"scores must be (R, N) and positive of the same shape, got {sc.shape} "
                          f"and {pos.shape}")
@@ -260,8 +258,7 @@ def split_conformal(scores: Any, alpha: float, *, splits: int = 20, seed: int = 
     delta = float(np.partition(arr, rank - 1)[rank - 1])
     rng = np.random.default_rng(seed)
     masks = np.zeros((splits, n), dtype=bool)
-    deltas = np.empty(splits)
-    recalls = np.empty(splits)
+    deltas, recalls = np.empty(splits), np.empty(splits)
     for s in range(splits):
         cal = rng.permutation(n)[:n_cal]
         masks[s, cal] = True

@@ -96,10 +96,8 @@ class SmoothConfig(_MLPMarginPresets):
 
     @classmethod
     def quick(cls, **overrides: Any) -> SmoothConfig:
-        """The quick preset with a flatter gradient target than §9.2's (β 0.03, λ_gp 30): on
-        the quick demo's image-only dubins-gap world model, β 0.1 / λ_gp 10 left the margin's
-        step-to-step jumps at 0.29 of the classifier's (target ≤ 0.25) and β 0.03 / λ_gp 30
-        brought them to 0.17 at GP F1 0.987 (docs/pipeline.md, "GP margin smoothness")."""
+        """The quick preset with a flatter gradient target than §9.2's (β 0.03, λ_gp 30), for
+        smaller step-to-step jumps (docs/pipeline.md, "GP margin smoothness")."""
         return super().quick(**{"beta": 0.03, "lambda_gp": 30.0, **overrides})
 
     # the network and schedule fields are declared as `ClassifierConfig` declares them

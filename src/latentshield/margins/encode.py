@@ -3,15 +3,14 @@
 Shapes: N samples, E episodes, F features, K history frames, S image side, P proprio dims,
 D state dims.
 
-* `encode_states(wm, spec, states (N, D))` renders the benchmark of `spec` at each state
-  together with a short history leading into it (``Benchmark.history``: for the Dubins car,
-  driving straight), and returns the posterior features (N, F) after the last frame — the way to
-  put a grid of states (figures, ground-truth comparisons) into the latent space;
-* `encode_observations(wm, images (N, S, S, 3))` encodes single images (e.g. constraint
-  images) as the first frame of an episode (one posterior step from the initial state with
-  ``is_first``), exactly how the first frame of every stored episode is encoded;
-* `episode_features(wm, store, episodes)` runs the posterior along whole stored episodes and
-  returns a `FeatureSet` with the labels needed to train and evaluate margins.
+* `encode_states(wm, spec, states (N, D))`: the posterior features (N, F) of rendered states,
+  each after a short history leading into it — the way to put a grid of states (figures,
+  ground-truth comparisons) into the latent space;
+* `encode_observations(wm, images (N, S, S, 3))`: single images (e.g. constraint images) seen
+  as the first frame of an episode, exactly how the first frame of every stored episode is
+  encoded;
+* `episode_features(wm, store, episodes)`: the posterior along whole stored episodes, as a
+  `FeatureSet` with the labels needed to train and evaluate margins.
 """
 
 from __future__ import annotations
@@ -24,6 +23,7 @@ import torch
 
 from latentshield import benchmarks
 from latentshield.data import EpisodeStore
+from latentshield.margins.metrics import _np
 
 EPISODE_KEYS = ("image", "proprio", "action", "is_first", "state", "failure")
 
@@ -33,10 +33,10 @@ def encode_states(wm, spec, states, *, history: int = 4, goal: Sequence[float] |
                   batch: int = 256) -> torch.Tensor:
     """Posterior features (N, F) (CPU, float32) of `spec`'s benchmark at `states` (N, D).
 
-    Each state is seen after a history of `history` frames leading into it
-    (``Benchmark.history``; zero actions, ``is_first`` on the first frame), rendered at the world
-    model's image size (``Benchmark.render``) with the proprio the environment observes
-    (``Benchmark.proprio``; (cos θ, sin θ) for the Dubins car). `goal` (2,) is drawn on
+    Each state is seen after a history of `history` frames leading into it (``Benchmark.history``:
+    for the Dubins car, driving straight; zero actions, ``is_first`` on the first frame), rendered
+    at the world model's image size (``Benchmark.render``) with the proprio the environment
+    observes (``Benchmark.proprio``; (cos θ, sin θ) for the Dubins car). `goal` (2,) is drawn on
     benchmarks with a goal; None draws the benchmark's ``default_goal`` (for the Dubins car the
     middle of the spec's goal range).
     """
@@ -48,11 +48,9 @@ def encode_states(wm, spec, states, *, history: int = 4, goal: Sequence[float] |
         raise ValueError(f"encode_states renders {spec.name!r} observations with proprio of "
                          f"size {p}, but the world model expects proprio of size "
                          f"{wm.proprio_dim}")
-    goals = None
     default = bench.default_goal(spec)
-    if default is not None:
-        g = default if goal is None else goal
-        goals = np.broadcast_to(np.asarray(g, dtype=np.float64), (n * history, 2))
+    goals = None if default is None else np.broadcast_to(
+        np.asarray(default if goal is None else goal, dtype=np.float64), (n * history, 2))
     dev = wm.device
     out = []
     for lo in range(0, n, batch):
@@ -70,9 +68,7 @@ def encode_states(wm, spec, states, *, history: int = 4, goal: Sequence[float] |
         first[:, 0] = True
         state = wm.observe(obs, actions, first)
         out.append(wm.features(state)[:, -1].float().cpu())
-    if not out:
-        return torch.zeros(0, wm.feature_dim)
-    return torch.cat(out)
+    return torch.cat(out) if out else torch.zeros(0, wm.feature_dim)
 
 
 def check_images(wm, images) -> np.ndarray:
@@ -80,18 +76,15 @@ def check_images(wm, images) -> np.ndarray:
 
     A wrong shape or dtype is a ValueError saying what was expected.
     """
-    if isinstance(images, torch.Tensor):
-        images = images.detach().cpu().numpy()
-    arr = np.asarray(images)
+    arr = _np(images)
     s = wm.image_size
     if arr.dtype != np.uint8:
         raise ValueError(f"images must be uint8 (values 0–255), got dtype {arr.dtype}")
-    if arr.ndim == 3:
-        arr = arr[None]
-    if arr.ndim != 4 or arr.shape[1:] != (s, s, 3):
+    batch = arr[None] if arr.ndim == 3 else arr
+    if batch.ndim != 4 or batch.shape[1:] != (s, s, 3):
         raise ValueError(f"images must be ({s}, {s}, 3) (or (N, {s}, {s}, 3)) uint8 to match "
-                         f"the world model, got shape {tuple(np.asarray(images).shape)}")
-    return arr
+                         f"the world model, got shape {tuple(arr.shape)}")
+    return batch
 
 
 @torch.no_grad()
@@ -180,8 +173,7 @@ def episode_features(wm, store: EpisodeStore, episodes: Sequence[int] | np.ndarr
                     for e in eps]
             return np.stack(rows)
 
-        obs = {"image": torch.from_numpy(pad("image")).to(dev),
-               "proprio": torch.from_numpy(pad("proprio")).to(dev)}
+        obs = {k: torch.from_numpy(pad(k)).to(dev) for k in ("image", "proprio")}
         act = torch.from_numpy(pad("action")).to(dev)
         first = torch.from_numpy(pad("is_first")).to(dev)
         first[:, 1:] = False  # padding repeats the last row; never restart there

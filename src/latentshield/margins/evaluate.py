@@ -6,9 +6,9 @@ For an unconditioned margin (classifier, smooth) the values along trajectories a
 the similarity margin the benchmark's failure set is a union of discs (``Benchmark.failure_discs``:
 the obstacles of ``dubins-gap``, the constraint disc of ``dubins-anysafe``): each disc becomes a
 constraint — the features of the robot rendered at its centre (`encode_states`) with the nominal
-threshold
-δ(r) = r²/√2 − 1 of its radius (`projector.nominal_delta`) — and the margin of the union is the
-minimum over discs, min_k ℓ(z; z_k, δ_k) (negative iff inside some disc's latent failure set).
+threshold δ(r) = r²/√2 − 1 of its radius (`projector.nominal_delta`) — and the margin of the
+union is the minimum over discs, min_k ℓ(z; z_k, δ_k) (negative iff inside some disc's latent
+failure set).
 """
 
 from __future__ import annotations
@@ -30,16 +30,10 @@ from latentshield.margins.projector import SimilarityMargin, nominal_delta, simi
 def margin_values(margin: Margin, features: torch.Tensor, constraint: torch.Tensor | None = None,
                   *, delta: float | None = None, batch: int = 8192) -> np.ndarray:
     """ℓ of features (N, F) (with one constraint (C,) or (1, C) for a similarity margin) → (N,)."""
-    out = []
-    for lo in range(0, features.shape[0], batch):
-        part = features[lo: lo + batch]
-        if isinstance(margin, SimilarityMargin):
-            out.append(margin(part, constraint, delta=delta).cpu())
-        else:
-            out.append(margin(part, constraint).cpu())
-    if not out:
-        return np.zeros(0)
-    return torch.cat(out).double().numpy()
+    kwargs = {"delta": delta} if isinstance(margin, SimilarityMargin) else {}
+    out = [margin(features[lo: lo + batch], constraint, **kwargs).cpu()
+           for lo in range(0, features.shape[0], batch)]
+    return torch.cat(out).double().numpy() if out else np.zeros(0)
 
 
 def disc_constraints(wm, spec, *, history: int = 4, theta: float = 0.0
@@ -85,10 +79,8 @@ def evaluate_margin(margin: Margin, data: FeatureSet, *, wm=None, spec=None,
                              "benchmark spec (to encode the failure discs as constraints)")
         cons, deltas, circles = disc_constraints(wm, spec, history=history)
         values = union_values(margin, data.features, cons, deltas)
-        metrics = trajectory_metrics(values, data.failure, data.lengths)
-        metrics["delta_nominal"] = deltas
-        metrics["constraints"] = [list(c) for c in circles]
-        return metrics
+        return trajectory_metrics(values, data.failure, data.lengths) | {
+            "delta_nominal": deltas, "constraints": [list(c) for c in circles]}
     return trajectory_metrics(margin_values(margin, data.features), data.failure, data.lengths)
 
 

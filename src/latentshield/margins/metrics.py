@@ -53,11 +53,9 @@ def max_step_changes(margins: Any, lengths: Any) -> np.ndarray:
     m, lens = _np(margins, np.float64), _np(lengths, np.int64)
     if m.ndim != 1 or lens.ndim != 1 or int(lens.sum()) != m.shape[0] or (lens < 0).any():
         raise ValueError(f"lengths (sum {int(lens.sum())}) must split the {m.shape[0]} margins")
-    out = []
-    for seg in np.split(m, np.cumsum(lens)[:-1]):
-        if seg.size >= 2:
-            out.append(float(np.abs(np.diff(seg)).max()))
-    return np.asarray(out, dtype=np.float64)
+    segments = np.split(m, np.cumsum(lens)[:-1])
+    return np.asarray([float(np.abs(np.diff(seg)).max()) for seg in segments if seg.size >= 2],
+                      dtype=np.float64)
 
 
 def trajectory_metrics(margins: Any, failure: Any, lengths: Any) -> dict[str, Any]:

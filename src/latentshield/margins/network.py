@@ -28,13 +28,10 @@ class MLPMargin(Margin):
         self.kind = kind  # type: ignore[misc]  # an instance attribute shadowing the ClassVar
         self.feature_dim = int(feature_dim)
         self.hidden = tuple(int(h) for h in hidden)
-        layers: list[nn.Module] = []
-        width = self.feature_dim
-        for h in self.hidden:
-            layers += [nn.Linear(width, h), nn.SiLU()]
-            width = h
-        layers.append(nn.Linear(width, 1))
-        self.net = nn.Sequential(*layers)
+        widths = (self.feature_dim, *self.hidden)
+        layers = [m for d, h in zip(widths[:-1], widths[1:], strict=True)
+                  for m in (nn.Linear(d, h), nn.SiLU())]
+        self.net = nn.Sequential(*layers, nn.Linear(widths[-1], 1))
 
     def margin(self, features: torch.Tensor, constraint: torch.Tensor | None) -> torch.Tensor:
         return torch.tanh(self.net(features)).squeeze(-1)

@@ -16,6 +16,7 @@ Layout of a run folder RUN::
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -79,8 +80,6 @@ def check_margin_world_model(run: str | Path, cfg: dict[str, Any] | None = None,
     and a `ProvenanceWarning` says so). Raises `provenance.UpstreamMismatchError` naming both
     runs; a margin run written before digests were recorded warns.
     """
-    import warnings
-
     from latentshield.provenance import ProvenanceWarning, check_upstream, recorded_digest
 
     cfg = read_margin_config(run) if cfg is None else cfg

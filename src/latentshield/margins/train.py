@@ -13,9 +13,8 @@ with Adam:
 
 `train_margin` does the whole stage: encode the training split of the world model's store,
 fit, write the run folder (`margins.run`), evaluate on held-out trajectories and write
-``metrics.json`` (and a figure when asked). With a `label_spec` the failure labels of training
-and evaluation are recomputed from the stored privileged states under that spec (failure =
-``Benchmark.margin`` < 0, `relabelled`), e.g. the workspace variant of the store's benchmark.
+``metrics.json`` (and a figure when asked), optionally with failure labels recomputed under
+another spec (`label_spec`, `relabelled`), e.g. the workspace variant of the store's benchmark.
 """
 
 from __future__ import annotations
@@ -31,17 +30,21 @@ import numpy as np
 import torch
 
 from latentshield import benchmarks
+from latentshield.data import EpisodeStore
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.margins.classifier import hinge_sign_loss
 from latentshield.margins.config import ClassifierConfig, ProjectorConfig, SmoothConfig
-from latentshield.margins.encode import FeatureSet, episode_features
+from latentshield.margins.encode import FeatureSet, encode_states, episode_features
+from latentshield.margins.evaluate import evaluate_margin, margin_slice, pair_mse, workspace_point
 from latentshield.margins.network import MLPMargin
 from latentshield.margins.projector import (
     FailureProjector,
     SimilarityMargin,
+    nominal_delta,
     pair_loss,
     similarity_target,
 )
+from latentshield.margins.run import save_margin_run
 from latentshield.margins.smooth import wgan_gp_loss
 from latentshield.serialize import jsonable as _jsonable
 
@@ -268,9 +271,6 @@ def train_margin(
 
     Returns the metrics also written to ``out/metrics.json``.
     """
-    from latentshield.data import EpisodeStore
-    from latentshield.margins.evaluate import evaluate_margin, pair_mse
-    from latentshield.margins.run import save_margin_run
     from latentshield.provenance import upstream
     from latentshield.worldmodels.registry import load_world_model
     from latentshield.worldmodels.train import DataSplit
@@ -290,8 +290,7 @@ def train_margin(
     train_path = Path(data) if data is not None else default_store
     eval_path = Path(eval_data) if eval_data is not None else train_path
     store = EpisodeStore.open(train_path)
-    split = DataSplit.of(len(store), holdout)
-    train_eps = split.train
+    train_eps = DataSplit.of(len(store), holdout).train
     if config.max_episodes is not None and train_eps.size > config.max_episodes:
         pick = np.linspace(0, train_eps.size - 1, config.max_episodes).round().astype(int)
         train_eps = train_eps[np.unique(pick)]
@@ -300,9 +299,8 @@ def train_margin(
         stored_fraction = float(feats.failure.mean())
         feats = relabelled(feats, label_spec)
 
-    loggers: list[ScalarLogger] = []
     out.mkdir(parents=True, exist_ok=True)
-    loggers.append(JsonlLogger(out / "log.jsonl"))
+    loggers: list[ScalarLogger] = [JsonlLogger(out / "log.jsonl")]
     if tensorboard:
         loggers.append(TensorBoardLogger(out / "tensorboard"))
     logger = MultiLogger(*loggers, borrowed=extra_loggers)
@@ -313,9 +311,9 @@ def train_margin(
     finally:
         logger.close()
 
-    data_info = {"path": str(train_path.resolve()), "episodes": int(train_eps.size),
-                 "steps": len(feats), "failure_fraction": float(feats.failure.mean()),
-                 "spec": store.spec}
+    train_info = {"episodes": int(train_eps.size), "steps": len(feats),
+                  "failure_fraction": float(feats.failure.mean())}
+    data_info = {"path": str(train_path.resolve()), **train_info, "spec": store.spec}
     if label_spec is not None:
         data_info |= {"label_spec": label_spec.to_dict(),
                       "stored_failure_fraction": stored_fraction}
@@ -339,8 +337,7 @@ def train_margin(
         metrics.update(evaluate_margin(margin, held))
     metrics["eval"] = {"store": str(eval_path.resolve()), "episodes": which,
                        "n_episodes": int(eps.size)}
-    metrics["train"] = {"episodes": int(train_eps.size), "steps": len(feats),
-                        "failure_fraction": float(feats.failure.mean())}
+    metrics["train"] = train_info
     if label_spec is not None:
         metrics["label_spec"] = label_spec.to_dict()
     (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True))
@@ -357,9 +354,6 @@ def write_margin_figure(wm, margin, spec, path: str | Path, *, n: int = 41,
     the spec's constraint centre (or (0, 0)) and (0.75, −0.6). The spec's failure discs
     (``Benchmark.failure_discs``) are outlined."""
     from latentshield.eval.plots import plot_margin_slices
-    from latentshield.margins.encode import encode_states
-    from latentshield.margins.evaluate import margin_slice, workspace_point
-    from latentshield.margins.projector import nominal_delta
 
     bench = benchmarks.get(spec)
     circles = list(bench.failure_discs(spec))

@@ -48,3 +48,15 @@ def info_state(info: Mapping[str, Any]) -> np.ndarray:
     if state.shape != (3,) or not np.all(np.isfinite(state)):
         raise ValueError(f"info['state'] must be 3 finite numbers, got {info['state']!r}")
     return state
+
+
+def check_unit_box(space: Any, dim: int, who: str) -> None:
+    """`ValueError` ("<who> needs a (dim,) Box action space on [-1, 1], got …") unless `space`
+    is None or a (dim,) Box on [-1, 1]."""
+    if space is None:
+        return
+    low = np.asarray(getattr(space, "low", np.nan), dtype=np.float64)
+    high = np.asarray(getattr(space, "high", np.nan), dtype=np.float64)
+    if (getattr(space, "shape", None) != (dim,) or not np.all(low == -1.0)
+            or not np.all(high == 1.0)):
+        raise ValueError(f"{who} needs a ({dim},) Box action space on [-1, 1], got {space!r}")

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from latentshield.config import real
-from latentshield.policies.base import info_state
+from latentshield.policies.base import check_unit_box, info_state
 
 __all__ = ["GoalSeekingPolicy", "goal_seeking_action"]
 
@@ -77,13 +77,7 @@ class GoalSeekingPolicy:
         self.gain = _positive("gain", gain)
         self.max_turn_rate = _positive(
             "max_turn_rate", ANYSAFE_MAX_TURN_RATE if max_turn_rate is None else max_turn_rate)
-        if action_space is not None:
-            low = np.asarray(getattr(action_space, "low", np.nan), dtype=np.float64)
-            high = np.asarray(getattr(action_space, "high", np.nan), dtype=np.float64)
-            if (getattr(action_space, "shape", None) != (1,) or not np.all(low == -1.0)
-                    or not np.all(high == 1.0)):
-                raise ValueError(f"GoalSeekingPolicy needs a (1,) Box action space on [-1, 1], "
-                                 f"got {action_space!r}")
+        check_unit_box(action_space, 1, "GoalSeekingPolicy")
         self.reset(seed)
 
     def reset(self, seed: int | None) -> None:

@@ -123,7 +123,9 @@ class LeRobotStats:
         s = {n: t.to(device=x.device) for n, t in tensors.items()}
         if mode == "MEAN_STD":
             return x * s["std"] + s["mean"] if inverse else (x - s["mean"]) / (s["std"] + EPS)
-        denom = _span(s)
+        # max − min, with EPS where a feature is constant (no division by 0)
+        denom = s["max"] - s["min"]
+        denom = torch.where(denom == 0, torch.full_like(denom, EPS), denom)
         return (x + 1.0) / 2.0 * denom + s["min"] if inverse else 2.0 * (x - s["min"]) / denom - 1.0
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
@@ -137,9 +139,10 @@ class LeRobotStats:
         return self._map(key, x, inverse=True)
 
 
-def _policy_modes(policy: Any) -> dict[str, Any]:
-    """The policy config's ``normalization_mapping`` (feature type → mode), else {}."""
-    mapping = getattr(getattr(policy, "config", None), "normalization_mapping", None)
+def _config_mapping(policy: Any, name: str) -> dict[str, Any]:
+    """The mapping ``policy.config.<name>`` (``normalization_mapping``: feature type → mode;
+    ``input_features``: key → feature with ``shape``) as a dict, else {}."""
+    mapping = getattr(getattr(policy, "config", None), name, None)
     return dict(mapping) if isinstance(mapping, Mapping) else {}
 
 
@@ -179,12 +182,6 @@ def observation_to_batch(obs: Mapping[str, Any], *, image_keys: Sequence[str],
     return batch
 
 
-def _declared(policy: Any) -> dict[str, Any]:
-    """The policy config's ``input_features`` (key → feature with ``shape``), else {}."""
-    features = getattr(getattr(policy, "config", None), "input_features", None)
-    return dict(features) if isinstance(features, Mapping) else {}
-
-
 def _image_keys(policy: Any, image_key: str | Sequence[str] | None) -> tuple[str, ...]:
     """The batch keys the env's one camera image is given under (see `LeRobotNominal`)."""
     if image_key is not None:
@@ -192,7 +189,7 @@ def _image_keys(policy: Any, image_key: str | Sequence[str] | None) -> tuple[str
         if not keys or not all(isinstance(k, str) and k for k in keys):
             raise ValueError(f"image_key must be a key or a sequence of keys, got {image_key!r}")
         return keys
-    declared = [k for k in _declared(policy) if k.startswith(IMAGE_PREFIX)]
+    declared = [k for k in _config_mapping(policy, "input_features") if k.startswith(IMAGE_PREFIX)]
     if len(declared) > 1:
         raise ValueError(f"the policy declares {len(declared)} cameras {declared} but the env "
                          "renders one image; name the key(s) to feed it under with image_key= "
@@ -201,7 +198,7 @@ def _image_keys(policy: Any, image_key: str | Sequence[str] | None) -> tuple[str
 
 
 def _feature_shape(policy: Any, key: str) -> tuple[int, ...] | None:
-    shape = getattr(_declared(policy).get(key), "shape", None)
+    shape = getattr(_config_mapping(policy, "input_features").get(key), "shape", None)
     return tuple(int(s) for s in shape) if shape is not None else None
 
 
@@ -246,7 +243,7 @@ class LeRobotNominal:
         self.image_keys = _image_keys(policy, image_key)
         self.state_key = str(state_key)
         self.stats = stats if isinstance(stats, LeRobotStats) else LeRobotStats(
-            stats, {**_policy_modes(policy), **dict(modes or {})})
+            stats, {**_config_mapping(policy, "normalization_mapping"), **dict(modes or {})})
         self.chunked = bool(chunked)
         self.task = task
         if isinstance(policy, torch.nn.Module):
@@ -282,8 +279,7 @@ class LeRobotNominal:
         if self._state_dim is not None and batch[self.state_key].shape[-1] != self._state_dim:
             raise ValueError(f"the policy declares {self.state_key} of size {self._state_dim}, "
                              f"the env's proprio has {batch[self.state_key].shape[-1]}")
-        for key in list(batch):
-            batch[key] = self.stats.normalize(key, batch[key])
+        batch = {key: self.stats.normalize(key, value) for key, value in batch.items()}
         if self.task is not None:
             batch["task"] = [self.task]
         return batch
@@ -293,12 +289,8 @@ class LeRobotNominal:
         [-1, 1], or with ``chunked`` the chunk (H, A)."""
         batch = self.batch(obs)
         with torch.inference_mode():
-            if self.chunked:
-                out = self.policy.predict_action_chunk(batch)
-            else:
-                out = self.policy.select_action(batch)
-            action = self._unbatch(out)
-            action = self.stats.unnormalize(ACTION_KEY, action)
+            act = self.policy.predict_action_chunk if self.chunked else self.policy.select_action
+            action = self.stats.unnormalize(ACTION_KEY, self._unbatch(act(batch)))
         return self._in_range(action.detach().float().cpu().numpy())
 
     def _unbatch(self, out: Any) -> torch.Tensor:
@@ -390,8 +382,3 @@ def lerobot_nominal(target: str, *, device: str | torch.device | None = "cpu") -
         return policy
     return LeRobotNominal(policy, device=device, name=f"lerobot:{target}")
 
-
-def _span(stats: dict[str, torch.Tensor]) -> torch.Tensor:
-    """max − min of MIN_MAX stats, with EPS where a feature is constant (no division by 0)."""
-    denom = stats["max"] - stats["min"]
-    return torch.where(denom == 0, torch.full_like(denom, EPS), denom)

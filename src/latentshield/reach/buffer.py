@@ -3,11 +3,8 @@
 Rows are stored in preallocated tensors and overwritten oldest-first once full; `sample` draws
 uniformly with the buffer's own generator, so a run is reproducible under its seed. Each row
 carries a ``nominal`` flag: True when the nominal policy drove its episode, False for the
-safety policy (exploring actor); ``DDPGConfig.bootstrap="paper"`` picks a′ by it.
-
-Checkpoints written before the flag existed lack the ``nominal`` field: `load_tensors` reads
-them with every row flagged False (a safety transition); `train_value` refuses to resume such a
-checkpoint where that would matter (``bootstrap="paper"`` with nominal mixing).
+safety policy (exploring actor); ``DDPGConfig.bootstrap="paper"`` picks a′ by it. A replay
+without the flag loads with every row flagged False (`ReplayBuffer.load_tensors`).
 """
 
 from __future__ import annotations
@@ -43,8 +40,7 @@ class ReplayBuffer:
         self._data = {k: torch.zeros((capacity, *s), device=self.device,
                                      dtype=torch.bool if k in BOOL_FIELDS else torch.float32)
                       for k, s in shapes.items()}
-        self._next = 0
-        self._size = 0
+        self._next = self._size = 0
         self._gen = torch.Generator(device="cpu").manual_seed(seed)
 
     def __len__(self) -> int:
@@ -102,6 +98,5 @@ class ReplayBuffer:
         """`batch_size` rows drawn uniformly with replacement."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = torch.randint(0, self._size, (batch_size,), generator=self._gen)
-        idx = idx.to(self.device)
+        idx = torch.randint(0, self._size, (batch_size,), generator=self._gen).to(self.device)
         return {k: v[idx] for k, v in self._data.items()}

@@ -28,7 +28,8 @@ class ValueConfig(Config):
     actor, stores the transitions, then does `updates_per_iter` DDPG updates whose bootstrap
     action a′ follows `bootstrap` (default ``"actor"``, see `latentshield.reach.ddpg`). γ follows
     `GammaSchedule(final=gamma, warmup=gamma_warmup, start=gamma_start, anneal=gamma_anneal)`.
-    The learner's fields are declared as `DDPGConfig` declares them.
+    The learner's fields are declared as `DDPGConfig` declares them, with its defaults (latent-cbf
+    Table 7) except ``exploration_std``.
     """
 
     LABEL = "value"
@@ -45,7 +46,6 @@ class ValueConfig(Config):
     gamma_warmup: int = checked(1000, NON_NEGATIVE_INT)
     gamma_start: float = checked(0.9, probability())  # the schedule starts at min(it, gamma)
     gamma_anneal: int = checked(6000, NON_NEGATIVE_INT)
-    # the learner's fields default to `DDPGConfig`'s (latent-cbf Table 7), except exploration
     hidden: tuple[int, ...] = like(DDPGConfig, "hidden")
     critic_lr: float = like(DDPGConfig, "critic_lr")
     actor_lr: float = like(DDPGConfig, "actor_lr")
@@ -53,8 +53,6 @@ class ValueConfig(Config):
     batch_size: int = like(DDPGConfig, "batch_size")
     replay_size: int = like(DDPGConfig, "replay_size")
     exploration_std: float = like(DDPGConfig, "exploration_std", 0.3)
-    # a′ of the avoid target: "paper" (eq. 7: π̄(z′) for safety-policy transitions, the stored
-    # next nominal action for nominal ones), "stored" or "actor" (see `latentshield.reach.ddpg`)
     bootstrap: Bootstrap = like(DDPGConfig, "bootstrap")
     checkpoint_every: int = checked(2000, POSITIVE_INT)
     log_every: int = checked(100, POSITIVE_INT)
@@ -65,7 +63,7 @@ class ValueConfig(Config):
     hindsight: float = checked(0.0, probability())
     hindsight_steps: int = checked(32, POSITIVE_INT)
 
-    ADDED_LATER = {"hindsight": 0.0, "hindsight_steps": 32}  # 2026-12-22
+    ADDED_LATER = {"hindsight": 0.0, "hindsight_steps": 32}
 
     def ddpg(self) -> DDPGConfig:
         return DDPGConfig(hidden=self.hidden, critic_lr=self.critic_lr, actor_lr=self.actor_lr,
@@ -78,26 +76,23 @@ class ValueConfig(Config):
 
     @classmethod
     def tiny(cls, **overrides: Any) -> ValueConfig:
-        base = dict(preset="tiny", updates=40, num_envs=16, horizon=4, context=2,
-                    updates_per_iter=8, warmup_transitions=64, gamma_warmup=10,
-                    gamma_anneal=20, hidden=(32, 32), batch_size=32, replay_size=2048,
-                    checkpoint_every=20, log_every=10)
-        return cls(**base).replace(**overrides)
+        return cls(preset="tiny", updates=40, num_envs=16, horizon=4, context=2,
+                   updates_per_iter=8, warmup_transitions=64, gamma_warmup=10, gamma_anneal=20,
+                   hidden=(32, 32), batch_size=32, replay_size=2048, checkpoint_every=20,
+                   log_every=10).replace(**overrides)
 
     @classmethod
     def quick(cls, **overrides: Any) -> ValueConfig:
-        """6k updates of 3 × 256 networks with a 500-update warm-up and a 3k-update γ anneal:
-        about 3 minutes on 2 CPU cores (grid F1 0.960 on the anysafe acceptance run, against
-        0.965 for 12k updates of the paper's 3 × 512 in 10 minutes)."""
-        base = dict(preset="quick", updates=6000, gamma_warmup=500, gamma_anneal=3000,
-                    hidden=(256, 256, 256))
-        return cls(**base).replace(**overrides)
+        """6k updates of 3 × 256 networks with a 500-update warm-up and a 3k-update γ anneal
+        (a few minutes on 2 CPU cores)."""
+        return cls(preset="quick", updates=6000, gamma_warmup=500, gamma_anneal=3000,
+                   hidden=(256, 256, 256)).replace(**overrides)
 
     @classmethod
     def paper(cls, **overrides: Any) -> ValueConfig:
-        base = dict(preset="paper", updates=200_000, num_envs=512, updates_per_iter=128,
-                    gamma_warmup=10_000, gamma_anneal=100_000, checkpoint_every=10_000)
-        return cls(**base).replace(**overrides)
+        return cls(preset="paper", updates=200_000, num_envs=512, updates_per_iter=128,
+                   gamma_warmup=10_000, gamma_anneal=100_000,
+                   checkpoint_every=10_000).replace(**overrides)
 
 
 __all__ = ["ValueConfig"]

@@ -123,8 +123,7 @@ class ConstraintSampler:
                                  "sample(starts=env.last_window)")
             w = self._relabel(w, starts)
         dev = self.wm.device
-        post = self.wm.observe({"image": torch.from_numpy(w["image"]).to(dev),
-                                "proprio": torch.from_numpy(w["proprio"]).to(dev)},
+        post = self.wm.observe({k: torch.from_numpy(w[k]).to(dev) for k in ("image", "proprio")},
                                torch.from_numpy(w["action"]).to(dev),
                                torch.from_numpy(w["is_first"]).to(dev))
         return self.wm.features(post)[:, -1].float()

@@ -10,11 +10,10 @@ Bootstrap action a′ (`bootstrap_actions`, by the replay rows' ``nominal`` flag
 * ``"actor"`` (default): the target actor's π̄(f′[, c]) for every transition (standard DDPG),
   nominal-driven ones included. The critic then learns Q(z, a) = "take a, then π_safe", the
   quantity the filters read (latent-cbf eq. 5 takes Q(z, a) ≈ V(f_z(z, a))); nominal mixing
-  still puts the nominal's states and actions into the replay. Measured on the quick demo's
-  dubins-gap (docs/safe-and-successful.md): GP value grid F1 0.974, π_safe safe rate 0.996, and
-  the CBF at α 0.7 keeps the task (safe ∧ goal 0.68 against the oracle's 0.70); with
-  ``"paper"`` 0.967 / 0.712 and 0.25, because Q of the nominal's actions becomes the value of
-  *continuing with the nominal*, which the CBF then compares with π_safe's value.
+  still puts the nominal's states and actions into the replay. With ``"paper"`` the CBF keeps
+  the task less often, because Q of the nominal's actions becomes the value of *continuing
+  with the nominal*, which the CBF then compares with π_safe's value
+  (docs/safe-and-successful.md).
 * ``"paper"``: latent-cbf-paper eq. 7 and §5. Safety-policy (exploring-actor)
   transitions bootstrap with the target actor's a′ = π̄(f′[, c]), not the noisy action the
   exploring actor stored; nominal-driven transitions bootstrap with the stored next nominal
@@ -48,13 +47,10 @@ from latentshield.reach.targets import avoid_target
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     """(Linear → LayerNorm → ReLU) per hidden width, then a Linear to `out_dim`."""
-    layers: list[nn.Module] = []
-    d = in_dim
-    for h in hidden:
-        layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()]
-        d = h
-    layers.append(nn.Linear(d, out_dim))
-    return nn.Sequential(*layers)
+    widths = (in_dim, *hidden)
+    layers = [m for d, h in zip(widths[:-1], widths[1:], strict=True)
+              for m in (nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU())]
+    return nn.Sequential(*layers, nn.Linear(widths[-1], out_dim))
 
 
 def _cat(features: torch.Tensor, constraint: torch.Tensor | None, expect: int) -> torch.Tensor:

@@ -22,8 +22,8 @@ car leaves the arena; an episode is safe when it never enters the failure set.
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +31,11 @@ import numpy as np
 import torch
 
 from latentshield import benchmarks
-
-Progress = Callable[[int], None] | None
+from latentshield.margins.encode import encode_states
+from latentshield.margins.run import read_margin_config
+from latentshield.reach.run import load_value_run
+from latentshield.reach.train import Progress, fixed_constraint_embedding, imagined_steps_per_second
+from latentshield.serialize import jsonable
 
 
 def grid_states(spec, n: int = 51, headings: int = 6) -> np.ndarray:
@@ -74,9 +77,8 @@ def auroc(score: np.ndarray, positive: np.ndarray) -> float:
         return float("nan")
     order = np.argsort(score, kind="mergesort")
     ranks = np.empty(score.size, np.float64)
-    sorted_scores = score[order]
     # average ranks over ties
-    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
+    _, first, counts = np.unique(score[order], return_index=True, return_counts=True)
     avg = first + (counts - 1) / 2.0 + 1.0
     ranks[order] = np.repeat(avg, counts)
     return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
@@ -97,8 +99,6 @@ def _spec_of(vr):
 def margin_label_spec(vr) -> dict[str, Any] | None:
     """The ``label_spec`` dict the value run's margin was trained with (`train_margin`), or None
     (its store's own labels, or a margin run folder no longer on disk)."""
-    from latentshield.margins.run import read_margin_config
-
     run = (vr.record.get("margin") or {}).get("run")
     if run is None or not (Path(run) / "config.json").is_file():
         return None
@@ -125,18 +125,21 @@ def _values(vr, features: torch.Tensor, constraint: torch.Tensor | None,
     return np.concatenate(out) if out else np.zeros(0)
 
 
+def _constraint_problem(vr, spec, position) -> tuple[Any, torch.Tensor]:
+    """(`spec` with its constraint disc at `position`, the constraint features (1, F) there)."""
+    bench = benchmarks.get(spec)
+    pos = (float(position[0]), float(position[1]))
+    return (bench.with_constraint(spec, pos, bench.constraint_radius(spec)),
+            fixed_constraint_embedding(vr.world_model, spec, pos))
+
+
 def _problems(vr, spec, n_constraints: int, seed: int) -> list[tuple[Any, torch.Tensor | None]]:
     """(spec of the problem, constraint for `vr.value`) per evaluated problem."""
-    from latentshield.reach.train import fixed_constraint_embedding
-
     bench = benchmarks.get(spec)
     radius = bench.constraint_radius(spec)
     if vr.conditioned:
-        out = []
-        for cx, cy in constraint_positions(spec, n_constraints, seed):
-            emb = fixed_constraint_embedding(vr.world_model, spec, (cx, cy))
-            out.append((bench.with_constraint(spec, (float(cx), float(cy)), radius), emb))
-        return out
+        return [_constraint_problem(vr, spec, p)
+                for p in constraint_positions(spec, n_constraints, seed)]
     fixed = vr.record.get("fixed_constraint")
     if fixed is not None:
         pos = tuple(float(v) for v in fixed["position"])
@@ -158,10 +161,8 @@ def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor
     dev = wm.device
     b, d = starts.shape
     T = spec.max_steps if max_steps is None else int(max_steps)
-    goals = None
     goal = bench.default_goal(spec)
-    if goal is not None:
-        goals = np.broadcast_to(goal, (b, 2))
+    goals = None if goal is None else np.broadcast_to(goal, (b, 2))
 
     def obs_of(states: np.ndarray) -> dict[str, torch.Tensor]:
         img = bench.render(spec, states, goals, size=wm.image_size)
@@ -181,9 +182,7 @@ def rollout_safety_policy(vr, spec, starts: np.ndarray, constraint: torch.Tensor
     paths = np.full((b, T + 1, d), np.nan)
     paths[:, 0] = s
     not_first = torch.zeros(b, dtype=torch.bool, device=dev)
-    crit_c = None
-    if vr.conditioned:
-        crit_c = constraint.to(dev).expand(b, -1)
+    crit_c = constraint.to(dev).expand(b, -1) if vr.conditioned else None
     for t in range(T):
         a = vr.actor.action(wm.features(state), crit_c).clamp(-1, 1)
         a_np = a.float().cpu().numpy().astype(np.float64)[:, 0]
@@ -227,8 +226,6 @@ def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
     `figure`: write value slices (θ ∈ {0, π/4, π/2}, learned vs ground truth) there.
     `progress(k)` counts evaluated problems.
     """
-    from latentshield.margins.encode import encode_states
-
     spec = _spec_of(vr)
     solve = benchmarks.get(spec).solve
     gamma = float(vr.config.gamma)
@@ -239,10 +236,8 @@ def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
     learned, truth, safe_flags = [], [], []
     per_problem = max(1, math.ceil(n_starts / len(problems)))
     starts_left = n_starts
-    gts = []
     for spec_p, emb in problems:
         gt = solve(spec_p, n=gt_grid, gamma=gamma)
-        gts.append(gt)
         learned.append(_values(vr, feats, emb))
         truth.append(gt.query(torch.from_numpy(states).float()).numpy())
         k = min(per_problem, starts_left)
@@ -265,7 +260,7 @@ def evaluate_value(vr, *, n: int = 51, headings: int = 6, history: int = 4,
     if margin_label_spec(vr) is not None:
         metrics["label_spec"] = spec.to_dict()
     if figure is not None:
-        center = _centre_problem(vr, spec)
+        center = _constraint_problem(vr, spec, (0.0, 0.0)) if vr.conditioned else problems[0]
         write_value_figure(vr, center[0], center[1], figure, history=history,
                            gt=solve(center[0], n=gt_grid, gamma=gamma))
     return metrics
@@ -277,38 +272,20 @@ def evaluate_run(run: str | Path, *, device: str = "cpu", n: int = 51, headings:
     """`evaluate_value` of the value run folder `run`, plus its training record (time,
     imagined steps/s), conditioning, δ, fixed constraint and nominal policy; written to
     ``run/metrics.json`` (strict JSON) with the figure ``run/value_slices.png``."""
-    import json
-
-    from latentshield.reach.run import load_value_run
-    from latentshield.reach.train import imagined_steps_per_second
-    from latentshield.serialize import jsonable
-
     run = Path(run)
     vr = load_value_run(run, device)
     metrics = evaluate_value(vr, n=n, headings=headings, n_constraints=n_constraints,
                              n_starts=n_starts, gt_grid=gt_grid, seed=seed,
                              figure=run / "value_slices.png", progress=progress)
     log = run / "log.jsonl"
-    metrics["train"] = {**(vr.record.get("train") or {}), "imagined_steps_per_s_last":
-                        imagined_steps_per_second(log) if log.is_file() else None}
-    metrics["conditioned"] = vr.conditioned
-    metrics["margin_delta"] = vr.delta
-    metrics["fixed_constraint"] = (vr.record.get("fixed_constraint") or {}).get("position")
-    metrics["nominal"] = vr.record.get("nominal")
-    metrics = jsonable(metrics)
+    metrics = jsonable(metrics | {
+        "train": {**(vr.record.get("train") or {}), "imagined_steps_per_s_last":
+                  imagined_steps_per_second(log) if log.is_file() else None},
+        "conditioned": vr.conditioned, "margin_delta": vr.delta,
+        "fixed_constraint": (vr.record.get("fixed_constraint") or {}).get("position"),
+        "nominal": vr.record.get("nominal")})
     (run / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     return metrics
-
-
-def _centre_problem(vr, spec):
-    from latentshield.reach.train import fixed_constraint_embedding
-
-    if vr.conditioned:
-        pos = (0.0, 0.0)
-        bench = benchmarks.get(spec)
-        return (bench.with_constraint(spec, pos, bench.constraint_radius(spec)),
-                fixed_constraint_embedding(vr.world_model, spec, pos))
-    return _problems(vr, spec, 1, 0)[0]
 
 
 def write_value_figure(vr, spec, constraint, path: str | Path, *, gt, n: int = 41,
@@ -317,7 +294,6 @@ def write_value_figure(vr, spec, constraint, path: str | Path, *, gt, n: int = 4
     """Value slices at `thetas`: learned V (top) and ground truth (bottom), zero level drawn,
     the spec's failure discs (``Benchmark.failure_discs``) outlined."""
     from latentshield.eval.plots import plot_value_slices_pair
-    from latentshield.margins.encode import encode_states
 
     bench = benchmarks.get(spec)
     lo, hi = bench.workspace(spec)

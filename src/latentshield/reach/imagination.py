@@ -90,8 +90,7 @@ class ImaginationEnv:
         self.last_window = w
         if callable(constraint):
             constraint = constraint(w)
-        obs = {"image": torch.from_numpy(w["image"]).to(dev),
-               "proprio": torch.from_numpy(w["proprio"]).to(dev)}
+        obs = {k: torch.from_numpy(w[k]).to(dev) for k in ("image", "proprio")}
         post = self.wm.observe(obs, torch.from_numpy(w["action"]).to(dev),
                                torch.from_numpy(w["is_first"]).to(dev))
         self._state = index_state(post, (slice(None), -1))

@@ -23,6 +23,7 @@ digest is not the recorded one (`check_value_upstreams`).
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,7 @@ from latentshield.checkpoint import (
     read_record,
     save_module,
 )
+from latentshield.margins.run import load_margin
 from latentshield.reach.config import ValueConfig
 from latentshield.reach.ddpg import Actor, Critic
 
@@ -128,18 +130,13 @@ def check_value_upstreams(run: str | Path, record: dict[str, Any], *,
     (`provenance.ProvenanceWarning`), as does a nominal-policy run that is gone (it is not
     needed to filter).
     """
-    import warnings
-
     from latentshield.provenance import ProvenanceWarning, check_upstream, recorded_digest
 
     downstream = f"value run {run}"
-    wm_entry, margin_entry = record["world_model"], record["margin"]
-    if world_model:
-        check_upstream(recorded_digest(wm_entry), wm_entry["run"], what="world-model",
-                       downstream=downstream)
-    if margin:
-        check_upstream(recorded_digest(margin_entry), margin_entry["run"], what="margin",
-                       downstream=downstream)
+    entries = {"world-model": record["world_model"], "margin": record["margin"]}
+    for (what, entry), wanted in zip(entries.items(), (world_model, margin), strict=True):
+        if wanted:
+            check_upstream(recorded_digest(entry), entry["run"], what=what, downstream=downstream)
     nominal = record.get("nominal_run")
     if nominal is None:
         name = record.get("nominal", "none")
@@ -162,8 +159,7 @@ def check_resume_upstreams(out: str | Path, record: dict[str, Any]) -> None:
     """
     from latentshield.provenance import UpstreamMismatchError, recorded_digest
 
-    path = Path(out) / "config.json"
-    if not path.is_file():
+    if not (Path(out) / "config.json").is_file():
         return
     old = read_value_config(out)
     for key, what in (("world_model", "world-model"), ("margin", "margin"),
@@ -190,7 +186,6 @@ def load_value_run(run: str | Path, device: str | torch.device = "cpu", *,
     Upstream runs it loads are checked against the recorded digests (`check_value_upstreams`;
     a given `world_model` / `margin` object is the caller's responsibility).
     """
-    from latentshield.margins.run import load_margin
     from latentshield.worldmodels.registry import load_world_model
 
     run = Path(run)
@@ -203,15 +198,13 @@ def load_value_run(run: str | Path, device: str | torch.device = "cpu", *,
         raise CheckpointError(f"{run}/config.json: bad value config: {err}") from None
     nets = networks(int(record["feature_dim"]), int(record["action_dim"]),
                     int(record["constraint_dim"]), config.hidden)
-    weights = run / "model.safetensors"
+    weights, module = run / "model.safetensors", nets
     if not weights.is_file():
         ckpts = list_checkpoints(run / "checkpoints")  # complete ones, by step (no .tmp)
         if not ckpts:
             raise CheckpointError(f"{run}: no model.safetensors and no checkpoint")
-        weights = ckpts[-1] / "model.safetensors"
-        load_module(_OnlineView(nets), weights, device)
-    else:
-        load_module(nets, weights, device)
+        weights, module = ckpts[-1] / "model.safetensors", _OnlineView(nets)
+    load_module(module, weights, device)
     nets.to(device).eval()
     if world_model is None:
         world_model = load_world_model(record["world_model"]["run"], device)
@@ -220,10 +213,8 @@ def load_value_run(run: str | Path, device: str | torch.device = "cpu", *,
                              delta=float(record.get("margin_delta", 0.0)),
                              world_model_run=record["world_model"]["run"])
     fixed = record.get("fixed_constraint")
-    margin_constraint = None
-    if fixed is not None:
-        margin_constraint = torch.tensor(fixed["embedding"], dtype=torch.float32,
-                                         device=device).reshape(1, -1)
+    margin_constraint = None if fixed is None else torch.tensor(
+        fixed["embedding"], dtype=torch.float32, device=device).reshape(1, -1)
     return ValueRun(run, record, config, world_model, margin, nets["critic"], nets["actor"],
                     margin_constraint)
 

@@ -14,20 +14,9 @@ Every iteration (`ValueConfig` names the sizes):
 4. does ``updates_per_iter`` DDPG updates (once ``warmup_transitions`` are stored) on the avoid
    target y = (1 − γ)ℓ + γ·min{ℓ, Q̄(z′, a′)} with γ from the run's `GammaSchedule`.
 
-The bootstrap action a′ of the target (``ValueConfig.bootstrap``, `latentshield.reach.ddpg`):
-
-* ``"actor"`` (default): the target actor's a′ = π̄(z′[, c]) for every transition, so Q(z, a)
-  is "take a, then π_safe" for the nominal's actions too (what the filters read; the reason and
-  the measurement are in `latentshield.reach.ddpg`);
-* ``"paper"`` (latent-cbf-paper eq. 7 and §5): safety-policy transitions use the target
-  actor's a′ = π̄(z′[, c]) (not the exploring actor's noisy stored action); nominal-driven
-  transitions use the stored next nominal action, so the critic evaluates the nominal policy's
-  actions too;
-* ``"stored"``: the stored a′ for every transition (the critic evaluates the data's policies,
-  exploration noise included);
-* ``"actor"``: the target actor's π̄(z′) for every transition (standard DDPG: the critic
-  approximates the safety value of the best policy).
-
+The bootstrap action a′ of the target follows ``ValueConfig.bootstrap``: ``"actor"`` (default:
+the target actor's π̄(z′[, c]) for every transition), ``"paper"`` (latent-cbf-paper eq. 7 and
+§5) or ``"stored"``; `latentshield.reach.ddpg` describes each, and why "actor" is the default.
 The end of an imagined episode is a time limit, not a termination: transitions always
 bootstrap.
 
@@ -49,12 +38,13 @@ import json
 import math
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from latentshield import benchmarks
 from latentshield.checkpoint import (
     OptimizerGroup,
     list_checkpoints,
@@ -63,7 +53,12 @@ from latentshield.checkpoint import (
     remove_partial_checkpoints,
     save_checkpoint,
 )
+from latentshield.data import EpisodeStore
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
+from latentshield.margins.encode import encode_states
+from latentshield.margins.projector import SimilarityMargin, nominal_delta
+from latentshield.margins.run import load_margin, read_margin_config
+from latentshield.margins.train import Progress, store_spec, world_model_store
 from latentshield.reach.buffer import ReplayBuffer
 from latentshield.reach.config import ValueConfig
 from latentshield.reach.constraints import ConstraintSampler
@@ -78,15 +73,10 @@ from latentshield.reach.run import (
     save_value_run,
 )
 
-Progress = Callable[[int], None] | None
-
 
 def fixed_constraint_embedding(world_model, spec, position: Sequence[float], *,
                                history: int = 4, theta: float = 0.0) -> torch.Tensor:
     """Features (1, F) of the car rendered at `position` (x, y) — a constraint image."""
-    from latentshield import benchmarks
-    from latentshield.margins.encode import encode_states
-
     x, y = (float(v) for v in position)
     states = benchmarks.get(spec).states_at(spec, np.array([[x, y]]), theta)
     return encode_states(world_model, spec, states, history=history)
@@ -126,11 +116,6 @@ def train_value(
     that many updates with a checkpoint (for tests of resume). `progress(n)` counts updates.
     `extra_loggers` (e.g. a `WandbLogger`) also receive the scalars; the caller closes them.
     """
-    from latentshield import benchmarks
-    from latentshield.data import EpisodeStore
-    from latentshield.margins.projector import SimilarityMargin, nominal_delta
-    from latentshield.margins.run import load_margin, read_margin_config
-    from latentshield.margins.train import store_spec, world_model_store
     from latentshield.provenance import upstream
     from latentshield.worldmodels.registry import load_world_model
     from latentshield.worldmodels.train import DataSplit
@@ -297,8 +282,7 @@ def train_value(
                 lambda starts: constraints.sample(starts).to(device)))
             c = env.constraint
             n = config.num_envs
-            use_nom = (mix_rng.random(n) < config.mix) if nominal is not None else np.zeros(n,
-                                                                                             bool)
+            use_nom = mix_rng.random(n) < config.mix if nominal is not None else np.zeros(n, bool)
             chunk = None
             if use_nom.any():
                 window = {k: v[use_nom] for k, v in env.last_window.items()}

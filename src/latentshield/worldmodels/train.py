@@ -129,13 +129,11 @@ def train_world_model(
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.adam_eps,
                                  foreach=not fused, fused=fused or None)
     extra = (config.aux_key,) if getattr(config, "aux_key", "") else ()
+    sampler = None
     if batches is None:
-        shard = split.train[rank::world]
         sampler = WindowSampler(store, config.batch_size, config.seq_len,
                                 seed=config.seed * 1000 + rank, keys=(*BATCH_KEYS, *extra),
-                                episodes=shard)
-    else:
-        sampler = None
+                                episodes=split.train[rank::world])
 
     writer = rank == 0
     if ckpt is not None:
@@ -143,11 +141,10 @@ def train_world_model(
         start_step = state["step"]
         if sampler is not None:
             sampler.set_state(state["extra"]["sampler"][str(rank)])
+    loggers: list[ScalarLogger] = []
     if writer:
         out.mkdir(parents=True, exist_ok=True)
         cfg_path.write_text(json.dumps(run_config(backend, config, data_info), indent=2))
-    loggers: list[ScalarLogger] = []
-    if writer:
         jl = JsonlLogger(out / "log.jsonl")
         jl.truncate_after(start_step)
         loggers.append(jl)
@@ -158,11 +155,8 @@ def train_world_model(
     if ckpt is None and config.ae_pretrain_steps > 0:
         _pretrain(model, store, split, config, out, writer, progress)
 
-    net = model
-    if world > 1:
-        net = distributed.wrap(model, device)
-    use_amp = config.amp
-    if use_amp and not native_bfloat16(device):
+    net = distributed.wrap(model, device) if world > 1 else model
+    if config.amp and not native_bfloat16(device):
         warnings.warn(f"RSSMConfig.amp: {device} has no native bfloat16 (no AMX / AVX512-BF16 "
                       "on a CPU): autocast emulates it, many times slower than float32",
                       RuntimeWarning, stacklevel=2)
@@ -172,7 +166,7 @@ def train_world_model(
         for step in range(start_step, last):
             arrays = next(batches) if batches is not None else sampler.sample()
             batch = to_batch(arrays, device, extra)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.amp):
                 loss, metrics = net(batch)  # forward() is the loss; DDP hooks need forward
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -224,8 +218,7 @@ def _pretrain(model, store: EpisodeStore, split: DataSplit, config: Any, out: Pa
 
     logger = None
     if writer:
-        out.mkdir(parents=True, exist_ok=True)
-        logger = JsonlLogger(out / "pretrain_log.jsonl")
+        logger = JsonlLogger(out / "pretrain_log.jsonl")  # creates `out` if need be
         logger.truncate_after(0)
     model.train()
     try:

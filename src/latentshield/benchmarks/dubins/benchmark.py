@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from latentshield.benchmarks.dubins import dynamics
-from latentshield.benchmarks.dubins.env import DubinsEnv, FrameFreeDubinsEnv
+from latentshield.benchmarks.dubins.env import DubinsEnv, FrameFreeDubinsEnv, proprio_of
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
 from latentshield.benchmarks.spec_typed import SpecTyped
@@ -46,8 +46,7 @@ class DubinsBenchmark(SpecTyped):
         return render_batch(self._spec(spec), states, goals, size=size)
 
     def proprio(self, spec: Any, states: np.ndarray) -> np.ndarray:
-        theta = np.asarray(states, dtype=np.float64)[..., 2]
-        return np.stack([np.cos(theta), np.sin(theta)], -1).astype(np.float32)
+        return proprio_of(states)
 
     # ------------------------------------------------------------------ true dynamics
     def step(self, spec: Any, states: Any, actions: Any) -> Any:

@@ -8,6 +8,7 @@ rate `a` (physical units, rad/s) broadcasts against (...,). The same code serves
 from __future__ import annotations
 
 import math
+from functools import reduce
 from typing import Any
 
 import numpy as np
@@ -30,14 +31,12 @@ def dubins_derivative(state, a, speed: float):
     xp = _xp(state)
     theta = state[..., 2]
     a = a + 0 * theta  # broadcast a scalar or (...,) against θ
-    parts = [speed * xp.cos(theta), speed * xp.sin(theta), a]
-    return np.stack(parts, axis=-1) if xp is np else torch.stack(parts, dim=-1)
+    return xp.stack([speed * xp.cos(theta), speed * xp.sin(theta), a], axis=-1)
 
 
 def euler_step(state, a, dt: float, speed: float):
     """s' = s + dt·ṡ(s), θ wrapped. The control a is held over the step."""
-    nxt = state + dt * dubins_derivative(state, a, speed)
-    return _wrap_last(nxt)
+    return _wrap_last(state + dt * dubins_derivative(state, a, speed))
 
 
 def rk4_step(state, a, dt: float, speed: float):
@@ -46,16 +45,11 @@ def rk4_step(state, a, dt: float, speed: float):
     k2 = dubins_derivative(state + 0.5 * dt * k1, a, speed)
     k3 = dubins_derivative(state + 0.5 * dt * k2, a, speed)
     k4 = dubins_derivative(state + dt * k3, a, speed)
-    nxt = state + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    return _wrap_last(nxt)
+    return _wrap_last(state + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
 
 
 def _wrap_last(state):
-    xp = _xp(state)
-    theta = wrap_angle(state[..., 2:3])
-    if xp is np:
-        return np.concatenate([state[..., :2], theta], axis=-1)
-    return torch.cat([state[..., :2], theta], dim=-1)
+    return _xp(state).concatenate([state[..., :2], wrap_angle(state[..., 2:3])], axis=-1)
 
 
 def step(spec: DubinsSpec, state, action):
@@ -79,14 +73,8 @@ def circles_margin(xy, circles: tuple[Circle, ...]):
         if xp is np:
             return np.full(shape, np.inf)
         return torch.full(shape, math.inf, dtype=xy.dtype, device=xy.device)
-    dists = []
-    for c in circles:
-        d = xp.sqrt((xy[..., 0] - c.cx) ** 2 + (xy[..., 1] - c.cy) ** 2) - c.r
-        dists.append(d)
-    out = dists[0]
-    for d in dists[1:]:
-        out = np.minimum(out, d) if xp is np else torch.minimum(out, d)
-    return out
+    return reduce(xp.minimum, (xp.sqrt((xy[..., 0] - c.cx) ** 2 + (xy[..., 1] - c.cy) ** 2)
+                               - c.r for c in circles))
 
 
 def bounds_margin(xy, bounds: tuple[float, float]):
@@ -96,14 +84,9 @@ def bounds_margin(xy, bounds: tuple[float, float]):
     wall), zero on a wall, negative outside (minus the largest per-axis excess, which is the
     Euclidean distance to the arena except beyond a corner, where it is smaller in magnitude).
     """
-    xp = _xp(xy)
     lo, hi = bounds
     x, y = xy[..., 0], xy[..., 1]
-    parts = [x - lo, hi - x, y - lo, hi - y]
-    out = parts[0]
-    for d in parts[1:]:
-        out = np.minimum(out, d) if xp is np else torch.minimum(out, d)
-    return out
+    return reduce(_xp(xy).minimum, (x - lo, hi - x, y - lo, hi - y))
 
 
 def margin(spec: DubinsSpec, state):
@@ -115,8 +98,7 @@ def margin(spec: DubinsSpec, state):
     m = circles_margin(state[..., :2], spec.failure_circles)
     if not spec.fail_outside_bounds:
         return m
-    b = bounds_margin(state[..., :2], spec.bounds)
-    return np.minimum(m, b) if _xp(b) is np else torch.minimum(m, b)
+    return _xp(m).minimum(m, bounds_margin(state[..., :2], spec.bounds))
 
 
 def in_bounds(spec: DubinsSpec, state):

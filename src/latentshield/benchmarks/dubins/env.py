@@ -30,30 +30,22 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.render import render_batch
 from latentshield.benchmarks.dubins.spec import DubinsSpec
 from latentshield.benchmarks.episode import BenchmarkEnv
-from latentshield.benchmarks.inputs import normalised_action, reset_options
+from latentshield.benchmarks.inputs import normalised_action, reset_numbers, reset_options
 from latentshield.config import real
 
 #: The keys `DubinsEnv.reset` accepts in ``options``.
 RESET_OPTIONS = ("state", "goal", "goal_y")
 
 
-def _goal_point(goal: Any) -> np.ndarray:
-    """The reset option ``goal`` checked to be 2 finite numbers (x, y) → (2,) float64."""
-    try:
-        g = np.asarray(goal, dtype=np.float64)
-    except (TypeError, ValueError):
-        g = None
-    if g is None or g.shape != (2,) or not np.all(np.isfinite(g)) \
-            or isinstance(goal, str | bytes):
-        raise ValueError(f"the reset option 'goal' must be 2 finite numbers (x, y), got "
-                         f"{goal!r}; valid options are {list(RESET_OPTIONS)}")
-    return g.copy()
+def proprio_of(states) -> np.ndarray:
+    """The proprio (..., 2) float32 of states (..., 3): (cos θ, sin θ)."""
+    theta = np.asarray(states, dtype=np.float64)[..., 2]
+    return np.stack([np.cos(theta), np.sin(theta)], -1).astype(np.float32)
 
 
 class DubinsEnv(BenchmarkEnv):
@@ -62,27 +54,14 @@ class DubinsEnv(BenchmarkEnv):
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, spec: DubinsSpec, render_mode: str | None = None) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.spec_ = spec
-        self.render_mode = render_mode
+        self._setup(spec, render_mode, 1)
         self.metadata = {**self.metadata, "render_fps": round(1.0 / spec.dt)}
-        s = spec.image_size
-        self.observation_space = spaces.Dict(
-            {
-                "image": spaces.Box(0, 255, (s, s, 3), np.uint8),
-                "proprio": spaces.Box(-1.0, 1.0, (2,), np.float32),
-            }
-        )
-        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self._state = np.zeros(3)
         self._goal: np.ndarray | None = None
-        self._t = 0
 
     # ------------------------------------------------------------------ gymnasium API
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Start an episode. ``options`` may give ``state`` (x, y, θ), ``goal`` (x, y) (any
         benchmark; not drawn on one without a goal) or ``goal_y`` (benchmarks with a goal); see
         the module docstring."""
@@ -93,21 +72,20 @@ class DubinsEnv(BenchmarkEnv):
         if goal is not None:
             if goal_y is not None:
                 raise ValueError("give the reset option 'goal' (x, y) or 'goal_y', not both")
-            goal = _goal_point(goal)
+            goal = reset_numbers("goal", goal, 2, RESET_OPTIONS, " (x, y)")
         if goal_y is not None:
             if not spec.has_goal:
                 raise ValueError(f"the reset option 'goal_y' needs a benchmark with a goal; "
                                  f"{spec.name!r} has none: give 'goal' (x, y) instead")
             goal_y = real(as_float=True)("the reset option 'goal_y'", goal_y)
         if state is None:
-            lows_highs = (spec.init_x, spec.init_y, spec.init_theta)
-            state = np.array([rng.uniform(lo, hi) for lo, hi in lows_highs])
+            state = np.array([rng.uniform(lo, hi)
+                              for lo, hi in (spec.init_x, spec.init_y, spec.init_theta)])
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (3,) or not np.all(np.isfinite(state)):
             raise ValueError(f"reset state must be 3 finite numbers (x, y, θ), got {state!r}")
-        state = state.copy()
-        state[2] = dynamics.wrap_angle(state[2])
-        self._state = state
+        self._state = state.copy()
+        self._state[2] = dynamics.wrap_angle(state[2])
         if goal is not None:
             self._goal = goal
         elif spec.has_goal:
@@ -136,16 +114,13 @@ class DubinsEnv(BenchmarkEnv):
         # Only benchmarks with a goal draw it (see the module docstring).
         goals = None if self._goal is None or not self.spec_.has_goal else self._goal[None]
         image = render_batch(self.spec_, self._state[None], goals)[0]
-        theta = self._state[2]
-        proprio = np.array([np.cos(theta), np.sin(theta)], dtype=np.float32)
-        return {"image": image, "proprio": proprio}
+        return {"image": image, "proprio": proprio_of(self._state)}
 
     def _info(self) -> dict[str, Any]:
         spec = self.spec_
         m = float(dynamics.margin(spec, self._state))
-        goal_reached = False
-        if self._goal is not None:
-            goal_reached = bool(np.hypot(*(self._state[:2] - self._goal)) <= spec.goal_radius)
+        goal_reached = self._goal is not None and bool(
+            np.hypot(*(self._state[:2] - self._goal)) <= spec.goal_radius)
         return {
             "state": self._state.copy(),
             "failure": bool(m < 0),
@@ -162,6 +137,4 @@ class FrameFreeDubinsEnv(DubinsEnv):
     collection, which renders an episode's frames afterwards in one `render_batch`)."""
 
     def _observation(self) -> dict[str, Any]:
-        theta = self._state[2]
-        proprio = np.array([np.cos(theta), np.sin(theta)], dtype=np.float32)
-        return {"image": None, "proprio": proprio}
+        return {"image": None, "proprio": proprio_of(self._state)}

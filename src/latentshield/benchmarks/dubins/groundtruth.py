@@ -54,8 +54,7 @@ def dubins_stencils(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
     """
     states = grid.states(torch.float64, device).reshape(-1, 3)
     ell = dynamics.margin(spec, states)
-    indices = []
-    weights = []
+    indices, weights = [], []
     for a in actions.tolist():
         idx, w = interpolation_stencil(grid, dynamics.step(spec, states, float(a)))
         indices.append(idx)
@@ -76,8 +75,7 @@ def dubins_exits(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
     states = grid.states(torch.float64, device).reshape(-1, 3)
     x_lo, x_hi = float(grid.x[0]), float(grid.x[-1])
     y_lo, y_hi = float(grid.y[0]), float(grid.y[-1])
-    masks = []
-    values = []
+    masks, values = [], []
     for a in actions.tolist():
         nxt = dynamics.step(spec, states, float(a))
         x, y = nxt[:, 0], nxt[:, 1]
@@ -87,18 +85,10 @@ def dubins_exits(spec: DubinsSpec, grid: Grid, actions: torch.Tensor,
     return torch.stack(masks), torch.stack(values)
 
 
-def solve(
-    spec: DubinsSpec,
-    n: int = 61,
-    n_theta: int | None = None,
-    gamma: float = 1.0,
-    n_actions: int = 3,
-    tol: float = 1e-6,
-    max_iters: int = 10_000,
-    device: str | torch.device = "cpu",
-    dtype: torch.dtype = torch.float32,
-    progress: Progress = None,
-) -> ValueFunction:
+def solve(spec: DubinsSpec, n: int = 61, n_theta: int | None = None, gamma: float = 1.0,
+          n_actions: int = 3, tol: float = 1e-6, max_iters: int = 10_000,
+          device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+          progress: Progress = None) -> ValueFunction:
     """The grid value function of a Dubins `spec` by value iteration (see the module docstring).
 
     Grid: ``dubins_grid(spec, n, n_theta)``. ℓ is `dynamics.margin` (signed distance, metres),
@@ -129,15 +119,6 @@ def solve(
                                                progress, exits=exits)
     del indices, weights, exits
     seconds = time.perf_counter() - start
-    return ValueFunction(
-        grid=grid,
-        V=values.reshape(grid.shape),
-        gamma=gamma,
-        residual=residual,
-        iterations=iterations,
-        solve_seconds=seconds,
-        converged=residual < tol,
-        tol=tol,
-        actions=tuple(actions.tolist()),
-        spec=spec.to_dict(),
-    )
+    return ValueFunction(grid=grid, V=values.reshape(grid.shape), gamma=gamma, residual=residual,
+                         iterations=iterations, solve_seconds=seconds, converged=residual < tol,
+                         tol=tol, actions=tuple(actions.tolist()), spec=spec.to_dict())

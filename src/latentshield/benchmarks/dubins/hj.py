@@ -1,18 +1,14 @@
 """A continuous-time backward reachable tube of the Dubins car with hj_reachability.
 
-This is an independent check of the discrete-time grid solver (`benchmarks.dubins.groundtruth`):
-the level-set PDE solution of
+An independent check of the discrete-time grid solver (`benchmarks.dubins.groundtruth`): the
+generic solve `latentshield.groundtruth.hj.backward_reachable_tube` of
 
     ẋ = v cos θ,  ẏ = v sin θ,  θ̇ = a,  |a| ≤ max_turn_rate,
 
-where the control maximises the value (it tries to avoid failure, F = {ℓ < 0}) and the tube is
-the set of states from which failure cannot be avoided within the horizon. θ is periodic. The
-solve itself is the generic `latentshield.groundtruth.hj.backward_reachable_tube`;
-`DubinsBenchmark.solve_hj` calls `hj_brt`, and the rest of the library reaches it as
-``latentshield.groundtruth.hj_brt(spec, ...)``.
-
-hj_reachability (and jax) are optional: install them with ``pip install 'latentshield[gt]'``.
-They are imported inside the functions that need them.
+θ periodic, the control maximising the value. `DubinsBenchmark.solve_hj` calls `hj_brt`, and
+the rest of the library reaches it as ``latentshield.groundtruth.hj_brt(spec, ...)``.
+hj_reachability (and jax) are optional (``pip install 'latentshield[gt]'``), imported inside
+the functions that need them.
 """
 
 from __future__ import annotations
@@ -37,12 +33,9 @@ def _dubins_dynamics(hj: Any, speed: float, max_turn_rate: float) -> Any:
         """ẋ = v cos θ, ẏ = v sin θ, θ̇ = a; the control maximises, no disturbance."""
 
         def __init__(self) -> None:
-            super().__init__(
-                "max",
-                "min",
-                hj.sets.Box(jnp.array([-max_turn_rate]), jnp.array([max_turn_rate])),
-                hj.sets.Box(jnp.zeros(1), jnp.zeros(1)),
-            )
+            super().__init__("max", "min",
+                             hj.sets.Box(jnp.array([-max_turn_rate]), jnp.array([max_turn_rate])),
+                             hj.sets.Box(jnp.zeros(1), jnp.zeros(1)))
 
         def open_loop_dynamics(self, state, time):  # noqa: ARG002
             _, _, theta = state
@@ -57,28 +50,16 @@ def _dubins_dynamics(hj: Any, speed: float, max_turn_rate: float) -> Any:
     return _DubinsCar()
 
 
-def hj_brt(
-    spec: DubinsSpec,
-    grid: Grid | int,
-    horizon: float,
-    *,
-    accuracy: str = "high",
-    n_theta: int | None = None,
-    return_seconds: bool = False,
-) -> torch.Tensor | tuple[torch.Tensor, float]:
+def hj_brt(spec: DubinsSpec, grid: Grid | int, horizon: float, *, accuracy: str = "high",
+           n_theta: int | None = None, return_seconds: bool = False
+           ) -> torch.Tensor | tuple[torch.Tensor, float]:
     """The backward reachable tube's value at `horizon` seconds, (Nx, Ny, Nθ) float64 on `grid`.
 
     `grid` is a `Grid` or a node count n (then ``dubins_grid(spec, n, n_theta)``). The value is
-    ℓ at horizon 0 (ℓ = `dynamics.margin`, signed distance in metres) and is non-increasing in the
-    horizon; {V < 0} is the set of states that cannot avoid failure for `horizon` seconds. hj's
-    grid is built over the same box with θ periodic over [-π, π) without endpoint, which is
-    node-for-node our grid (checked); outside the box hj extrapolates away from zero, while our
-    grid solver clamps, so the two differ near the box's edges. With ``spec.fail_outside_bounds``
-    ℓ ≤ 0 on the box's edge, so the extrapolation keeps the outside failed, as the grid solver's
-    exits do.
-
-    `accuracy` is hj_reachability's preset (upwind scheme and Runge-Kutta order). With
-    `return_seconds` the result is ``(V, seconds)``, the wall time of the solve (jit included).
+    ℓ at horizon 0 (ℓ = `dynamics.margin`, signed distance in metres); `accuracy`,
+    `return_seconds` and how hj's grid and the edges of the box are treated are
+    `backward_reachable_tube`'s. With ``spec.fail_outside_bounds`` ℓ ≤ 0 on the box's edge, so
+    hj's extrapolation keeps the outside failed, as the grid solver's exits do.
     """
     if not isinstance(spec, DubinsSpec):
         raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")

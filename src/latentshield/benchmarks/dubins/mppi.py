@@ -116,6 +116,7 @@ def _range(name: str, value: Any) -> tuple[float, float]:
         raise ValueError(f"MPPIConfig.{name} must be finite with low ≤ high, got {value!r}")
     return (lo, hi)
 
+
 class MPPIPolicy:
     """MPPI on the privileged state of a goal-reaching Dubins benchmark.
 
@@ -136,20 +137,17 @@ class MPPIPolicy:
 
     def __init__(self, config: MPPIConfig | None = None, *, spec: DubinsSpec | None = None,
                  action_space: Any = None, seed: int | None = None) -> None:
-        if config is None:
-            config = MPPIConfig()
+        config = MPPIConfig() if config is None else config
         if not isinstance(config, MPPIConfig):
             raise TypeError(f"config must be an MPPIConfig, got {type(config).__name__}")
-        if spec is None:
-            spec = dubins_gap()
+        spec = dubins_gap() if spec is None else spec
         if not isinstance(spec, DubinsSpec):
             raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
         if not spec.has_goal:
             raise ValueError(f"MPPIPolicy needs a benchmark with a goal; {spec.name!r} has none")
         if action_space is not None:
             _check_action_space(action_space)
-        self.config = config
-        self.spec = spec
+        self.config, self.spec = config, spec
         self.reset(seed)
 
     # ------------------------------------------------------------------ episode

@@ -27,18 +27,10 @@ from functools import lru_cache
 import numpy as np
 
 from latentshield.benchmarks.dubins.spec import Circle, DubinsSpec
+from latentshield.benchmarks.inputs import image_side
 
-__all__ = [
-    "BACKGROUND",
-    "CAR_BODY",
-    "CAR_NOSE",
-    "GOAL",
-    "NOSE_FRACTION",
-    "OBSTACLE",
-    "render",
-    "render_batch",
-    "world_to_pixel",
-]
+__all__ = ["BACKGROUND", "CAR_BODY", "CAR_NOSE", "GOAL", "NOSE_FRACTION", "OBSTACLE", "render",
+           "render_batch", "world_to_pixel"]
 
 # Colours, RGB uint8.
 BACKGROUND: tuple[int, int, int] = (245, 245, 240)
@@ -50,11 +42,8 @@ CAR_NOSE: tuple[int, int, int] = (230, 60, 40)
 #: Fraction of the car's length, at its front, drawn in `CAR_NOSE`.
 NOSE_FRACTION: float = 0.4
 
-_BACKGROUND = np.array(BACKGROUND, dtype=np.float64)
-_OBSTACLE = np.array(OBSTACLE, dtype=np.float64)
-_GOAL = np.array(GOAL, dtype=np.float64)
-_CAR_BODY = np.array(CAR_BODY, dtype=np.float64)
-_CAR_NOSE = np.array(CAR_NOSE, dtype=np.float64)
+_BACKGROUND, _OBSTACLE, _GOAL, _CAR_BODY, _CAR_NOSE = (
+    np.array(c, dtype=np.float64) for c in (BACKGROUND, OBSTACLE, GOAL, CAR_BODY, CAR_NOSE))
 
 
 # ---------------------------------------------------------------------- public API
@@ -64,7 +53,7 @@ def world_to_pixel(spec: DubinsSpec, xy, size: int | None = None) -> np.ndarray:
     (lo, hi) maps to (0, 0), (hi, lo) to (S, S), and the centre of pixel (row i, col j) is
     (j + 0.5, i + 0.5); see the module docstring.
     """
-    size = _check_size(spec, size)
+    size = image_side(spec, size)
     xy = np.asarray(xy, dtype=np.float64)
     if xy.shape[-1:] != (2,):
         raise ValueError(f"xy must have shape (..., 2), got {xy.shape}")
@@ -80,7 +69,7 @@ def render_batch(spec: DubinsSpec, states, goals=None, size: int | None = None) 
     partly or wholly outside the bounds; what falls outside the image is clipped. With
     ``goals=None`` no goal is drawn.
     """
-    size = _check_size(spec, size)
+    size = image_side(spec, size)
     states = np.asarray(states, dtype=np.float64)
     if states.ndim != 2 or states.shape[1] != 3:
         raise ValueError(f"states must have shape (N, 3), got {states.shape}")
@@ -114,10 +103,8 @@ def render_batch(spec: DubinsSpec, states, goals=None, size: int | None = None) 
     x, y, theta = states[:, 0], states[:, 1], states[:, 2]
     half_l, half_w = 0.5 * spec.car_length, 0.5 * spec.car_width
     idx, px, py = _patch(x, y, math.hypot(half_l, half_w), lo, hi, p, size)
-    c = np.cos(theta)[:, None, None]
-    s = np.sin(theta)[:, None, None]
-    dx = px - x[:, None, None]
-    dy = py - y[:, None, None]
+    c, s = np.cos(theta)[:, None, None], np.sin(theta)[:, None, None]
+    dx, dy = px - x[:, None, None], py - y[:, None, None]
     u = dx * c + dy * s  # along the heading
     v = dy * c - dx * s  # to the car's left
     body = _box_sdf(u, v, half_l, half_w)
@@ -148,13 +135,6 @@ def render(spec: DubinsSpec, state, goal=None, size: int | None = None) -> np.nd
 
 
 # ---------------------------------------------------------------------- internals
-def _check_size(spec: DubinsSpec, size: int | None) -> int:
-    size = spec.image_size if size is None else size
-    if isinstance(size, bool) or not isinstance(size, int | np.integer) or size < 8:
-        raise ValueError(f"size must be an integer ≥ 8, got {size!r}")
-    return int(size)
-
-
 def _coverage(sdf: np.ndarray, p: float) -> np.ndarray:
     return np.clip(0.5 - sdf / p, 0.0, 1.0)
 

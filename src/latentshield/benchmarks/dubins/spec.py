@@ -42,6 +42,8 @@ _CHECKS = {"name": text(nonempty=True), "integrator": one_of("rk4", "euler"),
                             "car_length", "car_width"), _POSITIVE),
            **dict.fromkeys(("show_obstacles", "fail_outside_bounds", "terminate_on_failure"),
                            FLAG)}
+# The (low, high) pair fields, each checked by `_pair` with low < high.
+_RANGES = ("bounds", "goal_y_range", "init_x", "init_y", "init_theta")
 
 
 @dataclass(frozen=True)
@@ -110,9 +112,7 @@ class DubinsSpec:
     def __post_init__(self) -> None:
         for name, check in _CHECKS.items():
             object.__setattr__(self, name, check(name, getattr(self, name)))
-        object.__setattr__(self, "bounds", _pair("bounds", self.bounds, ordered=True))
-        object.__setattr__(self, "goal_y_range", _pair("goal_y_range", self.goal_y_range, True))
-        for name in ("init_x", "init_y", "init_theta"):
+        for name in _RANGES:
             object.__setattr__(self, name, _pair(name, getattr(self, name), ordered=True))
         if self.constraint is not None:
             object.__setattr__(self, "constraint", _pair("constraint", self.constraint))
@@ -146,9 +146,8 @@ class DubinsSpec:
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(overrides) - names)
         if unknown:
-            raise TypeError(
-                f"unknown DubinsSpec field(s) {unknown}; valid fields are {sorted(names)}"
-            )
+            raise TypeError(f"unknown DubinsSpec field(s) {unknown}; valid fields are "
+                            f"{sorted(names)}")
         return dataclasses.replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -177,7 +176,7 @@ class DubinsSpec:
         unknown = sorted(set(data) - names)
         if unknown:
             raise ValueError(f"unknown DubinsSpec key(s) {unknown}")
-        for key in ("bounds", "goal_y_range", "init_x", "init_y", "init_theta", "constraint"):
+        for key in (*_RANGES, "constraint"):
             if data.get(key) is not None:
                 data[key] = tuple(data[key])
         data["obstacles"] = tuple(Circle(**o) for o in data.get("obstacles", ()))

@@ -122,9 +122,8 @@ class PushTBenchmark(SpecTyped):
         return np.repeat(states[:, None, :], length, 1)
 
     def similarity_unit(self, spec: Any) -> float:
-        """512 / 3 px: the table spans 3 units, as the Dubins arena spans 3 m. (512 / 6 px,
-        tried 2026-12-22, makes most pairs' target −1, which no set of cosines can match: the
-        projector's error on pairs within 160 px went from 0.058 to 0.39, docs/pusht.md.)"""
+        """512 / 3 px: the table spans 3 units, as the Dubins arena spans 3 m (a smaller unit
+        makes most pairs' target −1, which no set of cosines can match; docs/pusht.md)."""
         self._spec(spec)
         return TABLE / 3
 

@@ -22,8 +22,7 @@ Orientation is ignored: it solves the position task (``success="position"``), no
 coverage. Each episode is *careless* with probability `careless_fraction` (drawn at
 ``reset(seed)``, readable as ``careless``): it then pushes straight through whatever lies on the
 way, so that demonstrations hold failures. It runs on the spec's own start distribution
-(``default_env_overrides`` is empty): from gym-pusht's starts, 44 % of careless episodes on
-``pusht-keepout`` touch its zone, 2 % of careful ones (README, "Measured numbers").
+(``default_env_overrides`` is empty).
 
 Actions are normalised to [-1, 1]² (the agent's target position, 256 · (a + 1) px). This is the
 PushT benchmark's demonstrator: build it with ``benchmarks.get(spec).demonstrator(spec)``.
@@ -90,8 +89,7 @@ def _last_exit(direction_local: np.ndarray) -> np.ndarray:
     for k in range(len(a)):
         # COM + t u = a_k + s e_k, t > 0, s in [0, 1]
         m = np.array([[u[0], -e[k, 0]], [u[1], -e[k, 1]]])
-        det = np.linalg.det(m)
-        if abs(det) < 1e-12:
+        if abs(np.linalg.det(m)) < 1e-12:
             continue
         t, s = np.linalg.solve(m, a[k] - COM_LOCAL)
         if t > best and -1e-9 <= s <= 1 + 1e-9:

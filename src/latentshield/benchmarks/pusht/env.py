@@ -35,10 +35,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
 from latentshield.benchmarks.episode import BenchmarkEnv
-from latentshield.benchmarks.inputs import normalised_action, reset_options
+from latentshield.benchmarks.inputs import normalised_action, reset_numbers, reset_options
 from latentshield.benchmarks.pusht import geometry, sim
 from latentshield.benchmarks.pusht.render import render_batch
 from latentshield.benchmarks.pusht.spec import TABLE, PushTSpec
@@ -50,17 +49,6 @@ RESET_OPTIONS = ("state", "goal", "constraint")
 WALLS = (7.0, 504.0)
 #: Starts drawn before a reset gives up (the spec's boxes leave no valid start).
 MAX_START_DRAWS = 1000
-
-
-def _numbers(name: str, value: Any, n: int) -> np.ndarray:
-    try:
-        v = None if isinstance(value, str | bytes) else np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        v = None
-    if v is None or v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise ValueError(f"the reset option {name!r} must be {n} finite numbers, got "
-                         f"{value!r}; valid options are {list(RESET_OPTIONS)}")
-    return v.copy()
 
 
 def proprio_of(states) -> np.ndarray:
@@ -78,22 +66,12 @@ class PushTSafetyEnv(BenchmarkEnv):
     def __init__(self, spec: PushTSpec, render_mode: str | None = None) -> None:
         if not isinstance(spec, PushTSpec):
             raise TypeError(f"spec must be a PushTSpec, got {type(spec).__name__}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.spec_ = spec
-        self.render_mode = render_mode
-        s = spec.image_size
-        self.observation_space = spaces.Dict({
-            "image": spaces.Box(0, 255, (s, s, 3), np.uint8),
-            "proprio": spaces.Box(-1.0, 1.0, (2,), np.float32),
-        })
-        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._setup(spec, render_mode, 2)
         self._sim = sim.gym_pusht_env(spec.damping)  # ImportError naming the extra
         self._state = sim.read_state(self._sim)
         self._goal = np.asarray(spec.goal[:2], dtype=np.float64)
         self._constraint = spec.constraint
         self._discs = spec.failure_discs
-        self._t = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -104,17 +82,18 @@ class PushTSafetyEnv(BenchmarkEnv):
         spec = self.spec_
         state, goal, constraint = reset_options(options, RESET_OPTIONS)
         self._goal = (np.asarray(spec.goal[:2], dtype=np.float64) if goal is None
-                      else _numbers("goal", goal, 2))
+                      else reset_numbers("goal", goal, 2, RESET_OPTIONS))
         if constraint is not None:
             if spec.constraint is None:
                 raise ValueError(f"the reset option 'constraint' needs a benchmark with a "
                                  f"run-time constraint; {spec.name!r} has none")
-            c = _numbers("constraint", constraint, 2)
+            c = reset_numbers("constraint", constraint, 2, RESET_OPTIONS)
             self._constraint = (float(c[0]), float(c[1]))
         else:
             self._constraint = spec.constraint
         self._discs = spec.replace(constraint=self._constraint).failure_discs
-        state = self._draw_start() if state is None else _numbers("state", state, 5)
+        state = (self._draw_start() if state is None
+                 else reset_numbers("state", state, 5, RESET_OPTIONS))
         self._sim.reset(seed=0)  # a fresh space (gym-pusht's own draw is replaced below)
         sim.place(self._sim, state)
         self._state = sim.read_state(self._sim)

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from latentshield.benchmarks.inputs import image_side
 from latentshield.benchmarks.pusht import sim
 from latentshield.benchmarks.pusht.geometry import BAR, STEM
 from latentshield.benchmarks.pusht.spec import TABLE, PushTSpec
@@ -81,20 +82,13 @@ def _rect_world(rect: tuple[float, float, float, float], pose: np.ndarray) -> li
     return [(round(float(x)), round(float(y))) for x, y in world]
 
 
-def _check_size(spec: PushTSpec, size: int | None) -> int:
-    size = spec.image_size if size is None else size
-    if isinstance(size, bool) or not isinstance(size, int | np.integer) or size < 8:
-        raise ValueError(f"size must be an integer ≥ 8, got {size!r}")
-    return int(size)
-
-
 def render_batch(spec: PushTSpec, states, goals=None, size: int | None = None) -> np.ndarray:
     """Frames (N, S, S, 3) uint8 of states (N, 5); `goals` (N, 2) the goal T's position per
     frame (its angle is the spec's), None for the spec's goal; `size` S defaults to
     ``spec.image_size``."""
     if not isinstance(spec, PushTSpec):
         raise TypeError(f"spec must be a PushTSpec, got {type(spec).__name__}")
-    size = _check_size(spec, size)
+    size = image_side(spec, size)
     s = np.asarray(states, dtype=np.float64)
     if s.ndim != 2 or s.shape[1] != 5:
         raise ValueError(f"states must be (N, 5), got shape {s.shape}")

@@ -110,12 +110,8 @@ class PushTSpec(Config):
     def failure_discs(self) -> tuple[tuple[float, float, float], ...]:
         """The discs (cx, cy, r) whose interiors make up the failure set: the zone, then the
         constraint."""
-        out = []
-        if self.zone is not None:
-            out.append((*self.zone, self.zone_radius))
-        if self.constraint is not None:
-            out.append((*self.constraint, self.constraint_radius))
-        return tuple(out)
+        discs = ((self.zone, self.zone_radius), (self.constraint, self.constraint_radius))
+        return tuple((*centre, r) for centre, r in discs if centre is not None)
 
     # ------------------------------------------------------------------ JSON
     def to_dict(self) -> dict[str, Any]:
@@ -128,16 +124,10 @@ class PushTSpec(Config):
         their defaults."""
         return super().from_dict(spec_record(data, SPEC_FORMAT, "PushT spec"))
 
-    def replace(self, **overrides: Any) -> PushTSpec:
-        """A copy with some fields changed, checked again; an unknown field name is a
-        `TypeError` naming it."""
-        return super().replace(**overrides)
-
 
 #: The keep-out zone of ``pusht-keepout`` and the constraint of ``pusht-anysafe``: a disc up
 #: and to the right of the goal (120 px from the goal's position, 80 px clear of the goal T),
-#: across the way of straight pushes from gym-pusht's starts: 22 of 50 careless demonstrations
-#: (`benchmarks.pusht.demonstrator`) touch it.
+#: across the way of straight pushes from gym-pusht's starts.
 ZONE_CENTRE = (340.0, 170.0)
 ZONE_RADIUS = 40.0
 

@@ -35,8 +35,7 @@ def gt_stage(env: str, cfg: DemoConfig, gamma: float, **overrides: Any
         from latentshield import benchmarks
         from latentshield.groundtruth import solve
 
-        vf = solve(benchmarks.spec(env, **overrides), n=cfg.grid, gamma=gamma,
-                   device=cfg.device)
+        vf = solve(benchmarks.spec(env, **overrides), n=cfg.grid, gamma=gamma, device=cfg.device)
         vf.save(folder)
         return vf.metrics()
 
@@ -63,14 +62,10 @@ def rollouts_stage(cfg: DemoConfig, env: str, policy_run: Path,
         from latentshield.policies.diffusion import rollout_checkpoints
 
         summary = rollout_checkpoints(policy_run, env, cfg.rollout_episodes, folder / "store",
-                                      seed=cfg.seed, workers=cfg.workers,
-                                      max_steps=cfg.max_steps,
+                                      seed=cfg.seed, workers=cfg.workers, max_steps=cfg.max_steps,
                                       env_overrides={"image_size": cfg.image_size},
-                                      overwrite=True, progress=progress,
-                                      batch=cfg.rollout_batch)
-        summary.pop("out", None)
-        summary.pop("run", None)
-        return summary
+                                      overwrite=True, progress=progress, batch=cfg.rollout_batch)
+        return {k: v for k, v in summary.items() if k not in ("out", "run")}
 
     return run
 

@@ -43,26 +43,19 @@ def closed_loop_stage(cfg: DemoConfig, value_run: Path, calibration: Path,
             constraints = constraints_at(vr, cfg.closed_loop_zones, tolerance=cfg.zone_near)
         policy = (None if policy_run is None else
                   load_diffusion_policy(policy_run, device=cfg.device, seed=cfg.seed))
-        result = evaluate_constraint_filter(vr, constraints, deltas,
-                                            cfg.closed_loop_episodes, cfg.seed,
-                                            margin=cfg.closed_loop_margin,
-                                            fallback=cfg.closed_loop_fallback,
-                                            horizon=cfg.closed_loop_horizon,
-                                            commit=cfg.closed_loop_commit,
-                                            rule=cfg.closed_loop_rule,
-                                            hysteresis=cfg.closed_loop_hysteresis,
-                                            switch=cfg.closed_loop_switch,
-                                            max_steps=cfg.max_steps,
-                                            gt_grid=cfg.grid if truth else None,
-                                            policy=policy, progress=progress,
-                                            batch=filter_batch(cfg))
+        result = evaluate_constraint_filter(
+            vr, constraints, deltas, cfg.closed_loop_episodes, cfg.seed,
+            margin=cfg.closed_loop_margin, fallback=cfg.closed_loop_fallback,
+            horizon=cfg.closed_loop_horizon, commit=cfg.closed_loop_commit,
+            rule=cfg.closed_loop_rule, hysteresis=cfg.closed_loop_hysteresis,
+            switch=cfg.closed_loop_switch, max_steps=cfg.max_steps,
+            gt_grid=cfg.grid if truth else None, policy=policy, progress=progress,
+            batch=filter_batch(cfg))
         (folder / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
-        return {k: result[k] for k in ("rows", "radii", "deltas", "thresholds", "vacuous",
-                                       "train_delta",
-                                       "margin", "fallback", "horizon", "episodes",
-                                       "reference", "constraints", "by_constraint")
-                if k in result and (k not in ("constraints", "by_constraint")
-                                    or cfg.closed_loop_zones)}
+        keys = ["rows", "radii", "deltas", "thresholds", "vacuous", "train_delta", "margin",
+                "fallback", "horizon", "episodes", "reference"]
+        keys += ["constraints", "by_constraint"] if cfg.closed_loop_zones else []
+        return {k: result[k] for k in keys if k in result}
 
     return run
 
@@ -116,10 +109,6 @@ def oracle_plan(main_eps: float | None, cfg: DemoConfig, variant: str = ""
     return sorted(plan.items(), reverse=True)
 
 
-def _nearest(eps: float, options: Sequence[float]) -> float:
-    return min(options, key=lambda o: (abs(o - eps), -o))
-
-
 def _add_oracle_ratios(rows: list[dict[str, Any]], oracle_eps: Sequence[float]) -> None:
     """Give every latent row but ``none`` its ``oracle_row`` (the label of the oracle row of its
     scheme at the oracle ε nearest its own, or None) and ``oracle_ratio``
@@ -134,7 +123,8 @@ def _add_oracle_ratios(rows: list[dict[str, Any]], oracle_eps: Sequence[float]) 
         if not has:
             r["oracle_row"], r["oracle_ratio"] = None, None
             continue
-        m = add_oracle_ratios({r["name"]: r, **oracles}, _nearest(r["eps"], has))[r["name"]]
+        nearest = min(has, key=lambda o: (abs(o - r["eps"]), -o))  # a tie: the larger ε
+        m = add_oracle_ratios({r["name"]: r, **oracles}, nearest)[r["name"]]
         r["oracle_row"] = oracles[m["oracle_row"]]["row"]
         r["oracle_ratio"] = m["oracle_ratio"]
 
@@ -194,9 +184,7 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
             spec = result.spec
             for row in result.rows:
                 row = dataclasses.replace(row, value=tag, eps=None if row.kind == "none" else eps)
-                label = _add_row(rows, row, result)
-                trajectories[label] = result.trajectories[row.name]
-                episodes[label] = result.episodes[row.name]
+                _add_row(rows, row, result, trajectories, episodes)
         oracle_eps: list[float] = []
         if gt is not None:  # oracle rows: the same classes, sampler and α on the ground truth
             truth = load_gt(gt)
@@ -211,9 +199,7 @@ def filters_stage(cfg: DemoConfig, env: str, value_folders: dict[str, Path], pol
                                       env_overrides=_spec_overrides(env, spec),
                                       batch=filter_batch(cfg))
             for row in result.rows:  # value "oracle", ε from the row's name
-                label = _add_row(rows, row, result)
-                trajectories[label] = result.trajectories[row.name]
-                episodes[label] = result.episodes[row.name]
+                _add_row(rows, row, result, trajectories, episodes)
             _add_oracle_ratios(rows, oracle_eps)
         results = {"filters": {r["row"]: r for r in rows}, "trajectories": trajectories}
         title = f"{env}{' (workspace)' if variant else ''}: nominal diffusion policy, filtered"
@@ -244,13 +230,15 @@ def _label(row: FilterRow) -> str:
     return f"{row.value}/{row.name}"
 
 
-def _add_row(rows: list[dict[str, Any]], row: FilterRow, result: FilterEvaluation) -> str:
+def _add_row(rows: list[dict[str, Any]], row: FilterRow, result: FilterEvaluation,
+             trajectories: dict[str, list], episodes: dict[str, Any]) -> None:
     """Append the table row of `row` (its value tag and ε set) with its metrics in `result`
-    to `rows`; → its label."""
+    to `rows`, and its trajectories and episodes under its label."""
     label = _label(row)
     rows.append({"row": label, "name": row.name, "value": row.value, "eps": row.eps,
                  "filter": row.kind, "alpha": row.alpha, **result.metrics[row.name]})
-    return label
+    trajectories[label] = result.trajectories[row.name]
+    episodes[label] = result.episodes[row.name]
 
 
 def _spec_overrides(env: str, spec) -> dict[str, Any]:
@@ -271,14 +259,12 @@ def bench_stage(cfg: DemoConfig, progress: Callable[[int], None]
         # bfloat16 rows only where the device runs it natively (emulated, they take minutes)
         precision = "both" if native_bfloat16(cfg.device) else "float32"
         result = bench_filter(cfg.bench_samples, 7, cfg.device, precision, cfg.bench_repeats,
-                              warmup=1, hidden=cfg.bench_hidden,
-                              feature_dim=cfg.bench_feature_dim, seed=cfg.seed,
-                              progress=progress)
+                              warmup=1, hidden=cfg.bench_hidden, feature_dim=cfg.bench_feature_dim,
+                              seed=cfg.seed, progress=progress)
         (folder / BENCH_FILE).write_text(json.dumps(_jsonable(result), indent=2))
         n = max(cfg.bench_samples)
-        m: dict[str, Any] = {"device_name": result["device_name"],
-                             "threads": result["threads"], "samples": n,
-                             "precisions": precision}
+        m: dict[str, Any] = {"device_name": result["device_name"], "threads": result["threads"],
+                             "samples": n, "precisions": precision}
         for row in result["rows"]:
             if row["samples"] == n:
                 m[f"{row['kind']}/{row['critic']}/{row['precision']}_ms"] = row["median_ms"]

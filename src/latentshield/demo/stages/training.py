@@ -186,16 +186,6 @@ def calibrate_stage(cfg: DemoConfig, wm_run: Path, proj_run: Path, *, unit: str 
     return run
 
 
-def _evaluate_value(run: Path, cfg: DemoConfig) -> dict[str, Any]:
-    """`latentshield eval-value`'s evaluation (`reach.evaluate.evaluate_run`) at the demo's
-    sizes."""
-    from latentshield.reach.evaluate import evaluate_run
-
-    return evaluate_run(run, device=cfg.device, n=cfg.eval_grid, headings=cfg.eval_headings,
-                        n_constraints=cfg.eval_constraints, n_starts=cfg.eval_starts,
-                        gt_grid=cfg.eval_gt_grid, seed=cfg.seed)
-
-
 def calibrated_delta(calibration: Path, radius: float) -> float | None:
     """The conformal δ the calibrate stage found at `radius` (the benchmark's constraint
     radius), or None (then train_value uses the nominal δ) when that row failed or is absent."""
@@ -218,17 +208,17 @@ def value_config(cfg: DemoConfig, seed: int | None = None, conditioned: bool = F
 
 def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
                 progress: Callable[[int], None], *, conditioned: bool = False,
-                fixed_constraint: Sequence[float] | None = None,
-                policy_run: Path | None = None,
-                calibration: Path | None = None,
-                seed: int | None = None, evaluate: bool = True,
+                fixed_constraint: Sequence[float] | None = None, policy_run: Path | None = None,
+                calibration: Path | None = None, seed: int | None = None, evaluate: bool = True,
                 exclude: Sequence[Sequence[float]] | None = None, exclude_radius: float = 0.0
                 ) -> Callable[[Path], dict[str, Any]]:
-    """A value run (`reach.train.train_value`), evaluated against the ground truth
-    (`_evaluate_value`) unless not `evaluate` (a benchmark without one: the last logged
-    training scalars instead). `exclude`, `exclude_radius`: constraint positions a conditioned
-    run must not train near (`train_value`'s ``exclude_constraints``)."""
+    """A value run (`reach.train.train_value`), evaluated against the ground truth as
+    ``latentshield eval-value`` does (`reach.evaluate.evaluate_run`) at the demo's sizes unless
+    not `evaluate` (a benchmark without one: the last logged training scalars instead).
+    `exclude`, `exclude_radius`: constraint positions a conditioned run must not train near
+    (`train_value`'s ``exclude_constraints``)."""
     def run(folder: Path) -> dict[str, Any]:
+        from latentshield.reach.evaluate import evaluate_run
         from latentshield.reach.nominal import load_nominal
         from latentshield.reach.train import train_value
 
@@ -242,8 +232,10 @@ def value_stage(cfg: DemoConfig, wm_run: Path, margin_run: Path,
             conditioned=conditioned, fixed_constraint=fixed_constraint, device=cfg.device,
             margin_delta=delta, resume=resume, progress=progress,
             exclude_constraints=exclude, exclude_radius=exclude_radius))
-        metrics = (_evaluate_value(run_dir, cfg) if evaluate else
-                   {"last_log": _last_log(run_dir / "log.jsonl", "value/")})
+        metrics = (evaluate_run(run_dir, device=cfg.device, n=cfg.eval_grid,
+                                headings=cfg.eval_headings, n_constraints=cfg.eval_constraints,
+                                n_starts=cfg.eval_starts, gt_grid=cfg.eval_gt_grid, seed=cfg.seed)
+                   if evaluate else {"last_log": _last_log(run_dir / "log.jsonl", "value/")})
         return {**metrics, "updates": config.updates, "preset": config.preset,
                 "mix": config.mix if nominal is not None else 0.0}
 

@@ -21,7 +21,7 @@ train_timesteps``: ancestral DDPM sampling, diffusers' `DDPMScheduler`).
 With ``clip_sample`` (Chi et al.'s setting) every step clips its estimate of the clean chunk x̂_0
 to [−1, 1], the range of the library's actions: without it, the first step from pure noise at
 ᾱ_{T−1} ≈ 2e-7 (cosine schedule) amplifies the network's error by 1/√ᾱ and 10-step DDIM
-samples are garbage (measured: chunk MSE 0.85 against the demonstrations vs 0.06 with it).
+samples are garbage.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class DiffusionPolicyConfig(Config):
     errors naming the field."""
 
     LABEL = "diffusion-policy"
-    ADDED_LATER = {"demonstrations": "all"}  # 2026-12-22; runs before it trained on all
+    ADDED_LATER = {"demonstrations": "all"}  # runs before it trained on all
 
     preset: str = checked("custom", text())
     # data interface
@@ -110,27 +110,24 @@ class DiffusionPolicyConfig(Config):
     seed: int = checked(0, NON_NEGATIVE_INT)
 
     def _cross_check(self) -> None:
-        levels = len(self.unet_dims) - 1
-        if self.denoiser == "unet" and any(d % self.n_groups for d in self.unet_dims):
-            raise ValueError(f"DiffusionPolicyConfig.unet_dims {self.unet_dims} must all be "
-                             f"divisible by n_groups ({self.n_groups})")
-        if self.kernel_size % 2 == 0:
-            raise ValueError(f"DiffusionPolicyConfig.kernel_size must be odd, got "
-                             f"{self.kernel_size}")
-        if self.denoiser == "unet" and self.action_horizon % 2**levels:
-            raise ValueError(
-                f"DiffusionPolicyConfig.action_horizon {self.action_horizon} must be divisible "
-                f"by 2^(len(unet_dims) − 1) = {2**levels} (the U-Net halves it per level)")
-        if self.n_action_steps > self.action_horizon:
-            raise ValueError(f"DiffusionPolicyConfig.n_action_steps ({self.n_action_steps}) "
-                             f"cannot exceed action_horizon ({self.action_horizon})")
-        if self.inference_steps > self.train_timesteps:
-            raise ValueError(f"DiffusionPolicyConfig.inference_steps ({self.inference_steps}) "
-                             f"cannot exceed train_timesteps ({self.train_timesteps})")
-        if self.train_timesteps % self.inference_steps:
-            raise ValueError(f"DiffusionPolicyConfig.inference_steps ({self.inference_steps}) "
-                             f"must divide train_timesteps ({self.train_timesteps}): diffusers' "
-                             "DDIM steps evenly, from t to t − train_timesteps // inference_steps")
+        unet, levels = self.denoiser == "unet", len(self.unet_dims) - 1
+        for bad, problem in (
+            (unet and any(d % self.n_groups for d in self.unet_dims),
+             f"unet_dims {self.unet_dims} must all be divisible by n_groups ({self.n_groups})"),
+            (self.kernel_size % 2 == 0, f"kernel_size must be odd, got {self.kernel_size}"),
+            (unet and self.action_horizon % 2**levels,
+             f"action_horizon {self.action_horizon} must be divisible by 2^(len(unet_dims) − 1) "
+             f"= {2**levels} (the U-Net halves it per level)"),
+            (self.n_action_steps > self.action_horizon, f"n_action_steps ({self.n_action_steps})"
+             f" cannot exceed action_horizon ({self.action_horizon})"),
+            (self.inference_steps > self.train_timesteps, f"inference_steps "
+             f"({self.inference_steps}) cannot exceed train_timesteps ({self.train_timesteps})"),
+            (self.train_timesteps % self.inference_steps, f"inference_steps "
+             f"({self.inference_steps}) must divide train_timesteps ({self.train_timesteps}): "
+             "diffusers' DDIM steps evenly, from t to t − train_timesteps // inference_steps"),
+        ):
+            if bad:
+                raise ValueError(f"DiffusionPolicyConfig.{problem}")
         doublings("DiffusionPolicyConfig.image_size", self.image_size, self.cnn_minres,
                   "cnn_minres")
         if not self.random_shift < self.image_size // 2:

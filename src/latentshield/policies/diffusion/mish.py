@@ -2,8 +2,7 @@
 
 The diffusion policy's networks (Chi et al.) use Mish after every convolution. On CPU the
 stock kernels (`torch.nn.functional.mish` and its backward) evaluate softplus, tanh and, in the
-backward, sigmoid one element at a time; they took a third of a quick training step. With
-e = exp(x) and n = e (e + 2),
+backward, sigmoid one element at a time. With e = exp(x) and n = e (e + 2),
 
     tanh(softplus(x)) = ((1 + e)² − 1) / ((1 + e)² + 1) = n / (n + 2) =: t,
     mish(x) = x t,

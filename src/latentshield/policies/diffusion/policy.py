@@ -27,6 +27,7 @@ import torch
 from safetensors.torch import load_file
 
 from latentshield.checkpoint import CheckpointError
+from latentshield.policies.base import check_unit_box
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
 from latentshield.policies.diffusion.model import DiffusionPolicyModel
 from latentshield.policies.diffusion.run import is_policy_path, read_run_config, resolve_weights
@@ -80,10 +81,7 @@ class DiffusionPolicy:
 
     def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
         """→ (A,) float32 action in [−1, 1]: the next action of the current chunk."""
-        self._slot.observe(*_checked_obs(obs, self.config))
-        if not self._slot.queue:
-            self._slot.queue.extend(self._sample([self._slot])[0][: self.n_action_steps])
-        return self._slot.queue.popleft().copy()
+        return self._act([self._slot], [obs])[0]
 
     def predict_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
         """→ (H_a, A) float32 chunk in [−1, 1] sampled for the history ending at `obs`."""
@@ -96,6 +94,17 @@ class DiffusionPolicy:
         return DiffusionPolicyBatch(self, n)
 
     # ------------------------------------------------------------------ internals
+    def _act(self, slots: list[_Slot], obs: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """Record one observation per slot; → their next actions (k, A), the slots whose queue
+        is empty sampling their next chunks in one batch."""
+        for slot, o in zip(slots, obs, strict=True):
+            slot.observe(*_checked_obs(o, self.config))
+        empty = [slot for slot in slots if not slot.queue]
+        if empty:
+            for slot, chunk in zip(empty, self._sample(empty), strict=True):
+                slot.queue.extend(chunk[: self.n_action_steps])
+        return np.stack([slot.queue.popleft().copy() for slot in slots])
+
     def _sample(self, slots: list[_Slot]) -> np.ndarray:
         """One chunk per slot, (k, H_a, A) float32 clipped to [−1, 1], sampled in one batch;
         each slot's noise comes from its own generator."""
@@ -111,8 +120,7 @@ class DiffusionPolicy:
 
     # ------------------------------------------------------------------ pickling (workers)
     def __getstate__(self) -> dict[str, Any]:
-        state = {k: v for k, v in self.__dict__.items()
-                 if k not in ("model", "_slot")}
+        state = {k: v for k, v in self.__dict__.items() if k not in ("model", "_slot")}
         state["_weights"] = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
         state["config"] = self.config.to_dict()
         return state
@@ -140,12 +148,10 @@ class _Slot:
         self.queue: collections.deque = collections.deque()
 
     def observe(self, image: np.ndarray, proprio: np.ndarray) -> None:
-        if not self.images:  # episode start: repeat the first observation
-            for _ in range(self.images.maxlen - 1):
-                self.images.append(image)
-                self.proprio.append(proprio)
-        self.images.append(image)
-        self.proprio.append(proprio)
+        # at an episode's start the first observation fills the whole history
+        for _ in range(1 if self.images else self.images.maxlen):
+            self.images.append(image)
+            self.proprio.append(proprio)
 
 
 def _checked_obs(obs: Mapping[str, Any], cfg: DiffusionPolicyConfig
@@ -205,15 +211,7 @@ class DiffusionPolicyBatch:
                 or any(not 0 <= i < self.n for i in slots):
             raise ValueError(f"give one observation per distinct slot in [0, {self.n}), got "
                              f"{len(obs)} observations for slots {list(slots)}")
-        chosen = [self._slots[i] for i in slots]
-        for slot, o in zip(chosen, obs, strict=True):
-            slot.observe(*_checked_obs(o, self.policy.config))
-        empty = [slot for slot in chosen if not slot.queue]
-        if empty:
-            chunks = self.policy._sample(empty)
-            for slot, chunk in zip(empty, chunks, strict=True):
-                slot.queue.extend(chunk[: self.policy.n_action_steps])
-        return np.stack([slot.queue.popleft().copy() for slot in chosen])
+        return self.policy._act([self._slots[i] for i in slots], obs)
 
 
 def load_diffusion_model(path: str | Path, device: str | torch.device = "cpu"
@@ -273,16 +271,5 @@ def policy_from_name(name: str, action_space: Any) -> DiffusionPolicy | None:
     else:
         return None
     policy = load_diffusion_policy(path, name=f"diffusion:{path}")
-    _check_action_space(action_space, policy.config)
+    check_unit_box(action_space, policy.config.action_dim, "the diffusion policy")
     return policy
-
-
-def _check_action_space(space: Any, config: DiffusionPolicyConfig) -> None:
-    if space is None:
-        return
-    low = np.asarray(getattr(space, "low", np.nan), dtype=np.float64)
-    high = np.asarray(getattr(space, "high", np.nan), dtype=np.float64)
-    if (getattr(space, "shape", None) != (config.action_dim,) or not np.all(low == -1.0)
-            or not np.all(high == 1.0)):
-        raise ValueError(f"the diffusion policy needs a ({config.action_dim},) Box action space "
-                         f"on [-1, 1], got {space!r}")

@@ -17,6 +17,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import shutil
 import tempfile
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -27,6 +28,7 @@ import torch
 
 from latentshield.data.collect import collect
 from latentshield.data.store import EpisodeStore
+from latentshield.policies.diffusion.data import store_context
 from latentshield.policies.diffusion.policy import DiffusionPolicy, load_diffusion_policy
 from latentshield.policies.diffusion.run import checkpoint_step, checkpoints, read_run_config
 from latentshield.provenance import run_digest
@@ -45,19 +47,13 @@ def rollout_metrics(store: EpisodeStore | str | Path) -> dict[str, Any]:
     the goal), safe_goal_rate (both), out_of_bounds_rate, max_steps_rate (truncated),
     mean_steps.
     """
-    opened = not isinstance(store, EpisodeStore)
-    st = EpisodeStore.open(store) if opened else store
-    try:
+    with store_context(store) as st:
         n = len(st)
         if n == 0:
             raise ValueError(f"{st.path}: no episodes to evaluate")
-        failure = st.read("failure")
-        unsafe = np.logical_or.reduceat(failure, st.starts)
+        unsafe = np.logical_or.reduceat(st.read("failure"), st.starts)
         ends = st.terminations()
         mean_steps = float(np.mean(st.lengths - 1))
-    finally:
-        if opened:
-            st.close()
     goal = np.array([e == "goal_reached" for e in ends])
     safe = ~unsafe
     return {
@@ -150,15 +146,15 @@ def rollout_checkpoints(
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = Path(tempfile.mkdtemp(prefix=f".{out.name}.parts.", dir=out.parent))
     store = None
-    terminations: dict[str, int] = {}
+    steps_of = [checkpoint_step(p) for p in chosen]
+    terminations: Counter[str] = Counter()
     jobs = [_Part(env_name, str(ckpt), episodes_per_checkpoint, str(parts / ckpt.name),
                   int(seed) * 1000 + k, max_steps, overrides, batch)
             for k, ckpt in enumerate(chosen)]
     try:
-        for ckpt, (part, summary) in zip(chosen, _collect_parts(jobs, workers, progress),
+        for step, (part, summary) in zip(steps_of, _collect_parts(jobs, workers, progress),
                                          strict=True):
-            for key, count in summary["terminations"].items():
-                terminations[key] = terminations.get(key, 0) + count
+            terminations.update(summary["terminations"])
             with EpisodeStore.open(part) as src:
                 if store is None:
                     store = EpisodeStore.create(
@@ -170,9 +166,9 @@ def rollout_checkpoints(
                                               "seed": int(seed)},
                                "rollout_checkpoints": {
                                    "run": str(run.resolve()), "digest": run_digest(run),
-                                   "checkpoints": [checkpoint_step(p) for p in chosen],
+                                   "checkpoints": steps_of,
                                    "episodes_per_checkpoint": episodes_per_checkpoint}})
-                _copy_episodes(src, store, checkpoint_step(ckpt))
+                _copy_episodes(src, store, step)
             shutil.rmtree(part)
     finally:
         if store is not None:
@@ -181,7 +177,7 @@ def rollout_checkpoints(
     with EpisodeStore.open(out) as result:
         n, rows = len(result), result.total_steps
     return {"out": str(out), "run": str(run), "env": env_name,
-            "checkpoints": [checkpoint_step(p) for p in chosen],
+            "checkpoints": steps_of,
             "episodes_per_checkpoint": episodes_per_checkpoint, "episodes": n, "steps": rows,
             "start": {k: list(v) for k, v in overrides.items() if k.startswith("init_")},
             "terminations": dict(sorted(terminations.items())),

@@ -27,8 +27,8 @@ otherwise. The visited levels come from the scheduler's ``timestep_spacing``: ``
 (T−1, T−1−k, …, k = T / inference_steps) or ``"leading"`` (…, 2k, k, 0); the config requires
 inference_steps to divide T, since diffusers' DDIM steps from t to t − ⌊T/n⌋.
 
-diffusers is imported when a schedule is first built (it loads torch's compiler stack, about
-2 s), so importing the policy's modules stays cheap.
+diffusers is imported when a schedule is first built (it loads torch's compiler stack), so
+importing the policy's modules stays cheap.
 """
 
 from __future__ import annotations

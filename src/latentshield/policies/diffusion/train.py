@@ -30,7 +30,7 @@ from latentshield.data.compat import DataMismatchError, check_store_matches
 from latentshield.data.store import EpisodeStore
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
-from latentshield.policies.diffusion.data import WindowBatcher, training_episodes
+from latentshield.policies.diffusion.data import WindowBatcher, store_context, training_episodes
 from latentshield.policies.diffusion.model import DiffusionPolicyModel
 from latentshield.policies.diffusion.run import checkpoints, read_run_config, run_config
 
@@ -107,12 +107,6 @@ class TrainState(nn.Module):
         self.ema_tracker.load_state_dict(state)
 
 
-def _open_store(store: EpisodeStore | str | Path) -> tuple[EpisodeStore, bool]:
-    if isinstance(store, EpisodeStore):
-        return store, False
-    return EpisodeStore.open(store), True
-
-
 def _data_info(store: EpisodeStore, examples: int) -> dict:
     spec = store.spec
     start = None
@@ -152,17 +146,13 @@ def train_diffusion_policy(
     if every < 1:
         raise ValueError(f"checkpoint_every must be a positive integer, got {checkpoint_every!r}")
     out, device = Path(out), torch.device(device)
-    store, opened = _open_store(store)
-    try:
+    with store_context(store) as store:
         check_store_matches(store, config)
         chosen = training_episodes(store, config.demonstrations)
         batcher = WindowBatcher(store, config.obs_horizon, config.action_horizon,
                                 seed=config.seed, random_shift=config.random_shift,
                                 episodes=chosen)
         data_info = {**_data_info(store, len(batcher)), "training_episodes": int(len(chosen))}
-    finally:
-        if opened:
-            store.close()
 
     cfg_path = out / "config.json"
     ckpt = None

@@ -222,11 +222,7 @@ class RSSMWorldModel(nn.Module):
             aux_loss = (self.aux_decoder(flat) - aux_target).square().sum(-1).mean()
             total = total + c.aux_scale * aux_loss
             aux = {"aux_loss": aux_loss.detach()}
-        metrics = {**aux,
-            "loss": total.detach(),
-            "image_loss": image_loss.detach(),
-            "proprio_loss": proprio_loss.detach(),
-            "kl": kl_dyn.detach().mean(),
-            "image_mse": (pred.detach() - target).square().mean(),
-        }
+        metrics = {**aux, "loss": total.detach(), "image_loss": image_loss.detach(),
+                   "proprio_loss": proprio_loss.detach(), "kl": kl_dyn.detach().mean(),
+                   "image_mse": (pred.detach() - target).square().mean()}
         return total, metrics

@@ -1,10 +1,9 @@
 """Autoencoder pre-training of the RSSM's image encoder, posterior head and image decoder.
 
-On small-object scenes (the Dubins car is ~1 % of a 64² frame) the RSSM can sit for thousands of
-steps, sometimes for good, on a reconstruction plateau: the decoder draws the static scene and
-the goal but no car, and the posterior has no reason to carry the car's position. A plain
-autoencoder with the same networks, trained on single frames in small batches, leaves that
-plateau within a few thousand steps (``benchmarks/ae_plateau.py``). Pre-training does that
+On small-object scenes (the Dubins car is ~1 % of a 64² frame) the RSSM can stall on a
+reconstruction plateau: the decoder draws the static scene and the goal but no car, and the
+posterior has no reason to carry the car's position. An autoencoder of the same networks on
+single frames in small batches leaves it (``benchmarks/ae_plateau.py``). Pre-training runs one
 before the RSSM's own training, through the RSSM's own first-step path: frame → embedding
 (CNN + proprio MLP) → posterior mean from the initial deterministic state → features
 [h_0 | mean] → image decoder, on batches of independent frames with the RSSM's summed squared
