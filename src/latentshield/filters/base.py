@@ -69,7 +69,6 @@ class Critic(Protocol):
     def q(self, features: torch.Tensor, actions: torch.Tensor,
           constraint: torch.Tensor | None = None) -> torch.Tensor:
         """features (B, F), actions (B, A), constraint (B, C) or None → values (B,)."""
-        ...
 
 
 @runtime_checkable
@@ -79,7 +78,6 @@ class Actor(Protocol):
     def action(self, features: torch.Tensor,
                constraint: torch.Tensor | None = None) -> torch.Tensor:
         """features (B, F), constraint (B, C) or None → actions (B, A) in [-1, 1]."""
-        ...
 
 
 class ActionSampler(Protocol):
@@ -87,7 +85,6 @@ class ActionSampler(Protocol):
 
     def __call__(self, nominal: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         """nominal (A,), safe (A,) → samples (N, A), finite and inside [-1, 1]."""
-        ...
 
 
 class ActionScorer(Protocol):
@@ -98,7 +95,6 @@ class ActionScorer(Protocol):
                  ) -> tuple[torch.Tensor, torch.Tensor]:
         """state (1,), features (1, F), actions (N, A), safe (A,), constraint (1, C) or None →
         (scores (N,), V(z) = Q(z, safe) ()), both float32 and computed at the same precision."""
-        ...
 
 
 # ---------------------------------------------------------------------- checks

@@ -39,7 +39,6 @@ class WorldModel(Protocol):
 
     def initial(self, batch_size: int) -> LatentState:
         """The state before any observation, leading shape (B,)."""
-        ...
 
     def observe(self, obs: Observation, prev_actions: torch.Tensor, is_first: torch.Tensor,
                 state: LatentState | None = None) -> LatentState:
@@ -49,21 +48,17 @@ class WorldModel(Protocol):
         prev_actions[:, t] = a_{t-1}; is_first (B, T) bool. `state` (B,) continues a previous
         call (default: `initial`). Returns a state with leading shape (B, T).
         """
-        ...
 
     def step(self, state: LatentState, prev_action: torch.Tensor, obs: Observation,
              is_first: torch.Tensor | None = None) -> LatentState:
         """One filtering step at run time: state (B,), prev_action (B, A), obs of (B, ...) →
         the posterior state (B,) after seeing obs."""
-        ...
 
     def imagine(self, state: LatentState, action: torch.Tensor) -> LatentState:
         """One prior (imagined) step: state (B,), action (B, A) → next state (B,)."""
-        ...
 
     def features(self, state: LatentState) -> torch.Tensor:
         """Features (..., F) of a state with leading shape (...)."""
-        ...
 
 
 def index_state(state: LatentState, index) -> LatentState:
