@@ -4,10 +4,11 @@ another lane's stages."""
 import threading
 import time
 
+import pytest
 from test_demo import ANYSAFE_STAGES, LATENT_CBF_STAGES
 
 from latentshield.demo import DemoConfig, cached_stage
-from latentshield.demo.experiments import LANES, lane_owns
+from latentshield.demo.experiments import LANES, lane_owns, run_experiment
 from latentshield.demo.parallel import lanes
 from latentshield.demo.pipeline import Pipeline, wait_for_stage
 
@@ -73,3 +74,42 @@ def test_wait_for_stage_returns_when_the_other_lane_finishes(tmp_path):
     metrics = wait_for_stage(folder, key_digest(key), poll=0.05)
     thread.join()
     assert metrics["value"] == 7 and time.monotonic() - start >= 0.25
+
+
+def test_need_waits_once_for_another_lanes_stage_and_never_for_its_own(tmp_path):
+    waited: list[str] = []
+
+    def fake_wait(folder, digest):
+        waited.append(folder.name)
+        return {"name": folder.name, "stage_seconds": 0.0}
+
+    p = Pipeline(tmp_path, "x", DemoConfig.tiny(), [], None, owns=lambda s: s == "b",
+                 wait=fake_wait)
+    p.run("a", {"n": 1}, [], lambda f: {"name": "a"})
+    p.need("a")
+    p.need("a")
+    p.run("b", {"n": 2}, ["a"], lambda f: {"name": "b"})
+    p.need("b")
+    assert waited == ["a"]
+    alone = Pipeline(tmp_path / "one", "x", DemoConfig.tiny(), [], None, wait=fake_wait)
+    alone.run("a", {"n": 1}, [], lambda f: {"name": "a"})
+    alone.need("a")
+    assert waited == ["a"]  # one process computes everything: nothing to wait for
+
+
+def test_a_further_lane_waits_for_the_data_it_sizes_its_configs_by(tmp_path):
+    """With latent-cbf alone (``demo --experiments latent-cbf``) its seeds-ws lane starts beside
+    the main lane, before the demonstrations exist: it must wait for them, not open a store that
+    is not there yet (the policy's config is sized by the demonstrations' store)."""
+
+    class Waited(Exception):
+        pass
+
+    def fake_wait(folder, digest):
+        raise Waited(folder.name)
+
+    p = Pipeline(tmp_path, "latent-cbf", DemoConfig.tiny(), [], None,
+                 owns=lambda s: lane_owns("latent-cbf", "seeds-ws", s), wait=fake_wait)
+    with pytest.raises(Waited, match="demos"):
+        run_experiment(p)
+    assert not (tmp_path / "latent-cbf" / "demos").exists()

@@ -147,6 +147,7 @@ def _demos_and_policy(p: Pipeline, base: dict[str, Any], env: str, demonstrator:
           collect_stage(env, cfg, p.tick("demos", cfg.demo_episodes), policy=demonstrator,
                         episodes=cfg.demo_episodes))
     demos = p.folder("demos") / "store"
+    p.need("demos")
     policy_cfg = policy_config(cfg, demos)
     p.run("policy", {"config": policy_cfg.to_dict()}, ["demos"],
           policy_stage(cfg, demos, p.tick("policy", policy_cfg.steps)))
@@ -156,6 +157,7 @@ def _demos_and_policy(p: Pipeline, base: dict[str, Any], env: str, demonstrator:
 def _world_model(p: Pipeline, data: str) -> Path:
     """The world model (``wm``) on the store of stage `data`; → its run."""
     store = p.folder(data) / "store"
+    p.need(data)
     wm_cfg = wm_config(p.cfg, store)
     p.run("wm", wm_stage_key(p.cfg, wm_cfg), [data],
           wm_stage(p.cfg, store, p.tick("wm", wm_cfg.total_steps)))

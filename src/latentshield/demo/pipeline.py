@@ -76,16 +76,22 @@ class Pipeline:
         if stage in self.skip_stages or (self.owns is not None and not self.owns(stage)):
             self.metrics[stage] = {}
             return {}
-        if self.owns is not None:
-            for u in upstream:
-                if not self.owns(u) and not self.metrics.get(u):
-                    self.metrics[u] = self.wait(self.folder(u), self.keys[u])
+        for u in upstream:
+            self.need(u)
         if self.before_stage is not None:
             self.before_stage()
         m, skipped = cached_stage(self.folder(stage), key, fn)
         self.metrics[stage] = m
         self.rows.append((self.exp, stage, float(m["stage_seconds"]), skipped))
         return m
+
+    def need(self, stage: str) -> None:
+        """Wait for `stage` (run above) if another lane computes it and it has not finished
+        yet: before a stage that takes it as input, and before reading its folder outside a
+        stage (a config sized by its store). A further lane starts at once when its experiment
+        is the only one (``demo --experiments latent-cbf``), before the first lane's data."""
+        if self.owns is not None and not self.owns(stage) and not self.metrics.get(stage):
+            self.metrics[stage] = self.wait(self.folder(stage), self.keys[stage])
 
     def skip(self, stage: str, reason: str) -> None:
         self.metrics[stage] = {"skipped": reason}
