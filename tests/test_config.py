@@ -234,13 +234,16 @@ def _demo_stage_configs(name, monkeypatch):
     """The stage configs of demo preset `name` as its stages build them (demo/stages/training.py)
     for a store of proprio size 2 and action size 1 at the demo's image size; tiny and quick
     with the state auxiliary they had at the golden dump (off in every preset since
-    2026-12-22, issue 14)."""
+    2026-12-22, issue 14), quick with the policy's encoder width of then (16)."""
     from latentshield import precision
     from latentshield.demo.stages import training
 
     cfg = DemoConfig.preset_named(name)
     if name != "paper":
         cfg = cfg.replace(wm_aux_state=True)
+    if name == "quick":  # the policy's encoder width at the dump (8 since 2026-12-24)
+        assert cfg.policy == {"cnn_depth": 8}
+        cfg = cfg.replace(policy={})
     monkeypatch.setattr(precision, "_cpu_native", lambda: True)  # the golden dump's AMX CPU
     monkeypatch.setattr(training, "_store_sizes", lambda store: {
         "proprio_dim": 2, "action_dim": 1, "image_size": cfg.image_size})
@@ -289,6 +292,9 @@ def _before(d: dict) -> dict:
     for name in _ADDED_LATER:
         d.pop(name)
     assert set(d["wm"]) <= {"steps", "holdout_fraction"} and set(d["margin"]) <= {"steps"}
+    if d["preset"] == "quick":  # the policy's narrower encoder (2026-12-24), after the dump
+        assert d["policy"] == {"cnn_depth": 8}
+        d["policy"] = {}
     assert set(d["value"]) <= {"updates"} and set(d["policy"]) <= {"steps"}
     assert set(d["value_cond"]) <= {"updates"}
     old: dict = {}

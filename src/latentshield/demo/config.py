@@ -311,13 +311,16 @@ class DemoConfig(Config):
         """The CPU demo: 64² images, 2000 random episodes per experiment, the stages' quick
         presets with world models in bfloat16 where the CPU runs it natively (float32
         elsewhere), trained from images and proprioception alone, the quick diffusion policy
-        (6,000 steps), the anysafe chain's random actions held 1–16 steps (`anysafe_collect`)
-        and 12,000 updates for its conditioned value; for the pusht experiments (not run by
+        (6,000 steps) with half its image encoder's width (``cnn_depth`` 8: 0.68 of the step
+        time, goal rate 0.95 against 0.98; docs/pipeline.md), the anysafe chain's random
+        actions held 1–16 steps (`anysafe_collect`) and 12,000 updates for its conditioned
+        value; for the pusht experiments (not run by
         default) 1,000 random episodes of 300 steps and the policy on the successful
         demonstrations for 12,000 steps (`QUICK_PUSHT`)."""
         return cls("quick", episodes=2000, max_steps=100, image_size=64, grid=61, gamma=0.9999,
                    wm_amp=None, value_cond={"updates": 12000}, anysafe_collect="random_held",
-                   filter_batch=50, pusht=QUICK_PUSHT).replace(**overrides)
+                   filter_batch=50, policy={"cnn_depth": 8}, pusht=QUICK_PUSHT
+                   ).replace(**overrides)
 
     @classmethod
     def paper(cls, device: str = "cuda", **overrides: Any) -> DemoConfig:
