@@ -290,9 +290,10 @@ def test_demo_presets():
         128, 4000, 200, "cuda")
     assert {paper.wm_preset, paper.margin_preset, paper.value_preset, paper.policy_preset} == {
         "paper"}
-    # the quick diffusion policy's own 6,000 steps: 2,000 reached the goal in 48 % of episodes
+    # the quick diffusion policy's own 6,000 steps (2,000 reached the goal in 48 % of
+    # episodes) with an image encoder of depth 8 (goal 0.95 against 0.98 at 16, docs/pipeline.md)
     quick = DemoConfig.quick()
-    assert dict(quick.policy) == {} and dict(quick.value_cond) == {"updates": 12000}
+    assert dict(quick.policy) == {"cnn_depth": 8} and dict(quick.value_cond) == {"updates": 12000}
     from latentshield.policies.diffusion import DiffusionPolicyConfig
 
     assert DiffusionPolicyConfig.quick().steps == 6000
