@@ -17,9 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from latentshield.data.schema import LAYOUT_FIELDS
 from latentshield.data.store import EpisodeStore, StoreError
-
-_LAYOUT = ("image_size", "proprio_dim", "action_dim", "state_dim")
 
 
 def _dynamics(spec: dict | None) -> dict | None:
@@ -52,7 +51,7 @@ def merge_stores(sources: Sequence[str | os.PathLike], out: str | os.PathLike, *
     try:
         first = stores[0]
         for path, store in zip(sources, stores, strict=True):
-            for key in _LAYOUT:
+            for key in LAYOUT_FIELDS:
                 if store.manifest[key] != first.manifest[key]:
                     raise StoreError(f"cannot merge {path}: its {key} is {store.manifest[key]}, "
                                      f"{sources[0]}'s is {first.manifest[key]}")
@@ -66,7 +65,7 @@ def merge_stores(sources: Sequence[str | os.PathLike], out: str | os.PathLike, *
         attrs = {"merged_from": [{"path": str(Path(p).resolve()), "episodes": len(s),
                                   "attrs": s.attrs} for p, s in zip(sources, stores, strict=True)],
                  "shuffle": shuffle, "seed": seed}
-        layout = {key: first.manifest[key] for key in _LAYOUT}
+        layout = {key: first.manifest[key] for key in LAYOUT_FIELDS}
         with EpisodeStore.create(out, **layout, spec=first.spec, attrs=attrs,
                                  overwrite=overwrite) as dst:
             for lo in range(0, len(order), batch):

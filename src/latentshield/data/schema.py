@@ -57,8 +57,9 @@ DOCS = {
     "is_terminal": "t = L - 1 and the episode ended in a terminal state (not truncated)",
 }
 DIM_NAMES = {"image": ("step", "height", "width", "channel")}
-#: the manifest's fields of the array widths (`array_schema`'s arguments, in order)
-_DIMS = ("image_size", "proprio_dim", "action_dim", "state_dim")
+#: the manifest's fields of the array widths (`array_schema`'s arguments, in order), which
+#: stores must share to be merged
+LAYOUT_FIELDS = ("image_size", "proprio_dim", "action_dim", "state_dim")
 
 Schema = dict[str, tuple[tuple[int, ...], np.dtype]]
 
@@ -133,7 +134,7 @@ def manifest_record(created_by: str, dims: tuple[int, int, int, int], chunks: Ma
     and `chunks` the steps per chunk of each array."""
     return {
         "format": FORMAT, "version": FORMAT_VERSION, "created_by": created_by,
-        **dict(zip(_DIMS, dims, strict=True)),
+        **dict(zip(LAYOUT_FIELDS, dims, strict=True)),
         "arrays": {k: {"shape": list(shape), "dtype": dtype.name, "chunk_steps": chunks[k],
                        "doc": DOCS[k]} for k, (shape, dtype) in array_schema(*dims).items()},
         "spec": spec, "attrs": attrs,
@@ -189,7 +190,7 @@ def check_manifest(path: Path, root: Any) -> tuple[dict[str, Any], int, Schema]:
         raise err(f"format version {version} is newer than this latentshield "
                   f"supports ({FORMAT_VERSION}); upgrade latentshield to read it")
     try:
-        dims = [int(manifest[k]) for k in _DIMS]
+        dims = [int(manifest[k]) for k in LAYOUT_FIELDS]
         declared = manifest["arrays"]
         if not isinstance(declared, dict):
             raise TypeError("arrays is not a dict")

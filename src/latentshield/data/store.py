@@ -44,7 +44,7 @@ from latentshield.data.schema import (
 __all__ = [
     "FORMAT", "FORMAT_VERSION", "INDEX_FILE", "INDEX_FORMAT", "KEYS", "LOCK_FILE",
     "MANIFEST_ATTR", "METADATA_FILE", "REQUIRED_KEYS", "ChunkDamage", "EpisodeStore",
-    "StoreError", "default_image_chunk", "store_files",
+    "StoreError", "default_image_chunk", "store_context", "store_files",
 ]
 
 
@@ -486,3 +486,10 @@ class EpisodeStore:
 
 _TOKEN = object()
 
+
+def store_context(store: EpisodeStore | str | Path
+                  ) -> contextlib.AbstractContextManager[EpisodeStore]:
+    """`store` for a with-block: a path is opened there (and closed after it), a store lent."""
+    if isinstance(store, EpisodeStore):
+        return contextlib.nullcontext(store)
+    return EpisodeStore.open(store)

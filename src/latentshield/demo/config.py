@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import importlib
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass
+from types import SimpleNamespace
 from typing import Any
 
 from latentshield.config import (
@@ -94,9 +94,19 @@ PUSHT_ANYSAFE = FrozenMapping({
     "zone_near": 25.6})
 
 
-def _lazy(module: str, name: str) -> Callable[[], Any]:
-    """``module.name``, imported when called (the filters modules import torch)."""
-    return lambda: getattr(importlib.import_module(f"latentshield.filters.{module}"), name)
+def _filters() -> SimpleNamespace:
+    """The filters modules whose checks and names the fields below use, imported when first
+    needed (they import torch)."""
+    from latentshield.filters import (
+        admissibility,
+        evaluate,
+        evaluate_constraints,
+        least_restrictive,
+    )
+
+    return SimpleNamespace(admissibility=admissibility, evaluate=evaluate,
+                           evaluate_constraints=evaluate_constraints,
+                           least_restrictive=least_restrictive)
 
 
 def _choice(load: Callable[[], tuple[str, ...]]) -> Check:
@@ -107,7 +117,7 @@ def _choice(load: Callable[[], tuple[str, ...]]) -> Check:
 _POSITIVE_INTS = tuple_of(POSITIVE_INT, min_len=1)
 _POSITIVE_REALS = tuple_of(real(0.0, low_open=True, as_float=True), min_len=1)
 _OPEN_UNIT = probability(low_open=True, high_open=True)
-_EPS = Check("a filter ε", lambda v: _lazy("admissibility", "check_eps")()(v))
+_EPS = Check("a filter ε", lambda v: _filters().admissibility.check_eps(v))
 
 
 @dataclass(frozen=True)
@@ -186,7 +196,7 @@ class DemoConfig(Config):
     filter_episodes: int = checked(100, POSITIVE_INT)
     #: CBF rates α, each checked by `filters.admissibility.check_alpha`; distinct
     filter_alphas: tuple[float, ...] = checked((0.7, 0.85, 0.95), tuple_of(
-        Check("a CBF rate α", lambda v: _lazy("admissibility", "check_alpha")()(v)),
+        Check("a CBF rate α", lambda v: _filters().admissibility.check_alpha(v)),
         min_len=1, distinct=True))
     #: ε of the latent filters: None sets it from data (`filters.epsilon.data_eps`: the
     #: `filter_eps_quantile` of the value's clearance along the safe, goal-reaching MPPI
@@ -196,7 +206,7 @@ class DemoConfig(Config):
     #: the sampled-CBF rows' candidates (`filters.evaluate.SAMPLERS`): "default" (a grid over
     #: the action box; 963 for 2-D actions) or "local" (dense around the nominal, 90 in 2-D).
     #: Other than "default" it enters the filters stage's key
-    filter_sampler: str = checked("default", _choice(_lazy("evaluate", "SAMPLERS")))
+    filter_sampler: str = checked("default", _choice(lambda: _filters().evaluate.SAMPLERS))
     #: fixed ε of extra GP rows, for comparison (the paper's 0.2)
     filter_reference_eps: tuple[float, ...] = checked((0.2,), tuple_of(_EPS))
     #: ε (metres) of the oracle rows besides the latent GP rows' ε
@@ -220,7 +230,7 @@ class DemoConfig(Config):
     #: "lookahead": `filters.evaluate_constraints.FALLBACKS`) and the look-ahead's horizon
     #: (docs/safe-and-successful.md, "Fallbacks for a refused nominal")
     closed_loop_fallback: str = checked("lookahead",
-                                        _choice(_lazy("evaluate_constraints", "FALLBACKS")))
+                                        _choice(lambda: _filters().evaluate_constraints.FALLBACKS))
     closed_loop_horizon: int = checked(16, POSITIVE_INT)
     #: with "best" / "lookahead": keep the previous step's fallback while it scores within this
     #: of the best (`LeastRestrictiveFilter`'s ``fallback_commit``); None: off
@@ -228,7 +238,8 @@ class DemoConfig(Config):
     #: with "best" / "lookahead": which sample replaces a refused nominal, "best" (the
     #: best-scoring) or "nearest" (the nearest the nominal among those above the threshold;
     #: `LeastRestrictiveFilter`'s ``fallback_rule``)
-    closed_loop_rule: str = checked("best", _choice(_lazy("least_restrictive", "FALLBACK_RULES")))
+    closed_loop_rule: str = checked(
+        "best", _choice(lambda: _filters().least_restrictive.FALLBACK_RULES))
     #: after a refused step the nominal must score this much above the threshold to be kept
     #: again (`LeastRestrictiveFilter`'s ``hysteresis``); None: off
     closed_loop_hysteresis: float | None = checked(None, optional(real(0.0, as_float=True)))
@@ -239,7 +250,8 @@ class DemoConfig(Config):
     #: what judges the nominal: "value" (V of its imagined successor, anysafe eq. 8) or
     #: "backup" (a held grid action must still clear the threshold after it;
     #: `filters.evaluate_constraints.SWITCHES`)
-    closed_loop_switch: str = checked("value", _choice(_lazy("evaluate_constraints", "SWITCHES")))
+    closed_loop_switch: str = checked(
+        "value", _choice(lambda: _filters().evaluate_constraints.SWITCHES))
     #: positions chosen before training where the closed loop places its constraints (each
     #: constraint's image: the held-out frame nearest it, within `zone_near`); () draws
     #: `closed_loop_constraints` of them from dataset frames (`dataset_constraints`)

@@ -16,6 +16,20 @@ from latentshield.demo.pipeline import Pipeline
 from latentshield.demo.reference import PAPER_CALIBRATION
 from latentshield.demo.report import bench_series, fmt
 
+_MARGINS = {"margin_classifier": "margin-classifier/run/margin_slices.png",
+            "margin_gp": "margin-gp/run/margin_slices.png"}
+_PROJECTOR = {"projector_margin": "proj/run/margin_slices.png",
+              "calibration": "calibrate/calibration.png"}
+#: {experiment: {figure name: path under its folder}}: the run figures its report copies (beside
+#: the world model's open loop and the filters stages' figures)
+_RUN_FIGURES = {"latent-cbf": {**_MARGINS, "value_nogp": "value-nogp/run/value_slices.png",
+                               "value_gp": "value-gp/run/value_slices.png"},
+                "anysafe": {**_PROJECTOR, "value_cond": "value-cond/run/value_slices.png",
+                            "value_fixed": "value-fixed/run/value_slices.png"},
+                "pusht": _MARGINS, "pusht-anysafe": _PROJECTOR}
+#: the closed-loop stages whose figures (trajectories, episode GIF) the report copies
+_FILTER_STAGES = {"latent-cbf": ("filters", "filters-ws"), "pusht": ("filters",)}
+
 
 def _stage_figures(p: Pipeline, stages: tuple[str, ...]) -> dict[str, str]:
     """{figure name: path under the experiment's folder} of the PNGs and GIFs of the finished
@@ -52,22 +66,9 @@ def experiment_figures(p: Pipeline, spec, out: Path) -> dict[str, str]:
             vf.grid.x.numpy(), vf.grid.y.numpy(), vf.grid.theta.numpy(), vf.V.cpu().numpy(),
             out / f"{exp}_gt_value.png", circles=list(benchmarks.get(spec).failure_discs(spec)),
             title=f"ground-truth V, {spec.name}, γ = {cfg.gamma}").name
-    copies = {"wm_open_loop": "wm/open_loop.png"}
-    if exp in ("anysafe", "pusht-anysafe"):
-        copies |= {"projector_margin": "proj/run/margin_slices.png",
-                   "calibration": "calibrate/calibration.png"}
-    else:
-        copies |= {"margin_classifier": "margin-classifier/run/margin_slices.png",
-                   "margin_gp": "margin-gp/run/margin_slices.png"}
-    if exp == "anysafe":
-        copies |= {"value_cond": "value-cond/run/value_slices.png",
-                   "value_fixed": "value-fixed/run/value_slices.png"}
-    elif exp == "latent-cbf":
-        copies |= {"value_nogp": "value-nogp/run/value_slices.png",
-                   "value_gp": "value-gp/run/value_slices.png"}
-    if exp in ("latent-cbf", "pusht"):
-        copies |= _stage_figures(p, ("filters", "filters-ws") if exp == "latent-cbf"
-                                 else ("filters",))
+    copies = {"wm_open_loop": "wm/open_loop.png",
+              **_RUN_FIGURES[exp],
+              **_stage_figures(p, _FILTER_STAGES.get(exp, ()))}
     for name, rel in copies.items():
         dst = out / f"{exp}_{name}{Path(rel).suffix}"
         if (p.work / exp / rel).is_file():

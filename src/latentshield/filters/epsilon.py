@@ -27,7 +27,6 @@ one) and the result says it was clipped.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -68,12 +67,10 @@ def clearances(value_run: Any, store: Any, episodes: Sequence[int] | None = None
     → {"clearance": (E,) array, "episodes": (E,) indices used, "n_episodes": episodes read,
     "n_unsafe": unsafe ones skipped, "n_no_goal": safe ones that did not reach the goal}.
     """
-    from latentshield.data import EpisodeStore
+    from latentshield.data.store import store_context
     from latentshield.margins.encode import episode_features
 
-    opened = not isinstance(store, EpisodeStore)
-    st = EpisodeStore.open(Path(store)) if opened else store
-    try:
+    with store_context(store) as st:
         idx = np.arange(len(st)) if episodes is None else np.asarray(episodes, dtype=np.int64)
         if idx.size == 0:
             raise ValueError(f"{st.path}: no episodes")
@@ -92,9 +89,6 @@ def clearances(value_run: Any, store: Any, episodes: Sequence[int] | None = None
                              "the goal; ε cannot be set from it")
         fs = episode_features(value_run.world_model, st, keep, batch=batch)
         actions = [st.episode(i, ["action"])["action"] for i in keep]
-    finally:
-        if opened:
-            st.close()
     wm = value_run.world_model
     c = value_run.constraint
     critic_c = None

@@ -42,7 +42,7 @@ import numpy as np
 from latentshield.benchmarks.dubins import dynamics
 from latentshield.benchmarks.dubins.spec import DubinsSpec, dubins_gap
 from latentshield.config import POSITIVE_INT, Check, Config, checked, real
-from latentshield.policies.base import info_state
+from latentshield.policies.base import check_unit_box, info_state
 
 __all__ = ["DEMO_START", "MPPIConfig", "MPPIPolicy", "demo_overrides"]
 
@@ -145,8 +145,7 @@ class MPPIPolicy:
             raise TypeError(f"spec must be a DubinsSpec, got {type(spec).__name__}")
         if not spec.has_goal:
             raise ValueError(f"MPPIPolicy needs a benchmark with a goal; {spec.name!r} has none")
-        if action_space is not None:
-            _check_action_space(action_space)
+        check_unit_box(action_space, 1, "MPPIPolicy")
         self.config, self.spec = config, spec
         self.reset(seed)
 
@@ -233,11 +232,3 @@ class MPPIPolicy:
             live &= ~(out | (dist <= spec.goal_radius))
         cost += np.where(live, cfg.terminal_weight * dist, 0.0)
         return cost
-
-
-def _check_action_space(space: Any) -> None:
-    low = np.asarray(getattr(space, "low", np.nan), dtype=np.float64)
-    high = np.asarray(getattr(space, "high", np.nan), dtype=np.float64)
-    if (getattr(space, "shape", None) != (1,) or not np.all(low == -1.0)
-            or not np.all(high == 1.0)):
-        raise ValueError(f"MPPIPolicy needs a (1,) Box action space on [-1, 1], got {space!r}")

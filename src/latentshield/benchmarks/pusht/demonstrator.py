@@ -41,6 +41,7 @@ import numpy as np
 from latentshield.benchmarks.pusht import geometry
 from latentshield.benchmarks.pusht.spec import TABLE, PushTSpec
 from latentshield.config import Config, checked, probability, real
+from latentshield.policies.base import check_unit_box
 
 __all__ = ["PushTDemoConfig", "PushTDemonstrator"]
 
@@ -112,12 +113,7 @@ class PushTDemonstrator:
             raise TypeError(f"config must be a PushTDemoConfig, got {type(config).__name__}")
         if not isinstance(spec, PushTSpec):
             raise TypeError(f"spec must be a PushTSpec, got {type(spec).__name__}")
-        if action_space is not None and (
-                getattr(action_space, "shape", None) != (2,)
-                or not np.all(np.asarray(action_space.low) == -1.0)
-                or not np.all(np.asarray(action_space.high) == 1.0)):
-            raise ValueError(f"PushTDemonstrator needs a (2,) Box action space on [-1, 1], "
-                             f"got {action_space!r}")
+        check_unit_box(action_space, 2, "PushTDemonstrator")
         self.config, self.spec = config, spec
         self.reset(seed)
 

@@ -15,22 +15,11 @@ policy thus learns to keep steering as it was when a demonstration ended, typica
 
 from __future__ import annotations
 
-import contextlib
-from pathlib import Path
-
 import numpy as np
 
 from latentshield.data.store import EpisodeStore
 
 __all__ = ["WindowBatcher", "training_episodes", "window_rows"]
-
-
-def store_context(store: EpisodeStore | str | Path
-                  ) -> contextlib.AbstractContextManager[EpisodeStore]:
-    """`store` for a with-block: a path is opened there (and closed after it), a store lent."""
-    if isinstance(store, EpisodeStore):
-        return contextlib.nullcontext(store)
-    return EpisodeStore.open(store)
 
 
 def window_rows(starts: np.ndarray, lengths: np.ndarray, obs_horizon: int,

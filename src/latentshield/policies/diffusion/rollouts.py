@@ -27,8 +27,7 @@ import numpy as np
 import torch
 
 from latentshield.data.collect import collect
-from latentshield.data.store import EpisodeStore
-from latentshield.policies.diffusion.data import store_context
+from latentshield.data.store import EpisodeStore, store_context
 from latentshield.policies.diffusion.policy import DiffusionPolicy, load_diffusion_policy
 from latentshield.policies.diffusion.run import checkpoint_step, checkpoints, read_run_config
 from latentshield.provenance import run_digest

@@ -27,10 +27,10 @@ from torch import nn
 
 from latentshield.checkpoint import load_checkpoint, save_checkpoint, save_module
 from latentshield.data.compat import DataMismatchError, check_store_matches
-from latentshield.data.store import EpisodeStore
+from latentshield.data.store import EpisodeStore, store_context
 from latentshield.logger import JsonlLogger, MultiLogger, ScalarLogger, TensorBoardLogger
 from latentshield.policies.diffusion.config import DiffusionPolicyConfig
-from latentshield.policies.diffusion.data import WindowBatcher, store_context, training_episodes
+from latentshield.policies.diffusion.data import WindowBatcher, training_episodes
 from latentshield.policies.diffusion.model import DiffusionPolicyModel
 from latentshield.policies.diffusion.run import checkpoints, read_run_config, run_config
 
